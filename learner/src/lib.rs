@@ -1,0 +1,2 @@
+//! curio-learner.
+pub mod core;

@@ -1,0 +1,20 @@
+//! curio-proto: what the learner and its workers share.
+//!
+//! - [`rng`]: counter-based random streams keyed by
+//!   `(seed, trial, iteration, purpose, index)`, the determinism contract's
+//!   only source of randomness.
+//! - [`features`]: context feature maps, evaluated identically on both sides.
+//! - [`policy`]: serialisable policy snapshots that workers sample from.
+//!
+//! This crate depends on neither the learner nor the worker.
+
+pub mod features;
+pub mod policy;
+pub mod rng;
+
+pub use features::{FeatureError, FeatureMap};
+pub use policy::{
+    ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot, PolicySnapshot,
+    SnapshotError,
+};
+pub use rng::{Purpose, Stream, StreamKey};

@@ -1,0 +1,1 @@
+//! Integration tests of curio live in `tests/`.

@@ -1,0 +1,1 @@
+//! curio-worker: environments, DMPs and policy sampling.
