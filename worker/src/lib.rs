@@ -1,1 +1,3 @@
 //! curio-worker: environments, DMPs and policy sampling.
+pub mod dmp;
+pub mod env;

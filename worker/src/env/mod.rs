@@ -1,0 +1,394 @@
+//! The environment interface and the built-in tasks.
+//!
+//! An [`Env`] is a pure function from `(context, action)` to an [`Outcome`]:
+//! it holds only constants and tables precomputed at construction (DMP basis
+//! matrices, a learned stroke shape), takes `&self`, and carries nothing from
+//! one episode to the next. The same inputs give the same bits on every host
+//! (see the crate docs on `libm`).
+//!
+//! | task id        | context                         | action                          |
+//! |----------------|---------------------------------|---------------------------------|
+//! | `toy`          | `s ∈ [−1,1]²`                   | `a ∈ R³`                        |
+//! | `reaching`     | goal `(x, y) ∈ [0,3]×[−3,3]`    | 25 DMP forcing weights (rad)    |
+//! | `reaching-1d`  | goal `y ∈ [−3,3]`, `x = 1.5`    | 25 DMP forcing weights (rad)    |
+//! | `table-tennis` | ball launch velocity `(vx, vy)` | racket stroke end point (m), boxed |
+//!
+//! Inputs are checked before anything is simulated: wrong lengths, NaN or
+//! infinite numbers, contexts outside the context box and actions outside
+//! declared action bounds are an [`EnvError`], never a panic.
+
+pub mod reaching;
+pub mod table_tennis;
+pub mod toy;
+
+use std::fmt;
+
+pub use reaching::Reaching;
+pub use table_tennis::{TableTennis, TableTennisConfig};
+pub use toy::Toy;
+
+/// The ids [`make_env`] knows, in the order they are listed to users.
+pub const KNOWN_TASKS: [&str; 4] = ["toy", "reaching", "reaching-1d", "table-tennis"];
+
+/// Most diagnostics an [`Outcome`] carries (kept inline, so a rollout does not
+/// allocate).
+pub const MAX_DIAGNOSTICS: usize = 6;
+
+/// An episodic task: one rollout per `(context, action)` pair.
+///
+/// Object safe, so workers hold a `Box<dyn Env>` chosen by task id.
+pub trait Env: Send + Sync + fmt::Debug {
+    /// The task id, e.g. `"reaching"`; what workers announce to the learner.
+    fn task_id(&self) -> &str;
+
+    /// The box the contexts live in (its dimension is the context dimension).
+    fn context_bounds(&self) -> &BoxBounds;
+
+    /// Number of action entries.
+    fn action_dim(&self) -> usize;
+
+    /// The box actions must lie in, if the task has one. Samplers clip to it.
+    fn action_bounds(&self) -> Option<&BoxBounds>;
+
+    /// Names of the diagnostics every [`Outcome`] of this task carries, in
+    /// order (fixed per task, so they can be columns of a table).
+    fn diagnostic_names(&self) -> &'static [&'static str];
+
+    /// Runs one episode.
+    ///
+    /// # Errors
+    /// An [`EnvError`] if `context` or `action` has the wrong length, a
+    /// non-finite entry, or lies outside its box.
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError>;
+
+    /// Context dimension.
+    fn context_dim(&self) -> usize {
+        self.context_bounds().dim()
+    }
+}
+
+/// Builds the task with the given id.
+///
+/// # Errors
+/// [`EnvError::UnknownTask`] (listing [`KNOWN_TASKS`]) for any other id.
+pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
+    match task_id {
+        "toy" => Ok(Box::new(Toy::new())),
+        "reaching" => Ok(Box::new(Reaching::planar())),
+        "reaching-1d" => Ok(Box::new(Reaching::fixed_x())),
+        "table-tennis" => Ok(Box::new(TableTennis::new())),
+        other => Err(EnvError::UnknownTask { given: other.to_owned() }),
+    }
+}
+
+/// Why an episode could not be run.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum EnvError {
+    /// No task has this id.
+    #[error("unknown task id `{given}`, use one of: toy, reaching, reaching-1d, table-tennis")]
+    UnknownTask {
+        /// The id asked for.
+        given: String,
+    },
+    /// The context has the wrong number of entries.
+    #[error("context has {got} entries, the task expects {expected}")]
+    ContextDim {
+        /// Task's context dimension.
+        expected: usize,
+        /// Given length.
+        got: usize,
+    },
+    /// The action has the wrong number of entries.
+    #[error("action has {got} entries, the task expects {expected}")]
+    ActionDim {
+        /// Task's action dimension.
+        expected: usize,
+        /// Given length.
+        got: usize,
+    },
+    /// An input entry is NaN or infinite.
+    #[error("{input} entry {index} is {value}, pass finite numbers only")]
+    NonFinite {
+        /// `"context"` or `"action"`.
+        input: &'static str,
+        /// Position of the entry.
+        index: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// An input entry lies outside its box.
+    #[error("{input} entry {index} is {value}, keep it within [{low}, {high}]")]
+    OutOfBounds {
+        /// `"context"` or `"action"`.
+        input: &'static str,
+        /// Position of the entry.
+        index: usize,
+        /// The offending value.
+        value: f64,
+        /// Lower bound of the entry.
+        low: f64,
+        /// Upper bound of the entry.
+        high: f64,
+    },
+}
+
+/// An axis-aligned box `[low_i, high_i]` per dimension (bounds inclusive).
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoxBounds {
+    low: Vec<f64>,
+    high: Vec<f64>,
+}
+
+/// Why a [`BoxBounds`] could not be built.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum BoundsError {
+    /// `low` and `high` differ in length.
+    #[error("low has {low} entries and high has {high}, give both the same length")]
+    Length {
+        /// Length of `low`.
+        low: usize,
+        /// Length of `high`.
+        high: usize,
+    },
+    /// A bound pair is not finite with `low ≤ high`.
+    #[error("bounds of dimension {index} are [{low}, {high}], use finite bounds with low <= high")]
+    Invalid {
+        /// The dimension.
+        index: usize,
+        /// Its lower bound.
+        low: f64,
+        /// Its upper bound.
+        high: f64,
+    },
+}
+
+impl BoxBounds {
+    /// A box from its corners.
+    ///
+    /// # Errors
+    /// If the lengths differ or a pair is not finite with `low ≤ high`.
+    pub fn new(low: Vec<f64>, high: Vec<f64>) -> Result<Self, BoundsError> {
+        if low.len() != high.len() {
+            return Err(BoundsError::Length { low: low.len(), high: high.len() });
+        }
+        for (index, (&l, &h)) in low.iter().zip(&high).enumerate() {
+            if !(l.is_finite() && h.is_finite() && l <= h) {
+                return Err(BoundsError::Invalid { index, low: l, high: h });
+            }
+        }
+        Ok(Self { low, high })
+    }
+
+    /// Number of dimensions.
+    #[must_use]
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+
+    /// Lower corner.
+    #[must_use]
+    pub fn low(&self) -> &[f64] {
+        &self.low
+    }
+
+    /// Upper corner.
+    #[must_use]
+    pub fn high(&self) -> &[f64] {
+        &self.high
+    }
+
+    /// Whether `x` (of the box's dimension) lies inside, bounds included.
+    #[must_use]
+    pub fn contains(&self, x: &[f64]) -> bool {
+        x.len() == self.dim() && x.iter().zip(&self.low).zip(&self.high).all(|((v, l), h)| l <= v && v <= h)
+    }
+
+    /// Clips every entry of `x` into the box in place (NaN stays NaN).
+    pub fn clip(&self, x: &mut [f64]) {
+        for ((v, &l), &h) in x.iter_mut().zip(&self.low).zip(&self.high) {
+            if *v < l {
+                *v = l;
+            } else if *v > h {
+                *v = h;
+            }
+        }
+    }
+}
+
+/// What an episode produced: the reward and a fixed, task-specific list of
+/// named diagnostics (see [`Env::diagnostic_names`]).
+#[derive(Clone, Copy, PartialEq)]
+pub struct Outcome {
+    /// The episode's return.
+    pub reward: f64,
+    names: &'static [&'static str],
+    values: [f64; MAX_DIAGNOSTICS],
+}
+
+impl Outcome {
+    /// An outcome with `values[i]` named `names[i]`.
+    ///
+    /// # Panics
+    /// If the lengths differ or exceed [`MAX_DIAGNOSTICS`]; tasks call this
+    /// with constant lists, so that is a bug in the task.
+    #[must_use]
+    pub fn new(reward: f64, names: &'static [&'static str], values: &[f64]) -> Self {
+        assert!(names.len() == values.len() && values.len() <= MAX_DIAGNOSTICS, "diagnostics mismatch");
+        let mut v = [0.0; MAX_DIAGNOSTICS];
+        v[..values.len()].copy_from_slice(values);
+        Self { reward, names, values: v }
+    }
+
+    /// The diagnostic values, in the order of [`names`](Self::names).
+    #[must_use]
+    pub fn values(&self) -> &[f64] {
+        &self.values[..self.names.len()]
+    }
+
+    /// The diagnostic names.
+    #[must_use]
+    pub fn names(&self) -> &'static [&'static str] {
+        self.names
+    }
+
+    /// `(name, value)` pairs.
+    pub fn diagnostics(&self) -> impl Iterator<Item = (&'static str, f64)> + '_ {
+        self.names.iter().copied().zip(self.values().iter().copied())
+    }
+
+    /// The diagnostic called `name`, if the task reports one.
+    #[must_use]
+    pub fn get(&self, name: &str) -> Option<f64> {
+        self.diagnostics().find(|(n, _)| *n == name).map(|(_, v)| v)
+    }
+}
+
+impl fmt::Debug for Outcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut s = f.debug_struct("Outcome");
+        s.field("reward", &self.reward);
+        for (n, v) in self.diagnostics() {
+            s.field(n, &v);
+        }
+        s.finish()
+    }
+}
+
+fn check_vector(input: &'static str, x: &[f64], expected: usize, bounds: Option<&BoxBounds>) -> Result<(), EnvError> {
+    if x.len() != expected {
+        return Err(match input {
+            "context" => EnvError::ContextDim { expected, got: x.len() },
+            _ => EnvError::ActionDim { expected, got: x.len() },
+        });
+    }
+    for (index, &value) in x.iter().enumerate() {
+        if !value.is_finite() {
+            return Err(EnvError::NonFinite { input, index, value });
+        }
+    }
+    if let Some(b) = bounds {
+        for (index, ((&value, &low), &high)) in x.iter().zip(&b.low).zip(&b.high).enumerate() {
+            if !(low <= value && value <= high) {
+                return Err(EnvError::OutOfBounds { input, index, value, low, high });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The input checks every built-in task runs first: lengths, finiteness, the
+/// context box and (when declared) the action box.
+///
+/// # Errors
+/// The first problem found, context before action.
+pub fn check_inputs(env: &dyn Env, context: &[f64], action: &[f64]) -> Result<(), EnvError> {
+    check_vector("context", context, env.context_dim(), Some(env.context_bounds()))?;
+    check_vector("action", action, env.action_dim(), env.action_bounds())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn make_env_knows_every_listed_id_and_lists_them_on_error() {
+        for id in KNOWN_TASKS {
+            let env = make_env(id).unwrap();
+            assert_eq!(env.task_id(), id);
+            assert!(env.context_dim() > 0 && env.action_dim() > 0);
+            assert!(env.diagnostic_names().len() <= MAX_DIAGNOSTICS);
+        }
+        let e = make_env("pong").unwrap_err();
+        assert_eq!(e, EnvError::UnknownTask { given: "pong".into() });
+        let msg = e.to_string();
+        for id in KNOWN_TASKS {
+            assert!(msg.contains(id), "{msg}");
+        }
+        assert!(!msg.ends_with('.'));
+    }
+
+    #[test]
+    fn every_task_rejects_bad_inputs_with_typed_errors() {
+        for id in KNOWN_TASKS {
+            let env = make_env(id).unwrap();
+            let (cd, ad) = (env.context_dim(), env.action_dim());
+            let ctx: Vec<f64> = env.context_bounds().low().to_vec();
+            let act: Vec<f64> = match env.action_bounds() {
+                Some(b) => b.low().to_vec(),
+                None => vec![0.0; ad],
+            };
+            env.rollout(&ctx, &act).unwrap();
+            assert_eq!(
+                env.rollout(&ctx[..cd - 1], &act),
+                Err(EnvError::ContextDim { expected: cd, got: cd - 1 })
+            );
+            assert_eq!(env.rollout(&ctx, &[0.0; 40]), Err(EnvError::ActionDim { expected: ad, got: 40 }));
+            let mut bad = ctx.clone();
+            bad[cd - 1] = f64::NAN;
+            assert!(matches!(
+                env.rollout(&bad, &act),
+                Err(EnvError::NonFinite { input: "context", index, .. }) if index == cd - 1
+            ));
+            let mut bad = act.clone();
+            bad[0] = f64::INFINITY;
+            assert!(matches!(env.rollout(&ctx, &bad), Err(EnvError::NonFinite { input: "action", index: 0, .. })));
+            let mut out = ctx.clone();
+            out[0] = env.context_bounds().high()[0] + 1.0;
+            assert!(matches!(env.rollout(&out, &act), Err(EnvError::OutOfBounds { input: "context", index: 0, .. })));
+            if let Some(b) = env.action_bounds() {
+                let mut out = act.clone();
+                out[0] = b.low()[0] - 1e-9;
+                assert!(matches!(env.rollout(&ctx, &out), Err(EnvError::OutOfBounds { input: "action", .. })));
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_validate_contain_and_clip() {
+        assert!(BoxBounds::new(vec![0.0], vec![1.0, 2.0]).is_err());
+        assert!(BoxBounds::new(vec![1.0], vec![0.0]).is_err());
+        assert!(BoxBounds::new(vec![f64::NAN], vec![0.0]).is_err());
+        let b = BoxBounds::new(vec![-1.0, 0.0], vec![1.0, 2.0]).unwrap();
+        assert!(b.contains(&[1.0, 0.0]));
+        assert!(!b.contains(&[1.5, 0.0]));
+        assert!(!b.contains(&[0.0]));
+        let mut x = [-3.0, 2.5];
+        b.clip(&mut x);
+        assert_eq!(x, [-1.0, 2.0]);
+        let mut x = [0.25, 1.0];
+        b.clip(&mut x);
+        assert_eq!(x, [0.25, 1.0]);
+    }
+
+    #[test]
+    fn outcome_names_its_values() {
+        const NAMES: &[&str] = &["a", "b"];
+        let o = Outcome::new(-1.5, NAMES, &[3.0, 4.0]);
+        assert_eq!(o.get("b"), Some(4.0));
+        assert_eq!(o.get("c"), None);
+        assert_eq!(o.values(), &[3.0, 4.0]);
+        assert_eq!(format!("{o:?}"), "Outcome { reward: -1.5, a: 3.0, b: 4.0 }");
+    }
+}

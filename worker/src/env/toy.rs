@@ -1,0 +1,112 @@
+//! `toy`: a fast quadratic task with a non-linear optimum, for tests.
+//!
+//! Context `s ∈ [−1,1]²`, action `a ∈ R³` (unbounded),
+//!
+//! ```text
+//! a*(s) = (sin(π s₁), cos(π s₂), ½ sin(π (s₁ + s₂)))
+//! c(s)  = ½ + 9/2 · ((1 + s₁)/2)²          ∈ [0.5, 5]
+//! r     = −c(s) ‖a − a*(s)‖²
+//! ```
+//!
+//! The optimum is not linear in `s` (a linear-Gaussian policy cannot match it
+//! everywhere, a local or mixture policy can), and the difficulty `c` grows
+//! tenfold from `s₁ = −1` to `s₁ = 1`, so learning progress differs across
+//! the context space, which is what ActiveREPS exploits. The best reward is 0.
+
+use std::f64::consts::PI;
+
+use super::{BoxBounds, Env, EnvError, Outcome, check_inputs};
+
+const NAMES: &[&str] = &["distance", "difficulty"];
+
+/// The `toy` task. See the module docs.
+#[derive(Clone, Debug)]
+pub struct Toy {
+    context: BoxBounds,
+}
+
+impl Default for Toy {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Toy {
+    /// The task.
+    #[must_use]
+    pub fn new() -> Self {
+        Self { context: BoxBounds::new(vec![-1.0; 2], vec![1.0; 2]).expect("constant bounds are valid") }
+    }
+
+    /// The optimal action `a*(s)`.
+    #[must_use]
+    pub fn optimal_action(s: &[f64; 2]) -> [f64; 3] {
+        [libm::sin(PI * s[0]), libm::cos(PI * s[1]), 0.5 * libm::sin(PI * (s[0] + s[1]))]
+    }
+
+    /// The difficulty `c(s)`.
+    #[must_use]
+    pub fn difficulty(s: &[f64; 2]) -> f64 {
+        let u = 0.5 * (1.0 + s[0]);
+        0.5 + 4.5 * u * u
+    }
+}
+
+impl Env for Toy {
+    fn task_id(&self) -> &str {
+        "toy"
+    }
+
+    fn context_bounds(&self) -> &BoxBounds {
+        &self.context
+    }
+
+    fn action_dim(&self) -> usize {
+        3
+    }
+
+    fn action_bounds(&self) -> Option<&BoxBounds> {
+        None
+    }
+
+    fn diagnostic_names(&self) -> &'static [&'static str] {
+        NAMES
+    }
+
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        check_inputs(self, context, action)?;
+        let s = [context[0], context[1]];
+        let best = Self::optimal_action(&s);
+        let sq: f64 = best.iter().zip(action).map(|(b, a)| (a - b) * (a - b)).sum();
+        let c = Self::difficulty(&s);
+        Ok(Outcome::new(-c * sq, NAMES, &[sq.sqrt(), c]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn optimum_scores_zero_and_reward_follows_the_formula() {
+        let env = Toy::new();
+        let s = [0.5, -0.25];
+        let best = Toy::optimal_action(&s);
+        assert_eq!(env.rollout(&s, &best).unwrap().reward, 0.0);
+        // By hand at s = (0.5, −0.25): a* = (1, cos(−π/4), ½ sin(π/4)),
+        // c = 0.5 + 4.5 · 0.75² = 3.03125.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        assert!((best[0] - 1.0).abs() < 1e-15 && (best[1] - h).abs() < 1e-15 && (best[2] - 0.5 * h).abs() < 1e-15);
+        let a = [best[0] + 0.1, best[1], best[2] - 0.2];
+        let o = env.rollout(&s, &a).unwrap();
+        assert!((o.reward + 3.03125 * 0.05).abs() < 1e-14, "{o:?}");
+        assert_eq!(o.get("difficulty"), Some(3.03125));
+        assert!((o.get("distance").unwrap() - 0.05f64.sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn difficulty_varies_tenfold_across_the_context() {
+        assert_eq!(Toy::difficulty(&[-1.0, 0.0]), 0.5);
+        assert_eq!(Toy::difficulty(&[1.0, 0.0]), 5.0);
+    }
+}
