@@ -183,7 +183,8 @@ impl Dmp {
                 if nb == 1 {
                     1.0
                 } else {
-                    let gap = if j + 1 < nb { centres[j + 1] - centres[j] } else { centres[j] - centres[j - 1] };
+                    let gap =
+                        if j + 1 < nb { centres[j + 1] - centres[j] } else { centres[j] - centres[j - 1] };
                     1.0 / (gap * gap)
                 }
             })
@@ -395,7 +396,7 @@ fn solve_spd(a: &mut [f64], mut b: Vec<f64>, n: usize) -> Option<Vec<f64>> {
         for k in 0..j {
             d -= a[j * n + k] * a[j * n + k];
         }
-        if !(d > 1e-14 * (1.0 + a[j * n + j].abs())) {
+        if d.is_nan() || d <= 1e-14 * (1.0 + a[j * n + j].abs()) {
             return None;
         }
         let d = d.sqrt();
@@ -518,14 +519,16 @@ mod tests {
             .map(|n| {
                 let x = n as f64 / 100.0;
                 let mj = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x);
-                mj + 0.3 * libm::sin(std::f64::consts::PI * x) * libm::sin(std::f64::consts::PI * x) * (1.0 - x)
+                mj + 0.3
+                    * libm::sin(std::f64::consts::PI * x)
+                    * libm::sin(std::f64::consts::PI * x)
+                    * (1.0 - x)
             })
             .collect();
         let fit = d.imitate(&demo, 1e-6).unwrap();
         let target = d.forcing_target(&demo).unwrap();
-        let residual = (0..d.steps())
-            .map(|n| (dot(d.basis_row(n), &fit.weights) - target[n]).abs())
-            .fold(0.0, f64::max);
+        let residual =
+            (0..d.steps()).map(|n| (dot(d.basis_row(n), &fit.weights) - target[n]).abs()).fold(0.0, f64::max);
         let again = d.trajectory(fit.start, fit.goal, &fit.weights);
         let err = demo.iter().zip(&again).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(err <= residual + 1e-12, "err {err} residual {residual}");
@@ -543,7 +546,10 @@ mod tests {
             Dmp::new(DmpConfig { dt: 0.0, ..DmpConfig::default() }),
             Err(DmpError::Constant { name: "dt", .. })
         ));
-        assert!(matches!(Dmp::new(DmpConfig { n_basis: 0, ..DmpConfig::default() }), Err(DmpError::Size { .. })));
+        assert!(matches!(
+            Dmp::new(DmpConfig { n_basis: 0, ..DmpConfig::default() }),
+            Err(DmpError::Size { .. })
+        ));
         let d = dmp();
         assert_eq!(d.imitate(&[0.0; 5], 0.0), Err(DmpError::DemoLength { expected: 101, got: 5 }));
         let mut demo = vec![0.0; 101];
@@ -556,7 +562,9 @@ mod tests {
     fn solve_spd_solves_and_refuses_indefinite() {
         let mut a = vec![4.0, 2.0, 2.0, 3.0];
         let x = solve_spd(&mut a, vec![2.0, 1.0], 2).unwrap();
-        assert!((4.0 * x[0] + 2.0 * x[1] - 2.0).abs() < 1e-15 && (2.0 * x[0] + 3.0 * x[1] - 1.0).abs() < 1e-15);
+        assert!(
+            (4.0 * x[0] + 2.0 * x[1] - 2.0).abs() < 1e-15 && (2.0 * x[0] + 3.0 * x[1] - 1.0).abs() < 1e-15
+        );
         let mut a = vec![1.0, 2.0, 2.0, 1.0];
         assert!(solve_spd(&mut a, vec![1.0, 1.0], 2).is_none());
     }

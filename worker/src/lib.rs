@@ -1,3 +1,31 @@
-//! curio-worker: environments, DMPs and policy sampling.
+//! curio-worker: the worker side of curio.
+//!
+//! This crate runs episodes: it draws an episode's action from the policy the
+//! learner published and simulates the task. Everything here is pure and
+//! synchronous: no I/O, no clock, no global random generator and no state
+//! carried from one episode to the next. Randomness arrives as a
+//! [`curio_proto::Stream`] keyed by the episode.
+//!
+//! - [`env`]: the [`Env`](env::Env) trait, [`make_env`](env::make_env) by task
+//!   id, and the built-in tasks `toy`, `reaching`, `reaching-1d` and
+//!   `table-tennis` (thesis §5).
+//! - [`dmp`]: discrete dynamic movement primitives (eqs. 5.1–5.3) with a
+//!   tabulated basis and imitation by ridge regression.
+//! - [`sampling`]: actions and policy means from a
+//!   [`PolicySnapshot`](curio_proto::PolicySnapshot), with a documented
+//!   stream order.
+//!
+//! **Same bits on every host.** Transcendental functions in simulators and
+//! sampling come from the pure-Rust `libm` crate, never from `f64::exp`,
+//! `f64::sin` and friends, which call the platform's C library and may differ
+//! in the last bit between hosts. `sqrt` and `+ − × ÷` are correctly rounded
+//! by IEEE 754 and are used freely; `mul_add` is not used, so results do not
+//! depend on whether the target fuses multiply-adds. A test
+//! (`tests/libm_only.rs`) scans the sources for the forbidden calls.
+
 pub mod dmp;
 pub mod env;
+pub mod sampling;
+
+pub use env::{Env, EnvError, Outcome, make_env};
+pub use sampling::{SampleError, Sampler};

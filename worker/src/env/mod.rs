@@ -276,7 +276,12 @@ impl fmt::Debug for Outcome {
     }
 }
 
-fn check_vector(input: &'static str, x: &[f64], expected: usize, bounds: Option<&BoxBounds>) -> Result<(), EnvError> {
+fn check_vector(
+    input: &'static str,
+    x: &[f64],
+    expected: usize,
+    bounds: Option<&BoxBounds>,
+) -> Result<(), EnvError> {
     if x.len() != expected {
         return Err(match input {
             "context" => EnvError::ContextDim { expected, got: x.len() },
@@ -353,14 +358,23 @@ mod tests {
             ));
             let mut bad = act.clone();
             bad[0] = f64::INFINITY;
-            assert!(matches!(env.rollout(&ctx, &bad), Err(EnvError::NonFinite { input: "action", index: 0, .. })));
+            assert!(matches!(
+                env.rollout(&ctx, &bad),
+                Err(EnvError::NonFinite { input: "action", index: 0, .. })
+            ));
             let mut out = ctx.clone();
             out[0] = env.context_bounds().high()[0] + 1.0;
-            assert!(matches!(env.rollout(&out, &act), Err(EnvError::OutOfBounds { input: "context", index: 0, .. })));
+            assert!(matches!(
+                env.rollout(&out, &act),
+                Err(EnvError::OutOfBounds { input: "context", index: 0, .. })
+            ));
             if let Some(b) = env.action_bounds() {
                 let mut out = act.clone();
                 out[0] = b.low()[0] - 1e-9;
-                assert!(matches!(env.rollout(&ctx, &out), Err(EnvError::OutOfBounds { input: "action", .. })));
+                assert!(matches!(
+                    env.rollout(&ctx, &out),
+                    Err(EnvError::OutOfBounds { input: "action", .. })
+                ));
             }
         }
     }

@@ -151,7 +151,10 @@ mod tests {
         assert!(close(forward_kinematics(&[0.0, FRAC_PI_2, FRAC_PI_2, FRAC_PI_2, FRAC_PI_2]), [1.0, 0.0]));
         // Each link at π/3 more than the last: sum of (cos kπ/3, sin kπ/3), k = 1..5.
         let h = 3f64.sqrt() / 2.0;
-        assert!(close(forward_kinematics(&[PI / 3.0; 5]), [0.5 - 0.5 - 1.0 - 0.5 + 0.5, h + h + 0.0 - h - h]));
+        assert!(close(
+            forward_kinematics(&[PI / 3.0; 5]),
+            [0.5 - 0.5 - 1.0 - 0.5 + 0.5, h + h + 0.0 - h - h]
+        ));
     }
 
     #[test]

@@ -384,7 +384,8 @@ impl TableTennis {
         let nb = self.dmp.n_basis();
         let mut out = vec![self.start; self.dmp.steps() + 1];
         for axis in 0..3 {
-            let traj = self.dmp.trajectory(self.start[axis], goal[axis], &self.weights[axis * nb..(axis + 1) * nb]);
+            let traj =
+                self.dmp.trajectory(self.start[axis], goal[axis], &self.weights[axis * nb..(axis + 1) * nb]);
             for (o, y) in out.iter_mut().zip(traj) {
                 o[axis] = y;
             }
@@ -436,13 +437,16 @@ impl TableTennis {
                         let tangential = rel[i] - normal_speed * n[i];
                         out[i] = vr[i] - cfg.racket_restitution * normal_speed * n[i] + keep * tangential;
                     }
-                    hit = Some((Hit {
-                        time: (step as f64 + f) * dt,
-                        position: pb,
-                        velocity_in: vb,
-                        racket_velocity: vr,
-                        velocity_out: out,
-                    }, (1.0 - f) * dt));
+                    hit = Some((
+                        Hit {
+                            time: (step as f64 + f) * dt,
+                            position: pb,
+                            velocity_in: vb,
+                            racket_velocity: vr,
+                            velocity_out: out,
+                        },
+                        (1.0 - f) * dt,
+                    ));
                     break;
                 }
             }
@@ -524,6 +528,7 @@ impl Env for TableTennis {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop, reason = "index loops mirror the vector and matrix formulas")]
 mod tests {
     use proptest::prelude::*;
 
@@ -685,7 +690,8 @@ mod tests {
     #[test]
     fn hits_exist_everywhere_and_the_best_reward_varies_with_the_context() {
         let env = TableTennis::new();
-        let (lo, hi) = (env.action_bounds().unwrap().low().to_vec(), env.action_bounds().unwrap().high().to_vec());
+        let (lo, hi) =
+            (env.action_bounds().unwrap().low().to_vec(), env.action_bounds().unwrap().high().to_vec());
         let m = 11;
         let mut best = Vec::new();
         for ctx in [[-7.0, -0.8], [-7.0, 0.8], [-5.5, -0.8], [-5.5, 0.8], CENTRE] {

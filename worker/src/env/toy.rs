@@ -96,7 +96,9 @@ mod tests {
         // By hand at s = (0.5, −0.25): a* = (1, cos(−π/4), ½ sin(π/4)),
         // c = 0.5 + 4.5 · 0.75² = 3.03125.
         let h = std::f64::consts::FRAC_1_SQRT_2;
-        assert!((best[0] - 1.0).abs() < 1e-15 && (best[1] - h).abs() < 1e-15 && (best[2] - 0.5 * h).abs() < 1e-15);
+        assert!(
+            (best[0] - 1.0).abs() < 1e-15 && (best[1] - h).abs() < 1e-15 && (best[2] - 0.5 * h).abs() < 1e-15
+        );
         let a = [best[0] + 0.1, best[1], best[2] - 0.2];
         let o = env.rollout(&s, &a).unwrap();
         assert!((o.reward + 3.03125 * 0.05).abs() < 1e-14, "{o:?}");
