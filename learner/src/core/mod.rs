@@ -1,1 +1,7 @@
-//! The math core.
+//! The math core: pure, synchronous estimators and solvers.
+//!
+//! Nothing in here does I/O, reads the clock or touches a global random
+//! number generator; randomness is passed in as a [`curio_proto::Stream`].
+
+pub(crate) mod linalg;
+pub mod reps;

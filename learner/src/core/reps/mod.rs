@@ -1,0 +1,525 @@
+//! Relative Entropy Policy Search: the dual of thesis eqs. 3.4–3.8 and its
+//! solvers.
+//!
+//! Given samples `i = 1..N` with returns `R_i`, context features `φ_i`, a base
+//! distribution `q` (uniform for REPS, kernel weights for LocalREPS) and a
+//! feature target `φ̂`, REPS finds the distribution `p` over the samples that
+//! maximises `Σ p_i R_i` subject to `KL(p‖q) ≤ ε`, `Σ p_i φ_i = φ̂` and
+//! `Σ p_i = 1`. Its Lagrangian dual, minimised over `η > 0` and `θ`, is
+//!
+//! ```text
+//! g(η, θ) = η ε + θᵀφ̂ + η log Σ_i q_i exp(δ_i / η),   δ_i = R_i − θᵀφ_i,
+//! ```
+//!
+//! and the solution is `p_i ∝ q_i exp(δ_i / η)` (eq. 3.8). [`RepsDual`]
+//! evaluates `g` with its gradient and Hessian (design §2); [`newton`] solves
+//! it by a damped Newton method and [`conic`] solves the primal as an
+//! exponential-cone program with clarabel, as an independent reference.
+//!
+//! Both solvers work on a normalised copy of the problem: returns are shifted
+//! by their `q`-mean `c` and divided by their `q`-standard deviation `s`, which
+//! leaves `p` unchanged and maps the solution back by `η = s η'`, `θ = s θ'`,
+//! `g = s g' + c`. Returns from 1e-6 to 1e6 therefore look alike to them.
+//! The features are reduced to a whitened basis of their span over the
+//! samples (see [`normalise`]): columns that are constant (the bias) or
+//! collinear carry no constraint that the others do not, so they vanish, and
+//! the remaining directions all have unit variance under `q`. When the
+//! features leave `p = q` as the only feasible distribution, that is the
+//! solution.
+
+pub mod conic;
+mod dual;
+pub mod newton;
+
+pub use dual::{CostFunction, DualEvaluation, Gradient, Hessian, RepsDual};
+
+use faer::prelude::*;
+
+/// Why a REPS problem could not be solved.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RepsError {
+    /// There are no samples.
+    #[error("the REPS problem has no samples; run at least one episode first")]
+    NoSamples,
+    /// Inputs disagree in size.
+    #[error("{what} has {got} entries, expected {expected}")]
+    Shape {
+        /// Which input.
+        what: &'static str,
+        /// Expected size.
+        expected: usize,
+        /// Given size.
+        got: usize,
+    },
+    /// A return is NaN or infinite.
+    #[error("return of sample {index} is not finite ({value}); drop the episode before solving")]
+    NonFiniteReturn {
+        /// Sample index.
+        index: usize,
+        /// The value.
+        value: f64,
+    },
+    /// A feature value is NaN or infinite.
+    #[error("feature {feature} of sample {index} is not finite; check the context and the feature map")]
+    NonFiniteFeature {
+        /// Sample index.
+        index: usize,
+        /// Feature index.
+        feature: usize,
+    },
+    /// The relative-entropy bound is not a positive finite number.
+    #[error("epsilon must be finite and > 0, got {0}")]
+    Epsilon(f64),
+    /// The base distribution is unusable.
+    #[error("base distribution must be finite, non-negative and have a positive sum: {0}")]
+    Base(&'static str),
+    /// The feature target is not finite.
+    #[error("feature target must be finite")]
+    Target,
+    /// A feature is constant over the samples but its target differs, so no
+    /// distribution over the samples can match it.
+    #[error(
+        "feature {feature} is {value} on every sample but its target is {target}: the target cannot be matched"
+    )]
+    InfeasibleTarget {
+        /// Feature index.
+        feature: usize,
+        /// The constant value.
+        value: f64,
+        /// The requested target.
+        target: f64,
+    },
+    /// The solver stopped before meeting its tolerances.
+    #[error(
+        "REPS solver did not converge in {iterations} iterations (|KL - epsilon| = {kl_error:e}, feature error {feature_error:e}); loosen the tolerances or raise max_iterations"
+    )]
+    NotConverged {
+        /// Iterations run.
+        iterations: usize,
+        /// Remaining `|KL − ε|` (0 when the bound is inactive).
+        kl_error: f64,
+        /// Remaining max feature-match error.
+        feature_error: f64,
+    },
+    /// The conic solver failed.
+    #[error("conic REPS solver ended with status {0}")]
+    Conic(String),
+}
+
+/// A REPS problem: samples, base distribution, feature target and bound.
+///
+/// Built with [`RepsProblem::builder`], which validates every input.
+#[derive(Clone, Debug)]
+pub struct RepsProblem {
+    pub(crate) returns: Vec<f64>,
+    pub(crate) features: Mat<f64>,
+    pub(crate) base: Vec<f64>,
+    pub(crate) target: Vec<f64>,
+    pub(crate) epsilon: f64,
+}
+
+/// Builder of a [`RepsProblem`]; see [`RepsProblem::builder`].
+#[derive(Clone, Debug)]
+pub struct RepsProblemBuilder<'a> {
+    returns: &'a [f64],
+    features: MatRef<'a, f64>,
+    epsilon: f64,
+    base: Option<&'a [f64]>,
+    target: Option<&'a [f64]>,
+}
+
+impl RepsProblem {
+    /// Starts a problem from returns `R` (length `N`) and the feature matrix
+    /// `Φ` (`N × d`, `d` may be 0), with `ε = 1`, uniform base distribution
+    /// and target `φ̂ = Σ q_i φ_i`.
+    #[must_use]
+    pub fn builder<'a>(returns: &'a [f64], features: MatRef<'a, f64>) -> RepsProblemBuilder<'a> {
+        RepsProblemBuilder { returns, features, epsilon: 1.0, base: None, target: None }
+    }
+
+    /// Number of samples.
+    #[must_use]
+    pub fn n_samples(&self) -> usize {
+        self.returns.len()
+    }
+
+    /// Number of features.
+    #[must_use]
+    pub fn n_features(&self) -> usize {
+        self.features.ncols()
+    }
+
+    /// The relative-entropy bound ε.
+    #[must_use]
+    pub fn epsilon(&self) -> f64 {
+        self.epsilon
+    }
+
+    /// The returns.
+    #[must_use]
+    pub fn returns(&self) -> &[f64] {
+        &self.returns
+    }
+
+    /// The feature matrix.
+    #[must_use]
+    pub fn features(&self) -> MatRef<'_, f64> {
+        self.features.as_ref()
+    }
+
+    /// The normalised base distribution `q`.
+    #[must_use]
+    pub fn base(&self) -> &[f64] {
+        &self.base
+    }
+
+    /// The feature target `φ̂`.
+    #[must_use]
+    pub fn target(&self) -> &[f64] {
+        &self.target
+    }
+
+    /// KL divergence `Σ p_i log(p_i / q_i)` of weights from the base.
+    #[must_use]
+    pub fn kl(&self, weights: &[f64]) -> f64 {
+        kl_divergence(weights, &self.base)
+    }
+
+    /// `max_j |Σ_i p_i φ_ij − φ̂_j|` for weights `p`.
+    #[must_use]
+    pub fn feature_error(&self, weights: &[f64]) -> f64 {
+        (0..self.n_features())
+            .map(|j| {
+                let col = self.features.col(j);
+                let m: f64 = weights.iter().zip(col.iter()).map(|(p, f)| p * f).sum();
+                (m - self.target[j]).abs()
+            })
+            .fold(0.0, f64::max)
+    }
+}
+
+/// `Σ p_i log(p_i / q_i)` over `p_i > 0`.
+pub(crate) fn kl_divergence(p: &[f64], q: &[f64]) -> f64 {
+    p.iter().zip(q).filter(|(p, _)| **p > 0.0).map(|(p, q)| p * libm::log(p / q)).sum::<f64>().max(0.0)
+}
+
+impl<'a> RepsProblemBuilder<'a> {
+    /// The relative-entropy bound ε (> 0).
+    #[must_use]
+    pub fn epsilon(mut self, epsilon: f64) -> Self {
+        self.epsilon = epsilon;
+        self
+    }
+
+    /// A base distribution `q` (normalised here); the default is uniform.
+    /// Unless a target is given, it also defines `φ̂ = Σ q_i φ_i`.
+    #[must_use]
+    pub fn base(mut self, q: &'a [f64]) -> Self {
+        self.base = Some(q);
+        self
+    }
+
+    /// An explicit feature target `φ̂` (length `d`).
+    #[must_use]
+    pub fn target(mut self, target: &'a [f64]) -> Self {
+        self.target = Some(target);
+        self
+    }
+
+    /// Validates the inputs.
+    ///
+    /// # Errors
+    /// Every [`RepsError`] about inputs: no samples, shapes, non-finite
+    /// returns or features, ε, the base distribution or the target.
+    pub fn build(self) -> Result<RepsProblem, RepsError> {
+        let n = self.returns.len();
+        if n == 0 {
+            return Err(RepsError::NoSamples);
+        }
+        if self.features.nrows() != n {
+            return Err(RepsError::Shape {
+                what: "feature matrix rows",
+                expected: n,
+                got: self.features.nrows(),
+            });
+        }
+        if let Some((index, &value)) = self.returns.iter().enumerate().find(|(_, r)| !r.is_finite()) {
+            return Err(RepsError::NonFiniteReturn { index, value });
+        }
+        let d = self.features.ncols();
+        for j in 0..d {
+            if let Some(index) = self.features.col(j).iter().position(|x| !x.is_finite()) {
+                return Err(RepsError::NonFiniteFeature { index, feature: j });
+            }
+        }
+        if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
+            return Err(RepsError::Epsilon(self.epsilon));
+        }
+        let base = match self.base {
+            None => vec![1.0 / n as f64; n],
+            Some(q) => {
+                if q.len() != n {
+                    return Err(RepsError::Shape { what: "base distribution", expected: n, got: q.len() });
+                }
+                if q.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+                    return Err(RepsError::Base("an entry is negative or not finite"));
+                }
+                let total: f64 = q.iter().sum();
+                if !(total > 0.0 && total.is_finite()) {
+                    return Err(RepsError::Base("the entries sum to zero"));
+                }
+                q.iter().map(|x| x / total).collect()
+            }
+        };
+        let target = match self.target {
+            None => {
+                (0..d).map(|j| self.features.col(j).iter().zip(&base).map(|(f, q)| f * q).sum()).collect()
+            }
+            Some(t) => {
+                if t.len() != d {
+                    return Err(RepsError::Shape { what: "feature target", expected: d, got: t.len() });
+                }
+                if t.iter().any(|x| !x.is_finite()) {
+                    return Err(RepsError::Target);
+                }
+                t.to_vec()
+            }
+        };
+        Ok(RepsProblem {
+            returns: self.returns.to_vec(),
+            features: self.features.to_owned(),
+            base,
+            target,
+            epsilon: self.epsilon,
+        })
+    }
+}
+
+/// How many times each derivative order of the dual was evaluated.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Evaluations {
+    /// Dual values.
+    pub cost: usize,
+    /// Gradients.
+    pub gradient: usize,
+    /// Hessians.
+    pub hessian: usize,
+}
+
+/// The solution of a REPS problem, in the units of the original returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RepsSolution {
+    /// Temperature η of the relative-entropy constraint; 0 when the bound is
+    /// inactive (every admissible `p` is within ε and the weights are those
+    /// of the limit η → 0, or `q` itself when all returns are equal).
+    pub eta: f64,
+    /// Multipliers θ of the feature constraint (`θᵀφ(s)` approximates the
+    /// value function up to a constant); 0 for constant feature columns.
+    pub theta: Vec<f64>,
+    /// Normalised sample weights `p_i ∝ q_i exp((R_i − θᵀφ_i)/η)`, summing to 1.
+    pub weights: Vec<f64>,
+    /// Achieved `KL(p‖q)`.
+    pub kl: f64,
+    /// Achieved `max_j |E_p[φ_j] − φ̂_j|`.
+    pub feature_error: f64,
+    /// Whether the KL bound is active (`KL = ε`).
+    pub kl_bound_active: bool,
+    /// The dual value `g(η, θ)` (equals the primal `E_p[R]` at the optimum).
+    pub dual_value: f64,
+    /// Solver iterations.
+    pub iterations: usize,
+    /// Dual evaluations by order (zero for the conic solver).
+    pub evaluations: Evaluations,
+}
+
+/// A REPS solver.
+pub trait DualSolver {
+    /// Solves the problem.
+    ///
+    /// # Errors
+    /// [`RepsError::NotConverged`] or [`RepsError::Conic`] when the solver
+    /// fails; [`RepsError::InfeasibleTarget`] when a constant feature's target
+    /// cannot be met.
+    fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError>;
+}
+
+/// Which solver to use, selectable from configuration.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum Solver {
+    /// Damped Newton on the dual (fast; the default).
+    Newton(newton::NewtonSettings),
+    /// Clarabel on the primal exponential-cone program (reference).
+    Conic(conic::ConicSettings),
+}
+
+impl Default for Solver {
+    fn default() -> Self {
+        Self::Newton(newton::NewtonSettings::default())
+    }
+}
+
+impl DualSolver for Solver {
+    fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
+        match self {
+            Self::Newton(s) => s.solve(problem),
+            Self::Conic(s) => s.solve(problem),
+        }
+    }
+}
+
+/// The normalised, reduced problem both solvers work on (see module docs).
+#[derive(Debug)]
+pub(crate) struct Normalised {
+    /// `q`-mean of the returns.
+    pub offset: f64,
+    /// `q`-standard deviation of the returns (> 0).
+    pub scale: f64,
+    /// Whitener `W` (`d × r`): reduced features are `Wᵀ(φ − μ)`.
+    pub whitener: Mat<f64>,
+    /// The dual on normalised returns and reduced features.
+    pub dual: RepsDual,
+}
+
+/// What [`normalise`] found.
+#[derive(Debug)]
+pub(crate) enum Prepared {
+    /// `p = q` is optimal: all returns with `q_i > 0` are equal, or the
+    /// features pin `p` to `q`.
+    Degenerate,
+    /// A proper problem.
+    Proper(Normalised),
+}
+
+/// Normalises the returns and reduces the features to a whitened basis of
+/// their span over the samples.
+///
+/// With `μ = E_q[φ]` and `C = Cov_q(φ) = V Λ Vᵀ`, the reduced features are
+/// `φ̃ = Wᵀ(φ − μ)` with `W = V_r Λ_r^{-1/2}` over the eigenvalues above
+/// `1e-10 λ_max`. The constraint `E_p[φ] = φ̂` is then `E_p[φ̃] = Wᵀ(φ̂ − μ)`
+/// (any part of `φ̂ − μ` outside the span of the sample features cannot be
+/// matched by any `p`), constant and collinear columns disappear, and
+/// `Cov_q(φ̃) = I`, which makes the Hessian well conditioned near `θ = 0`.
+/// Since the dual value does not change when a constant is added to `θᵀφ`,
+/// `θ = W θ̃` maps the solution back.
+pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
+    let n = problem.n_samples();
+    let d = problem.n_features();
+    let q = &problem.base;
+    let offset: f64 = problem.returns.iter().zip(q).map(|(r, q)| r * q).sum();
+    let var: f64 = problem.returns.iter().zip(q).map(|(r, q)| q * (r - offset) * (r - offset)).sum();
+    let scale = var.sqrt();
+    let max_abs =
+        problem.returns.iter().zip(q).filter(|(_, q)| **q > 0.0).fold(0.0f64, |m, (r, _)| m.max(r.abs()));
+    let returns_equal = !(scale > 1e-14 * max_abs) || scale == 0.0;
+
+    let mean: Vec<f64> =
+        (0..d).map(|j| problem.features.col(j).iter().zip(q).map(|(f, q)| f * q).sum()).collect();
+    let sqrt_q: Vec<f64> = q.iter().map(|q| q.sqrt()).collect();
+    let centred = Mat::from_fn(n, d, |i, j| sqrt_q[i] * (problem.features[(i, j)] - mean[j]));
+    let cov = crate::core::linalg::gram(centred.as_ref());
+    let (basis, values) = if d == 0 {
+        (Mat::zeros(0, 0), Vec::new())
+    } else {
+        let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::NotConverged {
+            iterations: 0,
+            kl_error: f64::NAN,
+            feature_error: f64::NAN,
+        })?;
+        let s = evd.S();
+        let values: Vec<f64> = (0..d).map(|k| s[k]).collect();
+        (evd.U().to_owned(), values)
+    };
+    let lambda_max = values.iter().copied().fold(0.0f64, f64::max);
+    let kept: Vec<usize> = (0..d).filter(|&k| values[k] > 1e-10 * lambda_max && values[k] > 0.0).collect();
+    let r = kept.len();
+    // The target must lie in μ + span(V_r).
+    let diff: Vec<f64> = problem.target.iter().zip(&mean).map(|(t, m)| t - m).collect();
+    let coords: Vec<f64> =
+        kept.iter().map(|&k| (0..d).map(|j| basis[(j, k)] * diff[j]).sum::<f64>()).collect();
+    let mut worst = (0, 0.0f64);
+    for j in 0..d {
+        let projected: f64 = kept.iter().zip(&coords).map(|(&k, c)| basis[(j, k)] * c).sum();
+        let residual = (diff[j] - projected).abs();
+        let tol = 1e-8 * (1.0 + problem.target[j].abs().max(mean[j].abs()));
+        if residual > tol && residual / tol > worst.1 {
+            worst = (j, residual / tol);
+        }
+    }
+    if worst.1 > 0.0 {
+        let j = worst.0;
+        return Err(RepsError::InfeasibleTarget { feature: j, value: mean[j], target: problem.target[j] });
+    }
+    let target: Vec<f64> = kept.iter().zip(&coords).map(|(&k, c)| c / values[k].sqrt()).collect();
+    let target_is_mean = target.iter().all(|t| t.abs() <= 1e-12);
+    let support = q.iter().filter(|q| **q > 0.0).count();
+    if target_is_mean && (returns_equal || r + 1 >= support) {
+        return Ok(Prepared::Degenerate);
+    }
+    if returns_equal {
+        // Equal returns but a target away from the base mean: any p meeting
+        // the features is optimal; solve with unit returns scale.
+        return Err(RepsError::NotConverged { iterations: 0, kl_error: 0.0, feature_error: f64::INFINITY });
+    }
+    let whitener = Mat::from_fn(d, r, |j, c| basis[(j, kept[c])] / values[kept[c]].sqrt());
+    let reduced = Mat::from_fn(n, r, |i, c| {
+        (0..d).map(|j| (problem.features[(i, j)] - mean[j]) * whitener[(j, c)]).sum::<f64>()
+    });
+    let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
+    let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
+    Ok(Prepared::Proper(Normalised { offset, scale, whitener, dual }))
+}
+
+/// The solution when all returns are equal: `p = q`, θ = 0, η = 0.
+pub(crate) fn degenerate_solution(problem: &RepsProblem) -> RepsSolution {
+    let weights = problem.base.clone();
+    RepsSolution {
+        eta: 0.0,
+        theta: vec![0.0; problem.n_features()],
+        kl: 0.0,
+        feature_error: problem.feature_error(&weights),
+        weights,
+        kl_bound_active: false,
+        dual_value: problem.returns.iter().zip(&problem.base).map(|(r, q)| r * q).sum(),
+        iterations: 0,
+        evaluations: Evaluations::default(),
+    }
+}
+
+impl Normalised {
+    /// Maps a normalised `(η', θ')` back and computes weights and diagnostics
+    /// in the original problem.
+    pub(crate) fn finish(
+        &self,
+        problem: &RepsProblem,
+        eta_n: f64,
+        theta_n: &[f64],
+        active: bool,
+        iterations: usize,
+        evaluations: Evaluations,
+    ) -> RepsSolution {
+        let mut x = Vec::with_capacity(1 + theta_n.len());
+        x.push(eta_n);
+        x.extend_from_slice(theta_n);
+        let eval = self.dual.evaluate(&x, 1);
+        let weights = eval.weights;
+        let theta = (0..problem.n_features())
+            .map(|j| self.scale * (0..theta_n.len()).map(|c| self.whitener[(j, c)] * theta_n[c]).sum::<f64>())
+            .collect();
+        RepsSolution {
+            eta: if active { self.scale * eta_n } else { 0.0 },
+            theta,
+            kl: problem.kl(&weights),
+            feature_error: problem.feature_error(&weights),
+            weights,
+            kl_bound_active: active,
+            dual_value: self.scale * eval.value + self.offset,
+            iterations,
+            evaluations,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,152 @@
+//! Damped Newton method for the REPS dual.
+//!
+//! Newton's method is affine invariant in θ, so correlated or badly scaled
+//! feature columns (26 overlapping RBFs on a 2-D context) do not slow it the
+//! way they slow first-order and quasi-Newton methods; with returns
+//! normalised (see the parent module) neither do badly scaled rewards.
+//!
+//! Each iteration solves `H Δ = −∇g` by Cholesky, with a Levenberg jitter
+//! when `H` is singular (collinear features), and backtracks along Δ until
+//! the Armijo condition holds. η is kept in `[η_min, ∞)` by projection: when
+//! the KL bound cannot be active (ε larger than any achievable divergence)
+//! η reaches `η_min` with `∂g/∂η > 0`, and only θ is then optimised.
+//! It stops when `|KL − ε| ≤ kl_tolerance` (or the bound is inactive) and
+//! every feature constraint is met to `feature_tolerance`.
+
+use super::{
+    DualSolver, Normalised, Prepared, RepsError, RepsProblem, RepsSolution, degenerate_solution, normalise,
+};
+use crate::core::linalg::{cholesky_jittered, cholesky_solve};
+
+/// Settings of the Newton solver.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NewtonSettings {
+    /// Maximum Newton iterations.
+    pub max_iterations: usize,
+    /// Tolerance on `|KL(p‖q) − ε|`.
+    pub kl_tolerance: f64,
+    /// Tolerance on `max_j |E_p[φ_j] − φ̂_j|`.
+    pub feature_tolerance: f64,
+    /// Lower bound of η on normalised returns (unit variance).
+    pub eta_min: f64,
+}
+
+impl Default for NewtonSettings {
+    fn default() -> Self {
+        Self { max_iterations: 200, kl_tolerance: 1e-10, feature_tolerance: 1e-10, eta_min: 1e-3 }
+    }
+}
+
+impl DualSolver for NewtonSettings {
+    fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
+        let norm = match normalise(problem)? {
+            Prepared::Degenerate => return Ok(degenerate_solution(problem)),
+            Prepared::Proper(n) => n,
+        };
+        let (x, active, iterations) = self.minimise(&norm)?;
+        Ok(norm.finish(problem, x[0], &x[1..], active, iterations, norm.dual.evaluations()))
+    }
+}
+
+impl NewtonSettings {
+    /// Minimises the normalised dual; returns `(x, bound active, iterations)`.
+    fn minimise(&self, norm: &Normalised) -> Result<(Vec<f64>, bool, usize), RepsError> {
+        let dual = &norm.dual;
+        let n_params = dual.n_params();
+        // Start: θ = 0 and the η at which a Gaussian-return approximation
+        // reaches KL = ε (Var δ = 1 on normalised returns): η₀ = 1/√(2ε).
+        let mut x = vec![0.0; n_params];
+        x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
+        let mut eval = dual.evaluate(&x, 2);
+        let mut iterations = 0;
+        loop {
+            let at_floor = x[0] <= self.eta_min * (1.0 + 1e-9);
+            let kl_gap = eval.gradient[0]; // ε − KL
+            let feature_error = eval.gradient[1..].iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            let inactive = at_floor && kl_gap > 0.0;
+            let kl_ok = kl_gap.abs() <= self.kl_tolerance || inactive;
+            if kl_ok && feature_error <= self.feature_tolerance {
+                return Ok((x, !inactive, iterations));
+            }
+            if iterations == self.max_iterations {
+                return Err(RepsError::NotConverged {
+                    iterations,
+                    kl_error: if inactive { 0.0 } else { kl_gap.abs() },
+                    feature_error,
+                });
+            }
+            iterations += 1;
+            // Newton direction; with η pinned at its floor, over θ only.
+            let first = usize::from(inactive);
+            let m = n_params - first;
+            let max_diag = (first..n_params).map(|i| eval.hessian[(i, i)]).fold(0.0f64, f64::max);
+            // η may shrink by at most a factor of 10 per iteration, so that θ
+            // can follow it (a continuation on the temperature), and never
+            // below η_min.
+            let eta_floor = (0.1 * x[0]).max(self.eta_min);
+            let gradient_norm = eval.gradient[first..].iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            let mut damping = 0.0;
+            let mut accepted = None;
+            for _ in 0..12 {
+                let h = faer::Mat::from_fn(m, m, |i, j| {
+                    eval.hessian[(i + first, j + first)] + if i == j { damping } else { 0.0 }
+                });
+                let Some((l, _)) = cholesky_jittered(h.as_ref(), 1e-12) else { break };
+                let mut step: Vec<f64> = eval.gradient[first..].iter().map(|g| -g).collect();
+                cholesky_solve(l.as_ref(), &mut step);
+                let mut direction = vec![0.0; n_params];
+                direction[first..].copy_from_slice(&step);
+                let take = |alpha: f64| -> Vec<f64> {
+                    let mut t: Vec<f64> = x.iter().zip(&direction).map(|(x, d)| x + alpha * d).collect();
+                    if t[0] <= eta_floor * (1.0 + 1e-9) {
+                        t[0] = eta_floor;
+                    }
+                    t
+                };
+                // The Newton decrement λ² = −∇gᵀΔ predicts the decrease; once
+                // it is below what the objective can resolve, the iterate is
+                // in the region of quadratic convergence: take the full step.
+                let decrement: f64 =
+                    -eval.gradient[first..].iter().zip(&step).map(|(g, s)| g * s).sum::<f64>();
+                if damping == 0.0 && decrement <= 1e-13 * (1.0 + eval.value.abs()) {
+                    accepted = Some(take(1.0));
+                    break;
+                }
+                // Backtracking with the Armijo condition on the projected step.
+                let mut alpha = 1.0;
+                for _ in 0..30 {
+                    let trial = take(alpha);
+                    let change: f64 =
+                        eval.gradient.iter().zip(trial.iter().zip(&x)).map(|(g, (t, x))| g * (t - x)).sum();
+                    if change < 0.0 && dual.evaluate(&trial, 0).value <= eval.value + 1e-4 * change {
+                        accepted = Some(trial);
+                        break;
+                    }
+                    alpha *= 0.5;
+                }
+                if accepted.is_some() {
+                    break;
+                }
+                // No acceptable step along the Newton direction: damp it
+                // towards steepest descent (Levenberg–Marquardt) and retry.
+                // Start where the step length is about 100 and shrink it by
+                // 100 per retry (the Hessian can vanish when p collapses onto
+                // one sample at a small η, so it cannot set the scale).
+                damping = if damping == 0.0 {
+                    (1e-8 * max_diag).max(1e-2 * gradient_norm)
+                } else {
+                    100.0 * damping
+                };
+            }
+            let Some(trial) = accepted else {
+                return Err(RepsError::NotConverged {
+                    iterations,
+                    kl_error: if inactive { 0.0 } else { kl_gap.abs() },
+                    feature_error,
+                });
+            };
+            x = trial;
+            eval = dual.evaluate(&x, 2);
+        }
+    }
+}

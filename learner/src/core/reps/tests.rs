@@ -1,0 +1,276 @@
+use curio_proto::{FeatureMap, Purpose, Stream, StreamKey};
+use faer::Mat;
+use proptest::prelude::*;
+
+use super::conic::ConicSettings;
+use super::newton::NewtonSettings;
+use super::*;
+
+fn stream(index: u64) -> Stream {
+    StreamKey::new(2014, 0, 0, Purpose::TEST, index).stream()
+}
+
+/// Contexts in [0,3]×[−3,3] (the reaching box), `kind` features, and
+/// returns `scale · (smooth function + noise)`.
+fn problem_data(index: u64, n: usize, features: &FeatureMap, scale: f64) -> (Vec<f64>, Mat<f64>) {
+    let mut s = stream(index);
+    let contexts: Vec<[f64; 2]> = (0..n).map(|_| [s.uniform_in(0.0, 3.0), s.uniform_in(-3.0, 3.0)]).collect();
+    let nf = features.n_features(2);
+    let mut phi = Mat::zeros(n, nf);
+    let mut row = vec![0.0; nf];
+    for (i, c) in contexts.iter().enumerate() {
+        features.eval_into(c, &mut row).unwrap();
+        for j in 0..nf {
+            phi[(i, j)] = row[j];
+        }
+    }
+    let returns = contexts
+        .iter()
+        .map(|c| scale * (-(c[0] - 1.0).powi(2) - 0.3 * c[1].abs() + 0.5 * s.standard_normal()))
+        .collect();
+    (returns, phi)
+}
+
+fn rbf26() -> FeatureMap {
+    FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 1.0).unwrap()
+}
+
+fn newton() -> NewtonSettings {
+    NewtonSettings::default()
+}
+
+#[test]
+fn optimum_meets_kl_and_feature_constraints_on_hard_problems() {
+    for (index, features) in [FeatureMap::Linear, FeatureMap::Quadratic, rbf26()].iter().enumerate() {
+        for &scale in &[1e-6, 1.0, 1e6] {
+            for &n in &[50, 420, 2000] {
+                let (r, phi) = problem_data(index as u64 * 10 + n as u64, n, features, scale);
+                let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(0.5).build().unwrap();
+                let sol = newton().solve(&problem).unwrap();
+                assert!(sol.kl_bound_active);
+                assert!((sol.kl - 0.5).abs() <= 1e-6, "{features:?} scale {scale} n {n}: kl {}", sol.kl);
+                assert!(sol.feature_error <= 1e-8, "{features:?} scale {scale} n {n}: {}", sol.feature_error);
+                assert!(sol.iterations < 40, "{} iterations", sol.iterations);
+                assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+                // Strong duality: the dual value is the weighted return.
+                let primal: f64 = sol.weights.iter().zip(&r).map(|(w, r)| w * r).sum();
+                assert!((primal - sol.dual_value).abs() <= 1e-7 * scale, "{primal} vs {}", sol.dual_value);
+            }
+        }
+    }
+}
+
+#[test]
+fn solution_is_invariant_to_reward_shift_and_scale() {
+    let (r, phi) = problem_data(7, 200, &FeatureMap::Quadratic, 1.0);
+    let r2: Vec<f64> = r.iter().map(|x| 1e5 * x - 3e7).collect();
+    let a = newton().solve(&RepsProblem::builder(&r, phi.as_ref()).epsilon(1.0).build().unwrap()).unwrap();
+    let b = newton().solve(&RepsProblem::builder(&r2, phi.as_ref()).epsilon(1.0).build().unwrap()).unwrap();
+    assert!((b.eta / a.eta - 1e5).abs() < 1e-4);
+    for (x, y) in a.weights.iter().zip(&b.weights) {
+        assert!((x - y).abs() <= 1e-9 * a.weights.iter().copied().fold(0.0, f64::max));
+    }
+}
+
+/// Newton and clarabel solve the same problem independently.
+#[test]
+fn newton_agrees_with_the_conic_reference() {
+    let conic = ConicSettings::default();
+    for index in 0..12u64 {
+        let features = match index % 3 {
+            0 => FeatureMap::Linear,
+            1 => FeatureMap::Quadratic,
+            _ => FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[3, 3], 1.0).unwrap(),
+        };
+        let n = 40 + 20 * index as usize;
+        let epsilon = [0.1, 0.5, 1.0, 2.0][index as usize % 4];
+        let (r, phi) = problem_data(100 + index, n, &features, 10f64.powi(index as i32 % 5 - 2));
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let a = newton().solve(&problem).unwrap();
+        let c = conic.solve_with_primal(&problem).unwrap();
+        let b = &c.solution;
+        assert!((a.eta - b.eta).abs() <= 1e-6 * a.eta, "problem {index}: eta {} vs {}", a.eta, b.eta);
+        let wmax = a.weights.iter().copied().fold(0.0, f64::max);
+        let werr = a.weights.iter().zip(&b.weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(werr <= 1e-6 * wmax, "problem {index}: weights differ by {werr} (max weight {wmax})");
+        // The interior-point primal itself is close too (its accuracy is that
+        // of the gap tolerance, hence the looser bound).
+        let perr = a.weights.iter().zip(&c.primal_weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(perr <= 1e-4 * wmax, "problem {index}: primal weights differ by {perr}");
+    }
+}
+
+#[test]
+fn all_returns_equal_gives_the_base_distribution() {
+    let phi = Mat::from_fn(5, 2, |i, j| if j == 0 { 1.0 } else { i as f64 });
+    for solver in [Solver::default(), Solver::Conic(ConicSettings::default())] {
+        let problem = RepsProblem::builder(&[3.0; 5], phi.as_ref()).epsilon(0.5).build().unwrap();
+        let sol = solver.solve(&problem).unwrap();
+        assert_eq!(sol.weights, vec![0.2; 5]);
+        assert_eq!(sol.kl, 0.0);
+        assert!(!sol.kl_bound_active);
+        assert_eq!(sol.eta, 0.0);
+        assert!((sol.dual_value - 3.0).abs() < 1e-15);
+    }
+}
+
+#[test]
+fn a_single_sample_gets_all_the_weight() {
+    let phi = Mat::from_fn(1, 3, |_, j| j as f64);
+    let problem = RepsProblem::builder(&[-4.0], phi.as_ref()).build().unwrap();
+    let sol = newton().solve(&problem).unwrap();
+    assert_eq!(sol.weights, vec![1.0]);
+    assert_eq!(sol.theta, vec![0.0; 3]);
+}
+
+#[test]
+fn constant_feature_columns_are_harmless_or_reported() {
+    let (r, phi) = problem_data(3, 100, &FeatureMap::Linear, 1.0);
+    // Append a constant column 2.5 (a second bias).
+    let phi2 = Mat::from_fn(100, 4, |i, j| if j < 3 { phi[(i, j)] } else { 2.5 });
+    let a = newton().solve(&RepsProblem::builder(&r, phi.as_ref()).build().unwrap()).unwrap();
+    let b = newton().solve(&RepsProblem::builder(&r, phi2.as_ref()).build().unwrap()).unwrap();
+    // Constant columns get θ = 0 up to the rounding of the eigenvectors.
+    let theta_scale = b.theta.iter().fold(0.0f64, |m, t| m.max(t.abs()));
+    assert!(
+        b.theta[3].abs() <= 1e-12 * theta_scale && b.theta[0].abs() <= 1e-12 * theta_scale,
+        "{:?}",
+        b.theta
+    );
+    for (x, y) in a.weights.iter().zip(&b.weights) {
+        assert!((x - y).abs() < 1e-14);
+    }
+    let target = [1.0, 1.5, 0.0, 2.0];
+    let problem = RepsProblem::builder(&r, phi2.as_ref()).target(&target).build().unwrap();
+    let err = newton().solve(&problem).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            RepsError::InfeasibleTarget { feature: 0, .. } | RepsError::InfeasibleTarget { feature: 3, .. }
+        ),
+        "{err}"
+    );
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let phi = Mat::from_fn(3, 1, |i, _| i as f64);
+    let build = |r: &[f64], eps: f64| RepsProblem::builder(r, phi.as_ref()).epsilon(eps).build();
+    assert!(matches!(build(&[1.0, f64::NAN, 0.0], 1.0), Err(RepsError::NonFiniteReturn { index: 1, .. })));
+    assert!(matches!(
+        build(&[1.0, f64::INFINITY, 0.0], 1.0),
+        Err(RepsError::NonFiniteReturn { index: 1, .. })
+    ));
+    assert!(matches!(build(&[1.0, 2.0, 0.0], 0.0), Err(RepsError::Epsilon(_))));
+    assert!(matches!(build(&[1.0, 2.0, 0.0], -1.0), Err(RepsError::Epsilon(_))));
+    assert!(matches!(build(&[1.0, 2.0, 0.0], f64::NAN), Err(RepsError::Epsilon(_))));
+    assert!(matches!(build(&[1.0, 2.0], 1.0), Err(RepsError::Shape { .. })));
+    let empty = Mat::<f64>::zeros(0, 1);
+    assert!(matches!(RepsProblem::builder(&[], empty.as_ref()).build(), Err(RepsError::NoSamples)));
+    let r = [1.0, 2.0, 0.0];
+    assert!(matches!(
+        RepsProblem::builder(&r, phi.as_ref()).base(&[0.0, 0.0, 0.0]).build(),
+        Err(RepsError::Base(_))
+    ));
+    assert!(matches!(
+        RepsProblem::builder(&r, phi.as_ref()).base(&[1.0, -1.0, 1.0]).build(),
+        Err(RepsError::Base(_))
+    ));
+    let nan_phi = Mat::from_fn(3, 1, |i, _| if i == 2 { f64::NAN } else { 0.0 });
+    assert!(matches!(
+        RepsProblem::builder(&r, nan_phi.as_ref()).build(),
+        Err(RepsError::NonFiniteFeature { index: 2, feature: 0 })
+    ));
+}
+
+#[test]
+fn an_unreachable_bound_is_reported_inactive() {
+    // No features, 4 samples, ε = 10 > log 4: all mass goes to the best one.
+    let phi = Mat::<f64>::zeros(4, 0);
+    let problem = RepsProblem::builder(&[0.0, 1.0, 3.0, 2.0], phi.as_ref()).epsilon(10.0).build().unwrap();
+    for solver in [Solver::default(), Solver::Conic(ConicSettings::default())] {
+        let sol = solver.solve(&problem).unwrap();
+        assert!(!sol.kl_bound_active);
+        assert_eq!(sol.eta, 0.0);
+        assert!(sol.weights[2] > 1.0 - 1e-6, "{:?}", sol.weights);
+        assert!(sol.kl < 10.0 && (sol.kl - 4f64.ln()).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn zero_base_weight_samples_get_zero_weight() {
+    let (r, phi) = problem_data(11, 30, &FeatureMap::Linear, 1.0);
+    let q: Vec<f64> = (0..30).map(|i| if i % 3 == 0 { 0.0 } else { 1.0 }).collect();
+    let problem = RepsProblem::builder(&r, phi.as_ref()).base(&q).epsilon(0.3).build().unwrap();
+    let sol = newton().solve(&problem).unwrap();
+    assert!(sol.weights.iter().step_by(3).all(|w| *w == 0.0));
+    assert!((sol.kl - 0.3).abs() < 1e-8);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// ∇g and ∇²g against central finite differences.
+    #[test]
+    fn gradient_and_hessian_match_finite_differences(
+        index in 0u64..1000,
+        eta in 0.2f64..5.0,
+        theta in proptest::collection::vec(-1.0f64..1.0, 5),
+        epsilon in 0.05f64..3.0,
+    ) {
+        let (r, phi) = problem_data(index, 30, &FeatureMap::Quadratic, 1.0);
+        let q: Vec<f64> = (0..30).map(|i| 1.0 + (i % 4) as f64).collect();
+        let qsum: f64 = q.iter().sum();
+        let q: Vec<f64> = q.iter().map(|x| x / qsum).collect();
+        let target: Vec<f64> = (0..5).map(|j| phi.col(j).iter().zip(&q).map(|(f, q)| f * q).sum()).collect();
+        let dual = RepsDual::new(r, phi, &q, target, epsilon);
+        let mut x = vec![eta];
+        x.extend(&theta);
+        let eval = dual.evaluate(&x, 2);
+        let h = 1e-5;
+        for k in 0..6 {
+            let mut xp = x.clone();
+            let mut xm = x.clone();
+            xp[k] += h;
+            xm[k] -= h;
+            let fd = (dual.cost(&xp) - dual.cost(&xm)) / (2.0 * h);
+            let g = eval.gradient[k];
+            prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
+            let mut gp = vec![0.0; 6];
+            let mut gm = vec![0.0; 6];
+            dual.gradient(&xp, &mut gp);
+            dual.gradient(&xm, &mut gm);
+            for l in 0..6 {
+                let fd = (gp[l] - gm[l]) / (2.0 * h);
+                let hv = eval.hessian[(l, k)];
+                prop_assert!((fd - hv).abs() <= 1e-5 * (1.0 + hv.abs()), "hess[{l},{k}]: fd {fd} vs {hv}");
+            }
+        }
+        // The Hessian is symmetric positive semi-definite.
+        for l in 0..6 {
+            for k in 0..6 {
+                prop_assert!((eval.hessian[(l, k)] - eval.hessian[(k, l)]).abs() < 1e-12 * (1.0 + eval.hessian[(l, k)].abs()));
+            }
+        }
+        prop_assert!((eval.gradient[0] - (epsilon - eval.kl)).abs() < 1e-10);
+    }
+
+    /// Weights are a distribution and the KL bound holds, for any problem.
+    #[test]
+    fn weights_are_a_distribution_within_the_bound(
+        index in 0u64..1000,
+        n in 2usize..80,
+        epsilon in 0.01f64..4.0,
+        log_scale in -6.0f64..6.0,
+    ) {
+        let (r, phi) = problem_data(index, n, &FeatureMap::Linear, 10f64.powf(log_scale));
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let sol = newton().solve(&problem).unwrap();
+        prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+        prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        prop_assert!(sol.kl <= epsilon + 1e-8);
+        prop_assert!(sol.feature_error <= 1e-8);
+        prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8);
+    }
+}
