@@ -277,6 +277,43 @@ impl Dmp {
         state.y += self.config.dt * state.v;
     }
 
+    /// Advances several degrees of freedom that share this DMP's phase by
+    /// step `n`: `states[k]` moves towards `goals[k]` with the weights
+    /// `weights[k * n_basis .. (k + 1) * n_basis]`. Interleaving the
+    /// independent degrees of freedom lets the processor overlap their
+    /// dependency chains; each gives the same bits as [`step`](Self::step).
+    ///
+    /// # Panics
+    /// If `n >= steps`, `goals` is shorter than `states`, or `weights` is
+    /// shorter than `states.len() * n_basis`.
+    #[inline]
+    pub fn step_many(&self, n: usize, goals: &[f64], weights: &[f64], states: &mut [DmpState]) {
+        let nb = self.config.n_basis;
+        let row = &self.forcing_basis[n * nb..(n + 1) * nb];
+        for ((state, &goal), w) in states.iter_mut().zip(goals).zip(weights.chunks_exact(nb)) {
+            let forcing = dot(row, w);
+            let acc = self.spring * (goal - state.y) - self.damping * state.v + forcing;
+            state.v += self.config.dt * acc;
+            state.y += self.config.dt * state.v;
+        }
+    }
+
+    /// [`final_state`](Self::final_state) of several degrees of freedom at
+    /// once (layout as in [`step_many`](Self::step_many)), written to `states`
+    /// after starting each at rest at `starts[k]`.
+    ///
+    /// # Panics
+    /// As [`step_many`](Self::step_many), or if `starts` is shorter than
+    /// `states`.
+    pub fn final_states_into(&self, starts: &[f64], goals: &[f64], weights: &[f64], states: &mut [DmpState]) {
+        for (s, &y) in states.iter_mut().zip(starts) {
+            *s = DmpState { y, v: 0.0 };
+        }
+        for n in 0..self.config.steps {
+            self.step_many(n, goals, weights, states);
+        }
+    }
+
     /// The state after all steps, starting at rest at `start`.
     ///
     /// # Panics

@@ -6,7 +6,7 @@
 //! carried from one episode to the next. Randomness arrives as a
 //! [`curio_proto::Stream`] keyed by the episode.
 //!
-//! - [`env`]: the [`Env`](env::Env) trait, [`make_env`](env::make_env) by task
+//! - [`env`](mod@env): the [`Env`] trait, [`make_env`] by task
 //!   id, and the built-in tasks `toy`, `reaching`, `reaching-1d` and
 //!   `table-tennis` (thesis §5).
 //! - [`dmp`]: discrete dynamic movement primitives (eqs. 5.1–5.3) with a

@@ -380,6 +380,28 @@ mod tests {
     }
 
     #[test]
+    fn rollouts_carry_no_state_between_episodes() {
+        for id in KNOWN_TASKS {
+            let env = make_env(id).unwrap();
+            let b = env.context_bounds();
+            let mid: Vec<f64> = b.low().iter().zip(b.high()).map(|(l, h)| 0.5 * (l + h)).collect();
+            let act = |t: f64| -> Vec<f64> {
+                match env.action_bounds() {
+                    Some(a) => a.low().iter().zip(a.high()).map(|(l, h)| l + t * (h - l)).collect(),
+                    None => (0..env.action_dim()).map(|i| t * libm::sin(i as f64)).collect(),
+                }
+            };
+            let bits =
+                |o: Outcome| (o.reward.to_bits(), o.values().iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            let first = bits(env.rollout(&mid, &act(0.4)).unwrap());
+            let other = bits(env.rollout(b.high(), &act(0.9)).unwrap());
+            assert_ne!(first, other, "{id}: different inputs, different outcome");
+            assert_eq!(first, bits(env.rollout(&mid, &act(0.4)).unwrap()), "{id}");
+            assert_eq!(first, bits(make_env(id).unwrap().rollout(&mid, &act(0.4)).unwrap()), "{id}");
+        }
+    }
+
+    #[test]
     fn bounds_validate_contain_and_clip() {
         assert!(BoxBounds::new(vec![0.0], vec![1.0, 2.0]).is_err());
         assert!(BoxBounds::new(vec![1.0], vec![0.0]).is_err());

@@ -17,7 +17,7 @@
 //! DMPs and runs the kinematics once.
 
 use super::{BoxBounds, Env, EnvError, Outcome, check_inputs};
-use crate::dmp::{Dmp, DmpConfig};
+use crate::dmp::{Dmp, DmpConfig, DmpState};
 
 /// Number of links (and joints).
 pub const LINKS: usize = 5;
@@ -85,12 +85,9 @@ impl Reaching {
     /// If `action` is shorter than 25.
     #[must_use]
     pub fn final_angles(&self, action: &[f64]) -> [f64; LINKS] {
-        let nb = self.dmp.n_basis();
-        let mut q = [0.0; LINKS];
-        for (k, qk) in q.iter_mut().enumerate() {
-            *qk = self.dmp.final_state(0.0, 0.0, &action[k * nb..(k + 1) * nb]).y;
-        }
-        q
+        let mut states = [DmpState { y: 0.0, v: 0.0 }; LINKS];
+        self.dmp.final_states_into(&[0.0; LINKS], &[0.0; LINKS], action, &mut states);
+        states.map(|s| s.y)
     }
 }
 

@@ -399,7 +399,6 @@ impl TableTennis {
     pub fn simulate(&self, context: &[f64; 2], goal: &[f64; 3]) -> Rally {
         let cfg = &self.config;
         let dt = cfg.dmp.dt;
-        let nb = self.dmp.n_basis();
         let n = self.normal;
         let mut ball = Ball { p: cfg.launch_position, v: [context[0], context[1], cfg.launch_vz] };
         let mut racket = [
@@ -413,9 +412,7 @@ impl TableTennis {
         let mut hit = None;
         for step in 0..self.dmp.steps() {
             let (r0, rv0) = (pos(&racket), vel(&racket));
-            for (axis, state) in racket.iter_mut().enumerate() {
-                self.dmp.step(step, goal[axis], &self.weights[axis * nb..(axis + 1) * nb], state);
-            }
+            self.dmp.step_many(step, goal, &self.weights, &mut racket);
             let (r1, rv1) = (pos(&racket), vel(&racket));
             let (next, _) = self.physics.step(&ball, dt);
             let d0 = dot3(&sub3(&ball.p, &r0), &n);
