@@ -3,5 +3,9 @@
 //! Nothing in here does I/O, reads the clock or touches a global random
 //! number generator; randomness is passed in as a [`curio_proto::Stream`].
 
+pub mod features;
 pub(crate) mod linalg;
+pub mod local_reps;
+pub mod policy;
 pub mod reps;
+pub mod samples;

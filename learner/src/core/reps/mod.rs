@@ -389,7 +389,7 @@ pub(crate) enum Prepared {
     /// features pin `p` to `q`.
     Degenerate,
     /// A proper problem.
-    Proper(Normalised),
+    Proper(Box<Normalised>),
 }
 
 /// Normalises the returns and reduces the features to a whitened basis of
@@ -468,7 +468,7 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
     });
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
-    Ok(Prepared::Proper(Normalised { offset, scale, whitener, dual }))
+    Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
 }
 
 /// The solution when all returns are equal: `p = q`, θ = 0, η = 0.

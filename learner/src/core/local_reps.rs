@@ -1,0 +1,308 @@
+//! LocalREPS (thesis §3.3, eqs. 3.14–3.18): REPS solved around one query
+//! context.
+//!
+//! For a query `s₀` every sample gets the kernel activation
+//! `k_i = exp(−‖s_i − s₀‖² / (2σ))` (eq. 3.14; σ is the bandwidth as the
+//! thesis writes it, a squared length). The base distribution becomes
+//! `q_i ∝ k_i` (eq. 3.15), the feature target the kernel-weighted mean
+//! `φ̂_{s₀} = Σ k_i φ_i / Σ k_i` (eq. 3.16), and the dual is the REPS dual with
+//! these; its weights `w_i ∝ k_i exp(δ_i/η)` (eqs. 3.17–3.18) fit the policy
+//! locally, which is then evaluated at `s₀`. One dual solve per query, so the
+//! learner computes each episode's action distribution and ships it with the
+//! episode.
+
+use curio_proto::{FeatureMap, GaussianSnapshot, PolicySnapshot, Stream};
+use faer::{Mat, MatRef};
+
+use crate::core::features::feature_matrix;
+use crate::core::linalg::{cholesky_jittered, to_row_major};
+use crate::core::policy::{ConditionalGmm, GmmParams, LinearGaussianParams, PolicyError};
+use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution, Solver};
+
+/// The local policy model.
+#[derive(Clone, Debug, PartialEq)]
+pub enum LocalModel {
+    /// A linear-Gaussian fit, evaluated at the query: one Gaussian.
+    LinearGaussian(LinearGaussianParams),
+    /// A joint GMM fit, conditioned on the query.
+    Gmm(GmmParams),
+}
+
+/// Settings of LocalREPS.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LocalReps {
+    /// Kernel bandwidth σ of eq. 3.14 (> 0).
+    pub bandwidth: f64,
+    /// Relative-entropy bound ε.
+    pub epsilon: f64,
+    /// Features of the local feature constraint.
+    pub features: FeatureMap,
+    /// The local policy model.
+    pub model: LocalModel,
+    /// Samples whose kernel activation is below `kernel_cutoff · max_i k_i`
+    /// are left out of the local problem (0 keeps all).
+    pub kernel_cutoff: f64,
+    /// The dual solver.
+    pub solver: Solver,
+}
+
+/// Why LocalREPS failed at a query.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LocalRepsError {
+    /// A setting is out of range.
+    #[error("invalid LocalREPS {name}: {reason}")]
+    Param {
+        /// Setting.
+        name: &'static str,
+        /// What is allowed.
+        reason: &'static str,
+    },
+    /// The query has the wrong dimension or is not finite.
+    #[error("query context has {got} finite entries, expected {expected}")]
+    Query {
+        /// Expected dimension.
+        expected: usize,
+        /// Given.
+        got: usize,
+    },
+    /// No sample is near enough to the query to carry weight.
+    #[error("no sample has kernel weight at the query; increase the LocalREPS bandwidth")]
+    NoSupport,
+    /// The local dual failed.
+    #[error(transparent)]
+    Reps(#[from] RepsError),
+    /// The local policy fit failed.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+}
+
+/// The action distribution LocalREPS found for one query.
+#[derive(Clone, Debug, PartialEq)]
+pub enum LocalPolicy {
+    /// A Gaussian over the action.
+    Gaussian {
+        /// Mean.
+        mean: Vec<f64>,
+        /// Covariance.
+        covariance: Mat<f64>,
+    },
+    /// A conditional mixture; sample it at the query context.
+    Mixture(ConditionalGmm),
+}
+
+impl LocalPolicy {
+    /// The snapshot a worker samples the episode's action from.
+    ///
+    /// # Errors
+    /// If the covariance is not positive definite.
+    pub fn snapshot(&self) -> Result<PolicySnapshot, PolicyError> {
+        match self {
+            Self::Gaussian { mean, covariance } => {
+                let (l, _) = cholesky_jittered(covariance.as_ref(), 1e-12)
+                    .ok_or(PolicyError::NotPositiveDefinite("local action"))?;
+                Ok(PolicySnapshot::Gaussian(GaussianSnapshot {
+                    mean: mean.clone(),
+                    chol: to_row_major(l.as_ref()),
+                }))
+            }
+            Self::Mixture(m) => Ok(PolicySnapshot::ConditionalGmm(m.snapshot())),
+        }
+    }
+}
+
+/// The result at one query.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LocalSolution {
+    /// The local dual's solution; `weights` are over the samples that were
+    /// kept, listed in `support`.
+    pub reps: RepsSolution,
+    /// Indices of the samples in the local problem.
+    pub support: Vec<usize>,
+    /// The policy at the query.
+    pub policy: LocalPolicy,
+}
+
+impl LocalReps {
+    fn check(&self) -> Result<(), LocalRepsError> {
+        if !(self.bandwidth.is_finite() && self.bandwidth > 0.0) {
+            return Err(LocalRepsError::Param { name: "bandwidth", reason: "must be finite and > 0" });
+        }
+        if !(self.kernel_cutoff.is_finite() && (0.0..1.0).contains(&self.kernel_cutoff)) {
+            return Err(LocalRepsError::Param { name: "kernel_cutoff", reason: "must be in [0, 1)" });
+        }
+        Ok(())
+    }
+
+    /// Solves LocalREPS at `query` over samples with contexts `S` (`N × d_s`),
+    /// actions `A` (`N × d_a`) and returns `R`. `stream` initialises a GMM
+    /// model (unused for the linear-Gaussian one).
+    ///
+    /// # Errors
+    /// Settings, the query, no support, the dual or the fit.
+    pub fn solve_at(
+        &self,
+        contexts: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        returns: &[f64],
+        query: &[f64],
+        stream: &mut Stream,
+    ) -> Result<LocalSolution, LocalRepsError> {
+        self.check()?;
+        let ds = contexts.ncols();
+        if query.len() != ds || query.iter().any(|x| !x.is_finite()) {
+            return Err(LocalRepsError::Query {
+                expected: ds,
+                got: query.iter().filter(|x| x.is_finite()).count(),
+            });
+        }
+        // Kernel activations in the log domain, scaled so that the largest
+        // is 1: a query far from every sample still has a defined support.
+        let log_k: Vec<f64> = (0..contexts.nrows())
+            .map(|i| {
+                let d2: f64 = (0..ds).map(|j| (contexts[(i, j)] - query[j]).powi(2)).sum();
+                -d2 / (2.0 * self.bandwidth)
+            })
+            .collect();
+        let max_log = log_k.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if !max_log.is_finite() {
+            return Err(LocalRepsError::NoSupport);
+        }
+        let k: Vec<f64> = log_k.iter().map(|l| libm::exp(l - max_log)).collect();
+        let support: Vec<usize> =
+            (0..k.len()).filter(|&i| k[i] > 0.0 && k[i] >= self.kernel_cutoff).collect();
+        if support.is_empty() {
+            return Err(LocalRepsError::NoSupport);
+        }
+        let sub_contexts = Mat::from_fn(support.len(), ds, |i, j| contexts[(support[i], j)]);
+        let sub_actions = Mat::from_fn(support.len(), actions.ncols(), |i, j| actions[(support[i], j)]);
+        let sub_returns: Vec<f64> = support.iter().map(|&i| returns[i]).collect();
+        let sub_k: Vec<f64> = support.iter().map(|&i| k[i]).collect();
+        let phi = feature_matrix(&self.features, sub_contexts.as_ref()).map_err(PolicyError::from)?;
+        let problem =
+            RepsProblem::builder(&sub_returns, phi.as_ref()).base(&sub_k).epsilon(self.epsilon).build()?;
+        let reps = self.solver.solve(&problem)?;
+        let policy = match &self.model {
+            LocalModel::LinearGaussian(params) => {
+                let fit = params.fit(sub_contexts.as_ref(), sub_actions.as_ref(), &reps.weights)?;
+                LocalPolicy::Gaussian { mean: fit.mean(query)?, covariance: fit.covariance().to_owned() }
+            }
+            LocalModel::Gmm(params) => {
+                let joint = Mat::from_fn(support.len(), ds + actions.ncols(), |i, j| {
+                    if j < ds { sub_contexts[(i, j)] } else { sub_actions[(i, j - ds)] }
+                });
+                let fit = params.fit(joint.as_ref(), &reps.weights, stream)?;
+                LocalPolicy::Mixture(fit.model.conditional(ds)?)
+            }
+        };
+        Ok(LocalSolution { reps, support, policy })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use curio_proto::{Purpose, StreamKey};
+
+    use super::*;
+
+    fn data(n: usize) -> (Mat<f64>, Mat<f64>, Vec<f64>) {
+        let mut s = StreamKey::new(21, 0, 0, Purpose::TEST, 0).stream();
+        let contexts =
+            Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
+        let actions = Mat::from_fn(n, 3, |_, _| s.standard_normal());
+        let returns = (0..n)
+            .map(|i| {
+                -(actions[(i, 0)] - contexts[(i, 0)]).powi(2)
+                    - (actions[(i, 1)] * contexts[(i, 1)]).powi(2)
+                    - actions[(i, 2)].powi(2)
+            })
+            .collect();
+        (contexts, actions, returns)
+    }
+
+    fn local(bandwidth: f64) -> LocalReps {
+        LocalReps {
+            bandwidth,
+            epsilon: 0.8,
+            features: FeatureMap::Quadratic,
+            model: LocalModel::LinearGaussian(LinearGaussianParams::new(FeatureMap::Linear)),
+            kernel_cutoff: 0.0,
+            solver: Solver::default(),
+        }
+    }
+
+    /// With a very wide kernel every `k_i` is 1 to rounding: LocalREPS is
+    /// global REPS, and its action distribution is the global fit at `s₀`.
+    #[test]
+    fn a_very_wide_kernel_is_global_reps() {
+        let (c, a, r) = data(200);
+        let query = [1.2, -0.4];
+        let mut stream = StreamKey::new(0, 0, 0, Purpose::TEST, 1).stream();
+        let loc = local(1e12).solve_at(c.as_ref(), a.as_ref(), &r, &query, &mut stream).unwrap();
+        let phi = feature_matrix(&FeatureMap::Quadratic, c.as_ref()).unwrap();
+        let global = Solver::default()
+            .solve(&RepsProblem::builder(&r, phi.as_ref()).epsilon(0.8).build().unwrap())
+            .unwrap();
+        assert!((loc.reps.eta - global.eta).abs() <= 1e-9 * global.eta);
+        for (x, y) in loc.reps.weights.iter().zip(&global.weights) {
+            assert!((x - y).abs() <= 1e-10);
+        }
+        let fit = LinearGaussianParams::new(FeatureMap::Linear)
+            .fit(c.as_ref(), a.as_ref(), &global.weights)
+            .unwrap();
+        let LocalPolicy::Gaussian { mean, covariance } = &loc.policy else { panic!("expected a Gaussian") };
+        let m = fit.mean(&query).unwrap();
+        for j in 0..3 {
+            assert!((mean[j] - m[j]).abs() < 1e-9);
+            for l in 0..3 {
+                assert!((covariance[(j, l)] - fit.covariance()[(j, l)]).abs() < 1e-9);
+            }
+        }
+        loc.policy.snapshot().unwrap().validate(2, 3).unwrap();
+    }
+
+    #[test]
+    fn a_narrow_kernel_weights_only_the_neighbourhood_and_meets_the_local_target() {
+        let (c, a, r) = data(300);
+        let query = [2.5, 2.0];
+        let mut stream = StreamKey::new(0, 0, 0, Purpose::TEST, 2).stream();
+        let mut lr = local(0.05);
+        lr.kernel_cutoff = 1e-6;
+        let loc = lr.solve_at(c.as_ref(), a.as_ref(), &r, &query, &mut stream).unwrap();
+        assert!(loc.support.len() < 100, "{} samples in the support", loc.support.len());
+        // Exactly the samples with k_i ≥ 1e-6 max_j k_j are in the support.
+        let d2: Vec<f64> =
+            (0..300).map(|i| (c[(i, 0)] - query[0]).powi(2) + (c[(i, 1)] - query[1]).powi(2)).collect();
+        let d2_min = d2.iter().copied().fold(f64::INFINITY, f64::min);
+        let expected: Vec<usize> = (0..300).filter(|&i| (-(d2[i] - d2_min) / 0.1).exp() >= 1e-6).collect();
+        assert_eq!(loc.support, expected);
+        assert!((loc.reps.kl - 0.8).abs() < 1e-6 || !loc.reps.kl_bound_active);
+        assert!(loc.reps.feature_error < 1e-8);
+    }
+
+    #[test]
+    fn gmm_model_gives_a_conditional_mixture() {
+        let (c, a, r) = data(150);
+        let mut lr = local(1.5);
+        lr.model = LocalModel::Gmm(GmmParams::new(3).unwrap());
+        let mut stream = StreamKey::new(0, 0, 0, Purpose::GMM_INIT, 0).stream();
+        let loc = lr.solve_at(c.as_ref(), a.as_ref(), &r, &[1.0, 0.0], &mut stream).unwrap();
+        let LocalPolicy::Mixture(m) = &loc.policy else { panic!("expected a mixture") };
+        assert_eq!(m.mean(&[1.0, 0.0]).unwrap().len(), 3);
+        loc.policy.snapshot().unwrap().validate(2, 3).unwrap();
+    }
+
+    #[test]
+    fn bad_settings_and_queries_are_errors() {
+        let (c, a, r) = data(20);
+        let mut stream = StreamKey::new(0, 0, 0, Purpose::TEST, 3).stream();
+        let e = local(0.0).solve_at(c.as_ref(), a.as_ref(), &r, &[1.0, 0.0], &mut stream).unwrap_err();
+        assert!(matches!(e, LocalRepsError::Param { name: "bandwidth", .. }));
+        let e = local(1.0).solve_at(c.as_ref(), a.as_ref(), &r, &[1.0], &mut stream).unwrap_err();
+        assert!(matches!(e, LocalRepsError::Query { expected: 2, .. }));
+        let e = local(1.0).solve_at(c.as_ref(), a.as_ref(), &r, &[f64::NAN, 0.0], &mut stream).unwrap_err();
+        assert!(matches!(e, LocalRepsError::Query { .. }));
+        // Far from every sample the kernel is rescaled, not empty.
+        local(0.01).solve_at(c.as_ref(), a.as_ref(), &r, &[100.0, 100.0], &mut stream).unwrap();
+    }
+}

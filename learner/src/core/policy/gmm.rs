@@ -1,0 +1,616 @@
+//! Joint Gaussian mixture over `(s, a)`, fitted by weighted EM, and the
+//! conditional policy `p(a|s)` by Gaussian mixture regression (design §2).
+
+use curio_proto::{ConditionalGmmSnapshot, GmrComponent, Stream};
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::{Accum, Mat, MatRef, Par};
+
+use super::{LOG_TAU, PolicyError, check_finite, gaussian_log_density, normalised_weights};
+use crate::core::linalg::{
+    cholesky, cholesky_jittered, cholesky_log_det, cholesky_solve, lower_inverse, to_row_major,
+};
+
+/// Hyperparameters of the weighted EM fit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GmmParams {
+    n_components: usize,
+    n_iterations: usize,
+    covariance_regulariser: f64,
+}
+
+impl GmmParams {
+    /// `k` components, 10 EM iterations (the thesis' setting) and
+    /// covariance regulariser `1e-6`.
+    ///
+    /// # Errors
+    /// If `k == 0`.
+    pub fn new(n_components: usize) -> Result<Self, PolicyError> {
+        if n_components == 0 {
+            return Err(PolicyError::Param { name: "components", reason: "must be at least 1" });
+        }
+        Ok(Self { n_components, n_iterations: 10, covariance_regulariser: 1e-6 })
+    }
+
+    /// Number of EM iterations (at least 1).
+    ///
+    /// # Errors
+    /// If `n == 0`.
+    pub fn iterations(mut self, n: usize) -> Result<Self, PolicyError> {
+        if n == 0 {
+            return Err(PolicyError::Param { name: "em_iterations", reason: "must be at least 1" });
+        }
+        self.n_iterations = n;
+        Ok(self)
+    }
+
+    /// The regulariser `λ > 0` of every component covariance (see [`fit`](Self::fit)).
+    ///
+    /// # Errors
+    /// If `λ` is not finite and positive.
+    pub fn covariance_regulariser(mut self, lambda: f64) -> Result<Self, PolicyError> {
+        if !(lambda.is_finite() && lambda > 0.0) {
+            return Err(PolicyError::Param {
+                name: "covariance_regulariser",
+                reason: "must be finite and > 0",
+            });
+        }
+        self.covariance_regulariser = lambda;
+        Ok(self)
+    }
+
+    /// Weighted EM on the rows of `data` (`N × D`) with sample weights `w`
+    /// (normalised to sum 1 here).
+    ///
+    /// Initialisation: `k` centres by weighted k-means++ seeding drawn from
+    /// `stream`, every covariance the weighted data covariance, equal mixing
+    /// weights. Each iteration is an E-step (responsibilities `r_ik` in the
+    /// log domain) and an M-step with `N_k = Σ_i w_i r_ik`:
+    ///
+    /// ```text
+    /// π_k = N_k,  μ_k = Σ_i w_i r_ik x_i / N_k,
+    /// Σ_k = (Σ_i w_i r_ik (x_i − μ_k)(x_i − μ_k)ᵀ + λ I) / N_k
+    /// ```
+    ///
+    /// This is EM for the penalised objective
+    /// `Σ_i w_i log p(x_i) − (λ/2) Σ_k tr(Σ_k⁻¹)` (a MAP estimate), which
+    /// therefore never decreases; it is reported after the initialisation and
+    /// after every iteration in [`GmmFit::objective`]. A component whose
+    /// weight `N_k` falls below `1e-12` is removed.
+    ///
+    /// # Errors
+    /// Shapes, weights, non-finite data, or a covariance that is not
+    /// positive definite (increase the regulariser).
+    pub fn fit(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+    ) -> Result<GmmFit, PolicyError> {
+        let (n, dim) = (data.nrows(), data.ncols());
+        check_finite("data", data)?;
+        let w = normalised_weights(weights, n)?;
+        let lambda = self.covariance_regulariser;
+        let xt = data.transpose().to_owned(); // D × N
+        let positive = w.iter().filter(|w| **w > 0.0).count();
+        let k = self.n_components.min(positive);
+
+        // Weighted k-means++ seeding.
+        let mut centres: Vec<usize> = Vec::with_capacity(k);
+        let mut dist2 = vec![f64::INFINITY; n];
+        for _ in 0..k {
+            let scores: Vec<f64> = if centres.is_empty() {
+                w.clone()
+            } else {
+                w.iter().zip(&dist2).map(|(w, d)| w * d).collect()
+            };
+            let pick = stream
+                .categorical(&scores)
+                .or_else(|| stream.categorical(&w))
+                .ok_or(PolicyError::NoWeight)?;
+            centres.push(pick);
+            for i in 0..n {
+                let d: f64 = (0..dim).map(|j| (xt[(j, i)] - xt[(j, pick)]).powi(2)).sum();
+                dist2[i] = dist2[i].min(d);
+            }
+        }
+        let global_mean: Vec<f64> = (0..dim).map(|j| (0..n).map(|i| w[i] * xt[(j, i)]).sum()).collect();
+        let global_cov = weighted_scatter(xt.as_ref(), &w, &global_mean, lambda);
+        let mut model = Gmm {
+            weights: vec![1.0 / k as f64; k],
+            means: centres.iter().map(|&c| (0..dim).map(|j| xt[(j, c)]).collect()).collect(),
+            chols: Vec::new(),
+            covs: vec![global_cov; k],
+        };
+        model.chols = model
+            .covs
+            .iter()
+            .map(|c| cholesky(c.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component")))
+            .collect::<Result<_, _>>()?;
+
+        let mut objective = Vec::with_capacity(self.n_iterations + 1);
+        for iteration in 0..=self.n_iterations {
+            let (value, resp) = e_step(&model, xt.as_ref(), &w, lambda);
+            objective.push(value);
+            if iteration == self.n_iterations {
+                break;
+            }
+            model = m_step(xt.as_ref(), &w, &resp, lambda)?;
+        }
+        Ok(GmmFit { model, objective })
+    }
+}
+
+fn weighted_scatter(xt: MatRef<'_, f64>, w: &[f64], mean: &[f64], lambda: f64) -> Mat<f64> {
+    let (dim, n) = (xt.nrows(), xt.ncols());
+    let b = Mat::from_fn(dim, n, |j, i| w[i].sqrt() * (xt[(j, i)] - mean[j]));
+    let mut s = Mat::zeros(dim, dim);
+    matmul(&mut s, Accum::Replace, b.as_ref(), b.transpose(), 1.0, Par::Seq);
+    for j in 0..dim {
+        s[(j, j)] += lambda;
+    }
+    s
+}
+
+/// Responsibilities (`k × N`) and the penalised objective of `model`.
+fn e_step(model: &Gmm, xt: MatRef<'_, f64>, w: &[f64], lambda: f64) -> (f64, Mat<f64>) {
+    let (dim, n) = (xt.nrows(), xt.ncols());
+    let k = model.weights.len();
+    let mut logr = Mat::zeros(k, n);
+    let mut penalty = 0.0;
+    for c in 0..k {
+        let l = &model.chols[c];
+        let mut z = Mat::from_fn(dim, n, |j, i| xt[(j, i)] - model.means[c][j]);
+        solve_lower_triangular_in_place(l.as_ref(), z.as_mut(), Par::Seq);
+        let base =
+            libm::log(model.weights[c]) - 0.5 * cholesky_log_det(l.as_ref()) - 0.5 * dim as f64 * LOG_TAU;
+        for i in 0..n {
+            let q: f64 = z.col(i).iter().map(|v| v * v).sum();
+            logr[(c, i)] = base - 0.5 * q;
+        }
+        let li = lower_inverse(l.as_ref());
+        penalty += li.col_iter().map(|col| col.iter().map(|v| v * v).sum::<f64>()).sum::<f64>();
+    }
+    let mut loglik = 0.0;
+    for i in 0..n {
+        let m = (0..k).map(|c| logr[(c, i)]).fold(f64::NEG_INFINITY, f64::max);
+        let s: f64 = (0..k).map(|c| libm::exp(logr[(c, i)] - m)).sum();
+        let lse = m + libm::log(s);
+        if w[i] > 0.0 {
+            loglik += w[i] * lse;
+        }
+        for c in 0..k {
+            logr[(c, i)] = libm::exp(logr[(c, i)] - lse);
+        }
+    }
+    (loglik - 0.5 * lambda * penalty, logr)
+}
+
+fn m_step(xt: MatRef<'_, f64>, w: &[f64], resp: &Mat<f64>, lambda: f64) -> Result<Gmm, PolicyError> {
+    let (dim, n) = (xt.nrows(), xt.ncols());
+    let mut model = Gmm { weights: Vec::new(), means: Vec::new(), covs: Vec::new(), chols: Vec::new() };
+    for c in 0..resp.nrows() {
+        let wr: Vec<f64> = (0..n).map(|i| w[i] * resp[(c, i)]).collect();
+        let nk: f64 = wr.iter().sum();
+        if !(nk > 1e-12) {
+            continue;
+        }
+        let mean: Vec<f64> = (0..dim).map(|j| (0..n).map(|i| wr[i] * xt[(j, i)]).sum::<f64>() / nk).collect();
+        let mut cov = weighted_scatter(xt, &wr, &mean, lambda);
+        for a in 0..dim {
+            for b in 0..dim {
+                cov[(a, b)] /= nk;
+            }
+        }
+        let chol = cholesky(cov.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
+        model.weights.push(nk);
+        model.means.push(mean);
+        model.covs.push(cov);
+        model.chols.push(chol);
+    }
+    let total: f64 = model.weights.iter().sum();
+    model.weights.iter_mut().for_each(|p| *p /= total);
+    Ok(model)
+}
+
+/// The result of [`GmmParams::fit`].
+#[derive(Clone, Debug)]
+pub struct GmmFit {
+    /// The fitted mixture.
+    pub model: Gmm,
+    /// The penalised weighted log-likelihood after the initialisation and
+    /// after each iteration (non-decreasing).
+    pub objective: Vec<f64>,
+}
+
+/// A Gaussian mixture `Σ_k π_k N(x; μ_k, Σ_k)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gmm {
+    weights: Vec<f64>,
+    means: Vec<Vec<f64>>,
+    covs: Vec<Mat<f64>>,
+    chols: Vec<Mat<f64>>,
+}
+
+impl Gmm {
+    /// A mixture from its parts.
+    ///
+    /// # Errors
+    /// Shapes, weights, non-finite values or a covariance that is not
+    /// positive definite.
+    pub fn new(weights: Vec<f64>, means: Vec<Vec<f64>>, covs: Vec<Mat<f64>>) -> Result<Self, PolicyError> {
+        let k = weights.len();
+        let w = normalised_weights(&weights, k)?;
+        if means.len() != k || covs.len() != k {
+            return Err(PolicyError::Shape {
+                what: "components",
+                expected: k,
+                got: means.len().min(covs.len()),
+            });
+        }
+        let dim = means.first().map_or(0, Vec::len);
+        let mut chols = Vec::with_capacity(k);
+        for (m, c) in means.iter().zip(&covs) {
+            if m.len() != dim || c.nrows() != dim || c.ncols() != dim {
+                return Err(PolicyError::Shape { what: "component dimension", expected: dim, got: m.len() });
+            }
+            if m.iter().any(|x| !x.is_finite()) {
+                return Err(PolicyError::NonFinite("mean"));
+            }
+            check_finite("covariance", c.as_ref())?;
+            chols.push(cholesky(c.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?);
+        }
+        Ok(Self { weights: w, means, covs, chols })
+    }
+
+    /// Number of components.
+    #[must_use]
+    pub fn n_components(&self) -> usize {
+        self.weights.len()
+    }
+
+    /// Dimension of `x`.
+    #[must_use]
+    pub fn dim(&self) -> usize {
+        self.means[0].len()
+    }
+
+    /// Mixing weights.
+    #[must_use]
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
+    /// Component means.
+    #[must_use]
+    pub fn means(&self) -> &[Vec<f64>] {
+        &self.means
+    }
+
+    /// Component covariances.
+    #[must_use]
+    pub fn covariances(&self) -> &[Mat<f64>] {
+        &self.covs
+    }
+
+    /// `log p(x)`.
+    #[must_use]
+    pub fn log_density(&self, x: &[f64]) -> f64 {
+        let terms: Vec<f64> = (0..self.n_components())
+            .map(|c| {
+                libm::log(self.weights[c]) + gaussian_log_density(x, &self.means[c], self.chols[c].as_ref())
+            })
+            .collect();
+        crate::core::linalg::log_sum_exp(&terms)
+    }
+
+    /// The conditional `p(a|s)` where `s` is the first `context_dim`
+    /// coordinates of `x` (Gaussian mixture regression):
+    ///
+    /// ```text
+    /// p(a|s) = Σ_k β_k(s) N(a; μ_a,k + A_k (s − μ_s,k), Σ_aa,k − A_k Σ_sa,k),
+    /// A_k = Σ_as,k Σ_ss,k⁻¹,   β_k(s) ∝ π_k N(s; μ_s,k, Σ_ss,k)
+    /// ```
+    ///
+    /// # Errors
+    /// If `context_dim` is not between 1 and `dim − 1`.
+    pub fn conditional(&self, context_dim: usize) -> Result<ConditionalGmm, PolicyError> {
+        let dim = self.dim();
+        if context_dim == 0 || context_dim >= dim {
+            return Err(PolicyError::Param { name: "context_dim", reason: "must be in 1..dim" });
+        }
+        let (ds, da) = (context_dim, dim - context_dim);
+        let mut parts = Vec::with_capacity(self.n_components());
+        for c in 0..self.n_components() {
+            let cov = &self.covs[c];
+            let mean = &self.means[c];
+            let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
+            let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
+            // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
+            let mut regression = Mat::zeros(da, ds);
+            for a in 0..da {
+                let mut col: Vec<f64> = (0..ds).map(|i| cov[(i, ds + a)]).collect();
+                cholesky_solve(lss.as_ref(), &mut col);
+                for i in 0..ds {
+                    regression[(a, i)] = col[i];
+                }
+            }
+            let mut cond = Mat::from_fn(da, da, |a, b| {
+                cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
+            });
+            for a in 0..da {
+                for b in 0..a {
+                    let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
+                    cond[(a, b)] = avg;
+                    cond[(b, a)] = avg;
+                }
+            }
+            let (chol, _) = cholesky_jittered(cond.as_ref(), 1e-12)
+                .ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
+            let offset: Vec<f64> = (0..da)
+                .map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>())
+                .collect();
+            parts.push(GmrPart {
+                log_norm: libm::log(self.weights[c])
+                    - 0.5 * cholesky_log_det(lss.as_ref())
+                    - 0.5 * ds as f64 * LOG_TAU,
+                context_mean: mean[..ds].to_vec(),
+                whitener: lower_inverse(lss.as_ref()),
+                regression,
+                offset,
+                cov: cond,
+                chol,
+            });
+        }
+        Ok(ConditionalGmm { context_dim: ds, action_dim: da, parts })
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct GmrPart {
+    log_norm: f64,
+    context_mean: Vec<f64>,
+    whitener: Mat<f64>,
+    regression: Mat<f64>,
+    offset: Vec<f64>,
+    cov: Mat<f64>,
+    chol: Mat<f64>,
+}
+
+/// The conditional mixture `p(a|s)` of a joint [`Gmm`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConditionalGmm {
+    context_dim: usize,
+    action_dim: usize,
+    parts: Vec<GmrPart>,
+}
+
+/// The mixture `p(a|s)` at one context.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MixtureAt {
+    /// `β_k(s)`, summing to 1.
+    pub weights: Vec<f64>,
+    /// Conditional means.
+    pub means: Vec<Vec<f64>>,
+    /// Conditional covariances.
+    pub covariances: Vec<Mat<f64>>,
+}
+
+impl ConditionalGmm {
+    /// Context dimension.
+    #[must_use]
+    pub fn context_dim(&self) -> usize {
+        self.context_dim
+    }
+
+    /// Action dimension.
+    #[must_use]
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// `p(a|s)` at context `s`.
+    ///
+    /// # Errors
+    /// If `s` has the wrong length or is not finite.
+    pub fn at(&self, s: &[f64]) -> Result<MixtureAt, PolicyError> {
+        if s.len() != self.context_dim {
+            return Err(PolicyError::Shape { what: "context", expected: self.context_dim, got: s.len() });
+        }
+        if s.iter().any(|x| !x.is_finite()) {
+            return Err(PolicyError::NonFinite("context"));
+        }
+        let ds = self.context_dim;
+        let logs: Vec<f64> = self
+            .parts
+            .iter()
+            .map(|p| {
+                let mut q = 0.0;
+                for i in 0..ds {
+                    let z: f64 = (0..=i).map(|j| p.whitener[(i, j)] * (s[j] - p.context_mean[j])).sum();
+                    q += z * z;
+                }
+                p.log_norm - 0.5 * q
+            })
+            .collect();
+        let lse = crate::core::linalg::log_sum_exp(&logs);
+        Ok(MixtureAt {
+            weights: logs.iter().map(|l| libm::exp(l - lse)).collect(),
+            means: self
+                .parts
+                .iter()
+                .map(|p| {
+                    (0..self.action_dim)
+                        .map(|a| p.offset[a] + (0..ds).map(|i| p.regression[(a, i)] * s[i]).sum::<f64>())
+                        .collect()
+                })
+                .collect(),
+            covariances: self.parts.iter().map(|p| p.cov.clone()).collect(),
+        })
+    }
+
+    /// The conditional mean `Σ_k β_k(s) (A_k s + b_k)`.
+    ///
+    /// # Errors
+    /// As [`at`](Self::at).
+    pub fn mean(&self, s: &[f64]) -> Result<Vec<f64>, PolicyError> {
+        let m = self.at(s)?;
+        Ok((0..self.action_dim)
+            .map(|a| m.weights.iter().zip(&m.means).map(|(w, mu)| w * mu[a]).sum())
+            .collect())
+    }
+
+    /// The snapshot workers sample from.
+    #[must_use]
+    pub fn snapshot(&self) -> ConditionalGmmSnapshot {
+        ConditionalGmmSnapshot {
+            context_dim: self.context_dim,
+            action_dim: self.action_dim,
+            components: self
+                .parts
+                .iter()
+                .map(|p| GmrComponent {
+                    log_norm: p.log_norm,
+                    context_mean: p.context_mean.clone(),
+                    context_whitener: to_row_major(p.whitener.as_ref()),
+                    regression: to_row_major(p.regression.as_ref()),
+                    offset: p.offset.clone(),
+                    chol: to_row_major(p.chol.as_ref()),
+                })
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use curio_proto::{Purpose, StreamKey};
+
+    use super::*;
+
+    fn stream(i: u64) -> Stream {
+        StreamKey::new(11, 0, 0, Purpose::TEST, i).stream()
+    }
+
+    /// Samples from a 2-D two-component mixture with weights 0.3 / 0.7.
+    fn two_blobs(n: usize, s: &mut Stream) -> Mat<f64> {
+        let mut m = Mat::zeros(n, 2);
+        for i in 0..n {
+            let (cx, cy, sd) = if s.uniform() < 0.3 { (-3.0, 0.0, 0.5) } else { (2.0, 1.0, 0.8) };
+            m[(i, 0)] = cx + sd * s.standard_normal();
+            m[(i, 1)] = cy + sd * s.standard_normal();
+        }
+        m
+    }
+
+    #[test]
+    fn recovers_a_known_two_component_mixture() {
+        let mut s = stream(0);
+        let data = two_blobs(4000, &mut s);
+        let fit = GmmParams::new(2)
+            .unwrap()
+            .iterations(30)
+            .unwrap()
+            .fit(data.as_ref(), &vec![1.0; 4000], &mut stream(1))
+            .unwrap();
+        let m = &fit.model;
+        let (a, b) = if m.means()[0][0] < m.means()[1][0] { (0, 1) } else { (1, 0) };
+        // Standard errors: weight sqrt(.21/4000) = 0.007, means sd/sqrt(n_k) < 0.02.
+        assert!((m.weights()[a] - 0.3).abs() < 0.03, "{:?}", m.weights());
+        assert!((m.means()[a][0] + 3.0).abs() < 0.06 && m.means()[a][1].abs() < 0.06);
+        assert!((m.means()[b][0] - 2.0).abs() < 0.06 && (m.means()[b][1] - 1.0).abs() < 0.06);
+        assert!((m.covariances()[a][(0, 0)] - 0.25).abs() < 0.03);
+        assert!((m.covariances()[b][(1, 1)] - 0.64).abs() < 0.06);
+    }
+
+    #[test]
+    fn em_objective_never_decreases() {
+        for seed in 0..8 {
+            let mut s = stream(100 + seed);
+            let n = 300;
+            let data = Mat::from_fn(n, 4, |i, j| {
+                let x = s.standard_normal();
+                if i % 3 == 0 { x + j as f64 } else { 0.3 * x - j as f64 }
+            });
+            let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+            let fit = GmmParams::new(5)
+                .unwrap()
+                .iterations(25)
+                .unwrap()
+                .fit(data.as_ref(), &weights, &mut s)
+                .unwrap();
+            for pair in fit.objective.windows(2) {
+                assert!(pair[1] >= pair[0] - 1e-10 * pair[0].abs(), "seed {seed}: {:?}", fit.objective);
+            }
+            assert!(fit.objective.last().unwrap() > fit.objective.first().unwrap());
+        }
+    }
+
+    #[test]
+    fn same_stream_same_fit_and_weights_matter() {
+        let data = two_blobs(500, &mut stream(7));
+        let w: Vec<f64> = (0..500).map(|i| if data[(i, 0)] < 0.0 { 1.0 } else { 1e-3 }).collect();
+        let p = GmmParams::new(3).unwrap();
+        let a = p.fit(data.as_ref(), &w, &mut stream(8)).unwrap();
+        let b = p.fit(data.as_ref(), &w, &mut stream(8)).unwrap();
+        assert_eq!(a.model, b.model);
+        // Nearly all weight on the left blob.
+        let mass_left: f64 =
+            a.model.weights().iter().zip(a.model.means()).filter(|(_, m)| m[0] < 0.0).map(|(w, _)| w).sum();
+        assert!(mass_left > 0.95);
+    }
+
+    /// GMR with one component against the closed-form Gaussian conditional
+    /// computed through the precision matrix `Λ = Σ⁻¹`:
+    /// `Cov(a|s) = Λ_aa⁻¹`, `E[a|s] = μ_a − Λ_aa⁻¹ Λ_as (s − μ_s)`.
+    #[test]
+    fn one_component_conditional_is_the_gaussian_conditional() {
+        let cov = faer::mat![
+            [2.0, 0.3, 0.5, -0.2],
+            [0.3, 1.0, 0.1, 0.4],
+            [0.5, 0.1, 1.5, 0.3],
+            [-0.2, 0.4, 0.3, 0.8],
+        ];
+        let mean = vec![1.0, -1.0, 0.5, 2.0];
+        let g = Gmm::new(vec![1.0], vec![mean.clone()], vec![cov.clone()]).unwrap();
+        let cond = g.conditional(2).unwrap();
+        let s = [0.3, 0.7];
+        let at = cond.at(&s).unwrap();
+        assert_eq!(at.weights, vec![1.0]);
+        // Λ by inverting through the Cholesky factor.
+        let l = cholesky(cov.as_ref()).unwrap();
+        let li = lower_inverse(l.as_ref());
+        let lambda = li.transpose() * &li;
+        let laa = faer::mat![[lambda[(2, 2)], lambda[(2, 3)]], [lambda[(3, 2)], lambda[(3, 3)]]];
+        let laa_l = cholesky(laa.as_ref()).unwrap();
+        let laa_inv = {
+            let i = lower_inverse(laa_l.as_ref());
+            i.transpose() * &i
+        };
+        let ds = [s[0] - mean[0], s[1] - mean[1]];
+        for a in 0..2 {
+            let las_ds: Vec<f64> = (0..2).map(|b| (0..2).map(|i| lambda[(2 + b, i)] * ds[i]).sum()).collect();
+            let expected = mean[2 + a] - (0..2).map(|b| laa_inv[(a, b)] * las_ds[b]).sum::<f64>();
+            assert!((at.means[0][a] - expected).abs() < 1e-12);
+            for b in 0..2 {
+                assert!((at.covariances[0][(a, b)] - laa_inv[(a, b)]).abs() < 1e-12);
+            }
+        }
+        curio_proto::PolicySnapshot::ConditionalGmm(cond.snapshot()).validate(2, 2).unwrap();
+    }
+
+    #[test]
+    fn gmr_weights_follow_the_context_density() {
+        let g = Gmm::new(
+            vec![0.5, 0.5],
+            vec![vec![-2.0, 10.0], vec![2.0, -10.0]],
+            vec![faer::mat![[1.0, 0.0], [0.0, 1.0]], faer::mat![[1.0, 0.0], [0.0, 1.0]]],
+        )
+        .unwrap();
+        let c = g.conditional(1).unwrap();
+        assert!((c.mean(&[0.0]).unwrap()[0]).abs() < 1e-12);
+        assert!((c.mean(&[-4.0]).unwrap()[0] - 10.0).abs() < 1e-5);
+        assert!(c.at(&[f64::NAN]).is_err());
+        assert!(g.conditional(2).is_err());
+    }
+}
