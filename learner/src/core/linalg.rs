@@ -4,14 +4,31 @@
 //! determinism contract (the same inputs give the same bits on any machine
 //! with the same build, whatever the number of cores).
 
-use faer::linalg::matmul::matmul;
 use faer::prelude::*;
 use faer::{Accum, Par, Side};
 
-/// `BᵀB` for a tall `B` (`n × d`), as a new `d × d` matrix.
+/// `BᵀB` for a tall `B` (`n × d`), as a new `d × d` matrix. Only the lower
+/// triangle is computed; the upper one is mirrored from it.
 pub(crate) fn gram(b: MatRef<'_, f64>) -> Mat<f64> {
-    let mut out = Mat::<f64>::zeros(b.ncols(), b.ncols());
-    matmul(&mut out, Accum::Replace, b.transpose(), b, 1.0, Par::Seq);
+    use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
+    let d = b.ncols();
+    let mut out = Mat::<f64>::zeros(d, d);
+    tri_matmul(
+        &mut out,
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        b.transpose(),
+        BlockStructure::Rectangular,
+        b,
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+    for j in 0..d {
+        for i in 0..j {
+            out[(i, j)] = out[(j, i)];
+        }
+    }
     out
 }
 

@@ -61,6 +61,10 @@ pub struct DualEvaluation {
     pub weights: Vec<f64>,
     /// `KL(p‖q)`.
     pub kl: f64,
+    eta: f64,
+    delta: Vec<f64>,
+    mean_delta: f64,
+    mean_phi: Vec<f64>,
 }
 
 impl RepsDual {
@@ -128,7 +132,7 @@ impl RepsDual {
         let d = self.features.ncols();
         let eta = x[0];
         let theta = &x[1..];
-        self.bump(order.min(2));
+        self.bump(order.min(1));
         if !(eta > 0.0) {
             return DualEvaluation {
                 value: f64::INFINITY,
@@ -136,6 +140,10 @@ impl RepsDual {
                 hessian: Mat::zeros(if order >= 2 { 1 + d } else { 0 }, if order >= 2 { 1 + d } else { 0 }),
                 weights: vec![0.0; n],
                 kl: 0.0,
+                eta,
+                delta: Vec::new(),
+                mean_delta: 0.0,
+                mean_phi: Vec::new(),
             };
         }
         // δ = R − Φθ, column by column (contiguous, vectorises).
@@ -167,35 +175,70 @@ impl RepsDual {
         let mean_delta: f64 = p.iter().zip(&delta).map(|(p, d)| p * d).sum();
         let kl = (mean_delta * inv_eta - log_z).max(0.0);
         let mut gradient = Vec::new();
-        let mut hessian = Mat::zeros(0, 0);
+        let mut mean_phi = Vec::new();
         if order >= 1 {
-            let mean_phi: Vec<f64> =
+            mean_phi =
                 (0..d).map(|j| p.iter().zip(self.features.col(j).iter()).map(|(p, f)| p * f).sum()).collect();
             gradient.reserve(1 + d);
             gradient.push(self.epsilon + log_z - mean_delta * inv_eta);
             gradient.extend(self.target.iter().zip(&mean_phi).map(|(t, m)| t - m));
-            if order >= 2 {
-                // Centred, √p-scaled columns [δ, φ_1..φ_d]; BᵀB = Cov_p.
-                let sqrt_p: Vec<f64> = p.iter().map(|p| p.sqrt()).collect();
-                let b = Mat::from_fn(n, 1 + d, |i, j| {
-                    if j == 0 {
-                        sqrt_p[i] * (delta[i] - mean_delta)
-                    } else {
-                        sqrt_p[i] * (self.features[(i, j - 1)] - mean_phi[j - 1])
-                    }
-                });
-                let c = gram(b.as_ref());
-                hessian = Mat::from_fn(1 + d, 1 + d, |i, j| {
-                    let s = match (i == 0, j == 0) {
-                        (true, true) => inv_eta * inv_eta * inv_eta,
-                        (true, false) | (false, true) => inv_eta * inv_eta,
-                        (false, false) => inv_eta,
-                    };
-                    s * c[(i, j)]
-                });
+        }
+        let mut eval = DualEvaluation {
+            value,
+            gradient,
+            hessian: Mat::zeros(0, 0),
+            weights: p,
+            kl,
+            eta,
+            delta,
+            mean_delta,
+            mean_phi,
+        };
+        if order >= 2 {
+            self.fill_hessian(&mut eval);
+        }
+        eval
+    }
+
+    /// Adds the Hessian to an evaluation of order 1 (without recomputing
+    /// what it already holds), so a solver can ask for it only when it needs
+    /// a Newton step.
+    ///
+    /// # Panics
+    /// If `eval` is of order 0.
+    pub fn fill_hessian(&self, eval: &mut DualEvaluation) {
+        let d = self.features.ncols();
+        if eval.hessian.nrows() == 1 + d || !(eval.eta > 0.0) {
+            if eval.hessian.nrows() != 1 + d {
+                eval.hessian = Mat::zeros(1 + d, 1 + d);
+            }
+            return;
+        }
+        assert_eq!(eval.mean_phi.len(), d, "fill_hessian needs an evaluation of order 1");
+        self.counters[2].set(self.counters[2].get() + 1);
+        let n = self.returns.len();
+        let inv_eta = 1.0 / eval.eta;
+        // Centred, √p-scaled columns [δ, φ_1..φ_d]; BᵀB = Cov_p.
+        let sqrt_p: Vec<f64> = eval.weights.iter().map(|p| p.sqrt()).collect();
+        let mut b = Mat::zeros(n, 1 + d);
+        for ((o, sp), dl) in b.col_mut(0).iter_mut().zip(&sqrt_p).zip(&eval.delta) {
+            *o = sp * (dl - eval.mean_delta);
+        }
+        for j in 0..d {
+            let mj = eval.mean_phi[j];
+            for ((o, sp), f) in b.col_mut(1 + j).iter_mut().zip(&sqrt_p).zip(self.features.col(j).iter()) {
+                *o = sp * (f - mj);
             }
         }
-        DualEvaluation { value, gradient, hessian, weights: p, kl }
+        let c = gram(b.as_ref());
+        eval.hessian = Mat::from_fn(1 + d, 1 + d, |i, j| {
+            let s = match (i == 0, j == 0) {
+                (true, true) => inv_eta * inv_eta * inv_eta,
+                (true, false) | (false, true) => inv_eta * inv_eta,
+                (false, false) => inv_eta,
+            };
+            s * c[(i, j)]
+        });
     }
 }
 

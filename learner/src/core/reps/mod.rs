@@ -463,9 +463,17 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
         return Err(RepsError::NotConverged { iterations: 0, kl_error: 0.0, feature_error: f64::INFINITY });
     }
     let whitener = Mat::from_fn(d, r, |j, c| basis[(j, kept[c])] / values[kept[c]].sqrt());
-    let reduced = Mat::from_fn(n, r, |i, c| {
-        (0..d).map(|j| (problem.features[(i, j)] - mean[j]) * whitener[(j, c)]).sum::<f64>()
-    });
+    // Reduced features (Φ − 1μᵀ) W; the centred matrix is √q-scaled, so
+    // undo that row scale where q > 0 (rows with q = 0 carry no weight but
+    // still need their features for the weights they get: recompute them).
+    let mut shifted = problem.features.clone();
+    for j in 0..d {
+        for x in shifted.col_mut(j).iter_mut() {
+            *x -= mean[j];
+        }
+    }
+    let mut reduced = Mat::zeros(n, r);
+    faer::linalg::matmul::matmul(&mut reduced, faer::Accum::Replace, &shifted, &whitener, 1.0, faer::Par::Seq);
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
     Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
@@ -502,7 +510,7 @@ impl Normalised {
         let mut x = Vec::with_capacity(1 + theta_n.len());
         x.push(eta_n);
         x.extend_from_slice(theta_n);
-        let eval = self.dual.evaluate(&x, 1);
+        let eval = self.dual.evaluate(&x, 0);
         let weights = eval.weights;
         let theta = (0..problem.n_features())
             .map(|j| self.scale * (0..theta_n.len()).map(|c| self.whitener[(j, c)] * theta_n[c]).sum::<f64>())
@@ -510,7 +518,8 @@ impl Normalised {
         RepsSolution {
             eta: if active { self.scale * eta_n } else { 0.0 },
             theta,
-            kl: problem.kl(&weights),
+            // KL(p‖q) does not change with the normalisation of the returns.
+            kl: eval.kl,
             feature_error: problem.feature_error(&weights),
             weights,
             kl_bound_active: active,

@@ -57,7 +57,7 @@ impl NewtonSettings {
         // reaches KL = ε (Var δ = 1 on normalised returns): η₀ = 1/√(2ε).
         let mut x = vec![0.0; n_params];
         x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
-        let mut eval = dual.evaluate(&x, 2);
+        let mut eval = dual.evaluate(&x, 1);
         let mut iterations = 0;
         loop {
             let at_floor = x[0] <= self.eta_min * (1.0 + 1e-9);
@@ -76,6 +76,7 @@ impl NewtonSettings {
                 });
             }
             iterations += 1;
+            dual.fill_hessian(&mut eval);
             // Newton direction; with η pinned at its floor, over θ only.
             let first = usize::from(inactive);
             let m = n_params - first;
@@ -109,18 +110,23 @@ impl NewtonSettings {
                 let decrement: f64 =
                     -eval.gradient[first..].iter().zip(&step).map(|(g, s)| g * s).sum::<f64>();
                 if damping == 0.0 && decrement <= 1e-13 * (1.0 + eval.value.abs()) {
-                    accepted = Some(take(1.0));
+                    accepted = Some((take(1.0), None));
                     break;
                 }
                 // Backtracking with the Armijo condition on the projected step.
+                // The full step is usually accepted, so it is evaluated with
+                // its gradient at once.
                 let mut alpha = 1.0;
-                for _ in 0..30 {
+                for attempt in 0..30 {
                     let trial = take(alpha);
                     let change: f64 =
                         eval.gradient.iter().zip(trial.iter().zip(&x)).map(|(g, (t, x))| g * (t - x)).sum();
-                    if change < 0.0 && dual.evaluate(&trial, 0).value <= eval.value + 1e-4 * change {
-                        accepted = Some(trial);
-                        break;
+                    if change < 0.0 {
+                        let trial_eval = dual.evaluate(&trial, if attempt == 0 { 1 } else { 0 });
+                        if trial_eval.value <= eval.value + 1e-4 * change {
+                            accepted = Some((trial, (attempt == 0).then_some(trial_eval)));
+                            break;
+                        }
                     }
                     alpha *= 0.5;
                 }
@@ -138,7 +144,7 @@ impl NewtonSettings {
                     100.0 * damping
                 };
             }
-            let Some(trial) = accepted else {
+            let Some((trial, trial_eval)) = accepted else {
                 return Err(RepsError::NotConverged {
                     iterations,
                     kl_error: if inactive { 0.0 } else { kl_gap.abs() },
@@ -146,7 +152,10 @@ impl NewtonSettings {
                 });
             };
             x = trial;
-            eval = dual.evaluate(&x, 2);
+            eval = match trial_eval {
+                Some(e) => e,
+                None => dual.evaluate(&x, 1),
+            };
         }
     }
 }
