@@ -19,7 +19,8 @@ const EPSILON: f64 = 0.5;
 /// features (5×5 grid plus bias) and a smooth return with noise.
 fn problem(n: usize) -> RepsProblem {
     let mut s = StreamKey::new(1, 0, 0, Purpose::TEST, n as u64).stream();
-    let contexts = Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
+    let contexts =
+        Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
     let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 1.0).unwrap();
     let phi = feature_matrix(&map, contexts.as_ref()).unwrap();
     let returns: Vec<f64> = (0..n)
@@ -41,12 +42,16 @@ fn dual(c: &mut Criterion) {
             (sol.kl - EPSILON).abs(),
             sol.feature_error
         );
-        group.bench_with_input(BenchmarkId::new("newton", n), &p, |b, p| b.iter(|| newton.solve(black_box(p)).unwrap()));
+        group.bench_with_input(BenchmarkId::new("newton", n), &p, |b, p| {
+            b.iter(|| newton.solve(black_box(p)).unwrap())
+        });
     }
     group.sample_size(10);
     let p = problem(420);
     let conic = ConicSettings::default();
-    group.bench_with_input(BenchmarkId::new("conic", 420), &p, |b, p| b.iter(|| conic.solve(black_box(p)).unwrap()));
+    group.bench_with_input(BenchmarkId::new("conic", 420), &p, |b, p| {
+        b.iter(|| conic.solve(black_box(p)).unwrap())
+    });
     group.finish();
 }
 

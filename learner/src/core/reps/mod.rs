@@ -473,7 +473,14 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
         }
     }
     let mut reduced = Mat::zeros(n, r);
-    faer::linalg::matmul::matmul(&mut reduced, faer::Accum::Replace, &shifted, &whitener, 1.0, faer::Par::Seq);
+    faer::linalg::matmul::matmul(
+        &mut reduced,
+        faer::Accum::Replace,
+        &shifted,
+        &whitener,
+        1.0,
+        faer::Par::Seq,
+    );
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
     Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
