@@ -200,6 +200,19 @@ impl RepsDual {
         eval
     }
 
+    /// `∂²g/∂η² = Var_p(δ)/η³` from an evaluation of order 0 or more, in
+    /// `O(N)`: what a one-dimensional Newton step on η needs.
+    #[must_use]
+    pub fn eta_curvature(&self, eval: &DualEvaluation) -> f64 {
+        let var: f64 = eval
+            .weights
+            .iter()
+            .zip(&eval.delta)
+            .map(|(p, d)| p * (d - eval.mean_delta) * (d - eval.mean_delta))
+            .sum();
+        var / (eval.eta * eval.eta * eval.eta)
+    }
+
     /// Adds the Hessian to an evaluation of order 1 (without recomputing
     /// what it already holds), so a solver can ask for it only when it needs
     /// a Newton step.

@@ -419,39 +419,8 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
     let sqrt_q: Vec<f64> = q.iter().map(|q| q.sqrt()).collect();
     let centred = Mat::from_fn(n, d, |i, j| sqrt_q[i] * (problem.features[(i, j)] - mean[j]));
     let cov = crate::core::linalg::gram(centred.as_ref());
-    let (basis, values) = if d == 0 {
-        (Mat::zeros(0, 0), Vec::new())
-    } else {
-        let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::NotConverged {
-            iterations: 0,
-            kl_error: f64::NAN,
-            feature_error: f64::NAN,
-        })?;
-        let s = evd.S();
-        let values: Vec<f64> = (0..d).map(|k| s[k]).collect();
-        (evd.U().to_owned(), values)
-    };
-    let lambda_max = values.iter().copied().fold(0.0f64, f64::max);
-    let kept: Vec<usize> = (0..d).filter(|&k| values[k] > 1e-10 * lambda_max && values[k] > 0.0).collect();
-    let r = kept.len();
-    // The target must lie in μ + span(V_r).
-    let diff: Vec<f64> = problem.target.iter().zip(&mean).map(|(t, m)| t - m).collect();
-    let coords: Vec<f64> =
-        kept.iter().map(|&k| (0..d).map(|j| basis[(j, k)] * diff[j]).sum::<f64>()).collect();
-    let mut worst = (0, 0.0f64);
-    for j in 0..d {
-        let projected: f64 = kept.iter().zip(&coords).map(|(&k, c)| basis[(j, k)] * c).sum();
-        let residual = (diff[j] - projected).abs();
-        let tol = 1e-8 * (1.0 + problem.target[j].abs().max(mean[j].abs()));
-        if residual > tol && residual / tol > worst.1 {
-            worst = (j, residual / tol);
-        }
-    }
-    if worst.1 > 0.0 {
-        let j = worst.0;
-        return Err(RepsError::InfeasibleTarget { feature: j, value: mean[j], target: problem.target[j] });
-    }
-    let target: Vec<f64> = kept.iter().zip(&coords).map(|(&k, c)| c / values[k].sqrt()).collect();
+    let (whitener, target) = whiten(cov.as_ref(), &mean, &problem.target)?;
+    let r = whitener.ncols();
     let target_is_mean = target.iter().all(|t| t.abs() <= 1e-12);
     let support = q.iter().filter(|q| **q > 0.0).count();
     if target_is_mean && (returns_equal || r + 1 >= support) {
@@ -462,7 +431,6 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
         // the features is optimal; solve with unit returns scale.
         return Err(RepsError::NotConverged { iterations: 0, kl_error: 0.0, feature_error: f64::INFINITY });
     }
-    let whitener = Mat::from_fn(d, r, |j, c| basis[(j, kept[c])] / values[kept[c]].sqrt());
     // Reduced features (Φ − 1μᵀ) W; the centred matrix is √q-scaled, so
     // undo that row scale where q > 0 (rows with q = 0 carry no weight but
     // still need their features for the weights they get: recompute them).
@@ -484,6 +452,69 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
     Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
+}
+
+/// The whitener `W` (`d × r`) of a feature covariance `C` and the reduced
+/// target `Wᵀ(φ̂ − μ)`; see [`normalise`].
+///
+/// Fast path: drop columns of zero variance, and if the rest has a Cholesky
+/// factor `L` with `min L_jj² > 1e-10 max C_jj`, take `W = L⁻ᵀ` on those
+/// columns. Otherwise (collinear columns) the eigendecomposition keeps the
+/// directions with eigenvalues above `1e-10 λ_max`. Either way the target
+/// must lie in `μ + span`, else [`RepsError::InfeasibleTarget`].
+fn whiten(cov: MatRef<'_, f64>, mean: &[f64], target: &[f64]) -> Result<(Mat<f64>, Vec<f64>), RepsError> {
+    use crate::core::linalg::{cholesky, lower_inverse};
+    let d = cov.nrows();
+    let diff: Vec<f64> = target.iter().zip(mean).map(|(t, m)| t - m).collect();
+    let tolerance = |j: usize| 1e-8 * (1.0 + target[j].abs().max(mean[j].abs()));
+    let max_var = (0..d).map(|j| cov[(j, j)]).fold(0.0f64, f64::max);
+    let varying: Vec<usize> =
+        (0..d).filter(|&j| cov[(j, j)] > 1e-20 * max_var && cov[(j, j)] > 0.0).collect();
+    let sub = Mat::from_fn(varying.len(), varying.len(), |a, b| cov[(varying[a], varying[b])]);
+    if let Some(l) = cholesky(sub.as_ref()) {
+        let min_pivot = (0..varying.len()).map(|a| l[(a, a)] * l[(a, a)]).fold(f64::INFINITY, f64::min);
+        if varying.is_empty() || min_pivot > 1e-10 * max_var {
+            if let Some(j) = (0..d).find(|j| !varying.contains(j) && diff[*j].abs() > tolerance(*j)) {
+                return Err(RepsError::InfeasibleTarget { feature: j, value: mean[j], target: target[j] });
+            }
+            let li = lower_inverse(l.as_ref());
+            let r = varying.len();
+            let mut whitener = Mat::zeros(d, r);
+            for (a, &j) in varying.iter().enumerate() {
+                for c in 0..r {
+                    whitener[(j, c)] = li[(c, a)];
+                }
+            }
+            let reduced = (0..r).map(|c| (0..=c).map(|a| li[(c, a)] * diff[varying[a]]).sum()).collect();
+            return Ok((whitener, reduced));
+        }
+    }
+    let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::NotConverged {
+        iterations: 0,
+        kl_error: f64::NAN,
+        feature_error: f64::NAN,
+    })?;
+    let values: Vec<f64> = (0..d).map(|k| evd.S()[k]).collect();
+    let basis = evd.U();
+    let lambda_max = values.iter().copied().fold(0.0f64, f64::max);
+    let kept: Vec<usize> = (0..d).filter(|&k| values[k] > 1e-10 * lambda_max && values[k] > 0.0).collect();
+    let coords: Vec<f64> =
+        kept.iter().map(|&k| (0..d).map(|j| basis[(j, k)] * diff[j]).sum::<f64>()).collect();
+    let mut worst = (0, 0.0f64);
+    for j in 0..d {
+        let projected: f64 = kept.iter().zip(&coords).map(|(&k, c)| basis[(j, k)] * c).sum();
+        let excess = (diff[j] - projected).abs() / tolerance(j);
+        if excess > 1.0 && excess > worst.1 {
+            worst = (j, excess);
+        }
+    }
+    if worst.1 > 0.0 {
+        let j = worst.0;
+        return Err(RepsError::InfeasibleTarget { feature: j, value: mean[j], target: target[j] });
+    }
+    let whitener = Mat::from_fn(d, kept.len(), |j, c| basis[(j, kept[c])] / values[kept[c]].sqrt());
+    let reduced = kept.iter().zip(&coords).map(|(&k, c)| c / values[k].sqrt()).collect();
+    Ok((whitener, reduced))
 }
 
 /// The solution when all returns are equal: `p = q`, θ = 0, η = 0.

@@ -58,6 +58,28 @@ impl NewtonSettings {
         let mut x = vec![0.0; n_params];
         x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
         let mut eval = dual.evaluate(&x, 1);
+        // A few one-dimensional Newton steps on η at θ = 0 (O(N) each, no
+        // Hessian) bring the KL near ε before the full steps start; each
+        // step is kept within a factor of 10 of the current η.
+        for _ in 0..6 {
+            let gap = eval.gradient[0];
+            if gap.abs() <= 1e-2 * dual.epsilon() {
+                break;
+            }
+            let curvature = dual.eta_curvature(&eval);
+            if !(curvature > 0.0) {
+                break;
+            }
+            let eta = (x[0] - gap / curvature).clamp(0.1 * x[0], 10.0 * x[0]).max(self.eta_min);
+            let mut trial = x.clone();
+            trial[0] = eta;
+            let trial_eval = dual.evaluate(&trial, 1);
+            if trial_eval.value > eval.value {
+                break;
+            }
+            x = trial;
+            eval = trial_eval;
+        }
         let mut iterations = 0;
         loop {
             let at_floor = x[0] <= self.eta_min * (1.0 + 1e-9);

@@ -2,7 +2,7 @@ use curio_proto::{FeatureMap, Purpose, Stream, StreamKey};
 use faer::Mat;
 use proptest::prelude::*;
 
-use super::conic::ConicSettings;
+use super::conic::{ConicFormulation, ConicSettings};
 use super::newton::NewtonSettings;
 use super::*;
 
@@ -77,6 +77,7 @@ fn solution_is_invariant_to_reward_shift_and_scale() {
 #[test]
 fn newton_agrees_with_the_conic_reference() {
     let conic = ConicSettings::default();
+    let primal = ConicSettings { formulation: ConicFormulation::Primal, ..ConicSettings::default() };
     for index in 0..12u64 {
         let features = match index % 3 {
             0 => FeatureMap::Linear,
@@ -88,14 +89,14 @@ fn newton_agrees_with_the_conic_reference() {
         let (r, phi) = problem_data(100 + index, n, &features, 10f64.powi(index as i32 % 5 - 2));
         let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
         let a = newton().solve(&problem).unwrap();
-        let c = conic.solve_with_primal(&problem).unwrap();
-        let b = &c.solution;
+        let b = conic.solve(&problem).unwrap();
         assert!((a.eta - b.eta).abs() <= 1e-6 * a.eta, "problem {index}: eta {} vs {}", a.eta, b.eta);
         let wmax = a.weights.iter().copied().fold(0.0, f64::max);
         let werr = a.weights.iter().zip(&b.weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
         assert!(werr <= 1e-6 * wmax, "problem {index}: weights differ by {werr} (max weight {wmax})");
-        // The interior-point primal itself is close too (its accuracy is that
-        // of the gap tolerance, hence the looser bound).
+        // The primal program's own weights are close too (their accuracy is
+        // that of the interior point's duality gap, hence the looser bound).
+        let c = primal.solve_with_primal(&problem).unwrap();
         let perr = a.weights.iter().zip(&c.primal_weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
         assert!(perr <= 1e-4 * wmax, "problem {index}: primal weights differ by {perr}");
     }
@@ -189,7 +190,8 @@ fn an_unreachable_bound_is_reported_inactive() {
     // No features, 4 samples, ε = 10 > log 4: all mass goes to the best one.
     let phi = Mat::<f64>::zeros(4, 0);
     let problem = RepsProblem::builder(&[0.0, 1.0, 3.0, 2.0], phi.as_ref()).epsilon(10.0).build().unwrap();
-    for solver in [Solver::default(), Solver::Conic(ConicSettings::default())] {
+    let primal = ConicSettings { formulation: ConicFormulation::Primal, ..ConicSettings::default() };
+    for solver in [Solver::default(), Solver::Conic(ConicSettings::default()), Solver::Conic(primal)] {
         let sol = solver.solve(&problem).unwrap();
         assert!(!sol.kl_bound_active);
         assert_eq!(sol.eta, 0.0);
@@ -272,5 +274,23 @@ proptest! {
         prop_assert!(sol.kl <= epsilon + 1e-8);
         prop_assert!(sol.feature_error <= 1e-8);
         prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8);
+    }
+}
+
+/// With too few samples for the bound to bind, both solvers solve the
+/// problem with η at its floor and agree on the weights.
+#[test]
+fn newton_agrees_with_the_conic_reference_when_the_bound_is_inactive() {
+    for index in 0..6u64 {
+        let (r, phi) = problem_data(500 + index, 6 + index as usize, &FeatureMap::Linear, 1.0);
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(3.5).build().unwrap();
+        let a = newton().solve(&problem).unwrap();
+        let b = ConicSettings::default().solve(&problem).unwrap();
+        assert!(!a.kl_bound_active && !b.kl_bound_active, "problem {index}");
+        assert!(a.kl < 3.5 && a.feature_error < 1e-8);
+        let werr = a.weights.iter().zip(&b.weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        // At η = η_min = 1e-3 a θ error δ moves the weights by about δ/η, so
+        // the interior point's 1e-9 accuracy in θ allows about 1e-6.
+        assert!(werr < 1e-5, "problem {index}: weights differ by {werr}");
     }
 }
