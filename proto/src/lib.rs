@@ -5,13 +5,16 @@
 //!   only source of randomness.
 //! - [`features`]: context feature maps, evaluated identically on both sides.
 //! - [`policy`]: serialisable policy snapshots that workers sample from.
+//! - [`episode`]: episode specs, batches and results.
 //!
 //! This crate depends on neither the learner nor the worker.
 
+pub mod episode;
 pub mod features;
 pub mod policy;
 pub mod rng;
 
+pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
 pub use policy::{
     ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot, PolicySnapshot,

@@ -11,6 +11,8 @@
 //!   `table-tennis` (thesis §5).
 //! - [`dmp`]: discrete dynamic movement primitives (eqs. 5.1–5.3) with a
 //!   tabulated basis and imitation by ridge regression.
+//! - [`runtime`]: [`EpisodeRunner`], which runs the episodes of a batch on
+//!   one environment; every transport's worker calls it.
 //! - [`sampling`]: actions and policy means from a
 //!   [`PolicySnapshot`](curio_proto::PolicySnapshot), with a documented
 //!   stream order.
@@ -25,7 +27,9 @@
 
 pub mod dmp;
 pub mod env;
+pub mod runtime;
 pub mod sampling;
 
 pub use env::{Env, EnvError, Outcome, make_env};
+pub use runtime::EpisodeRunner;
 pub use sampling::{SampleError, Sampler};

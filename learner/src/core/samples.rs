@@ -5,9 +5,10 @@
 use std::collections::VecDeque;
 
 use faer::Mat;
+use serde::{Deserialize, Serialize};
 
 /// One episode as the learner sees it.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Sample {
     /// Context `s`.
     pub context: Vec<f64>,
@@ -53,7 +54,7 @@ pub enum SampleError {
 }
 
 /// Samples in arrival order with the global bound "keep the newest `M`".
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainingSet {
     context_dim: usize,
     action_dim: usize,

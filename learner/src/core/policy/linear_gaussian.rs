@@ -23,6 +23,12 @@ impl LinearGaussianParams {
         Self { features, ridge: 1e-6, covariance_regulariser: 1e-8 }
     }
 
+    /// The feature map of the mean.
+    #[must_use]
+    pub fn features(&self) -> &FeatureMap {
+        &self.features
+    }
+
     /// Ridge penalty `λ` on the gain (not on the bias column).
     ///
     /// # Errors

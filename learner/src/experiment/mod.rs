@@ -1,0 +1,385 @@
+//! Experiment files: what the user writes (TOML, every key documented,
+//! unknown keys are errors) and the resolved experiment the runner uses.
+//!
+//! [`ExperimentFile`] is the raw file with every default filled in; it is
+//! what a run directory's `config.toml` holds, so a run can be repeated from
+//! it alone. [`ExperimentFile::resolve`] validates it against the task and
+//! builds the [`Experiment`]: feature maps, estimator settings, bounds. All
+//! checks happen there, before any work starts, and every error names the
+//! key and what to change.
+
+mod resolve;
+
+use serde::{Deserialize, Serialize};
+
+pub use resolve::{ConfigError, ContextSampler, Experiment, PolicyLearner, PolicyModel, Retention};
+
+/// An experiment file. Keys are `snake_case`; see each field.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentFile {
+    /// A name for the run (used in plot legends). Default: the file stem.
+    #[serde(default)]
+    pub name: String,
+    /// The run's seed: every random draw is keyed by it.
+    #[serde(default = "defaults::seed")]
+    pub seed: u64,
+    /// Independent trials (seeds `(seed, trial)`), reported as mean ± std.
+    #[serde(default = "defaults::one")]
+    pub trials: u32,
+    /// Learner iterations per trial.
+    pub iterations: u32,
+    /// Training episodes per iteration.
+    pub episodes: u32,
+    /// The task.
+    pub task: TaskSection,
+    /// How the policy is learned.
+    pub policy: PolicySection,
+    /// Where training contexts come from.
+    #[serde(default)]
+    pub contexts: ContextSection,
+    /// Which samples are kept for training.
+    #[serde(default)]
+    pub training_set: TrainingSetSection,
+    /// How the policy is evaluated after every iteration.
+    #[serde(default)]
+    pub evaluation: EvaluationSection,
+}
+
+/// `[task]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSection {
+    /// Task id: `toy`, `reaching`, `reaching-1d` or `table-tennis`.
+    pub id: String,
+}
+
+/// A feature map as written in a file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturesSection {
+    /// `linear` (1, s), `quadratic` (1, s, s²: moment matching) or `rbf`
+    /// (1 and a grid of Gaussian bumps over the context box).
+    pub kind: FeatureKind,
+    /// `rbf`: centres per context dimension (default 5 each).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub per_dim: Vec<usize>,
+    /// `rbf`: bandwidth as a multiple of the grid spacing.
+    #[serde(default = "defaults::one_f")]
+    pub width_scale: f64,
+}
+
+/// Feature map kinds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FeatureKind {
+    /// `(1, s)`.
+    Linear,
+    /// `(1, s, s²)`.
+    Quadratic,
+    /// RBF grid with bias.
+    Rbf,
+}
+
+/// `[policy]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySection {
+    /// `reps` (one global policy per iteration) or `local-reps` (a dual
+    /// solve at every episode's context).
+    pub learner: LearnerKind,
+    /// Relative-entropy bound ε (> 0).
+    pub epsilon: f64,
+    /// Context features of the REPS constraint.
+    pub features: FeaturesSection,
+    /// `linear-gaussian` or `gmm` (a joint mixture, conditioned on s).
+    #[serde(default = "defaults::model")]
+    pub model: ModelKind,
+    /// `gmm`: mixture components.
+    #[serde(default = "defaults::components")]
+    pub components: usize,
+    /// `gmm`: EM iterations per fit.
+    #[serde(default = "defaults::components")]
+    pub em_iterations: usize,
+    /// Variance added to fitted covariances (linear-Gaussian: `σ²I`; GMM:
+    /// the prior `λI` of every component).
+    #[serde(default = "defaults::covariance_regulariser")]
+    pub covariance_regulariser: f64,
+    /// `linear-gaussian`: ridge penalty on the gain.
+    #[serde(default = "defaults::ridge")]
+    pub ridge: f64,
+    /// `linear-gaussian`: features of the policy mean `K φ(s)`.
+    #[serde(default = "defaults::mean_features")]
+    pub mean_features: FeaturesSection,
+    /// `local-reps`: kernel bandwidth σ of eq. 3.14.
+    #[serde(default = "defaults::local_bandwidth")]
+    pub bandwidth: f64,
+    /// Initial policy: mean action (default: the task's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub init_mean: Vec<f64>,
+    /// Initial policy: standard deviation, one value or one per action
+    /// dimension (default: the task's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub init_std: Vec<f64>,
+    /// Dual solver: `newton` (default) or `conic` (clarabel, slower).
+    #[serde(default = "defaults::solver")]
+    pub solver: SolverKind,
+}
+
+/// Policy learners.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerKind {
+    /// Contextual REPS.
+    Reps,
+    /// LocalREPS.
+    LocalReps,
+}
+
+/// Policy models.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// Linear-Gaussian.
+    LinearGaussian,
+    /// Gaussian mixture.
+    Gmm,
+}
+
+/// Dual solvers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SolverKind {
+    /// Damped Newton.
+    Newton,
+    /// clarabel exponential-cone program.
+    Conic,
+}
+
+/// `[contexts]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContextSection {
+    /// `uniform` over the task's box, `active-reps` (learned by ActiveREPS)
+    /// or `sagg-riac`.
+    #[serde(default = "defaults::sampler")]
+    pub sampler: SamplerKind,
+    /// `active-reps`: its own relative-entropy bound.
+    #[serde(default = "defaults::one_f")]
+    pub epsilon: f64,
+    /// `active-reps`: `a` (contexts only; the policy learner above learns
+    /// the policy) or `b` (the context weights also fit the policy).
+    #[serde(default = "defaults::mode")]
+    pub mode: ActiveMode,
+    /// `active-reps`: KDE bandwidth, a number or `"cv"` (5-fold
+    /// cross-validation).
+    #[serde(default = "defaults::kde_bandwidth")]
+    pub kde_bandwidth: Bandwidth,
+    /// `active-reps`: context dimensions the learner cannot choose (eq. 4.3).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fixed_dims: Vec<usize>,
+    /// `active-reps`: features of the fixed part.
+    #[serde(default = "defaults::mean_features")]
+    pub features: FeaturesSection,
+    /// `sagg-riac`: points a region holds before it splits (thesis: 150).
+    #[serde(default = "defaults::region_max_points")]
+    pub region_max_points: usize,
+    /// `sagg-riac`: the interest window ζ.
+    #[serde(default = "defaults::window")]
+    pub window: usize,
+}
+
+/// Context samplers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SamplerKind {
+    /// Uniform over the box.
+    Uniform,
+    /// ActiveREPS.
+    ActiveReps,
+    /// SAGG-RIAC.
+    SaggRiac,
+}
+
+/// ActiveREPS modes (thesis §4.2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActiveMode {
+    /// Contexts only.
+    A,
+    /// Contexts and policy.
+    B,
+}
+
+/// A fixed bandwidth or cross-validation.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Bandwidth {
+    /// A fixed value (> 0).
+    Fixed(f64),
+    /// `"cv"`.
+    Rule(BandwidthRule),
+}
+
+/// Bandwidth rules.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BandwidthRule {
+    /// 5-fold cross-validation of the weighted held-out log-likelihood.
+    Cv,
+}
+
+/// `[training_set]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingSetSection {
+    /// `newest` (keep the newest `max_samples`) or `local-activation`
+    /// (thesis §4.3: also delete a sample once newer samples around it
+    /// activate a kernel of bandwidth `activation_bandwidth` beyond
+    /// `activation_bound`).
+    #[serde(default = "defaults::rule")]
+    pub rule: RetentionKind,
+    /// The global bound M.
+    #[serde(default = "defaults::max_samples")]
+    pub max_samples: usize,
+    /// `local-activation`: kernel bandwidth σ_d.
+    #[serde(default = "defaults::activation_bandwidth")]
+    pub activation_bandwidth: f64,
+    /// `local-activation`: the bound K on the activation.
+    #[serde(default = "defaults::activation_bound")]
+    pub activation_bound: f64,
+}
+
+/// Retention rules.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RetentionKind {
+    /// Newest M.
+    Newest,
+    /// Local activation plus the global bound.
+    LocalActivation,
+}
+
+/// `[evaluation]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationSection {
+    /// Fixed, seeded, uniform contexts on which the policy mean is
+    /// evaluated after every iteration (thesis: 20).
+    #[serde(default = "defaults::eval_contexts")]
+    pub contexts: u32,
+}
+
+impl Default for ContextSection {
+    fn default() -> Self {
+        Self {
+            sampler: defaults::sampler(),
+            epsilon: 1.0,
+            mode: defaults::mode(),
+            kde_bandwidth: defaults::kde_bandwidth(),
+            fixed_dims: Vec::new(),
+            features: defaults::mean_features(),
+            region_max_points: defaults::region_max_points(),
+            window: defaults::window(),
+        }
+    }
+}
+
+impl Default for TrainingSetSection {
+    fn default() -> Self {
+        Self {
+            rule: defaults::rule(),
+            max_samples: defaults::max_samples(),
+            activation_bandwidth: defaults::activation_bandwidth(),
+            activation_bound: defaults::activation_bound(),
+        }
+    }
+}
+
+impl Default for EvaluationSection {
+    fn default() -> Self {
+        Self { contexts: defaults::eval_contexts() }
+    }
+}
+
+mod defaults {
+    use super::*;
+
+    pub fn seed() -> u64 {
+        1
+    }
+    pub fn one() -> u32 {
+        1
+    }
+    pub fn one_f() -> f64 {
+        1.0
+    }
+    pub fn model() -> ModelKind {
+        ModelKind::LinearGaussian
+    }
+    pub fn components() -> usize {
+        10
+    }
+    pub fn covariance_regulariser() -> f64 {
+        1e-6
+    }
+    pub fn ridge() -> f64 {
+        1e-6
+    }
+    pub fn mean_features() -> FeaturesSection {
+        FeaturesSection { kind: FeatureKind::Linear, per_dim: Vec::new(), width_scale: 1.0 }
+    }
+    pub fn local_bandwidth() -> f64 {
+        1.5
+    }
+    pub fn solver() -> SolverKind {
+        SolverKind::Newton
+    }
+    pub fn sampler() -> SamplerKind {
+        SamplerKind::Uniform
+    }
+    pub fn mode() -> ActiveMode {
+        ActiveMode::A
+    }
+    pub fn kde_bandwidth() -> Bandwidth {
+        Bandwidth::Rule(BandwidthRule::Cv)
+    }
+    pub fn region_max_points() -> usize {
+        150
+    }
+    pub fn window() -> usize {
+        15
+    }
+    pub fn rule() -> RetentionKind {
+        RetentionKind::Newest
+    }
+    pub fn max_samples() -> usize {
+        400
+    }
+    pub fn activation_bandwidth() -> f64 {
+        0.5
+    }
+    pub fn activation_bound() -> f64 {
+        10.0
+    }
+    pub fn eval_contexts() -> u32 {
+        20
+    }
+}
+
+impl ExperimentFile {
+    /// Parses a TOML experiment. Unknown keys, missing keys and wrong types
+    /// are errors that name the key and its line.
+    ///
+    /// # Errors
+    /// [`ConfigError::Parse`].
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))
+    }
+
+    /// The file as TOML, every default written out.
+    #[must_use]
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("an experiment always serialises")
+    }
+}

@@ -1,0 +1,409 @@
+//! Validation of an [`ExperimentFile`] into an [`Experiment`].
+
+use curio_worker::make_env;
+
+use super::{
+    ActiveMode, Bandwidth, ExperimentFile, FeatureKind, FeaturesSection, LearnerKind, ModelKind,
+    RetentionKind, SamplerKind, SolverKind,
+};
+use crate::core::features::FeatureMap;
+use crate::core::local_reps::{LocalModel, LocalReps};
+use crate::core::policy::{GmmParams, LinearGaussianParams};
+use crate::core::reps::Solver;
+use crate::core::reps::conic::ConicSettings;
+
+/// Why an experiment file cannot be run. Every variant names the key.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The TOML does not parse or does not fit the schema (unknown key,
+    /// missing key, wrong type).
+    #[error("{0}")]
+    Parse(String),
+    /// A value is out of range.
+    #[error("`{key}`: {message}")]
+    Invalid {
+        /// Dotted key, e.g. `policy.epsilon`.
+        key: String,
+        /// What is wrong and how to fix it.
+        message: String,
+    },
+}
+
+fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid { key: key.to_owned(), message: message.into() }
+}
+
+fn positive(key: &str, value: f64) -> Result<f64, ConfigError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(value)
+    } else {
+        Err(invalid(key, format!("must be a finite number > 0, got {value}")))
+    }
+}
+
+/// How the policy is learned, resolved.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicyLearner {
+    /// Contextual REPS over the training set.
+    Reps {
+        /// ε.
+        epsilon: f64,
+        /// Features of the constraint.
+        features: FeatureMap,
+        /// The dual solver.
+        solver: Solver,
+    },
+    /// LocalREPS at every episode's context.
+    LocalReps(LocalReps),
+}
+
+/// The policy model, resolved.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicyModel {
+    /// Linear-Gaussian.
+    LinearGaussian(LinearGaussianParams),
+    /// Joint GMM conditioned on the context.
+    Gmm(GmmParams),
+}
+
+/// Where training contexts come from, resolved.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ContextSampler {
+    /// Uniform over the task's box.
+    Uniform,
+    /// ActiveREPS (thesis ch. 4).
+    ActiveReps {
+        /// Its ε.
+        epsilon: f64,
+        /// Mode A or B.
+        mode: ActiveMode,
+        /// A fixed KDE bandwidth, or `None` for cross-validation.
+        kde_bandwidth: Option<f64>,
+        /// Fixed context dimensions.
+        fixed_dims: Vec<usize>,
+        /// Features of the fixed part (`None` without fixed dimensions).
+        features: Option<FeatureMap>,
+    },
+    /// SAGG-RIAC.
+    SaggRiac {
+        /// Split threshold `g_max`.
+        region_max_points: usize,
+        /// Interest window ζ.
+        window: usize,
+    },
+}
+
+/// Which samples are kept, resolved.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Retention {
+    /// The global bound M.
+    pub max_samples: usize,
+    /// `(σ_d, K)` of the local-activation rule, if used.
+    pub local_activation: Option<(f64, f64)>,
+}
+
+/// A validated experiment. See [`ExperimentFile::resolve`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Experiment {
+    /// The file it came from, defaults filled in.
+    pub file: ExperimentFile,
+    /// Context box, low corner.
+    pub context_low: Vec<f64>,
+    /// Context box, high corner.
+    pub context_high: Vec<f64>,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// The policy learner.
+    pub learner: PolicyLearner,
+    /// The policy model.
+    pub model: PolicyModel,
+    /// Initial policy mean.
+    pub init_mean: Vec<f64>,
+    /// Initial policy standard deviation per action dimension.
+    pub init_std: Vec<f64>,
+    /// The context sampler.
+    pub contexts: ContextSampler,
+    /// The retention rule.
+    pub retention: Retention,
+}
+
+impl Experiment {
+    /// Context dimension.
+    #[must_use]
+    pub fn context_dim(&self) -> usize {
+        self.context_low.len()
+    }
+}
+
+/// The initial exploration of each task: `(mean, std)` per action dimension.
+fn task_initial_policy(task: &str, action_dim: usize) -> (Vec<f64>, Vec<f64>) {
+    match task {
+        // Optimal actions lie in [-1, 1]³.
+        "toy" => (vec![0.0; action_dim], vec![1.0; action_dim]),
+        // The demonstrated stroke's end point, a quarter of the action box.
+        "table-tennis" => (vec![-1.25, 0.4, 0.4], vec![0.2, 0.3, 0.15]),
+        // DMP forcing weights in radians around the stretched arm.
+        _ => (vec![0.0; action_dim], vec![0.3; action_dim]),
+    }
+}
+
+fn feature_map(
+    key: &str,
+    section: &FeaturesSection,
+    low: &[f64],
+    high: &[f64],
+) -> Result<FeatureMap, ConfigError> {
+    match section.kind {
+        FeatureKind::Linear => Ok(FeatureMap::Linear),
+        FeatureKind::Quadratic => Ok(FeatureMap::Quadratic),
+        FeatureKind::Rbf => {
+            let per_dim =
+                if section.per_dim.is_empty() { vec![5; low.len()] } else { section.per_dim.clone() };
+            if per_dim.len() != low.len() {
+                return Err(invalid(
+                    &format!("{key}.per_dim"),
+                    format!("needs one entry per context dimension ({}), got {}", low.len(), per_dim.len()),
+                ));
+            }
+            positive(&format!("{key}.width_scale"), section.width_scale)?;
+            FeatureMap::rbf_grid(low, high, &per_dim, section.width_scale)
+                .map_err(|e| invalid(&format!("{key}.per_dim"), e.to_string()))
+        }
+    }
+}
+
+impl ExperimentFile {
+    /// Validates the file against its task and resolves every setting.
+    ///
+    /// # Errors
+    /// [`ConfigError::Invalid`] naming the first offending key.
+    pub fn resolve(&self) -> Result<Experiment, ConfigError> {
+        let env = make_env(&self.task.id).map_err(|e| invalid("task.id", e.to_string()))?;
+        let low = env.context_bounds().low().to_vec();
+        let high = env.context_bounds().high().to_vec();
+        let (ds, da) = (low.len(), env.action_dim());
+        for (key, value) in
+            [("iterations", self.iterations), ("episodes", self.episodes), ("trials", self.trials)]
+        {
+            if value == 0 {
+                return Err(invalid(key, "must be at least 1"));
+            }
+        }
+        if self.evaluation.contexts == 0 {
+            return Err(invalid("evaluation.contexts", "must be at least 1"));
+        }
+        let p = &self.policy;
+        let epsilon = positive("policy.epsilon", p.epsilon)?;
+        let features = feature_map("policy.features", &p.features, &low, &high)?;
+        let solver = match p.solver {
+            SolverKind::Newton => Solver::default(),
+            SolverKind::Conic => Solver::Conic(ConicSettings::default()),
+        };
+        let model = match p.model {
+            ModelKind::LinearGaussian => {
+                let mean = feature_map("policy.mean_features", &p.mean_features, &low, &high)?;
+                PolicyModel::LinearGaussian(
+                    LinearGaussianParams::new(mean)
+                        .ridge(p.ridge)
+                        .map_err(|e| invalid("policy.ridge", e.to_string()))?
+                        .covariance_regulariser(p.covariance_regulariser)
+                        .map_err(|e| invalid("policy.covariance_regulariser", e.to_string()))?,
+                )
+            }
+            ModelKind::Gmm => PolicyModel::Gmm(
+                GmmParams::new(p.components)
+                    .map_err(|e| invalid("policy.components", e.to_string()))?
+                    .iterations(p.em_iterations)
+                    .map_err(|e| invalid("policy.em_iterations", e.to_string()))?
+                    .covariance_regulariser(p.covariance_regulariser)
+                    .map_err(|e| invalid("policy.covariance_regulariser", e.to_string()))?,
+            ),
+        };
+        let learner = match p.learner {
+            LearnerKind::Reps => PolicyLearner::Reps { epsilon, features, solver },
+            LearnerKind::LocalReps => PolicyLearner::LocalReps(LocalReps {
+                bandwidth: positive("policy.bandwidth", p.bandwidth)?,
+                epsilon,
+                features,
+                model: match &model {
+                    PolicyModel::LinearGaussian(m) => LocalModel::LinearGaussian(m.clone()),
+                    PolicyModel::Gmm(m) => LocalModel::Gmm(m.clone()),
+                },
+                kernel_cutoff: 1e-6,
+                solver,
+            }),
+        };
+        let (task_mean, task_std) = task_initial_policy(&self.task.id, da);
+        let init_mean = if p.init_mean.is_empty() { task_mean } else { p.init_mean.clone() };
+        if init_mean.len() != da || init_mean.iter().any(|x| !x.is_finite()) {
+            return Err(invalid(
+                "policy.init_mean",
+                format!("needs {da} finite values (the action dimension)"),
+            ));
+        }
+        let init_std = match p.init_std.len() {
+            0 => task_std,
+            1 => vec![p.init_std[0]; da],
+            n if n == da => p.init_std.clone(),
+            n => return Err(invalid("policy.init_std", format!("needs 1 or {da} values, got {n}"))),
+        };
+        if init_std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(invalid("policy.init_std", "every value must be finite and > 0"));
+        }
+
+        let c = &self.contexts;
+        let contexts = match c.sampler {
+            SamplerKind::Uniform => ContextSampler::Uniform,
+            SamplerKind::ActiveReps => {
+                let mut fixed = c.fixed_dims.clone();
+                fixed.sort_unstable();
+                fixed.dedup();
+                if fixed.len() != c.fixed_dims.len() || fixed.iter().any(|&j| j >= ds) {
+                    return Err(invalid(
+                        "contexts.fixed_dims",
+                        format!("must list distinct context dimensions below {ds}"),
+                    ));
+                }
+                if fixed.len() == ds {
+                    return Err(invalid(
+                        "contexts.fixed_dims",
+                        "fixes every context dimension, so ActiveREPS has nothing to choose; use sampler = \"uniform\"",
+                    ));
+                }
+                if c.mode == ActiveMode::B && p.learner != LearnerKind::Reps {
+                    return Err(invalid(
+                        "contexts.mode",
+                        "mode \"b\" fits the policy with the context weights and needs policy.learner = \"reps\"",
+                    ));
+                }
+                let kde_bandwidth = match c.kde_bandwidth {
+                    Bandwidth::Fixed(h) => Some(positive("contexts.kde_bandwidth", h)?),
+                    Bandwidth::Rule(_) => None,
+                };
+                let features = if fixed.is_empty() {
+                    None
+                } else {
+                    let lo: Vec<f64> = fixed.iter().map(|&j| low[j]).collect();
+                    let hi: Vec<f64> = fixed.iter().map(|&j| high[j]).collect();
+                    Some(feature_map("contexts.features", &c.features, &lo, &hi)?)
+                };
+                ContextSampler::ActiveReps {
+                    epsilon: positive("contexts.epsilon", c.epsilon)?,
+                    mode: c.mode,
+                    kde_bandwidth,
+                    fixed_dims: fixed,
+                    features,
+                }
+            }
+            SamplerKind::SaggRiac => {
+                if c.window < 2 || !c.window.is_multiple_of(2) {
+                    return Err(invalid(
+                        "contexts.window",
+                        format!("must be an even number >= 2, got {}", c.window),
+                    ));
+                }
+                if c.region_max_points < c.window {
+                    return Err(invalid("contexts.region_max_points", "must be at least contexts.window"));
+                }
+                ContextSampler::SaggRiac { region_max_points: c.region_max_points, window: c.window }
+            }
+        };
+        let t = &self.training_set;
+        if t.max_samples < self.episodes as usize {
+            return Err(invalid(
+                "training_set.max_samples",
+                format!(
+                    "must hold at least one iteration's episodes ({}), got {}",
+                    self.episodes, t.max_samples
+                ),
+            ));
+        }
+        let local_activation = match t.rule {
+            RetentionKind::Newest => None,
+            RetentionKind::LocalActivation => Some((
+                positive("training_set.activation_bandwidth", t.activation_bandwidth)?,
+                positive("training_set.activation_bound", t.activation_bound)?,
+            )),
+        };
+        Ok(Experiment {
+            file: self.clone(),
+            context_low: low,
+            context_high: high,
+            action_dim: da,
+            learner,
+            model,
+            init_mean,
+            init_std,
+            contexts,
+            retention: Retention { max_samples: t.max_samples, local_activation },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const REACHING: &str = r#"
+        iterations = 10
+        episodes = 20
+        [task]
+        id = "reaching"
+        [policy]
+        learner = "reps"
+        epsilon = 0.8
+        features = { kind = "rbf", per_dim = [5, 5] }
+    "#;
+
+    fn with(extra: &str) -> Result<Experiment, ConfigError> {
+        ExperimentFile::from_toml(&format!("{REACHING}\n{extra}"))?.resolve()
+    }
+
+    #[test]
+    fn a_minimal_file_resolves_with_defaults_and_round_trips() {
+        let file = ExperimentFile::from_toml(REACHING).unwrap();
+        let exp = file.resolve().unwrap();
+        assert_eq!(exp.context_dim(), 2);
+        assert_eq!(exp.action_dim, 25);
+        assert_eq!(exp.retention.max_samples, 400);
+        assert!(matches!(&exp.learner, PolicyLearner::Reps { features, .. } if features.n_features(2) == 26));
+        let again = ExperimentFile::from_toml(&file.to_toml()).unwrap();
+        assert_eq!(again, file);
+    }
+
+    #[test]
+    fn unknown_keys_name_the_key() {
+        let e = ExperimentFile::from_toml(&REACHING.replace("epsilon = 0.8", "epsilon = 0.8\nepsilonn = 1"))
+            .unwrap_err();
+        assert!(e.to_string().contains("epsilonn"), "{e}");
+        let e =
+            ExperimentFile::from_toml(&format!("{REACHING}\n[contexts]\nsampler = \"curious\"")).unwrap_err();
+        assert!(e.to_string().contains("curious"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_name_the_key_and_the_fix() {
+        let cases = [
+            (REACHING.replace("epsilon = 0.8", "epsilon = -1"), "policy.epsilon"),
+            (REACHING.replace("episodes = 20", "episodes = 0"), "episodes"),
+            (REACHING.replace("\"reaching\"", "\"juggling\""), "task.id"),
+            (REACHING.replace("per_dim = [5, 5]", "per_dim = [5]"), "policy.features.per_dim"),
+            (format!("{REACHING}\n[training_set]\nmax_samples = 5"), "training_set.max_samples"),
+            (
+                format!("{REACHING}\n[contexts]\nsampler = \"active-reps\"\nfixed_dims = [0, 1]"),
+                "contexts.fixed_dims",
+            ),
+            (
+                format!("{REACHING}\n[contexts]\nsampler = \"active-reps\"\nkde_bandwidth = 0.0"),
+                "contexts.kde_bandwidth",
+            ),
+            (format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nwindow = 3"), "contexts.window"),
+        ];
+        for (text, key) in cases {
+            let e = ExperimentFile::from_toml(&text).and_then(|f| f.resolve()).unwrap_err();
+            assert!(e.to_string().contains(key), "expected {key} in: {e}");
+        }
+        assert!(with("").is_ok());
+    }
+}

@@ -1,0 +1,299 @@
+//! PNG plots of runs: learning curves (mean ± std over trials, as the
+//! thesis' Figs. 5.1 and 5.5), sampled contexts coloured by iteration (Figs.
+//! 5.3 and 5.6), and overlays of several runs.
+//!
+//! Text needs a TrueType font; the first of `$CURIO_FONT` and the usual
+//! system locations that exists is used (`fonts-dejavu-core` on Debian).
+//! Without one, plots are drawn without labels and a warning says so.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+/// Why a plot could not be drawn.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PlotError {
+    /// A table could not be read.
+    #[error("{path}: {message}")]
+    Table {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Drawing failed.
+    #[error("drawing {path}: {message}")]
+    Draw {
+        /// The image.
+        path: PathBuf,
+        /// Cause.
+        message: String,
+    },
+}
+
+const FONT_CANDIDATES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/System/Library/Fonts/Supplemental/Arial.ttf",
+];
+
+/// Registers a font once; `true` if text can be drawn.
+fn font_available() -> bool {
+    static LOADED: OnceLock<bool> = OnceLock::new();
+    *LOADED.get_or_init(|| {
+        let from_env = std::env::var_os("CURIO_FONT").map(PathBuf::from);
+        let candidates = from_env.into_iter().chain(FONT_CANDIDATES.iter().map(PathBuf::from));
+        for path in candidates {
+            if let Ok(bytes) = std::fs::read(&path) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        tracing::warn!(
+            "no TrueType font found (set CURIO_FONT or install fonts-dejavu-core): plots have no labels"
+        );
+        false
+    })
+}
+
+/// A CSV table with a header, as columns of numbers.
+struct Table {
+    columns: Vec<String>,
+    rows: Vec<Vec<f64>>,
+}
+
+impl Table {
+    fn read(path: &Path) -> Result<Self, PlotError> {
+        let err = |message: String| PlotError::Table { path: path.to_owned(), message };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let mut lines = text.lines();
+        let columns: Vec<String> =
+            lines.next().ok_or_else(|| err("empty".into()))?.split(',').map(str::to_owned).collect();
+        let mut rows = Vec::new();
+        for (n, line) in lines.enumerate() {
+            let row: Vec<f64> = line
+                .split(',')
+                .map(|x| x.parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|e| err(format!("line {}: {e}", n + 2)))?;
+            if row.len() != columns.len() {
+                return Err(err(format!(
+                    "line {} has {} fields, the header {}",
+                    n + 2,
+                    row.len(),
+                    columns.len()
+                )));
+            }
+            rows.push(row);
+        }
+        Ok(Self { columns, rows })
+    }
+
+    fn col(&self, name: &str) -> Option<usize> {
+        self.columns.iter().position(|c| c == name)
+    }
+}
+
+/// `(iteration, mean, std)` over trials of a metrics column.
+fn curve(metrics: &Table, column: &str) -> Curve {
+    let (Some(it), Some(c)) = (metrics.col("iteration"), metrics.col(column)) else { return Vec::new() };
+    let mut by_iteration: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for row in &metrics.rows {
+        if row[c].is_finite() {
+            by_iteration.entry(row[it] as u64).or_default().push(row[c]);
+        }
+    }
+    by_iteration
+        .into_iter()
+        .map(|(i, v)| {
+            let n = v.len() as f64;
+            let m = v.iter().sum::<f64>() / n;
+            let s = (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n).sqrt();
+            (i as f64, m, s)
+        })
+        .collect()
+}
+
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(227, 119, 194),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+];
+
+/// `(iteration, mean, std)` points of one curve.
+type Curve = Vec<(f64, f64, f64)>;
+
+/// Draws curves `(label, points)` with ±std bands into `path`.
+fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(), PlotError> {
+    let draw_err =
+        |e: &dyn std::fmt::Display| PlotError::Draw { path: path.to_owned(), message: e.to_string() };
+    let labels = font_available();
+    let points: Vec<&(f64, f64, f64)> = curves.iter().flat_map(|c| &c.1).collect();
+    if points.is_empty() {
+        return Err(PlotError::Draw { path: path.to_owned(), message: "no finite values to plot".into() });
+    }
+    let x_max = points.iter().map(|p| p.0).fold(1.0, f64::max);
+    let y_min = points.iter().map(|p| p.1 - p.2).fold(f64::INFINITY, f64::min);
+    let y_max = points.iter().map(|p| p.1 + p.2).fold(f64::NEG_INFINITY, f64::max);
+    let pad = 0.05 * (y_max - y_min).max(1e-9);
+    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20).x_label_area_size(if labels { 40 } else { 5 }).y_label_area_size(if labels {
+        70
+    } else {
+        5
+    });
+    if labels {
+        builder.caption(title, ("sans-serif", 24));
+    }
+    let mut chart =
+        builder.build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad)).map_err(|e| draw_err(&e))?;
+    let mut mesh = chart.configure_mesh();
+    if labels {
+        mesh.x_desc("iteration").y_desc("reward");
+    } else {
+        mesh.disable_x_axis().disable_y_axis();
+    }
+    mesh.draw().map_err(|e| draw_err(&e))?;
+    for (k, (label, pts)) in curves.iter().enumerate() {
+        let colour = PALETTE[k % PALETTE.len()];
+        let band: Vec<(f64, f64)> =
+            pts.iter().map(|p| (p.0, p.1 + p.2)).chain(pts.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
+        chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15)))).map_err(|e| draw_err(&e))?;
+        let series = chart
+            .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))
+            .map_err(|e| draw_err(&e))?;
+        if labels {
+            series
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+        }
+    }
+    if labels {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 16))
+            .draw()
+            .map_err(|e| draw_err(&e))?;
+    }
+    root.present().map_err(|e| draw_err(&e))?;
+    Ok(())
+}
+
+/// Contexts coloured by iteration (dark purple early, yellow late); 1-D
+/// contexts are drawn against the iteration.
+fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
+    let draw_err =
+        |e: &dyn std::fmt::Display| PlotError::Draw { path: path.to_owned(), message: e.to_string() };
+    let labels = font_available();
+    let it = contexts.col("iteration").unwrap_or(1);
+    let c0 = contexts
+        .col("context_0")
+        .ok_or_else(|| PlotError::Table { path: path.to_owned(), message: "no context_0 column".into() })?;
+    let c1 = contexts.col("context_1");
+    let pts: Vec<(f64, f64, f64)> = contexts
+        .rows
+        .iter()
+        .map(|r| match c1 {
+            Some(c1) => (r[c0], r[c1], r[it]),
+            None => (r[it], r[c0], r[it]),
+        })
+        .collect();
+    if pts.is_empty() {
+        return Err(PlotError::Draw { path: path.to_owned(), message: "no contexts".into() });
+    }
+    let range = |f: fn(&(f64, f64, f64)) -> f64| {
+        let lo = pts.iter().map(f).fold(f64::INFINITY, f64::min);
+        let hi = pts.iter().map(f).fold(f64::NEG_INFINITY, f64::max);
+        let pad = 0.03 * (hi - lo).max(1e-9);
+        (lo - pad)..(hi + pad)
+    };
+    let it_max = pts.iter().map(|p| p.2).fold(1.0, f64::max);
+    let root = BitMapBackend::new(path, (800, 720)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+    let mut builder = ChartBuilder::on(&root);
+    builder.margin(20).x_label_area_size(if labels { 40 } else { 5 }).y_label_area_size(if labels {
+        60
+    } else {
+        5
+    });
+    if labels {
+        builder.caption("sampled contexts (colour: iteration)", ("sans-serif", 22));
+    }
+    let mut chart = builder.build_cartesian_2d(range(|p| p.0), range(|p| p.1)).map_err(|e| draw_err(&e))?;
+    let mut mesh = chart.configure_mesh();
+    if labels {
+        mesh.x_desc(if c1.is_some() { "context_0" } else { "iteration" }).y_desc(if c1.is_some() {
+            "context_1"
+        } else {
+            "context_0"
+        });
+    } else {
+        mesh.disable_x_axis().disable_y_axis();
+    }
+    mesh.draw().map_err(|e| draw_err(&e))?;
+    chart
+        .draw_series(pts.iter().map(|&(x, y, i)| {
+            let t = i / it_max;
+            let colour = RGBColor((68.0 + 185.0 * t) as u8, (1.0 + 230.0 * t) as u8, (84.0 - 48.0 * t) as u8);
+            Circle::new((x, y), 2, colour.filled())
+        }))
+        .map_err(|e| draw_err(&e))?;
+    root.present().map_err(|e| draw_err(&e))?;
+    Ok(())
+}
+
+fn run_name(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("config.toml"))
+        .ok()
+        .and_then(|t| crate::experiment::ExperimentFile::from_toml(&t).ok())
+        .map(|f| f.name)
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(|| {
+            dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned())
+        })
+}
+
+/// Writes `plots/learning_curve.png` and `plots/contexts.png` of a run.
+///
+/// # Errors
+/// [`PlotError`] if a table is missing or malformed, or drawing fails.
+pub fn run_plots(dir: &Path) -> Result<(), PlotError> {
+    let plots = dir.join("plots");
+    std::fs::create_dir_all(&plots)
+        .map_err(|e| PlotError::Draw { path: plots.clone(), message: e.to_string() })?;
+    let metrics = Table::read(&dir.join("metrics.csv"))?;
+    let curves = vec![
+        ("eval (fixed uniform contexts)".to_owned(), curve(&metrics, "eval_reward_mean")),
+        ("train (sampled contexts)".to_owned(), curve(&metrics, "train_reward_mean")),
+    ];
+    draw_curves(&plots.join("learning_curve.png"), &run_name(dir), &curves)?;
+    draw_contexts(&plots.join("contexts.png"), &Table::read(&dir.join("contexts.csv"))?)
+}
+
+/// Overlays the eval learning curves of several runs in `out`.
+///
+/// # Errors
+/// [`PlotError`].
+pub fn overlay(dirs: &[PathBuf], out: &Path) -> Result<(), PlotError> {
+    let mut curves = Vec::new();
+    for dir in dirs {
+        let metrics = Table::read(&dir.join("metrics.csv"))?;
+        curves.push((run_name(dir), curve(&metrics, "eval_reward_mean")));
+    }
+    draw_curves(out, "eval reward (mean ± std over trials)", &curves)
+}

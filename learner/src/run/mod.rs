@@ -1,0 +1,268 @@
+//! The experiment loop: trials, dispatch, outputs, checkpoints.
+//!
+//! Each iteration of every trial runs the same four steps: prepare the
+//! training episodes (contexts and policies), run them through the
+//! [`Dispatch`] seam, absorb the results in episode order (training set,
+//! policy update), then evaluate the policy mean on the trial's fixed
+//! contexts. Trials are independent, so their learner steps run on up to
+//! `threads` threads and their episodes share one batch; nothing a trial
+//! computes depends on how many threads there are.
+//!
+//! A run directory holds `config.toml` (the experiment with every default
+//! written out), `metrics.csv`, `contexts.csv`, `checkpoint.bin` (after every
+//! iteration, written atomically), `summary.json` and `plots/`.
+
+mod checkpoint;
+pub mod dispatch;
+mod output;
+mod progress;
+pub mod trial;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use curio_proto::{EpisodeBatch, EpisodeResult};
+
+pub use checkpoint::CheckpointError;
+pub use dispatch::{Dispatch, DispatchError, InProcess};
+pub use output::Summary;
+use trial::{Prepared, TrialError, TrialState};
+
+use crate::experiment::{ConfigError, Experiment, ExperimentFile};
+
+/// Why a run stopped.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RunError {
+    /// The experiment is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// A trial failed.
+    #[error(transparent)]
+    Trial(#[from] TrialError),
+    /// Episodes could not be run.
+    #[error(transparent)]
+    Dispatch(#[from] DispatchError),
+    /// Reading or writing the run directory failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// The checkpoint is unusable.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The output directory already holds a run.
+    #[error("{0} already holds a run; use `curio resume {0}` to continue it or choose another --out")]
+    Exists(String),
+}
+
+pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
+    move |source| RunError::Io { path: path.to_owned(), source }
+}
+
+/// How to run.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Worker threads (and learner threads across trials).
+    pub threads: usize,
+    /// Draw a progress bar on stderr.
+    pub progress: bool,
+    /// Stop after this many iterations of this invocation (for tests of
+    /// resume); `None` runs to the end.
+    pub stop_after: Option<u32>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self { threads: 1, progress: false, stop_after: None }
+    }
+}
+
+/// Runs `f(position, trial)` over the trials on up to `threads` threads,
+/// keeping their order.
+fn for_trials<T: Send>(
+    trials: &mut [TrialState],
+    threads: usize,
+    f: impl Fn(usize, &mut TrialState) -> T + Sync,
+) -> Vec<T> {
+    if threads <= 1 || trials.len() <= 1 {
+        return trials.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect();
+    }
+    let chunk = trials.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = trials
+            .chunks_mut(chunk)
+            .enumerate()
+            .map(|(c, part)| {
+                let f = &f;
+                scope.spawn(move || {
+                    part.iter_mut().enumerate().map(|(i, t)| f(c * chunk + i, t)).collect::<Vec<T>>()
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("a trial thread panicked")).collect()
+    })
+}
+
+/// Merges the trials' prepared episodes into one batch.
+fn merge(seed: u64, prepared: &[Prepared]) -> EpisodeBatch {
+    let mut batch = EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() };
+    for p in prepared {
+        let offset = batch.policies.len() as u32;
+        batch.policies.extend(p.policies.iter().cloned());
+        batch.episodes.extend(p.episodes.iter().cloned().map(|mut e| {
+            e.policy += offset;
+            e
+        }));
+    }
+    batch
+}
+
+/// Splits results ordered by `(trial, episode)` back into per-trial lists.
+fn split(results: Vec<EpisodeResult>, trials: &[TrialState]) -> Vec<Vec<EpisodeResult>> {
+    let mut out: Vec<Vec<EpisodeResult>> = trials.iter().map(|_| Vec::new()).collect();
+    for r in results {
+        if let Some(i) = trials.iter().position(|t| t.trial == r.trial) {
+            out[i].push(r);
+        }
+    }
+    out
+}
+
+/// A run in progress: the experiment, its directory and its trials.
+struct Run<'a> {
+    exp: Experiment,
+    dir: PathBuf,
+    trials: Vec<TrialState>,
+    outputs: output::Outputs,
+    dispatch: &'a mut dyn Dispatch,
+    options: RunOptions,
+    elapsed_before: f64,
+}
+
+/// Starts a new run of `file` in `dir` with in-process workers.
+///
+/// # Errors
+/// Any [`RunError`]; nothing is written for an invalid experiment.
+pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+    let exp = file.resolve()?;
+    let mut dispatch = InProcess::new(&file.task.id, options.threads)?;
+    start_with(exp, dir, options, &mut dispatch)
+}
+
+/// Starts a new run with a given dispatcher.
+///
+/// # Errors
+/// Any [`RunError`].
+pub fn start_with(
+    exp: Experiment,
+    dir: &Path,
+    options: RunOptions,
+    dispatch: &mut dyn Dispatch,
+) -> Result<Summary, RunError> {
+    if dir.join("checkpoint.bin").exists() || dir.join("config.toml").exists() {
+        return Err(RunError::Exists(dir.display().to_string()));
+    }
+    std::fs::create_dir_all(dir).map_err(io_error(dir))?;
+    output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
+    let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
+    let outputs = output::Outputs::create(dir, exp.context_dim())?;
+    let mut run = Run { exp, dir: dir.to_owned(), trials, outputs, dispatch, options, elapsed_before: 0.0 };
+    run.go()
+}
+
+/// Continues the run in `dir` from its last checkpoint.
+///
+/// # Errors
+/// Any [`RunError`].
+pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+    let config = dir.join("config.toml");
+    let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
+    let file = ExperimentFile::from_toml(&text)?;
+    let exp = file.resolve()?;
+    let mut dispatch = InProcess::new(&file.task.id, options.threads)?;
+    let ck = checkpoint::read(dir)?;
+    let outputs = output::Outputs::reopen(dir, exp.context_dim(), ck.metrics_len, ck.contexts_len)?;
+    let mut run = Run {
+        exp,
+        dir: dir.to_owned(),
+        trials: ck.trials,
+        outputs,
+        dispatch: &mut dispatch,
+        options,
+        elapsed_before: ck.elapsed_s,
+    };
+    run.go()
+}
+
+impl Run<'_> {
+    fn go(&mut self) -> Result<Summary, RunError> {
+        let started = Instant::now();
+        let iterations = self.exp.file.iterations;
+        let first = self.trials.iter().map(|t| t.next_iteration).min().unwrap_or(iterations);
+        let last = match self.options.stop_after {
+            Some(n) => (first + n).min(iterations),
+            None => iterations,
+        };
+        let mut progress = progress::Progress::new(self.options.progress, iterations, self.trials.len());
+        let threads = self.options.threads.max(1);
+        for iteration in first..last {
+            let exp = &self.exp;
+            let seed = exp.file.seed;
+            let prepared: Vec<Prepared> =
+                for_trials(&mut self.trials, threads, |_, t| t.prepare_training(exp))
+                    .into_iter()
+                    .collect::<Result<_, _>>()?;
+            let results = split(self.dispatch.run(merge(seed, &prepared))?, &self.trials);
+            let mut reports = for_trials(&mut self.trials, threads, |i, t| {
+                t.absorb_training(exp, &prepared[i], &results[i])
+            })
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?;
+            let eval_prepared: Vec<Prepared> =
+                for_trials(&mut self.trials, threads, |_, t| t.prepare_evaluation(exp))
+                    .into_iter()
+                    .collect::<Result<_, _>>()?;
+            let eval_results = split(self.dispatch.run(merge(seed, &eval_prepared))?, &self.trials);
+            for (((t, p), r), report) in
+                self.trials.iter_mut().zip(eval_prepared).zip(eval_results).zip(reports.iter_mut())
+            {
+                t.absorb_evaluation(p, &r, report);
+            }
+            let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
+            let episodes: u64 = self.trials.iter().map(|t| t.episodes).sum();
+            for (t, report) in self.trials.iter().zip(&reports) {
+                self.outputs.record(t.trial, t.episodes, report, wall_s)?;
+                for (episode, reason) in &report.excluded {
+                    tracing::warn!(trial = t.trial, iteration, episode, "episode excluded: {reason}");
+                }
+            }
+            let (metrics_len, contexts_len) = self.outputs.sync()?;
+            checkpoint::write(
+                &self.dir,
+                &checkpoint::Checkpoint {
+                    version: checkpoint::VERSION,
+                    trials: self.trials.clone(),
+                    metrics_len,
+                    contexts_len,
+                    elapsed_s: wall_s,
+                },
+            )?;
+            progress.update(iteration, &reports, episodes, wall_s);
+        }
+        progress.finish();
+        let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
+        let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
+        let summary = Summary::of(&self.trials, wall_s);
+        if done {
+            output::write_atomic(&self.dir.join("summary.json"), summary.to_json().as_bytes())?;
+            if let Err(e) = crate::plot::run_plots(&self.dir) {
+                tracing::warn!("plots not written: {e}");
+            }
+        }
+        Ok(summary)
+    }
+}

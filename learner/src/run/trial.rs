@@ -1,0 +1,445 @@
+//! One trial of an experiment: its state between iterations and the steps
+//! of an iteration. Pure computation; the runner does the I/O.
+
+use curio_proto::{ActionMode, EpisodeResult, EpisodeSpec, FeatureMap, PolicySnapshot, Purpose, StreamKey};
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+
+use crate::core::features::feature_matrix;
+use crate::core::local_reps::LocalRepsError;
+use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
+use crate::core::reps::{DualSolver, RepsError, RepsProblem};
+use crate::core::samples::{Sample, SampleError, TrainingSet};
+use crate::experiment::{ContextSampler, Experiment, PolicyLearner, PolicyModel};
+
+/// Evaluation episodes get indices from here on, apart from training ones.
+pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
+
+/// Why an iteration failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TrialError {
+    /// The policy update failed.
+    #[error("trial {trial}, iteration {iteration}: REPS failed: {source}")]
+    Reps {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// Cause.
+        source: RepsError,
+    },
+    /// LocalREPS failed at a context.
+    #[error("trial {trial}, iteration {iteration}: LocalREPS failed: {source}")]
+    LocalReps {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// Cause.
+        source: LocalRepsError,
+    },
+    /// The policy fit failed.
+    #[error("trial {trial}, iteration {iteration}: policy fit failed: {source}")]
+    Policy {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// Cause.
+        source: PolicyError,
+    },
+    /// Samples could not be stored.
+    #[error("trial {trial}: {source}")]
+    Samples {
+        /// Trial.
+        trial: u32,
+        /// Cause.
+        source: SampleError,
+    },
+    /// This sampler is not available in this build.
+    #[error("the context sampler {0} is not available yet")]
+    Unsupported(&'static str),
+}
+
+/// A global policy in serialisable form (exact parameters, row-major).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum PolicyState {
+    /// `N(K φ(s), Σ)`.
+    LinearGaussian {
+        /// Mean features.
+        features: FeatureMap,
+        /// Context dimension.
+        context_dim: usize,
+        /// Action dimension.
+        action_dim: usize,
+        /// `K`, row-major.
+        gain: Vec<f64>,
+        /// `Σ`, row-major.
+        cov: Vec<f64>,
+    },
+    /// A joint mixture over `(s, a)`.
+    Gmm {
+        /// Context dimension.
+        context_dim: usize,
+        /// Mixing weights.
+        weights: Vec<f64>,
+        /// Means.
+        means: Vec<Vec<f64>>,
+        /// Covariances, row-major.
+        covs: Vec<Vec<f64>>,
+    },
+}
+
+fn from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64> {
+    Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
+}
+
+fn to_row_major(m: &Mat<f64>) -> Vec<f64> {
+    (0..m.nrows()).flat_map(|i| (0..m.ncols()).map(move |j| m[(i, j)])).collect()
+}
+
+impl PolicyState {
+    fn from_linear(p: &LinearGaussian, features: FeatureMap) -> Self {
+        Self::LinearGaussian {
+            features,
+            context_dim: p.context_dim(),
+            action_dim: p.action_dim(),
+            gain: to_row_major(&p.gain().to_owned()),
+            cov: to_row_major(&p.covariance().to_owned()),
+        }
+    }
+
+    fn from_gmm(g: &Gmm, context_dim: usize) -> Self {
+        Self::Gmm {
+            context_dim,
+            weights: g.weights().to_vec(),
+            means: g.means().to_vec(),
+            covs: g.covariances().iter().map(to_row_major).collect(),
+        }
+    }
+
+    /// The snapshot workers sample from.
+    ///
+    /// # Errors
+    /// If the parameters do not form a valid policy.
+    pub fn snapshot(&self) -> Result<PolicySnapshot, PolicyError> {
+        match self {
+            Self::LinearGaussian { features, context_dim, action_dim, gain, cov } => {
+                let m = features.n_features(*context_dim);
+                let p = LinearGaussian::new(
+                    features.clone(),
+                    *context_dim,
+                    from_row_major(gain, *action_dim, m),
+                    from_row_major(cov, *action_dim, *action_dim),
+                )?;
+                Ok(PolicySnapshot::LinearGaussian(p.snapshot()))
+            }
+            Self::Gmm { context_dim, weights, means, covs } => {
+                let d = means[0].len();
+                let g = Gmm::new(
+                    weights.clone(),
+                    means.clone(),
+                    covs.iter().map(|c| from_row_major(c, d, d)).collect(),
+                )?;
+                Ok(PolicySnapshot::ConditionalGmm(g.conditional(*context_dim)?.snapshot()))
+            }
+        }
+    }
+}
+
+/// Everything a trial carries from one iteration to the next.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrialState {
+    /// Trial number.
+    pub trial: u32,
+    /// The next iteration to run.
+    pub next_iteration: u32,
+    /// The training set.
+    pub training: TrainingSet,
+    /// The current global policy (REPS), or the initial one (LocalREPS).
+    pub policy: PolicyState,
+    /// Every training reward so far, in iteration and episode order.
+    pub rewards: Vec<f64>,
+    /// Training episodes run so far (including excluded ones).
+    pub episodes: u64,
+    /// The policies of the last evaluation (for the digest).
+    pub last_eval_policies: Vec<PolicySnapshot>,
+    /// Mean reward of the last evaluation.
+    pub last_eval_reward: f64,
+}
+
+/// What one iteration of a trial reports.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IterationReport {
+    /// Iteration.
+    pub iteration: u32,
+    /// Mean training reward over the finite episodes.
+    pub train_reward_mean: f64,
+    /// Mean eval reward.
+    pub eval_reward_mean: f64,
+    /// Standard deviation of the eval rewards.
+    pub eval_reward_std: f64,
+    /// η of the policy update (mean over queries for LocalREPS).
+    pub eta: f64,
+    /// KL of the policy update's weights (mean over queries for LocalREPS).
+    pub kl: f64,
+    /// Samples in the training set after the update.
+    pub samples: usize,
+    /// `(episode, context, reward)` of the training episodes (reward NaN if
+    /// excluded).
+    pub contexts: Vec<(u64, Vec<f64>, f64)>,
+    /// Episodes excluded because their reward was not finite or they failed.
+    pub excluded: Vec<(u64, String)>,
+}
+
+/// A prepared batch of one trial: snapshots and episode specs (with policy
+/// indices local to this list).
+#[derive(Clone, Debug, Default)]
+pub struct Prepared {
+    /// Snapshots.
+    pub policies: Vec<PolicySnapshot>,
+    /// Episodes.
+    pub episodes: Vec<EpisodeSpec>,
+    /// `(η, KL)` of the LocalREPS solves behind the policies.
+    pub local_stats: Vec<(f64, f64)>,
+}
+
+fn uniform_context(exp: &Experiment, key: StreamKey) -> Vec<f64> {
+    let mut s = key.stream();
+    exp.context_low.iter().zip(&exp.context_high).map(|(l, h)| s.uniform_in(*l, *h)).collect()
+}
+
+/// The trial's fixed evaluation contexts: seeded, uniform, the same every
+/// iteration.
+pub(crate) fn eval_contexts(exp: &Experiment, trial: u32) -> Vec<Vec<f64>> {
+    (0..u64::from(exp.file.evaluation.contexts))
+        .map(|i| uniform_context(exp, StreamKey::new(exp.file.seed, trial, 0, Purpose::EVAL_CONTEXT, i)))
+        .collect()
+}
+
+impl TrialState {
+    /// A fresh trial with the initial policy.
+    ///
+    /// # Errors
+    /// If the initial policy or the training set cannot be built.
+    pub fn new(exp: &Experiment, trial: u32) -> Result<Self, TrialError> {
+        let ds = exp.context_dim();
+        let policy = LinearGaussian::isotropic(FeatureMap::Linear, ds, &exp.init_mean, &exp.init_std)
+            .map_err(|source| TrialError::Policy { trial, iteration: 0, source })?;
+        Ok(Self {
+            trial,
+            next_iteration: 0,
+            training: TrainingSet::new(ds, exp.action_dim, exp.retention.max_samples)
+                .map_err(|source| TrialError::Samples { trial, source })?,
+            policy: PolicyState::from_linear(&policy, FeatureMap::Linear),
+            rewards: Vec::new(),
+            episodes: 0,
+            last_eval_policies: Vec::new(),
+            last_eval_reward: f64::NAN,
+        })
+    }
+
+    fn policy_error(&self, source: PolicyError) -> TrialError {
+        TrialError::Policy { trial: self.trial, iteration: self.next_iteration, source }
+    }
+
+    /// Policies at `queries` (LocalREPS) or the global one, as snapshots with
+    /// one episode spec per query.
+    fn policies_at(
+        &self,
+        exp: &Experiment,
+        queries: &[Vec<f64>],
+        first_index: u64,
+        mode: ActionMode,
+    ) -> Result<Prepared, TrialError> {
+        let (trial, iteration) = (self.trial, self.next_iteration);
+        let spec = |k: usize, context: Vec<f64>, policy: u32| EpisodeSpec {
+            trial,
+            iteration,
+            episode: first_index + k as u64,
+            context,
+            policy,
+            mode,
+        };
+        match &exp.learner {
+            PolicyLearner::LocalReps(local) if !self.training.is_empty() => {
+                let contexts = self.training.contexts();
+                let actions = self.training.actions();
+                let rewards = self.training.rewards();
+                let mut out = Prepared::default();
+                for (k, q) in queries.iter().enumerate() {
+                    let index = first_index + k as u64;
+                    let mut stream =
+                        StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream();
+                    let sol = local
+                        .solve_at(contexts.as_ref(), actions.as_ref(), &rewards, q, &mut stream)
+                        .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
+                    out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
+                    out.local_stats.push((sol.reps.eta, sol.reps.kl));
+                    out.episodes.push(spec(k, q.clone(), k as u32));
+                }
+                Ok(out)
+            }
+            _ => {
+                let snapshot = self.policy.snapshot().map_err(|e| self.policy_error(e))?;
+                Ok(Prepared {
+                    policies: vec![snapshot],
+                    episodes: queries.iter().enumerate().map(|(k, q)| spec(k, q.clone(), 0)).collect(),
+                    local_stats: Vec::new(),
+                })
+            }
+        }
+    }
+
+    /// Step 1: the contexts and policies of this iteration's training
+    /// episodes.
+    ///
+    /// # Errors
+    /// LocalREPS or policy failures.
+    pub fn prepare_training(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
+        let iteration = self.next_iteration;
+        let contexts: Vec<Vec<f64>> = match &exp.contexts {
+            ContextSampler::Uniform => (0..u64::from(exp.file.episodes))
+                .map(|e| {
+                    uniform_context(
+                        exp,
+                        StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::CONTEXT, e),
+                    )
+                })
+                .collect(),
+            ContextSampler::ActiveReps { .. } => return Err(TrialError::Unsupported("active-reps")),
+            ContextSampler::SaggRiac { .. } => return Err(TrialError::Unsupported("sagg-riac")),
+        };
+        self.policies_at(exp, &contexts, 0, ActionMode::Sample)
+    }
+
+    /// Step 2: takes the training results (ordered by episode), updates the
+    /// training set and the policy. Returns `(η, KL)`, the train reward mean
+    /// and the per-episode context records.
+    ///
+    /// # Errors
+    /// REPS or fit failures.
+    pub fn absorb_training(
+        &mut self,
+        exp: &Experiment,
+        prepared: &Prepared,
+        results: &[EpisodeResult],
+    ) -> Result<IterationReport, TrialError> {
+        let iteration = self.next_iteration;
+        let mut batch = Vec::with_capacity(results.len());
+        let mut contexts = Vec::with_capacity(results.len());
+        let mut excluded = Vec::new();
+        for (spec, r) in prepared.episodes.iter().zip(results) {
+            debug_assert_eq!(spec.episode, r.episode);
+            self.episodes += 1;
+            match (&r.outcome, r.finite_reward()) {
+                (Ok(_), Some(reward)) => {
+                    self.rewards.push(reward);
+                    contexts.push((r.episode, spec.context.clone(), reward));
+                    batch.push(Sample {
+                        context: spec.context.clone(),
+                        action: r.action.clone(),
+                        reward,
+                        iteration,
+                        episode: r.episode,
+                    });
+                }
+                (Ok(o), None) => {
+                    contexts.push((r.episode, spec.context.clone(), f64::NAN));
+                    excluded.push((r.episode, format!("reward {} is not finite", o.reward)));
+                }
+                (Err(e), _) => {
+                    contexts.push((r.episode, spec.context.clone(), f64::NAN));
+                    excluded.push((r.episode, e.to_string()));
+                }
+            }
+        }
+        let train_reward_mean = if batch.is_empty() {
+            f64::NAN
+        } else {
+            batch.iter().map(|s| s.reward).sum::<f64>() / batch.len() as f64
+        };
+        self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
+        let (eta, kl) = match &exp.learner {
+            PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
+                let s = self.training.contexts();
+                let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
+                let rewards = self.training.rewards();
+                let reps_error = |source| TrialError::Reps { trial: self.trial, iteration, source };
+                let problem = RepsProblem::builder(&rewards, phi.as_ref())
+                    .epsilon(*epsilon)
+                    .build()
+                    .map_err(reps_error)?;
+                let sol = solver.solve(&problem).map_err(reps_error)?;
+                let a = self.training.actions();
+                self.policy = match &exp.model {
+                    PolicyModel::LinearGaussian(params) => {
+                        let p = params
+                            .fit(s.as_ref(), a.as_ref(), &sol.weights)
+                            .map_err(|e| self.policy_error(e))?;
+                        PolicyState::from_linear(&p, params.features().clone())
+                    }
+                    PolicyModel::Gmm(params) => {
+                        let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
+                            if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
+                        });
+                        let mut stream =
+                            StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
+                                .stream();
+                        let fit = params
+                            .fit(joint.as_ref(), &sol.weights, &mut stream)
+                            .map_err(|e| self.policy_error(e))?;
+                        PolicyState::from_gmm(&fit.model, s.ncols())
+                    }
+                };
+                (sol.eta, sol.kl)
+            }
+            _ if !prepared.local_stats.is_empty() => {
+                let n = prepared.local_stats.len() as f64;
+                (
+                    prepared.local_stats.iter().map(|s| s.0).sum::<f64>() / n,
+                    prepared.local_stats.iter().map(|s| s.1).sum::<f64>() / n,
+                )
+            }
+            _ => (f64::NAN, f64::NAN),
+        };
+        Ok(IterationReport {
+            iteration,
+            train_reward_mean,
+            eval_reward_mean: f64::NAN,
+            eval_reward_std: f64::NAN,
+            eta,
+            kl,
+            samples: self.training.len(),
+            contexts,
+            excluded,
+        })
+    }
+
+    /// Step 3: the evaluation episodes (policy mean at the fixed contexts).
+    ///
+    /// # Errors
+    /// LocalREPS or policy failures.
+    pub fn prepare_evaluation(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
+        self.policies_at(exp, &eval_contexts(exp, self.trial), EVAL_INDEX_BASE, ActionMode::Mean)
+    }
+
+    /// Step 4: records the evaluation and ends the iteration.
+    pub fn absorb_evaluation(
+        &mut self,
+        prepared: Prepared,
+        results: &[EpisodeResult],
+        report: &mut IterationReport,
+    ) {
+        let rewards: Vec<f64> = results.iter().map(|r| r.finite_reward().unwrap_or(f64::NAN)).collect();
+        let n = rewards.len() as f64;
+        let mean = rewards.iter().sum::<f64>() / n;
+        let var = rewards.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n;
+        report.eval_reward_mean = mean;
+        report.eval_reward_std = var.sqrt();
+        self.last_eval_policies = prepared.policies;
+        self.last_eval_reward = mean;
+        self.next_iteration += 1;
+    }
+}

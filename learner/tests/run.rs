@@ -1,0 +1,205 @@
+//! The experiment loop end to end: determinism across thread counts,
+//! resume after an interruption or a kill -9, presets, bad input.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use curio_learner::experiment::ExperimentFile;
+use curio_learner::run::{self, RunOptions};
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_owned()
+}
+
+fn preset(name: &str) -> ExperimentFile {
+    let path = workspace().join("deploy/experiments").join(format!("{name}.toml"));
+    ExperimentFile::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap()
+}
+
+/// A fresh directory under the target dir, removed first if a previous run
+/// left it.
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("run-tests").join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.parent().unwrap()).unwrap();
+    dir
+}
+
+fn small_toy() -> ExperimentFile {
+    let mut f = preset("toy");
+    f.trials = 3;
+    f.iterations = 12;
+    f
+}
+
+/// metrics.csv without the wall-time column.
+fn metrics_without_time(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .map(|l| l.rsplit_once(',').unwrap().0.to_owned() + "\n")
+        .collect()
+}
+
+#[test]
+fn the_same_seed_gives_the_same_digest_with_1_2_and_4_threads() {
+    let file = small_toy();
+    let mut digests = Vec::new();
+    for threads in [1, 2, 4] {
+        let dir = scratch(&format!("threads-{threads}"));
+        let s = run::start(&file, &dir, RunOptions { threads, ..RunOptions::default() }).unwrap();
+        assert_eq!(s.episodes, 3 * 12 * 20);
+        digests.push((s.policy_digest.clone(), metrics_without_time(&dir)));
+        assert!(dir.join("plots/learning_curve.png").exists() && dir.join("plots/contexts.png").exists());
+        assert_eq!(
+            std::fs::read_to_string(dir.join("contexts.csv")).unwrap().lines().count(),
+            1 + 3 * 12 * 20
+        );
+    }
+    assert_eq!(digests[0], digests[1]);
+    assert_eq!(digests[0], digests[2]);
+    // Trials differ from each other, and another seed changes everything.
+    assert_ne!(digests[0].0[0], digests[0].0[1]);
+    let mut other = small_toy();
+    other.seed = 2;
+    let s = run::start(&other, &scratch("seed-2"), RunOptions::default()).unwrap();
+    assert_ne!(s.policy_digest, digests[0].0);
+}
+
+#[test]
+fn resume_continues_to_the_same_digest_and_repairs_rows_after_the_checkpoint() {
+    let file = small_toy();
+    let whole = scratch("whole");
+    let reference = run::start(&file, &whole, RunOptions::default()).unwrap();
+
+    let split = scratch("split");
+    let partial =
+        run::start(&file, &split, RunOptions { stop_after: Some(5), ..RunOptions::default() }).unwrap();
+    assert!(!split.join("summary.json").exists(), "an unfinished run has no summary");
+    assert_ne!(partial.policy_digest, reference.policy_digest);
+    // A crash after the tables were appended but before the checkpoint:
+    // stray rows that resume must drop.
+    use std::io::Write;
+    let mut m = std::fs::OpenOptions::new().append(true).open(split.join("metrics.csv")).unwrap();
+    writeln!(m, "0,5,120,-1,-1,0,0,0,0,0.0").unwrap();
+    let resumed = run::resume(&split, RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
+    assert_eq!(resumed.policy_digest, reference.policy_digest);
+    assert_eq!(metrics_without_time(&split), metrics_without_time(&whole));
+    assert_eq!(
+        std::fs::read_to_string(split.join("contexts.csv")).unwrap(),
+        std::fs::read_to_string(whole.join("contexts.csv")).unwrap()
+    );
+}
+
+#[test]
+fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
+    let mut file = small_toy();
+    file.iterations = 40;
+    let exp_path = scratch("kill-exp").with_extension("toml");
+    std::fs::write(&exp_path, file.to_toml()).unwrap();
+    let whole = scratch("kill-whole");
+    let reference = run::start(&file, &whole, RunOptions::default()).unwrap();
+
+    let dir = scratch("kill-run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["run", exp_path.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--threads", "2"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Progress lines come every tenth of the run; kill at the second one,
+    // in the middle of whatever the run is doing then.
+    let stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut seen = 0;
+    for line in stderr.lines() {
+        if line.unwrap().contains("episodes/s") {
+            seen += 1;
+            if seen == 2 {
+                child.kill().unwrap();
+                break;
+            }
+        }
+    }
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "the run finished before it could be killed");
+    assert!(!dir.join("summary.json").exists());
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["resume", dir.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let digests: Vec<String> =
+        summary["policy_digest"].as_array().unwrap().iter().map(|d| d.as_str().unwrap().to_owned()).collect();
+    assert_eq!(digests, reference.policy_digest);
+    assert_eq!(metrics_without_time(&dir), metrics_without_time(&whole));
+}
+
+#[test]
+fn every_preset_runs_with_a_tiny_budget() {
+    let dir = workspace().join("deploy/experiments");
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 2);
+    for path in names {
+        let mut file = ExperimentFile::from_toml(&std::fs::read_to_string(&path).unwrap())
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        file.trials = 2;
+        file.iterations = 3;
+        file.evaluation.contexts = 4;
+        let out = scratch(&format!("preset-{}", path.file_stem().unwrap().to_string_lossy()));
+        let s = run::start(&file, &out, RunOptions { threads: 2, ..RunOptions::default() })
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            s.final_eval_reward.iter().all(|r| r.is_finite()),
+            "{}: {:?}",
+            path.display(),
+            s.final_eval_reward
+        );
+    }
+}
+
+#[test]
+fn bad_input_stops_before_any_work_with_a_message_naming_the_key() {
+    let dir = scratch("bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    let exp = dir.join("bad.toml");
+    std::fs::write(&exp, small_toy().to_toml().replace("epsilon = 1.0", "epsilon = -2.0")).unwrap();
+    let out_dir = dir.join("out");
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["run", exp.to_str().unwrap(), "--out", out_dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("policy.epsilon") && err.contains("> 0"), "{err}");
+    assert!(!out_dir.exists(), "nothing is written for an invalid experiment");
+    // Running into an existing run directory is refused too.
+    let good = dir.join("good.toml");
+    std::fs::write(&good, small_toy().to_toml()).unwrap();
+    let first = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args([
+            "run",
+            good.to_str().unwrap(),
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--iterations",
+            "1",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let second = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["run", good.to_str().unwrap(), "--out", out_dir.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    assert!(!second.status.success());
+    assert!(String::from_utf8_lossy(&second.stderr).contains("curio resume"));
+}

@@ -1,0 +1,142 @@
+//! Running episodes of a batch: the one function every transport's worker
+//! calls, in-process threads and worker processes alike.
+//!
+//! An episode's result depends only on its spec, its policy snapshot, the
+//! run's seed and the task: the action of a sampled episode comes from the
+//! stream `(seed, trial, iteration, ACTION, episode)`, so a re-run or a
+//! re-dispatched episode gives the same bits.
+
+use curio_proto::{
+    ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec, Purpose, StreamKey,
+};
+
+use crate::env::Env;
+use crate::sampling::Sampler;
+
+/// Runs episodes of batches on one environment, caching one validated
+/// sampler per policy snapshot of the current batch.
+#[derive(Debug)]
+pub struct EpisodeRunner {
+    env: Box<dyn Env>,
+    samplers: Vec<Option<Result<Sampler, String>>>,
+}
+
+impl EpisodeRunner {
+    /// A runner on `env`.
+    #[must_use]
+    pub fn new(env: Box<dyn Env>) -> Self {
+        Self { env, samplers: Vec::new() }
+    }
+
+    /// The environment.
+    #[must_use]
+    pub fn env(&self) -> &dyn Env {
+        self.env.as_ref()
+    }
+
+    /// Runs `specs` (episodes of `batch`) in order. Call [`reset`](Self::reset)
+    /// before using a new batch.
+    pub fn run(&mut self, batch: &EpisodeBatch, specs: &[EpisodeSpec]) -> Vec<EpisodeResult> {
+        if self.samplers.len() != batch.policies.len() {
+            self.samplers = vec![None; batch.policies.len()];
+        }
+        specs.iter().map(|spec| self.run_one(batch, spec)).collect()
+    }
+
+    /// Forgets the samplers of the previous batch.
+    pub fn reset(&mut self) {
+        self.samplers.clear();
+    }
+
+    fn run_one(&mut self, batch: &EpisodeBatch, spec: &EpisodeSpec) -> EpisodeResult {
+        let result = |action: Vec<f64>, outcome| EpisodeResult {
+            trial: spec.trial,
+            iteration: spec.iteration,
+            episode: spec.episode,
+            action,
+            outcome,
+        };
+        let index = spec.policy as usize;
+        let Some(policy) = batch.policies.get(index) else {
+            return result(Vec::new(), Err(EpisodeFailure::UnknownPolicy(spec.policy)));
+        };
+        let env = self.env.as_ref();
+        let sampler = self.samplers[index]
+            .get_or_insert_with(|| Sampler::for_env(policy.clone(), env).map_err(|e| e.to_string()));
+        let sampler = match sampler {
+            Ok(s) => s,
+            Err(e) => return result(Vec::new(), Err(EpisodeFailure::Sampling(e.clone()))),
+        };
+        let action = match spec.mode {
+            ActionMode::Mean => sampler.mean(&spec.context),
+            ActionMode::Sample => {
+                let key =
+                    StreamKey::new(batch.seed, spec.trial, spec.iteration, Purpose::ACTION, spec.episode);
+                sampler.sample(&spec.context, &mut key.stream())
+            }
+        };
+        let action = match action {
+            Ok(a) => a,
+            Err(e) => return result(Vec::new(), Err(EpisodeFailure::Sampling(e.to_string()))),
+        };
+        match self.env.rollout(&spec.context, &action) {
+            Ok(outcome) => {
+                let diagnostics = outcome.values().to_vec();
+                result(action, Ok(EpisodeOutcome { reward: outcome.reward, diagnostics }))
+            }
+            Err(e) => result(action, Err(EpisodeFailure::Environment(e.to_string()))),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use curio_proto::{GaussianSnapshot, PolicySnapshot};
+
+    use super::*;
+    use crate::make_env;
+
+    fn batch() -> EpisodeBatch {
+        let policy = PolicySnapshot::Gaussian(GaussianSnapshot {
+            mean: vec![0.1, -0.2, 0.3],
+            chol: vec![0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5],
+        });
+        let episodes = (0..6)
+            .map(|e| EpisodeSpec {
+                trial: 1,
+                iteration: 2,
+                episode: e,
+                context: vec![0.1 * e as f64, -0.5],
+                policy: if e == 5 { 7 } else { 0 },
+                mode: if e == 4 { ActionMode::Mean } else { ActionMode::Sample },
+            })
+            .collect();
+        EpisodeBatch { seed: 9, policies: vec![policy], episodes }
+    }
+
+    #[test]
+    fn results_depend_only_on_the_spec() {
+        let b = batch();
+        let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+        let all = runner.run(&b, &b.episodes);
+        // The same episodes alone, in reverse order, on a fresh runner.
+        let mut other = EpisodeRunner::new(make_env("toy").unwrap());
+        let mut reversed: Vec<EpisodeSpec> = b.episodes.clone();
+        reversed.reverse();
+        let mut again = other.run(&b, &reversed);
+        again.reverse();
+        assert_eq!(all, again);
+        assert_eq!(all[4].action, vec![0.1, -0.2, 0.3], "mean mode runs the mean");
+        assert_ne!(all[0].action, all[1].action);
+        assert_eq!(all[5].outcome, Err(EpisodeFailure::UnknownPolicy(7)));
+        assert!(all[..5].iter().all(|r| r.finite_reward().is_some()));
+    }
+
+    #[test]
+    fn a_snapshot_of_the_wrong_task_fails_every_episode_cleanly() {
+        let b = batch();
+        let mut runner = EpisodeRunner::new(make_env("reaching").unwrap());
+        let results = runner.run(&b, &b.episodes[..2]);
+        assert!(results.iter().all(|r| matches!(r.outcome, Err(EpisodeFailure::Sampling(_)))));
+    }
+}
