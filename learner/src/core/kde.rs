@@ -18,11 +18,12 @@
 //! the score of `c` is the weighted held-out log-likelihood
 //!
 //! ```text
-//! Σ_f Σ_{i∈f} w_i log p_{−f}(s_i),   p_{−f} = KDE of the points outside f with their weights renormalised,
+//! Σ_f Σ_{i∈f} w_i log p_{−f}(s_i),
 //! ```
 //!
-//! skipping a fold whose complement has zero weight. `c` is searched on the
-//! grid `2^k`, `k = −6..=2` (1/64 to 4; the low end matters because
+//! with `p_{−f}` the KDE of the points outside fold `f` (weights
+//! renormalised), skipping a fold whose complement has zero weight. `c` is
+//! searched on the grid `2^k`, `k = −6..=2` (1/64 to 4; the low end matters because
 //! Silverman's rule over-smooths clustered contexts, which is what ActiveREPS
 //! weights produce), and the best grid point is refined by 8 golden-section
 //! steps on `log c` between its neighbours (a final bracket of 2 % of a
