@@ -297,14 +297,14 @@ impl ExperimentFile {
                 }
             }
             SamplerKind::SaggRiac => {
-                if c.window < 2 || !c.window.is_multiple_of(2) {
-                    return Err(invalid(
-                        "contexts.window",
-                        format!("must be an even number >= 2, got {}", c.window),
-                    ));
+                if c.window < 2 {
+                    return Err(invalid("contexts.window", format!("must be at least 2, got {}", c.window)));
                 }
-                if c.region_max_points < c.window {
-                    return Err(invalid("contexts.region_max_points", "must be at least contexts.window"));
+                if c.region_max_points + 1 < 2 * c.window {
+                    return Err(invalid(
+                        "contexts.region_max_points",
+                        "must be at least 2 × contexts.window − 1, so that both halves of a split hold a window",
+                    ));
                 }
                 ContextSampler::SaggRiac { region_max_points: c.region_max_points, window: c.window }
             }
@@ -398,7 +398,11 @@ mod tests {
                 format!("{REACHING}\n[contexts]\nsampler = \"active-reps\"\nkde_bandwidth = 0.0"),
                 "contexts.kde_bandwidth",
             ),
-            (format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nwindow = 3"), "contexts.window"),
+            (format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nwindow = 1"), "contexts.window"),
+            (
+                format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nregion_max_points = 20"),
+                "contexts.region_max_points",
+            ),
         ];
         for (text, key) in cases {
             let e = ExperimentFile::from_toml(&text).and_then(|f| f.resolve()).unwrap_err();

@@ -5,12 +5,17 @@ use curio_proto::{ActionMode, EpisodeResult, EpisodeSpec, FeatureMap, PolicySnap
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
+use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
+use crate::core::context_box::ContextBox;
 use crate::core::features::feature_matrix;
+use crate::core::kde::{BandwidthRule, Kde};
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
 use crate::core::reps::{DualSolver, RepsError, RepsProblem};
+use crate::core::retention::LocalActivation;
+use crate::core::sagg_riac::{SaggRiac, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
-use crate::experiment::{ContextSampler, Experiment, PolicyLearner, PolicyModel};
+use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, PolicyModel};
 
 /// Evaluation episodes get indices from here on, apart from training ones.
 pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
@@ -57,9 +62,16 @@ pub enum TrialError {
         /// Cause.
         source: SampleError,
     },
-    /// This sampler is not available in this build.
-    #[error("the context sampler {0} is not available yet")]
-    Unsupported(&'static str),
+    /// The context sampler failed.
+    #[error("trial {trial}, iteration {iteration}: context sampler failed: {message}")]
+    Contexts {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// Cause.
+        message: String,
+    },
 }
 
 /// A global policy in serialisable form (exact parameters, row-major).
@@ -167,6 +179,33 @@ pub struct TrialState {
     pub last_eval_policies: Vec<PolicySnapshot>,
     /// Mean reward of the last evaluation.
     pub last_eval_reward: f64,
+    /// What the context sampler carries between iterations.
+    pub contexts: ContextState,
+}
+
+/// The context sampler's state, in serialisable form.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum ContextState {
+    /// Uniform sampling: nothing to remember.
+    Uniform,
+    /// ActiveREPS: uniform until the first context step, then the weighted
+    /// KDE it produced (points, weights, bandwidth rebuild it exactly).
+    Active {
+        /// KDE points (empty while uniform).
+        points: Vec<Vec<f64>>,
+        /// KDE weights.
+        weights: Vec<f64>,
+        /// KDE bandwidth per dimension.
+        bandwidth: Vec<f64>,
+        /// `(η, KL)` of the last context step.
+        last: Option<(f64, f64)>,
+    },
+    /// SAGG-RIAC: every `(context, reward)` so far, in order; the regions
+    /// are rebuilt from them.
+    SaggRiac {
+        /// The history.
+        history: Vec<(Vec<f64>, f64)>,
+    },
 }
 
 /// What one iteration of a trial reports.
@@ -237,6 +276,16 @@ impl TrialState {
             episodes: 0,
             last_eval_policies: Vec::new(),
             last_eval_reward: f64::NAN,
+            contexts: match exp.contexts {
+                ContextSampler::Uniform => ContextState::Uniform,
+                ContextSampler::ActiveReps { .. } => ContextState::Active {
+                    points: Vec::new(),
+                    weights: Vec::new(),
+                    bandwidth: Vec::new(),
+                    last: None,
+                },
+                ContextSampler::SaggRiac { .. } => ContextState::SaggRiac { history: Vec::new() },
+            },
         })
     }
 
@@ -298,20 +347,134 @@ impl TrialState {
     /// # Errors
     /// LocalREPS or policy failures.
     pub fn prepare_training(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
-        let iteration = self.next_iteration;
-        let contexts: Vec<Vec<f64>> = match &exp.contexts {
-            ContextSampler::Uniform => (0..u64::from(exp.file.episodes))
-                .map(|e| {
-                    uniform_context(
-                        exp,
-                        StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::CONTEXT, e),
-                    )
-                })
-                .collect(),
-            ContextSampler::ActiveReps { .. } => return Err(TrialError::Unsupported("active-reps")),
-            ContextSampler::SaggRiac { .. } => return Err(TrialError::Unsupported("sagg-riac")),
-        };
+        let contexts = self.training_contexts(exp)?;
         self.policies_at(exp, &contexts, 0, ActionMode::Sample)
+    }
+
+    fn context_error(&self, message: impl std::fmt::Display) -> TrialError {
+        TrialError::Contexts {
+            trial: self.trial,
+            iteration: self.next_iteration,
+            message: message.to_string(),
+        }
+    }
+
+    fn context_box(&self, exp: &Experiment) -> Result<ContextBox, TrialError> {
+        ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| self.context_error(e))
+    }
+
+    /// The contexts of this iteration's training episodes. Episode `e` draws
+    /// from the stream `(seed, trial, iteration, CONTEXT, e)` (SAGG-RIAC:
+    /// `SAGG_RIAC`); fixed dimensions of ActiveREPS, which the task would
+    /// choose, come uniformly from `(…, CONTEXT, e + 2⁴⁰)`.
+    fn training_contexts(&self, exp: &Experiment) -> Result<Vec<Vec<f64>>, TrialError> {
+        let (seed, trial, iteration) = (exp.file.seed, self.trial, self.next_iteration);
+        let key = |purpose, e| StreamKey::new(seed, trial, iteration, purpose, e);
+        let episodes = 0..u64::from(exp.file.episodes);
+        match (&exp.contexts, &self.contexts) {
+            (
+                ContextSampler::ActiveReps { fixed_dims, .. },
+                ContextState::Active { points, weights, bandwidth, .. },
+            ) => {
+                let bounds = self.context_box(exp)?;
+                let distribution = if points.is_empty() {
+                    ContextDistribution::uniform(bounds, fixed_dims.clone())
+                        .map_err(|e| self.context_error(e))?
+                } else {
+                    let pts = Mat::from_fn(points.len(), exp.context_dim(), |i, j| points[i][j]);
+                    let kde =
+                        Kde::new(pts.as_ref(), weights, bandwidth).map_err(|e| self.context_error(e))?;
+                    ContextDistribution::Kde { kde, bounds, fixed_dims: fixed_dims.clone() }
+                };
+                episodes
+                    .map(|e| {
+                        let mut task = key(Purpose::CONTEXT, e + EVAL_INDEX_BASE).stream();
+                        let fixed: Vec<f64> = fixed_dims
+                            .iter()
+                            .map(|&j| task.uniform_in(exp.context_low[j], exp.context_high[j]))
+                            .collect();
+                        distribution
+                            .sample(&mut key(Purpose::CONTEXT, e).stream(), Some(&fixed))
+                            .map_err(|e| self.context_error(e))
+                    })
+                    .collect()
+            }
+            (ContextSampler::SaggRiac { .. }, ContextState::SaggRiac { history }) => {
+                let sampler = self.sagg_riac(exp, history)?;
+                Ok(episodes
+                    .map(|e| sampler.sample(&mut key(Purpose::SAGG_RIAC, e).stream()).context)
+                    .collect())
+            }
+            _ => Ok(episodes.map(|e| uniform_context(exp, key(Purpose::CONTEXT, e))).collect()),
+        }
+    }
+
+    /// The SAGG-RIAC regions, rebuilt from the history.
+    fn sagg_riac(&self, exp: &Experiment, history: &[(Vec<f64>, f64)]) -> Result<SaggRiac, TrialError> {
+        let ContextSampler::SaggRiac { region_max_points, window } = exp.contexts else {
+            unreachable!("only called for SAGG-RIAC")
+        };
+        let params = SaggRiacParams::new()
+            .max_points(region_max_points)
+            .and_then(|p| p.window(window))
+            .map_err(|e| self.context_error(e))?;
+        let mut sampler = SaggRiac::new(params, self.context_box(exp)?);
+        for (c, r) in history {
+            sampler.record(c, *r).map_err(|e| self.context_error(e))?;
+        }
+        Ok(sampler)
+    }
+
+    /// The ActiveREPS context step at the end of an iteration: `V̂_old` from
+    /// the previous iteration's samples, the dual over the training set, the
+    /// weighted KDE for the next iteration. Returns the weights over the
+    /// training set (mode B fits the policy with them) with `(η, KL)`.
+    fn context_step(&mut self, exp: &Experiment) -> Result<Option<(Vec<f64>, f64, f64)>, TrialError> {
+        let ContextSampler::ActiveReps { epsilon, kde_bandwidth, fixed_dims, features, .. } = &exp.contexts
+        else {
+            return Ok(None);
+        };
+        let iteration = self.next_iteration;
+        let previous: Vec<&Sample> =
+            self.training.iter().filter(|s| iteration >= 1 && s.iteration == iteration - 1).collect();
+        if previous.len() < 2 {
+            return Ok(None);
+        }
+        let ds = exp.context_dim();
+        let prev_contexts = Mat::from_fn(previous.len(), ds, |i, j| previous[i].context[j]);
+        let prev_returns: Vec<f64> = previous.iter().map(|s| s.reward).collect();
+        let contexts = self.training.contexts();
+        let rewards = self.training.rewards();
+        let mut params = ActiveRepsParams::new(*epsilon).map_err(|e| self.context_error(e))?;
+        if let Some(f) = features {
+            params = params.fixed(fixed_dims.clone(), f.clone()).map_err(|e| self.context_error(e))?;
+        }
+        params = params.bandwidth(match kde_bandwidth {
+            Some(h) => BandwidthRule::Fixed(vec![*h]),
+            None => BandwidthRule::cross_validated(),
+        });
+        let bounds = self.context_box(exp)?;
+        let mut folds =
+            StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::CROSS_VALIDATION, 0).stream();
+        let step = params
+            .context_step(
+                ContextData::new(prev_contexts.as_ref(), &prev_returns),
+                ContextData::new(contexts.as_ref(), &rewards),
+                &bounds,
+                &mut folds,
+            )
+            .map_err(|e: ActiveRepsError| self.context_error(e))?;
+        let (eta, kl) = (step.reps.eta, step.reps.kl);
+        if let ContextDistribution::Kde { kde, .. } = &step.distribution {
+            let pts = kde.points();
+            self.contexts = ContextState::Active {
+                points: (0..pts.nrows()).map(|i| (0..pts.ncols()).map(|j| pts[(i, j)]).collect()).collect(),
+                weights: kde.weights().to_vec(),
+                bandwidth: kde.bandwidth().to_vec(),
+                last: Some((eta, kl)),
+            };
+        }
+        Ok(Some((step.weights, eta, kl)))
     }
 
     /// Step 2: takes the training results (ordered by episode), updates the
@@ -360,8 +523,24 @@ impl TrialState {
         } else {
             batch.iter().map(|s| s.reward).sum::<f64>() / batch.len() as f64
         };
+        if let ContextState::SaggRiac { history } = &mut self.contexts {
+            history.extend(batch.iter().map(|s| (s.context.clone(), s.reward)));
+        }
         self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
+        if let Some((bandwidth, bound)) = exp.retention.local_activation {
+            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| self.context_error(e))?;
+            let delete =
+                rule.deletions(self.training.contexts().as_ref()).map_err(|e| self.context_error(e))?;
+            self.training.remove_positions(&delete);
+        }
+        let context_step = self.context_step(exp)?;
+        let mode_b = matches!(exp.contexts, ContextSampler::ActiveReps { mode: ActiveMode::B, .. });
         let (eta, kl) = match &exp.learner {
+            PolicyLearner::Reps { .. } if mode_b && context_step.is_some() => {
+                let (weights, eta, kl) = context_step.expect("checked");
+                self.fit_policy(exp, &weights)?;
+                (eta, kl)
+            }
             PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
                 let s = self.training.contexts();
                 let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
@@ -372,27 +551,7 @@ impl TrialState {
                     .build()
                     .map_err(reps_error)?;
                 let sol = solver.solve(&problem).map_err(reps_error)?;
-                let a = self.training.actions();
-                self.policy = match &exp.model {
-                    PolicyModel::LinearGaussian(params) => {
-                        let p = params
-                            .fit(s.as_ref(), a.as_ref(), &sol.weights)
-                            .map_err(|e| self.policy_error(e))?;
-                        PolicyState::from_linear(&p, params.features().clone())
-                    }
-                    PolicyModel::Gmm(params) => {
-                        let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
-                            if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
-                        });
-                        let mut stream =
-                            StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
-                                .stream();
-                        let fit = params
-                            .fit(joint.as_ref(), &sol.weights, &mut stream)
-                            .map_err(|e| self.policy_error(e))?;
-                        PolicyState::from_gmm(&fit.model, s.ncols())
-                    }
-                };
+                self.fit_policy(exp, &sol.weights)?;
                 (sol.eta, sol.kl)
             }
             _ if !prepared.local_stats.is_empty() => {
@@ -415,6 +574,31 @@ impl TrialState {
             contexts,
             excluded,
         })
+    }
+
+    /// Refits the global policy on the training set with `weights`.
+    fn fit_policy(&mut self, exp: &Experiment, weights: &[f64]) -> Result<(), TrialError> {
+        let iteration = self.next_iteration;
+        let s = self.training.contexts();
+        let a = self.training.actions();
+        self.policy = match &exp.model {
+            PolicyModel::LinearGaussian(params) => {
+                let p = params.fit(s.as_ref(), a.as_ref(), weights).map_err(|e| self.policy_error(e))?;
+                PolicyState::from_linear(&p, params.features().clone())
+            }
+            PolicyModel::Gmm(params) => {
+                let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
+                    if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
+                });
+                let mut stream =
+                    StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
+                        .stream();
+                let fit =
+                    params.fit(joint.as_ref(), weights, &mut stream).map_err(|e| self.policy_error(e))?;
+                PolicyState::from_gmm(&fit.model, s.ncols())
+            }
+        };
+        Ok(())
     }
 
     /// Step 3: the evaluation episodes (policy mean at the fixed contexts).
