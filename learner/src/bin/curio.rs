@@ -27,7 +27,8 @@ enum Command {
     Run {
         /// The experiment file (TOML), e.g. deploy/experiments/reaching-reps.toml.
         experiment: PathBuf,
-        /// Run directory [default: runs/<experiment name>].
+        /// Run directory [default: runs/<file stem>, or runs/<file stem>-N
+        /// with the first free N if that holds a run already].
         #[arg(long)]
         out: Option<PathBuf>,
         /// Override the file's seed.
@@ -73,6 +74,15 @@ fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// `base/stem`, or `base/stem-N` for the first `N ≥ 2` that is not taken.
+fn free_run_dir(base: &Path, stem: &str) -> PathBuf {
+    let first = base.join(stem);
+    if !first.exists() {
+        return first;
+    }
+    (2..).map(|n| base.join(format!("{stem}-{n}"))).find(|p| !p.exists()).expect("some name is free")
+}
+
 fn print_summary(dir: &Path, s: &Summary) {
     println!(
         "final eval reward {:.4} ± {:.4} over {} trial(s); {} episodes in {:.1} s ({:.0} episodes/s)",
@@ -107,7 +117,7 @@ fn run(cli: Cli) -> Result<()> {
             if threads == 0 {
                 bail!("--threads must be at least 1");
             }
-            let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(&stem));
+            let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
             let summary = run::start(&file, &dir, RunOptions { threads, progress: !quiet, stop_after: None })
                 .with_context(|| format!("run of {}", experiment.display()))?;
             print_summary(&dir, &summary);

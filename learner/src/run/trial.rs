@@ -627,3 +627,49 @@ impl TrialState {
         self.next_iteration += 1;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use curio_proto::{EpisodeBatch, EpisodeFailure, EpisodeOutcome};
+    use curio_worker::{EpisodeRunner, make_env};
+
+    use super::*;
+    use crate::experiment::ExperimentFile;
+
+    const TOY: &str = r#"
+        iterations = 3
+        episodes = 20
+        [task]
+        id = "toy"
+        [policy]
+        learner = "reps"
+        epsilon = 1.0
+        features = { kind = "quadratic" }
+    "#;
+
+    #[test]
+    fn non_finite_and_failed_episodes_are_reported_and_kept_out_of_the_dual() {
+        let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
+        let mut t = TrialState::new(&exp, 0).unwrap();
+        let prepared = t.prepare_training(&exp).unwrap();
+        let batch = EpisodeBatch {
+            seed: 1,
+            policies: prepared.policies.clone(),
+            episodes: prepared.episodes.clone(),
+        };
+        let mut results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        results[3].outcome = Ok(EpisodeOutcome { reward: f64::NAN, diagnostics: Vec::new() });
+        results[7].outcome = Ok(EpisodeOutcome { reward: f64::INFINITY, diagnostics: Vec::new() });
+        results[9].outcome = Err(EpisodeFailure::Environment("arm stalled".into()));
+        let report = t.absorb_training(&exp, &prepared, &results).unwrap();
+        let excluded: Vec<u64> = report.excluded.iter().map(|e| e.0).collect();
+        assert_eq!(excluded, vec![3, 7, 9]);
+        assert!(report.excluded[2].1.contains("arm stalled"));
+        assert_eq!(t.training.len(), 17);
+        assert!(t.training.iter().all(|s| s.reward.is_finite()));
+        assert!(report.train_reward_mean.is_finite() && report.eta.is_finite());
+        assert_eq!(t.episodes, 20);
+        assert_eq!(report.contexts.len(), 20);
+        assert!(report.contexts[3].2.is_nan());
+    }
+}

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Reproduction study: the thesis' comparisons with 8 trials each.
+#
+#   deploy/reproduce.sh [OUT_DIR]      (default: runs/reproduction)
+#
+# Runs every comparison with the presets in deploy/experiments, overlays
+# their learning curves with `curio plot`, and prints a Markdown table of the
+# final eval rewards (mean ± std over trials) to OUT_DIR/results.md.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-runs/reproduction}"
+trials="${TRIALS:-8}"
+threads="${THREADS:-$(nproc)}"
+mkdir -p "$out"
+cargo build --release -p curio-learner --quiet
+curio=target/release/curio
+
+run() {
+    local preset=$1
+    if [ -f "$out/$preset/summary.json" ]; then
+        echo "== $preset: done already"
+        return
+    fi
+    if [ -f "$out/$preset/checkpoint.bin" ]; then
+        echo "== $preset: resuming"
+        "$curio" resume "$out/$preset" --threads "$threads" --quiet
+    else
+        echo "== $preset"
+        "$curio" run "deploy/experiments/$preset.toml" --trials "$trials" --threads "$threads" \
+            --out "$out/$preset" --quiet
+    fi
+}
+
+presets=(reaching-reps reaching-localreps reaching-1d-reps reaching-1d-localreps reaching-localreps-active
+         table-tennis-reps table-tennis-active table-tennis-sagg-riac)
+for p in "${presets[@]}"; do run "$p"; done
+
+"$curio" plot "$out/reaching-reps" "$out/reaching-localreps" --out "$out/reaching-2d.png"
+"$curio" plot "$out/reaching-1d-reps" "$out/reaching-1d-localreps" --out "$out/reaching-1d.png"
+"$curio" plot "$out/reaching-localreps" "$out/reaching-localreps-active" --out "$out/reaching-active.png"
+"$curio" plot "$out/table-tennis-reps" "$out/table-tennis-active" "$out/table-tennis-sagg-riac" \
+    --out "$out/table-tennis.png"
+
+python3 - "$out" "${presets[@]}" <<'PY' > "$out/results.md"
+import json, sys, tomllib
+out, presets = sys.argv[1], sys.argv[2:]
+print("| run | trials | iterations | final eval reward (mean ± std) | wall time |")
+print("| --- | ---: | ---: | ---: | ---: |")
+for p in presets:
+    s = json.load(open(f"{out}/{p}/summary.json"))
+    c = tomllib.load(open(f"{out}/{p}/config.toml", "rb"))
+    print(f"| {c['name']} | {len(s['final_eval_reward'])} | {c['iterations']} | "
+          f"{s['final_eval_reward_mean']:.3f} ± {s['final_eval_reward_std']:.3f} | {s['wall_s']:.0f} s |")
+PY
+cat "$out/results.md"

@@ -1,0 +1,63 @@
+//! One learner iteration of a preset with a full training set: every dual,
+//! the GP and KDE cross-validation and the policy fits, with episodes on one
+//! in-process worker.
+//!
+//! `cargo bench -p curio-learner --bench iteration`
+
+use std::hint::black_box;
+use std::path::Path;
+
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use curio_learner::experiment::{Experiment, ExperimentFile};
+use curio_learner::run::trial::TrialState;
+use curio_learner::run::{Dispatch, InProcess};
+use curio_proto::EpisodeBatch;
+
+fn experiment(preset: &str, max_samples: usize) -> Experiment {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/experiments").join(format!("{preset}.toml"));
+    let mut file = ExperimentFile::from_toml(&std::fs::read_to_string(path).unwrap()).unwrap();
+    file.training_set.max_samples = max_samples;
+    file.resolve().unwrap()
+}
+
+fn iterate(exp: &Experiment, t: &mut TrialState, dispatch: &mut InProcess) {
+    let batch = |p: &curio_learner::run::trial::Prepared| EpisodeBatch {
+        seed: exp.file.seed,
+        policies: p.policies.clone(),
+        episodes: p.episodes.clone(),
+    };
+    let prepared = t.prepare_training(exp).unwrap();
+    let results = dispatch.run(batch(&prepared)).unwrap();
+    let mut report = t.absorb_training(exp, &prepared, &results).unwrap();
+    let eval = t.prepare_evaluation(exp).unwrap();
+    let eval_results = dispatch.run(batch(&eval)).unwrap();
+    t.absorb_evaluation(eval, &eval_results, &mut report);
+}
+
+fn bench(c: &mut Criterion) {
+    let mut group = c.benchmark_group("learner_iteration_420_samples");
+    group.sample_size(10);
+    for preset in ["reaching-reps", "reaching-localreps-active", "table-tennis-active"] {
+        let exp = experiment(preset, 420);
+        let mut dispatch = InProcess::new(&exp.file.task.id, 1).unwrap();
+        let mut state = TrialState::new(&exp, 0).unwrap();
+        while state.training.len() < 420 && state.next_iteration < 40 {
+            iterate(&exp, &mut state, &mut dispatch);
+        }
+        group.bench_function(preset, |b| {
+            b.iter_batched(
+                || state.clone(),
+                |mut t| {
+                    iterate(&exp, &mut t, &mut dispatch);
+                    black_box(t)
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
