@@ -1,5 +1,6 @@
 //! curio-proto: what the learner and its workers share.
 //!
+//! - [`bounds`]: axis-aligned boxes (context spaces, action bounds).
 //! - [`rng`]: counter-based random streams keyed by
 //!   `(seed, trial, iteration, purpose, index)`, the determinism contract's
 //!   only source of randomness.
@@ -9,11 +10,13 @@
 //!
 //! This crate depends on neither the learner nor the worker.
 
+pub mod bounds;
 pub mod episode;
 pub mod features;
 pub mod policy;
 pub mod rng;
 
+pub use bounds::{BoundsError, BoxBounds};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
 pub use policy::{

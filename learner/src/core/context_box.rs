@@ -1,7 +1,7 @@
 //! The context box `[low_1, high_1] × … × [low_d, high_d]`: the space every
 //! context sampler (uniform, KDE, SAGG-RIAC) draws from.
 
-use curio_proto::Stream;
+use curio_proto::{BoxBounds, Stream};
 
 /// Why a context box is unusable.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -21,11 +21,10 @@ pub enum ContextBoxError {
 }
 
 /// An axis-aligned box of contexts with finite `low < high` in every
-/// dimension.
+/// dimension: a [`BoxBounds`] that is not degenerate anywhere.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ContextBox {
-    low: Vec<f64>,
-    high: Vec<f64>,
+    bounds: BoxBounds,
 }
 
 impl ContextBox {
@@ -42,55 +41,62 @@ impl ContextBox {
         {
             return Err(ContextBoxError::Bounds(j));
         }
-        Ok(Self { low, high })
+        let bounds = BoxBounds::new(low, high).expect("checked above: equal lengths and finite low < high");
+        Ok(Self { bounds })
+    }
+
+    /// The box as plain bounds.
+    #[must_use]
+    pub fn bounds(&self) -> &BoxBounds {
+        &self.bounds
     }
 
     /// Number of dimensions.
     #[must_use]
     pub fn dim(&self) -> usize {
-        self.low.len()
+        self.bounds.dim()
     }
 
     /// Lower bounds.
     #[must_use]
     pub fn low(&self) -> &[f64] {
-        &self.low
+        self.bounds.low()
     }
 
     /// Upper bounds.
     #[must_use]
     pub fn high(&self) -> &[f64] {
-        &self.high
+        self.bounds.high()
     }
 
     /// `high_j − low_j`.
     #[must_use]
     pub fn width(&self, j: usize) -> f64 {
-        self.high[j] - self.low[j]
+        self.high()[j] - self.low()[j]
     }
 
     /// Whether `low_j ≤ x_j ≤ high_j` for every dimension (`x` must have
     /// [`dim`](Self::dim) entries).
     #[must_use]
     pub fn contains(&self, x: &[f64]) -> bool {
-        x.len() == self.dim() && (0..self.dim()).all(|j| self.contains_in(j, x[j]))
+        self.bounds.contains(x)
     }
 
     /// Whether `low_j ≤ v ≤ high_j`.
     #[must_use]
     pub fn contains_in(&self, j: usize, v: f64) -> bool {
-        self.low[j] <= v && v <= self.high[j]
+        self.low()[j] <= v && v <= self.high()[j]
     }
 
     /// Clips `v` to `[low_j, high_j]`.
     #[must_use]
     pub fn clamp_in(&self, j: usize, v: f64) -> f64 {
-        v.clamp(self.low[j], self.high[j])
+        v.clamp(self.low()[j], self.high()[j])
     }
 
     /// A uniform draw from the box (one `uniform` per dimension, in order).
     pub fn sample_uniform(&self, stream: &mut Stream) -> Vec<f64> {
-        (0..self.dim()).map(|j| stream.uniform_in(self.low[j], self.high[j])).collect()
+        (0..self.dim()).map(|j| stream.uniform_in(self.low()[j], self.high()[j])).collect()
     }
 }
 
