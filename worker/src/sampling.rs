@@ -24,7 +24,15 @@
 //! `ℓ_k = log_norm_k − ½ ‖W_k (s − μ_k)‖²` (the component's weighted context
 //! density), computed in the log domain and shifted by `max_k ℓ_k` before
 //! exponentiating, so contexts far from every component do not underflow
-//! all weights to zero. The mean is `Σ_k β_k(s) (A_k s + b_k)`.
+//! all weights to zero.
+//!
+//! **The deterministic action** ([`Sampler::mean`]) is the mean for the
+//! Gaussian policies and, for a mixture, the conditional mean
+//! `A_k s + b_k` of its most responsible component (the lowest `k` on a
+//! tie). The mixture's overall mean `Σ_k β_k(s) (A_k s + b_k)` would average
+//! distinct solutions — the arm reaching left and reaching right — into an
+//! action that is neither, which is what evaluating "the policy mean" must
+//! not do.
 
 use curio_proto::{PolicySnapshot, SnapshotError, Stream};
 
@@ -178,8 +186,9 @@ impl Sampler {
         Ok(())
     }
 
-    /// Writes the policy's mean action at `context` into `out`, clipped to
-    /// the action bounds.
+    /// Writes the policy's deterministic action at `context` into `out` (the
+    /// mean; for a mixture, the mean of its most responsible component, see
+    /// the module docs), clipped to the action bounds.
     ///
     /// # Errors
     /// On a wrong context or buffer length, a non-finite context, or a
@@ -195,13 +204,12 @@ impl Sampler {
             PolicySnapshot::ConditionalGmm(_) => {
                 self.responsibilities(context)?;
                 let PolicySnapshot::ConditionalGmm(p) = &self.policy else { unreachable!() };
-                let total: f64 = self.log_weights.iter().sum();
-                out.fill(0.0);
-                for (&w, c) in self.log_weights.iter().zip(&p.components) {
-                    let beta = w / total;
-                    for (i, o) in out.iter_mut().enumerate() {
-                        *o += beta * affine_row(&c.regression, &c.offset, context, i);
-                    }
+                // Responsibilities are max-shifted: the first weight of 1 is
+                // the most responsible component.
+                let k = self.log_weights.iter().position(|&w| w == 1.0).unwrap_or(0);
+                let c = &p.components[k];
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = affine_row(&c.regression, &c.offset, context, i);
                 }
             }
         }
@@ -530,8 +538,9 @@ mod tests {
         let mut s = Sampler::new(gmm, 2, 2, None).unwrap();
         let ctx = [0.0, 0.0];
         let p1 = 1.0 / (1.0 + std::f64::consts::E);
-        let mean = s.mean(&ctx).unwrap();
-        assert!((mean[0] - 10.0 * p1).abs() < 1e-12, "{mean:?}");
+        // The deterministic action is the more responsible component's mean,
+        // not the average 10·p1 of the two.
+        assert_eq!(s.mean(&ctx).unwrap(), vec![0.0, 0.0]);
         let n = 20_000;
         let ones = (0..n).filter(|&i| s.sample(&ctx, &mut key(i).stream()).unwrap()[0] > 5.0).count();
         // Binomial standard error √(p(1−p)/n) = 0.0031; 5 of them.
