@@ -6,14 +6,22 @@
 //! - [`features`]: context feature maps, evaluated identically on both sides.
 //! - [`policy`]: serialisable policy snapshots that workers sample from.
 //! - [`episode`]: episode specs, batches and results.
+//! - [`wire`]: the messages between learner and workers (hello, lease,
+//!   results, …) and the protocol [`version`](wire::version) constants.
+//! - [`codec`]: the only module that knows the byte encoding: framing,
+//!   size-limited [`decode`](codec::decode) of untrusted bytes, and
+//!   [`validate`](codec::validate) of what they mean.
 //!
 //! This crate depends on neither the learner nor the worker.
 
+pub mod codec;
 pub mod episode;
 pub mod features;
 pub mod policy;
 pub mod rng;
+pub mod wire;
 
+pub use codec::{DecodeError, EncodeError, ValidationError};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
 pub use policy::{
@@ -21,3 +29,7 @@ pub use policy::{
     SnapshotError,
 };
 pub use rng::{Purpose, Stream, StreamKey};
+pub use wire::{
+    Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyUpdate, Refusal,
+    RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,
+};
