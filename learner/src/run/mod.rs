@@ -14,6 +14,7 @@
 
 mod checkpoint;
 pub mod dispatch;
+pub mod lease;
 mod output;
 mod progress;
 pub mod trial;
@@ -25,6 +26,9 @@ use curio_proto::{EpisodeBatch, EpisodeResult};
 
 pub use checkpoint::CheckpointError;
 pub use dispatch::{Dispatch, DispatchError, InProcess};
+pub use lease::{
+    LeaseError, LeasePool, LeaseSettings, PoolProgress, RejectReason, Rejected, ResultsOutcome, TaskShape,
+};
 pub use output::Summary;
 use trial::{Prepared, TrialError, TrialState};
 

@@ -1,0 +1,991 @@
+//! The learner's lease pool: which worker runs which episode of a round.
+//!
+//! A remote transport's [`Dispatch`](super::Dispatch) receives messages from
+//! workers, calls the pool, and sends back what the pool returns. The pool
+//! itself is a synchronous state machine: no I/O, no threads and no clock
+//! (the caller passes `now_ms`, any monotonic milliseconds), so that tests
+//! drive every interleaving.
+//!
+//! A round is one [`EpisodeBatch`]. Its episodes wait in a queue ordered by
+//! `(trial, episode)`; a worker that asks for work ([`LeasePool::request`])
+//! is granted the lowest queued episodes, one [`Lease`] per trial and
+//! iteration, up to its free capacity. A lease that passes its deadline
+//! ([`LeasePool::expire`]), or whose worker leaves, dies or is quarantined,
+//! gives its unfinished episodes back to the queue at once.
+//!
+//! # Decisions
+//!
+//! **Why results can come from anywhere.** A worker's result depends only on
+//! the episode's spec, its policy and the run's seed (design §4), so two
+//! workers that run the same episode send the same bits. Hence:
+//! - *Duplicates*: the first acceptable result of an episode wins and later
+//!   copies are dropped; which copy wins cannot change the round's results.
+//! - *Late results*: a result for a lease that has expired or been revoked
+//!   (its worker left or was declared dead) is still accepted from the
+//!   worker the lease was granted to, if the episode has no result yet; the
+//!   episode is then taken off the queue (or the newer lease's copy becomes a
+//!   duplicate). Throwing a correct result away would only cost time.
+//! - *Stale results*: results for a lease of an earlier round, for a lease
+//!   the pool never granted, for a lease whose episodes all have results, or
+//!   from an unknown or quarantined worker are dropped without penalty.
+//!
+//! **Which results are rejected (and their episode re-queued).** A result is
+//! rejected, counted against its worker, and its episode given back to the
+//! queue if the worker still held it, when:
+//! - the message's [`Results::worker_id`] is not the sender, or the sender
+//!   does not hold the lease;
+//! - it names an episode that is not in the lease (other trial, iteration or
+//!   index);
+//! - it breaks the result's shape: an action of another length than the
+//!   task's action dimension (failures may carry no action), a non-finite
+//!   action, reward or diagnostic, more than
+//!   [`MAX_DIAGNOSTICS`](curio_proto::codec::limits::MAX_DIAGNOSTICS)
+//!   diagnostics or a failure text over
+//!   [`MAX_TEXT_LEN`](curio_proto::codec::limits::MAX_TEXT_LEN) bytes;
+//! - it claims [`EpisodeFailure::UnknownPolicy`]: every lease carries the
+//!   policies its episodes name, so only a broken worker says that.
+//!
+//! **Which failures are results.** [`EpisodeFailure::Sampling`] and
+//! [`EpisodeFailure::Environment`] with a well-formed action are accepted as
+//! the episode's result: both are deterministic functions of the spec (the
+//! sampler and the simulators are pure), in-process dispatch reports the
+//! same failure, and the loop excludes such episodes from the update.
+//! Re-queueing them would fail again on every worker, forever. A worker on
+//! hardware that sees a transient fault retries on its side before reporting.
+//!
+//! **Bad workers.** Every rejected result counts against its worker; a
+//! worker with more than [`LeaseSettings::bad_results_before_quarantine`]
+//! is quarantined: its open leases go back to the queue, it is granted
+//! nothing more, its later results are dropped, and
+//! [`LeasePool::quarantine_reason`] says why (for the log line and the
+//! [`ShutdownReason::Quarantined`](curio_proto::ShutdownReason) message).
+//! Results it sent before are kept: each was checked on its own. Expiry is
+//! not a fault: a slow worker is only relieved of its episodes.
+//!
+//! **Policies travel inline.** A lease carries the snapshots its episodes
+//! name, each once ([`LeasePolicy::Inline`]). Leases cover one trial's
+//! iteration, so a REPS lease carries one snapshot whatever its size, and a
+//! LocalREPS lease one per episode, which is what the episode needs anyway.
+//! Inline leases are self-contained: a re-leased episode needs no earlier
+//! [`PolicyUpdate`](curio_proto::PolicyUpdate) to reach its new worker.
+//!
+//! **Ordering.** The queue hands out the lowest `(trial, episode)` first,
+//! and [`LeasePool::take_results`] orders results by `(trial, episode)`,
+//! the order the loop reduces them in; which worker ran what never shows.
+//!
+//! **Rounds.** Workers and their standing outlive a round:
+//! [`LeasePool::start_round`] installs the next batch once the current one
+//! is complete and its results taken. Lease ids are unique within the pool's
+//! life, so a lease of an earlier round can never be mistaken for a current
+//! one.
+//!
+//! **Unknown policies in the batch.** An episode whose spec names a policy
+//! the batch does not have cannot be leased; the pool records
+//! [`EpisodeFailure::UnknownPolicy`] for it at once, exactly what a worker
+//! running the batch in process reports.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
+use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
+use curio_proto::{
+    EpisodeBatch, EpisodeFailure, EpisodeResult, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Refusal,
+    RefusalReason, Results, Welcome, WorkerId,
+};
+use curio_worker::Env;
+
+/// An episode's place in the round's order: `(trial, episode)`.
+type Key = (u32, u64);
+
+/// How the pool leases episodes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LeaseSettings {
+    /// The run's id, written into welcomes, refusals and leases. Default
+    /// `"curio"`; a transport sets the id it publishes the run under.
+    pub run_id: String,
+    /// Milliseconds a worker has to report a lease before its unfinished
+    /// episodes go to another worker, at least 1. Default 30 000: far above
+    /// a simulated episode (well under a millisecond to a few milliseconds
+    /// on the built-in tasks) times a lease, so that a busy host is not
+    /// mistaken for a dead one; raise it for hardware, where one episode
+    /// takes seconds.
+    pub lease_deadline_ms: u64,
+    /// Most episodes granted at once to one worker, in one request and so in
+    /// one lease, from 1 to
+    /// [`MAX_EPISODES`](curio_proto::codec::limits::MAX_EPISODES). It caps
+    /// the capacity a worker is accepted with. Default 64: it spreads a
+    /// round of a few trials of 20 episodes over several workers, bounds the
+    /// work lost when a worker dies, and keeps a LocalREPS lease (a snapshot
+    /// per episode) to a few hundred kilobytes.
+    pub max_episodes_per_lease: u32,
+    /// How many bad results a worker may send; one more quarantines it.
+    /// Default 3: a glitch or two is tolerated, a broken worker is cut off
+    /// after a handful of wasted episodes. 0 quarantines at the first.
+    pub bad_results_before_quarantine: u32,
+}
+
+impl Default for LeaseSettings {
+    fn default() -> Self {
+        Self {
+            run_id: "curio".to_owned(),
+            lease_deadline_ms: 30_000,
+            max_episodes_per_lease: 64,
+            bad_results_before_quarantine: 3,
+        }
+    }
+}
+
+impl LeaseSettings {
+    /// Checks every field.
+    ///
+    /// # Errors
+    /// [`LeaseError::Setting`] naming the first bad field.
+    pub fn validate(&self) -> Result<(), LeaseError> {
+        let len = self.run_id.len() as u64;
+        if !(1..=MAX_NAME_LEN as u64).contains(&len) {
+            return Err(LeaseError::Setting {
+                field: "run_id length",
+                value: len,
+                min: 1,
+                max: MAX_NAME_LEN as u64,
+            });
+        }
+        if self.lease_deadline_ms == 0 {
+            return Err(LeaseError::Setting { field: "lease_deadline_ms", value: 0, min: 1, max: u64::MAX });
+        }
+        let max = u64::from(self.max_episodes_per_lease);
+        if !(1..=MAX_EPISODES as u64).contains(&max) {
+            return Err(LeaseError::Setting {
+                field: "max_episodes_per_lease",
+                value: max,
+                min: 1,
+                max: MAX_EPISODES as u64,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What the run's workers must run: checked against every [`Hello`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TaskShape {
+    /// The task id, e.g. `"reaching"`.
+    pub task_id: String,
+    /// Context dimension.
+    pub context_dim: u32,
+    /// Action dimension.
+    pub action_dim: u32,
+}
+
+impl TaskShape {
+    /// The shape of `env`.
+    #[must_use]
+    pub fn of(env: &dyn Env) -> Self {
+        Self {
+            task_id: env.task_id().to_owned(),
+            context_dim: env.context_dim() as u32,
+            action_dim: env.action_dim() as u32,
+        }
+    }
+}
+
+/// Why the pool cannot be built or advanced.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LeaseError {
+    /// A setting is out of range.
+    #[error("lease setting {field} is {value}, it must lie in {min}..={max}")]
+    Setting {
+        /// Which setting.
+        field: &'static str,
+        /// Its value.
+        value: u64,
+        /// Smallest accepted.
+        min: u64,
+        /// Largest accepted.
+        max: u64,
+    },
+    /// Two episodes of the batch share a trial and index.
+    #[error(
+        "the batch holds episode {episode} of trial {trial} twice; give every episode of a trial its own index"
+    )]
+    DuplicateEpisode {
+        /// Trial.
+        trial: u32,
+        /// Episode index.
+        episode: u64,
+    },
+    /// The round still has episodes without results.
+    #[error(
+        "the round is not complete: {complete} of {total} episodes have results; keep serving workers until it is"
+    )]
+    Incomplete {
+        /// Episodes with a result.
+        complete: usize,
+        /// Episodes of the round.
+        total: usize,
+    },
+}
+
+/// Why one result was rejected.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RejectReason {
+    /// The message claims to come from another worker than its sender.
+    #[error("the results claim to come from worker {claimed}, they came from another")]
+    WrongSender {
+        /// The id in the message.
+        claimed: u64,
+    },
+    /// The sender does not hold the lease.
+    #[error("lease is held by worker {holder}, not by the sender")]
+    NotHolder {
+        /// The lease's worker.
+        holder: u64,
+    },
+    /// The episode is not one of the lease's.
+    #[error("the lease has no such episode")]
+    NotInLease,
+    /// The action has the wrong length.
+    #[error("the action has {got} entries, the task's action dimension is {expected}")]
+    ActionLength {
+        /// The task's action dimension (or 0 for a failure).
+        expected: usize,
+        /// What the result carries.
+        got: usize,
+    },
+    /// A number is NaN or infinite.
+    #[error("the {field} is not finite")]
+    NonFinite {
+        /// `"action"`, `"reward"` or `"diagnostics"`.
+        field: &'static str,
+    },
+    /// Too many diagnostics.
+    #[error("the result has {got} diagnostics, at most {max} are accepted")]
+    Diagnostics {
+        /// How many.
+        got: usize,
+        /// [`MAX_DIAGNOSTICS`].
+        max: usize,
+    },
+    /// The failure message is too long.
+    #[error("the failure message is {len} bytes long, at most {max} are accepted")]
+    FailureText {
+        /// Its length.
+        len: usize,
+        /// [`MAX_TEXT_LEN`].
+        max: usize,
+    },
+    /// The worker claims a policy is missing that the lease carried.
+    #[error("the worker reports policy {0} missing, but the lease carried every policy it names")]
+    UnknownPolicy(u32),
+}
+
+/// One rejected result.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Rejected {
+    /// The result's trial.
+    pub trial: u32,
+    /// The result's iteration.
+    pub iteration: u32,
+    /// The result's episode index.
+    pub episode: u64,
+    /// Why.
+    pub reason: RejectReason,
+}
+
+/// What became of a [`Results`] message.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ResultsOutcome {
+    /// Results recorded as their episode's result.
+    pub accepted: usize,
+    /// Acceptable results of episodes that already had one, dropped.
+    pub duplicates: usize,
+    /// Results the pool has no use for (see the module docs), dropped
+    /// without penalty.
+    pub stale: usize,
+    /// Results refused, with the reasons; each counts against the worker.
+    pub rejected: Vec<Rejected>,
+    /// Set when this message got the worker quarantined: the reason.
+    pub quarantined: Option<String>,
+}
+
+/// Counters for log lines and progress bars. Episode counts are of the
+/// current round; the others add up over the pool's life.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PoolProgress {
+    /// Episodes of the round.
+    pub episodes: usize,
+    /// Of which have a result.
+    pub complete: usize,
+    /// Of which wait in the queue.
+    pub queued: usize,
+    /// Of which are out in an active lease.
+    pub leased: usize,
+    /// Active leases.
+    pub active_leases: usize,
+    /// Workers that may be granted work.
+    pub workers: usize,
+    /// Quarantined workers.
+    pub quarantined: usize,
+    /// Leases granted.
+    pub leases_granted: u64,
+    /// Leases that passed their deadline with unfinished episodes.
+    pub leases_expired: u64,
+    /// Leases taken back because their worker left, died or was quarantined.
+    pub leases_revoked: u64,
+    /// Episodes given back to the queue (expiry, revocation, rejection).
+    pub requeued: u64,
+    /// Results accepted.
+    pub accepted: u64,
+    /// Duplicate results dropped.
+    pub duplicates: u64,
+    /// Stale results dropped.
+    pub stale: u64,
+    /// Results rejected.
+    pub rejected: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+enum WorkerState {
+    Active,
+    Left,
+    Dead,
+    Quarantined(String),
+}
+
+#[derive(Debug)]
+struct Worker {
+    name: String,
+    action_dim: usize,
+    capacity: u32,
+    bad: u32,
+    state: WorkerState,
+}
+
+#[derive(Debug)]
+struct LeaseRecord {
+    worker: WorkerId,
+    trial: u32,
+    iteration: u32,
+    /// Positions in the batch of every episode granted, ascending.
+    members: Vec<usize>,
+    /// Of those, the ones this lease still holds (no result yet, not
+    /// re-queued). Empty once the lease is closed.
+    pending: BTreeSet<usize>,
+    /// `Some(deadline)` while the lease is active.
+    deadline_at: Option<u64>,
+}
+
+#[derive(Debug)]
+struct Round {
+    batch: EpisodeBatch,
+    /// Every episode's position in the batch, in result order.
+    index: BTreeMap<Key, usize>,
+    results: Vec<Option<EpisodeResult>>,
+    complete: usize,
+    queue: BTreeSet<Key>,
+    /// The active lease that holds each episode, if any.
+    holder: Vec<Option<LeaseId>>,
+    leases: BTreeMap<LeaseId, LeaseRecord>,
+}
+
+impl Round {
+    fn new(batch: EpisodeBatch) -> Result<Self, LeaseError> {
+        let n = batch.episodes.len();
+        let mut index = BTreeMap::new();
+        let mut results = vec![None; n];
+        let mut complete = 0;
+        let mut queue = BTreeSet::new();
+        for (pos, spec) in batch.episodes.iter().enumerate() {
+            let key = (spec.trial, spec.episode);
+            if index.insert(key, pos).is_some() {
+                return Err(LeaseError::DuplicateEpisode { trial: spec.trial, episode: spec.episode });
+            }
+            if (spec.policy as usize) < batch.policies.len() {
+                queue.insert(key);
+            } else {
+                results[pos] = Some(EpisodeResult {
+                    trial: spec.trial,
+                    iteration: spec.iteration,
+                    episode: spec.episode,
+                    action: Vec::new(),
+                    outcome: Err(EpisodeFailure::UnknownPolicy(spec.policy)),
+                });
+                complete += 1;
+            }
+        }
+        Ok(Self { batch, index, results, complete, queue, holder: vec![None; n], leases: BTreeMap::new() })
+    }
+
+    fn key(&self, pos: usize) -> Key {
+        let spec = &self.batch.episodes[pos];
+        (spec.trial, spec.episode)
+    }
+
+    /// Gives the lease's pending episodes back to the queue and closes it.
+    fn close(&mut self, id: LeaseId, requeued: &mut u64) {
+        let Some(lease) = self.leases.get_mut(&id) else { return };
+        lease.deadline_at = None;
+        let pending = std::mem::take(&mut lease.pending);
+        for pos in pending {
+            self.holder[pos] = None;
+            let spec = &self.batch.episodes[pos];
+            self.queue.insert((spec.trial, spec.episode));
+            *requeued += 1;
+        }
+    }
+
+    /// Removes `pos` from the lease that holds it; closes that lease if it
+    /// holds nothing more.
+    fn release(&mut self, pos: usize) {
+        if let Some(id) = self.holder[pos].take()
+            && let Some(lease) = self.leases.get_mut(&id)
+        {
+            lease.pending.remove(&pos);
+            if lease.pending.is_empty() {
+                lease.deadline_at = None;
+            }
+        }
+    }
+}
+
+/// The lease pool of a run: its workers and the current round's episodes.
+/// See the module docs for what it decides and why.
+#[derive(Debug)]
+pub struct LeasePool {
+    settings: LeaseSettings,
+    workers: BTreeMap<WorkerId, Worker>,
+    next_worker: u64,
+    next_lease: u64,
+    round: Round,
+    counters: PoolProgress,
+}
+
+impl LeasePool {
+    /// A pool whose first round is `batch`.
+    ///
+    /// # Errors
+    /// [`LeaseError::Setting`] for bad settings,
+    /// [`LeaseError::DuplicateEpisode`] if two episodes share
+    /// `(trial, episode)`.
+    pub fn new(batch: EpisodeBatch, settings: LeaseSettings) -> Result<Self, LeaseError> {
+        settings.validate()?;
+        let round = Round::new(batch)?;
+        let pool = Self {
+            settings,
+            workers: BTreeMap::new(),
+            next_worker: 1,
+            next_lease: 1,
+            round,
+            counters: PoolProgress::default(),
+        };
+        pool.debug_check();
+        Ok(pool)
+    }
+
+    /// The settings.
+    #[must_use]
+    pub fn settings(&self) -> &LeaseSettings {
+        &self.settings
+    }
+
+    /// Replaces the current round, which must be complete (its results
+    /// taken or not), by `batch`. Workers keep their ids and standing.
+    ///
+    /// # Errors
+    /// [`LeaseError::Incomplete`] if the current round is not done (nothing
+    /// changes), [`LeaseError::DuplicateEpisode`] as in [`new`](Self::new).
+    pub fn start_round(&mut self, batch: EpisodeBatch) -> Result<(), LeaseError> {
+        self.incomplete()?;
+        self.round = Round::new(batch)?;
+        self.debug_check();
+        Ok(())
+    }
+
+    /// Admits a worker whose [`Hello`] fits `expected`, or refuses it with
+    /// every mismatch.
+    ///
+    /// # Errors
+    /// A [`Refusal`] listing each reason: protocol version, task id, context
+    /// and action dimension, and a capacity of zero.
+    pub fn hello(&mut self, hello: &Hello, expected: &TaskShape) -> Result<Welcome, Refusal> {
+        let mut reasons = Vec::new();
+        if !(MIN_SUPPORTED..=PROTOCOL_VERSION).contains(&hello.protocol_version) {
+            reasons.push(RefusalReason::ProtocolVersion {
+                expected: PROTOCOL_VERSION,
+                actual: hello.protocol_version,
+            });
+        }
+        if hello.task_id != expected.task_id {
+            reasons.push(RefusalReason::TaskId {
+                expected: expected.task_id.clone(),
+                actual: truncated(&hello.task_id, MAX_NAME_LEN),
+            });
+        }
+        if hello.context_dim != expected.context_dim {
+            reasons.push(RefusalReason::ContextDim {
+                expected: expected.context_dim,
+                actual: hello.context_dim,
+            });
+        }
+        if hello.action_dim != expected.action_dim {
+            reasons
+                .push(RefusalReason::ActionDim { expected: expected.action_dim, actual: hello.action_dim });
+        }
+        if hello.capacity == 0 {
+            reasons.push(RefusalReason::Other(
+                "the worker announced a capacity of 0 episodes; announce at least 1".to_owned(),
+            ));
+        }
+        if !reasons.is_empty() {
+            return Err(Refusal { run_id: self.settings.run_id.clone(), reasons });
+        }
+        let worker_id = WorkerId(self.next_worker);
+        self.next_worker += 1;
+        let capacity = hello.capacity.min(self.settings.max_episodes_per_lease);
+        self.workers.insert(
+            worker_id,
+            Worker {
+                name: truncated(&hello.worker_name, MAX_NAME_LEN),
+                action_dim: expected.action_dim as usize,
+                capacity,
+                bad: 0,
+                state: WorkerState::Active,
+            },
+        );
+        Ok(Welcome { run_id: self.settings.run_id.clone(), worker_id, accepted_capacity: capacity })
+    }
+
+    /// The worker left (it said so); its active leases go back to the queue
+    /// at once. Returns those leases.
+    pub fn leave(&mut self, worker: WorkerId) -> Vec<LeaseId> {
+        self.retire(worker, WorkerState::Left)
+    }
+
+    /// The worker is gone (the transport lost it); its active leases go back
+    /// to the queue at once. Returns those leases.
+    pub fn dead(&mut self, worker: WorkerId) -> Vec<LeaseId> {
+        self.retire(worker, WorkerState::Dead)
+    }
+
+    fn retire(&mut self, worker: WorkerId, state: WorkerState) -> Vec<LeaseId> {
+        match self.workers.get_mut(&worker) {
+            Some(w) if w.state == WorkerState::Active => w.state = state,
+            _ => return Vec::new(),
+        }
+        let revoked = self.revoke_all(worker);
+        self.debug_check();
+        revoked
+    }
+
+    fn revoke_all(&mut self, worker: WorkerId) -> Vec<LeaseId> {
+        let ids: Vec<LeaseId> = self
+            .round
+            .leases
+            .iter()
+            .filter(|(_, l)| l.worker == worker && l.deadline_at.is_some())
+            .map(|(id, _)| *id)
+            .collect();
+        for id in &ids {
+            self.round.close(*id, &mut self.counters.requeued);
+            self.counters.leases_revoked += 1;
+        }
+        ids
+    }
+
+    /// A worker asks for up to `max_episodes` episodes at `now_ms`.
+    ///
+    /// Grants the lowest queued `(trial, episode)`s, at most the worker's
+    /// accepted capacity minus what it still holds, as one lease per trial
+    /// and iteration, each due `lease_deadline_ms` after `now_ms`. Empty
+    /// when the queue is, or the worker is unknown, gone or quarantined.
+    pub fn request(&mut self, worker: WorkerId, max_episodes: u32, now_ms: u64) -> Vec<Lease> {
+        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active) else {
+            return Vec::new();
+        };
+        let held: usize = self
+            .round
+            .leases
+            .values()
+            .filter(|l| l.worker == worker && l.deadline_at.is_some())
+            .map(|l| l.pending.len())
+            .sum();
+        let n = (max_episodes.min(w.capacity) as usize).saturating_sub(held);
+        let mut groups: Vec<((u32, u32), Vec<Key>)> = Vec::new();
+        for key in self.round.queue.iter().take(n) {
+            let spec = &self.round.batch.episodes[self.round.index[key]];
+            let group = (spec.trial, spec.iteration);
+            match groups.last_mut() {
+                Some((g, keys)) if *g == group => keys.push(*key),
+                _ => groups.push((group, vec![*key])),
+            }
+        }
+        let leases: Vec<Lease> = groups
+            .into_iter()
+            .map(|((trial, iteration), keys)| self.grant(worker, trial, iteration, &keys, now_ms))
+            .collect();
+        self.debug_check();
+        leases
+    }
+
+    fn grant(&mut self, worker: WorkerId, trial: u32, iteration: u32, keys: &[Key], now_ms: u64) -> Lease {
+        let lease_id = LeaseId(self.next_lease);
+        self.next_lease += 1;
+        self.counters.leases_granted += 1;
+        let round = &mut self.round;
+        let mut policy_of: Vec<(u32, u32)> = Vec::new();
+        let mut policies = Vec::new();
+        let mut episodes = Vec::with_capacity(keys.len());
+        let mut members = Vec::with_capacity(keys.len());
+        for key in keys {
+            let pos = round.index[key];
+            round.queue.remove(key);
+            round.holder[pos] = Some(lease_id);
+            members.push(pos);
+            let spec = &round.batch.episodes[pos];
+            let policy = match policy_of.iter().find(|(b, _)| *b == spec.policy) {
+                Some(&(_, l)) => l,
+                None => {
+                    let l = policies.len() as u32;
+                    policies.push(LeasePolicy::Inline(round.batch.policies[spec.policy as usize].clone()));
+                    policy_of.push((spec.policy, l));
+                    l
+                }
+            };
+            episodes.push(LeasedEpisode {
+                episode: spec.episode,
+                context: spec.context.clone(),
+                policy,
+                mode: spec.mode,
+            });
+        }
+        let deadline_ms = self.settings.lease_deadline_ms;
+        let pending = members.iter().copied().collect();
+        members.sort_unstable();
+        round.leases.insert(
+            lease_id,
+            LeaseRecord {
+                worker,
+                trial,
+                iteration,
+                members,
+                pending,
+                deadline_at: Some(now_ms.saturating_add(deadline_ms)),
+            },
+        );
+        Lease {
+            lease_id,
+            run_id: self.settings.run_id.clone(),
+            seed: round.batch.seed,
+            trial,
+            iteration,
+            policies,
+            episodes,
+            deadline_ms,
+        }
+    }
+
+    /// Takes back every active lease whose deadline is at or before `now_ms`:
+    /// its unfinished episodes go back to the queue. The worker is not
+    /// penalised, and its late results are still accepted (module docs).
+    /// Returns the expired leases, in id order.
+    pub fn expire(&mut self, now_ms: u64) -> Vec<LeaseId> {
+        let ids: Vec<LeaseId> = self
+            .round
+            .leases
+            .iter()
+            .filter(|(_, l)| l.deadline_at.is_some_and(|d| d <= now_ms))
+            .map(|(id, _)| *id)
+            .collect();
+        for id in &ids {
+            self.round.close(*id, &mut self.counters.requeued);
+            self.counters.leases_expired += 1;
+        }
+        self.debug_check();
+        ids
+    }
+
+    /// Handles a [`Results`] message that arrived from `worker` (the
+    /// transport's idea of the sender, not the message's claim).
+    pub fn results(&mut self, worker: WorkerId, msg: &Results) -> ResultsOutcome {
+        let mut out = ResultsOutcome::default();
+        self.handle_results(worker, msg, &mut out);
+        self.counters.accepted += out.accepted as u64;
+        self.counters.duplicates += out.duplicates as u64;
+        self.counters.stale += out.stale as u64;
+        self.counters.rejected += out.rejected.len() as u64;
+        self.debug_check();
+        out
+    }
+
+    fn handle_results(&mut self, worker: WorkerId, msg: &Results, out: &mut ResultsOutcome) {
+        let n = msg.results.len();
+        let Some(w) = self.workers.get(&worker) else {
+            out.stale = n;
+            return;
+        };
+        if matches!(w.state, WorkerState::Quarantined(_)) {
+            out.stale = n;
+            return;
+        }
+        let action_dim = w.action_dim;
+        let lease = self.round.leases.get(&msg.lease_id);
+        let whole_message = if msg.worker_id != worker {
+            Some(RejectReason::WrongSender { claimed: msg.worker_id.0 })
+        } else {
+            match lease {
+                None => {
+                    out.stale = n;
+                    return;
+                }
+                Some(l) if l.worker != worker => Some(RejectReason::NotHolder { holder: l.worker.0 }),
+                Some(l) if l.members.iter().all(|&p| self.round.results[p].is_some()) => {
+                    out.stale = n;
+                    return;
+                }
+                Some(_) => None,
+            }
+        };
+        for (i, r) in msg.results.iter().enumerate() {
+            let verdict = match &whole_message {
+                Some(reason) => Err((None, reason.clone())),
+                None => self.check(msg.lease_id, r, action_dim),
+            };
+            match verdict {
+                Ok(pos) if self.round.results[pos].is_some() => out.duplicates += 1,
+                Ok(pos) => {
+                    self.round.release(pos);
+                    self.round.queue.remove(&self.round.key(pos));
+                    self.round.results[pos] = Some(r.clone());
+                    self.round.complete += 1;
+                    out.accepted += 1;
+                }
+                Err((pos, reason)) => {
+                    if let Some(pos) = pos
+                        && self.round.holder[pos] == Some(msg.lease_id)
+                    {
+                        self.round.release(pos);
+                        self.round.queue.insert(self.round.key(pos));
+                        self.counters.requeued += 1;
+                    }
+                    out.rejected.push(Rejected {
+                        trial: r.trial,
+                        iteration: r.iteration,
+                        episode: r.episode,
+                        reason: reason.clone(),
+                    });
+                    if let Some(why) = self.penalise(worker, &reason) {
+                        out.quarantined = Some(why);
+                        out.stale += n - i - 1;
+                        return;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The result's position in the batch if it is acceptable for `lease`;
+    /// else why not (with the position if it is the lease's episode).
+    fn check(
+        &self,
+        lease: LeaseId,
+        r: &EpisodeResult,
+        action_dim: usize,
+    ) -> Result<usize, (Option<usize>, RejectReason)> {
+        let l = &self.round.leases[&lease];
+        let pos = self
+            .round
+            .index
+            .get(&(r.trial, r.episode))
+            .copied()
+            .filter(|p| {
+                r.trial == l.trial && r.iteration == l.iteration && l.members.binary_search(p).is_ok()
+            })
+            .ok_or((None, RejectReason::NotInLease))?;
+        shape(r, action_dim).map_err(|reason| (Some(pos), reason))?;
+        Ok(pos)
+    }
+
+    /// Counts a bad result; quarantines the worker past the tolerance and
+    /// returns the reason then.
+    fn penalise(&mut self, worker: WorkerId, reason: &RejectReason) -> Option<String> {
+        let tolerated = self.settings.bad_results_before_quarantine;
+        let w = self.workers.get_mut(&worker)?;
+        w.bad += 1;
+        if w.bad <= tolerated || matches!(w.state, WorkerState::Quarantined(_)) {
+            return None;
+        }
+        let why = format!(
+            "worker {} ({}) sent {} bad results, more than the {tolerated} tolerated; the last: {reason}",
+            worker.0, w.name, w.bad
+        );
+        w.state = WorkerState::Quarantined(why.clone());
+        self.revoke_all(worker);
+        Some(why)
+    }
+
+    /// Why the worker was quarantined, if it was.
+    #[must_use]
+    pub fn quarantine_reason(&self, worker: WorkerId) -> Option<&str> {
+        match &self.workers.get(&worker)?.state {
+            WorkerState::Quarantined(why) => Some(why),
+            _ => None,
+        }
+    }
+
+    /// Whether every episode of the round has its result.
+    #[must_use]
+    pub fn is_complete(&self) -> bool {
+        self.round.complete == self.round.results.len()
+    }
+
+    fn incomplete(&self) -> Result<(), LeaseError> {
+        if self.is_complete() {
+            Ok(())
+        } else {
+            Err(LeaseError::Incomplete { complete: self.round.complete, total: self.round.results.len() })
+        }
+    }
+
+    /// Counters for logs.
+    #[must_use]
+    pub fn progress(&self) -> PoolProgress {
+        let round = &self.round;
+        let active = round.leases.values().filter(|l| l.deadline_at.is_some());
+        PoolProgress {
+            episodes: round.results.len(),
+            complete: round.complete,
+            queued: round.queue.len(),
+            leased: active.clone().map(|l| l.pending.len()).sum(),
+            active_leases: active.count(),
+            workers: self.workers.values().filter(|w| w.state == WorkerState::Active).count(),
+            quarantined: self
+                .workers
+                .values()
+                .filter(|w| matches!(w.state, WorkerState::Quarantined(_)))
+                .count(),
+            ..self.counters
+        }
+    }
+
+    /// The round's results, one per episode, ordered by `(trial, episode)`.
+    /// The pool is left with an empty, complete round, ready for
+    /// [`start_round`](Self::start_round); results for the old round's
+    /// leases are stale from now on.
+    ///
+    /// # Errors
+    /// [`LeaseError::Incomplete`] (and nothing changes) if an episode has no
+    /// result yet.
+    pub fn take_results(&mut self) -> Result<Vec<EpisodeResult>, LeaseError> {
+        self.incomplete()?;
+        let seed = self.round.batch.seed;
+        let round = std::mem::replace(
+            &mut self.round,
+            Round::new(EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() })
+                .expect("an empty batch is valid"),
+        );
+        let mut results = round.results;
+        Ok(round.index.into_values().map(|pos| results[pos].take().expect("a complete round")).collect())
+    }
+
+    /// [`take_results`](Self::take_results), consuming the pool.
+    ///
+    /// # Errors
+    /// [`LeaseError::Incomplete`] if an episode has no result yet.
+    pub fn into_results(mut self) -> Result<Vec<EpisodeResult>, LeaseError> {
+        self.take_results()
+    }
+
+    fn debug_check(&self) {
+        if cfg!(debug_assertions)
+            && let Err(e) = self.check_invariants()
+        {
+            panic!("lease pool invariant broken: {e}");
+        }
+    }
+
+    /// The pool's bookkeeping agrees with itself: every episode without a
+    /// result is either queued or held by exactly one active lease, and
+    /// nothing else is; counts match. Checked after every change in debug
+    /// builds, so that every test checks it.
+    fn check_invariants(&self) -> Result<(), String> {
+        let r = &self.round;
+        let done = r.results.iter().filter(|x| x.is_some()).count();
+        if done != r.complete {
+            return Err(format!("{done} results recorded, {} counted", r.complete));
+        }
+        let mut held = vec![0usize; r.results.len()];
+        for (id, l) in &r.leases {
+            if l.deadline_at.is_none() && !l.pending.is_empty() {
+                return Err(format!("closed lease {} holds episodes", id.0));
+            }
+            if l.deadline_at.is_some() && l.pending.is_empty() {
+                return Err(format!("active lease {} holds nothing", id.0));
+            }
+            for &pos in &l.pending {
+                held[pos] += 1;
+                if r.holder[pos] != Some(*id) {
+                    return Err(format!("lease {} holds position {pos} unrecorded", id.0));
+                }
+            }
+        }
+        for (key, &pos) in &r.index {
+            let queued = r.queue.contains(key);
+            let has_result = r.results[pos].is_some();
+            let places = usize::from(queued) + held[pos] + usize::from(has_result);
+            if places != 1 || (held[pos] == 0) != r.holder[pos].is_none() {
+                return Err(format!(
+                    "episode {key:?}: queued {queued}, held {} times, result {has_result}",
+                    held[pos]
+                ));
+            }
+        }
+        if r.queue.len() > r.index.len() {
+            return Err("the queue holds unknown episodes".to_owned());
+        }
+        Ok(())
+    }
+}
+
+/// Checks a result's shape on its own (module docs).
+fn shape(r: &EpisodeResult, action_dim: usize) -> Result<(), RejectReason> {
+    let may_be_empty = r.outcome.is_err();
+    if r.action.len() != action_dim && !(may_be_empty && r.action.is_empty()) {
+        return Err(RejectReason::ActionLength { expected: action_dim, got: r.action.len() });
+    }
+    if r.action.iter().any(|x| !x.is_finite()) {
+        return Err(RejectReason::NonFinite { field: "action" });
+    }
+    match &r.outcome {
+        Ok(o) => {
+            if !o.reward.is_finite() {
+                return Err(RejectReason::NonFinite { field: "reward" });
+            }
+            if o.diagnostics.len() > MAX_DIAGNOSTICS {
+                return Err(RejectReason::Diagnostics { got: o.diagnostics.len(), max: MAX_DIAGNOSTICS });
+            }
+            if o.diagnostics.iter().any(|x| !x.is_finite()) {
+                return Err(RejectReason::NonFinite { field: "diagnostics" });
+            }
+            Ok(())
+        }
+        Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s)) if s.len() > MAX_TEXT_LEN => {
+            Err(RejectReason::FailureText { len: s.len(), max: MAX_TEXT_LEN })
+        }
+        Err(EpisodeFailure::UnknownPolicy(p)) => Err(RejectReason::UnknownPolicy(*p)),
+        Err(_) => Ok(()),
+    }
+}
+
+/// `s` cut to at most `max` bytes at a character boundary.
+fn truncated(s: &str, max: usize) -> String {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    s[..end].to_owned()
+}
+
+#[cfg(test)]
+mod tests;

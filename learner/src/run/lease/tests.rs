@@ -1,0 +1,432 @@
+use curio_proto::{ActionMode, EpisodeSpec, GaussianSnapshot, LeasePolicy, PolicySnapshot, Results};
+use curio_worker::{EpisodeRunner, make_env};
+
+use super::*;
+
+fn gaussian(shift: f64) -> PolicySnapshot {
+    PolicySnapshot::Gaussian(GaussianSnapshot {
+        mean: vec![0.1 + shift, -0.2, 0.3],
+        chol: vec![0.4, 0.0, 0.0, 0.1, 0.3, 0.0, 0.0, 0.0, 0.2],
+    })
+}
+
+/// `trials` trials of `episodes` toy episodes each, at iteration 3; trial t
+/// uses policy t, the last episode of each trial runs the mean.
+fn batch(trials: u32, episodes: u64) -> EpisodeBatch {
+    let mut specs = Vec::new();
+    for trial in 0..trials {
+        for episode in 0..episodes {
+            specs.push(EpisodeSpec {
+                trial,
+                iteration: 3,
+                episode,
+                context: vec![0.1 * episode as f64 - 0.5, 0.2 * f64::from(trial) - 0.3],
+                policy: trial,
+                mode: if episode + 1 == episodes { ActionMode::Mean } else { ActionMode::Sample },
+            });
+        }
+    }
+    EpisodeBatch {
+        seed: 11,
+        policies: (0..trials).map(|t| gaussian(0.1 * f64::from(t))).collect(),
+        episodes: specs,
+    }
+}
+
+/// What running the batch in process gives, ordered by `(trial, episode)`.
+fn reference(b: &EpisodeBatch) -> Vec<EpisodeResult> {
+    let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+    let mut out = runner.run(b, &b.episodes);
+    out.sort_by_key(|r| (r.trial, r.episode));
+    out
+}
+
+fn shape() -> TaskShape {
+    TaskShape::of(make_env("toy").unwrap().as_ref())
+}
+
+fn hello(capacity: u32) -> Hello {
+    Hello {
+        protocol_version: PROTOCOL_VERSION,
+        worker_name: "host-a".to_owned(),
+        task_id: "toy".to_owned(),
+        context_dim: 2,
+        action_dim: 3,
+        capacity,
+        hardware: false,
+    }
+}
+
+fn join(pool: &mut LeasePool, capacity: u32) -> WorkerId {
+    pool.hello(&hello(capacity), &shape()).unwrap().worker_id
+}
+
+/// The correct results of a lease's episodes, looked up in the reference.
+fn correct(reference: &[EpisodeResult], lease: &Lease) -> Vec<EpisodeResult> {
+    lease
+        .episodes
+        .iter()
+        .map(|e| reference.iter().find(|r| r.trial == lease.trial && r.episode == e.episode).unwrap().clone())
+        .collect()
+}
+
+fn msg(worker: WorkerId, lease: &Lease, results: Vec<EpisodeResult>) -> Results {
+    Results { worker_id: worker, lease_id: lease.lease_id, results }
+}
+
+fn pool(b: &EpisodeBatch, settings: LeaseSettings) -> LeasePool {
+    LeasePool::new(b.clone(), settings).unwrap()
+}
+
+#[test]
+fn settings_are_validated() {
+    assert_eq!(LeaseSettings::default().validate(), Ok(()));
+    let bad = [
+        LeaseSettings { run_id: String::new(), ..LeaseSettings::default() },
+        LeaseSettings { lease_deadline_ms: 0, ..LeaseSettings::default() },
+        LeaseSettings { max_episodes_per_lease: 0, ..LeaseSettings::default() },
+        LeaseSettings { max_episodes_per_lease: MAX_EPISODES as u32 + 1, ..LeaseSettings::default() },
+    ];
+    for s in bad {
+        let err = LeasePool::new(batch(1, 2), s).unwrap_err();
+        assert!(matches!(err, LeaseError::Setting { .. }), "{err}");
+    }
+}
+
+#[test]
+fn a_batch_with_a_repeated_episode_is_refused() {
+    let mut b = batch(1, 3);
+    b.episodes[2].episode = 0;
+    let err = LeasePool::new(b, LeaseSettings::default()).unwrap_err();
+    assert_eq!(err, LeaseError::DuplicateEpisode { trial: 0, episode: 0 });
+}
+
+#[test]
+fn a_mismatched_worker_is_refused_with_every_reason() {
+    let mut pool = pool(&batch(1, 2), LeaseSettings { run_id: "r1".to_owned(), ..LeaseSettings::default() });
+    let wrong = Hello {
+        protocol_version: PROTOCOL_VERSION + 1,
+        task_id: "reaching".to_owned(),
+        context_dim: 3,
+        action_dim: 20,
+        capacity: 0,
+        ..hello(1)
+    };
+    let refusal = pool.hello(&wrong, &shape()).unwrap_err();
+    assert_eq!(refusal.run_id, "r1");
+    assert_eq!(
+        refusal.reasons[..4],
+        [
+            RefusalReason::ProtocolVersion { expected: PROTOCOL_VERSION, actual: PROTOCOL_VERSION + 1 },
+            RefusalReason::TaskId { expected: "toy".to_owned(), actual: "reaching".to_owned() },
+            RefusalReason::ContextDim { expected: 2, actual: 3 },
+            RefusalReason::ActionDim { expected: 3, actual: 20 },
+        ]
+    );
+    assert!(matches!(&refusal.reasons[4], RefusalReason::Other(s) if s.contains("capacity")));
+    assert_eq!(refusal.reasons.len(), 5);
+    // One mismatch, one reason.
+    let refusal = pool.hello(&Hello { action_dim: 2, ..hello(4) }, &shape()).unwrap_err();
+    assert_eq!(refusal.reasons, [RefusalReason::ActionDim { expected: 3, actual: 2 }]);
+    assert_eq!(pool.progress().workers, 0);
+
+    let welcome = pool.hello(&hello(1000), &shape()).unwrap();
+    assert_eq!(welcome.run_id, "r1");
+    assert_eq!(welcome.accepted_capacity, 64, "capped at max_episodes_per_lease");
+    let other = pool.hello(&hello(2), &shape()).unwrap();
+    assert_ne!(other.worker_id, welcome.worker_id);
+    assert_eq!(other.accepted_capacity, 2);
+}
+
+#[test]
+fn requests_grant_the_lowest_episodes_one_lease_per_trial_up_to_free_capacity() {
+    let b = batch(2, 5);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 500, ..LeaseSettings::default() });
+    let w = join(&mut pool, 8);
+    let leases = pool.request(w, 100, 10);
+    assert_eq!(leases.len(), 2);
+    assert_eq!((leases[0].trial, leases[0].iteration, leases[0].seed), (0, 3, 11));
+    assert_eq!(leases[0].episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 1, 2, 3, 4]);
+    assert_eq!(leases[1].trial, 1);
+    assert_eq!(leases[1].episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 1, 2]);
+    for (l, t) in leases.iter().zip([0, 1]) {
+        assert_eq!(l.deadline_ms, 500);
+        assert_eq!(l.policies, [LeasePolicy::Inline(b.policies[t].clone())], "one inline snapshot per lease");
+        assert!(l.episodes.iter().all(|e| e.policy == 0));
+    }
+    assert_eq!(leases[0].episodes[4].mode, ActionMode::Mean);
+    assert!(pool.request(w, 8, 11).is_empty(), "the worker's capacity is in use");
+    let p = pool.progress();
+    assert_eq!((p.queued, p.leased, p.active_leases, p.complete), (2, 8, 2, 0));
+
+    let out = pool.results(w, &msg(w, &leases[1], correct(&reference, &leases[1])));
+    assert_eq!(out, ResultsOutcome { accepted: 3, ..ResultsOutcome::default() });
+    let more = pool.request(w, 8, 12);
+    assert_eq!(more.len(), 1);
+    assert_eq!(more[0].episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [3, 4]);
+    assert!(!pool.is_complete());
+    assert!(matches!(pool.take_results(), Err(LeaseError::Incomplete { complete: 3, total: 10 })));
+    for l in [&leases[0], &more[0]] {
+        assert_eq!(pool.results(w, &msg(w, l, correct(&reference, l))).accepted, l.episodes.len());
+    }
+    assert!(pool.is_complete());
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn an_expired_lease_is_re_leased_and_its_late_result_still_counts_once() {
+    let b = batch(1, 4);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 100, ..LeaseSettings::default() });
+    let slow = join(&mut pool, 4);
+    let fast = join(&mut pool, 4);
+    let first = pool.request(slow, 4, 0).remove(0);
+    assert!(pool.expire(99).is_empty(), "not yet due");
+    assert_eq!(pool.expire(100), [first.lease_id]);
+    assert!(pool.expire(1000).is_empty(), "expires once");
+    let second = pool.request(fast, 2, 100).remove(0);
+    assert_eq!(second.episodes, first.episodes[..2]);
+
+    // The slow worker's late results: all four count, the fast worker's
+    // copies of episodes 0 and 1 are duplicates.
+    let late = pool.results(slow, &msg(slow, &first, correct(&reference, &first)));
+    assert_eq!(late, ResultsOutcome { accepted: 4, ..ResultsOutcome::default() });
+    assert!(pool.is_complete(), "the late results took episodes 2 and 3 off the queue");
+    let dup = pool.results(fast, &msg(fast, &second, correct(&reference, &second)));
+    assert_eq!(dup.stale, 2, "every episode of the lease is finished");
+    let p = pool.progress();
+    assert_eq!((p.leases_expired, p.requeued, p.accepted, p.rejected), (1, 4, 4, 0));
+    assert_eq!((p.active_leases, p.leased, p.queued), (0, 0, 0));
+    assert!(pool.quarantine_reason(slow).is_none(), "expiry is no fault");
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn duplicates_within_a_live_lease_are_dropped_and_the_first_wins() {
+    let b = batch(1, 3);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 10, ..LeaseSettings::default() });
+    let a = join(&mut pool, 3);
+    let c = join(&mut pool, 3);
+    let la = pool.request(a, 3, 0).remove(0);
+    pool.expire(10);
+    let lc = pool.request(c, 3, 10).remove(0);
+    let part = correct(&reference, &lc)[..1].to_vec();
+    assert_eq!(pool.results(c, &msg(c, &lc, part.clone())).accepted, 1);
+    let twice = pool.results(c, &msg(c, &lc, [part.clone(), part].concat()));
+    assert_eq!(twice, ResultsOutcome { duplicates: 2, ..ResultsOutcome::default() });
+    let late = pool.results(a, &msg(a, &la, correct(&reference, &la)));
+    assert_eq!(late, ResultsOutcome { accepted: 2, duplicates: 1, ..ResultsOutcome::default() });
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn a_dead_or_departed_worker_s_leases_go_back_at_once() {
+    let b = batch(2, 3);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings::default());
+    let doomed = join(&mut pool, 4);
+    let leaver = join(&mut pool, 2);
+    let other = join(&mut pool, 6);
+    let lost = pool.request(doomed, 4, 0);
+    let gone = pool.request(leaver, 2, 0);
+    // The dead worker reported one episode before it died.
+    let first = correct(&reference, &lost[0])[..1].to_vec();
+    assert_eq!(pool.results(doomed, &msg(doomed, &lost[0], first)).accepted, 1);
+    assert_eq!(pool.dead(doomed), lost.iter().map(|l| l.lease_id).collect::<Vec<_>>());
+    assert_eq!(pool.leave(leaver), [gone[0].lease_id]);
+    assert!(pool.dead(doomed).is_empty(), "already gone");
+    assert!(pool.request(doomed, 4, 1).is_empty() && pool.request(leaver, 4, 1).is_empty());
+    let p = pool.progress();
+    assert_eq!((p.workers, p.queued, p.complete, p.leases_revoked), (1, 5, 1, 3));
+    let again = pool.request(other, 6, 1);
+    let episodes: Vec<(u32, u64)> =
+        again.iter().flat_map(|l| l.episodes.iter().map(move |e| (l.trial, e.episode))).collect();
+    assert_eq!(episodes, [(0, 1), (0, 2), (1, 0), (1, 1), (1, 2)], "all but the reported one");
+    for l in &again {
+        assert_eq!(pool.results(other, &msg(other, l, correct(&reference, l))).accepted, l.episodes.len());
+    }
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn bad_results_are_rejected_with_a_reason_and_their_episode_re_queued() {
+    let b = batch(1, 8);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { bad_results_before_quarantine: 100, ..LeaseSettings::default() });
+    let w = join(&mut pool, 8);
+    let other = join(&mut pool, 8);
+    let lease = pool.request(w, 8, 0).remove(0);
+    let good = correct(&reference, &lease);
+    let mut bad = good.clone();
+    if let Ok(o) = &mut bad[0].outcome {
+        o.reward = f64::NAN;
+    }
+    bad[1].action.pop();
+    bad[2].action[0] = f64::INFINITY;
+    bad[3].outcome = Err(EpisodeFailure::UnknownPolicy(0));
+    bad[4].episode = 99;
+    bad[5].iteration = 4;
+    if let Ok(o) = &mut bad[6].outcome {
+        o.diagnostics[0] = f64::NAN;
+    }
+    let out = pool.results(w, &msg(w, &lease, bad[..7].to_vec()));
+    let reasons: Vec<RejectReason> = out.rejected.iter().map(|r| r.reason.clone()).collect();
+    assert_eq!(
+        reasons,
+        [
+            RejectReason::NonFinite { field: "reward" },
+            RejectReason::ActionLength { expected: 3, got: 2 },
+            RejectReason::NonFinite { field: "action" },
+            RejectReason::UnknownPolicy(0),
+            RejectReason::NotInLease,
+            RejectReason::NotInLease,
+            RejectReason::NonFinite { field: "diagnostics" },
+        ]
+    );
+    assert_eq!(out.rejected[4].episode, 99);
+    assert_eq!(out.accepted, 0);
+    // Episodes 0, 1, 2, 3 and 6 went back to the queue; 4 and 5 are still
+    // the worker's (their results named other episodes).
+    let p = pool.progress();
+    assert_eq!((p.queued, p.leased, p.rejected), (5, 3, 7));
+    let re = pool.request(other, 8, 1).remove(0);
+    assert_eq!(re.episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 1, 2, 3, 6]);
+
+    // Someone else's lease, or a forged sender id: rejected, nothing moves.
+    let foreign = pool.results(other, &msg(other, &lease, good[4..6].to_vec()));
+    assert_eq!(foreign.rejected[0].reason, RejectReason::NotHolder { holder: w.0 });
+    let forged = pool.results(other, &msg(w, &lease, good[4..6].to_vec()));
+    assert_eq!(forged.rejected[1].reason, RejectReason::WrongSender { claimed: w.0 });
+    assert_eq!(pool.progress().leased, 8);
+
+    assert_eq!(pool.results(w, &msg(w, &lease, good[4..].to_vec())).accepted, 4);
+    let rest = pool.results(other, &msg(other, &re, correct(&reference, &re)));
+    assert_eq!(rest.accepted, 4, "episode 6 already came back from the first worker");
+    assert_eq!(rest.duplicates, 1);
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn failures_that_depend_only_on_the_spec_are_results() {
+    let b = batch(1, 2);
+    let mut pool = pool(&b, LeaseSettings { bad_results_before_quarantine: 0, ..LeaseSettings::default() });
+    let w = join(&mut pool, 2);
+    let lease = pool.request(w, 2, 0).remove(0);
+    let failed = |episode: u64, action: Vec<f64>, failure: EpisodeFailure| EpisodeResult {
+        trial: 0,
+        iteration: 3,
+        episode,
+        action,
+        outcome: Err(failure),
+    };
+    let results = vec![
+        failed(0, vec![0.0, 5.0, 0.0], EpisodeFailure::Environment("action outside the box".to_owned())),
+        failed(1, Vec::new(), EpisodeFailure::Sampling("singular covariance".to_owned())),
+    ];
+    let out = pool.results(w, &msg(w, &lease, results.clone()));
+    assert_eq!(out, ResultsOutcome { accepted: 2, ..ResultsOutcome::default() });
+    assert_eq!(pool.into_results().unwrap(), results);
+}
+
+#[test]
+fn more_than_n_bad_results_quarantine_the_worker_and_re_lease_its_episodes() {
+    let b = batch(2, 4);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { bad_results_before_quarantine: 2, ..LeaseSettings::default() });
+    let bad = join(&mut pool, 8);
+    let good = join(&mut pool, 8);
+    let leases = pool.request(bad, 8, 0);
+    let mut garbage = correct(&reference, &leases[0]);
+    for r in &mut garbage {
+        r.action.push(0.0);
+    }
+    let out = pool.results(bad, &msg(bad, &leases[0], garbage[..2].to_vec()));
+    assert_eq!((out.rejected.len(), out.quarantined.clone()), (2, None), "two are tolerated");
+    let out = pool.results(bad, &msg(bad, &leases[0], garbage[2..].to_vec()));
+    assert_eq!(out.rejected.len(), 1);
+    assert_eq!(out.stale, 1, "the rest of the message is dropped");
+    let why = out.quarantined.expect("the third bad result quarantines");
+    assert!(why.contains("3 bad results") && why.contains("more than the 2 tolerated"), "{why}");
+    assert_eq!(pool.quarantine_reason(bad), Some(why.as_str()));
+    assert!(pool.request(bad, 8, 1).is_empty());
+    let p = pool.progress();
+    assert_eq!((p.quarantined, p.workers, p.queued, p.leased, p.leases_revoked), (1, 1, 8, 0, 2));
+    // Its later results, good or not, are dropped without effect.
+    let late = pool.results(bad, &msg(bad, &leases[1], correct(&reference, &leases[1])));
+    assert_eq!(late, ResultsOutcome { stale: 4, ..ResultsOutcome::default() });
+    let again = pool.request(good, 8, 2);
+    assert_eq!(again.iter().map(|l| l.episodes.len()).sum::<usize>(), 8);
+    for l in &again {
+        assert_eq!(pool.results(good, &msg(good, l, correct(&reference, l))).accepted, l.episodes.len());
+    }
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn stale_results_are_dropped_without_penalty() {
+    let b = batch(1, 2);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { bad_results_before_quarantine: 0, ..LeaseSettings::default() });
+    let w = join(&mut pool, 2);
+    let lease = pool.request(w, 2, 0).remove(0);
+    let good = correct(&reference, &lease);
+    let unknown_lease = Results { worker_id: w, lease_id: LeaseId(999), results: good.clone() };
+    assert_eq!(pool.results(w, &unknown_lease).stale, 2);
+    assert_eq!(pool.results(WorkerId(999), &msg(WorkerId(999), &lease, good.clone())).stale, 2);
+    assert_eq!(pool.results(w, &msg(w, &lease, good.clone())).accepted, 2);
+    assert_eq!(pool.results(w, &msg(w, &lease, good.clone())).stale, 2, "the lease is finished");
+    assert!(pool.quarantine_reason(w).is_none());
+    assert_eq!(pool.progress().stale, 6);
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn rounds_keep_workers_and_never_reuse_lease_ids() {
+    let b = batch(1, 2);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings::default());
+    let w = join(&mut pool, 4);
+    let old = pool.request(w, 4, 0).remove(0);
+    assert!(matches!(pool.start_round(batch(1, 3)), Err(LeaseError::Incomplete { .. })));
+    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old))).accepted, 2);
+    assert_eq!(pool.take_results().unwrap(), reference);
+    assert!(pool.is_complete() && pool.take_results().unwrap().is_empty());
+
+    let next = batch(1, 3);
+    pool.start_round(next.clone()).unwrap();
+    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old))).stale, 2);
+    let lease = pool.request(w, 4, 5).remove(0);
+    assert!(lease.lease_id > old.lease_id);
+    assert_eq!(lease.episodes.len(), 3);
+    let next_reference = self::reference(&next);
+    assert_eq!(pool.results(w, &msg(w, &lease, correct(&next_reference, &lease))).accepted, 3);
+    assert_eq!(pool.into_results().unwrap(), next_reference);
+}
+
+#[test]
+fn an_episode_naming_a_missing_policy_gets_the_in_process_failure() {
+    let mut b = batch(1, 3);
+    b.episodes[1].policy = 7;
+    let reference = reference(&b);
+    assert_eq!(reference[1].outcome, Err(EpisodeFailure::UnknownPolicy(7)));
+    let mut pool = pool(&b, LeaseSettings::default());
+    assert_eq!(pool.progress().complete, 1);
+    let w = join(&mut pool, 4);
+    let lease = pool.request(w, 4, 0).remove(0);
+    assert_eq!(lease.episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 2]);
+    pool.results(w, &msg(w, &lease, correct(&reference, &lease)));
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn an_empty_batch_is_complete_at_once() {
+    let pool = LeasePool::new(
+        EpisodeBatch { seed: 1, policies: Vec::new(), episodes: Vec::new() },
+        LeaseSettings::default(),
+    )
+    .unwrap();
+    assert!(pool.is_complete());
+    assert!(pool.into_results().unwrap().is_empty());
+}
