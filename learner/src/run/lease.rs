@@ -38,10 +38,8 @@
 //!   index);
 //! - it breaks the result's shape: an action of another length than the
 //!   task's action dimension (failures may carry no action), a non-finite
-//!   action, reward or diagnostic, more than
-//!   [`MAX_DIAGNOSTICS`](curio_proto::codec::limits::MAX_DIAGNOSTICS)
-//!   diagnostics or a failure text over
-//!   [`MAX_TEXT_LEN`](curio_proto::codec::limits::MAX_TEXT_LEN) bytes;
+//!   action, reward or diagnostic, more than [`MAX_DIAGNOSTICS`] diagnostics
+//!   or a failure text over [`MAX_TEXT_LEN`] bytes;
 //! - it claims [`EpisodeFailure::UnknownPolicy`]: every lease carries the
 //!   policies its episodes name, so only a broken worker says that.
 //!
@@ -104,19 +102,17 @@ pub struct LeaseSettings {
     /// `"curio"`; a transport sets the id it publishes the run under.
     pub run_id: String,
     /// Milliseconds a worker has to report a lease before its unfinished
-    /// episodes go to another worker, at least 1. Default 30 000: far above
-    /// a simulated episode (well under a millisecond to a few milliseconds
-    /// on the built-in tasks) times a lease, so that a busy host is not
-    /// mistaken for a dead one; raise it for hardware, where one episode
-    /// takes seconds.
+    /// episodes go to another worker, at least 1. Default 30 000: a built-in
+    /// episode takes microseconds (BENCHMARKS.md), so even a full lease on
+    /// a loaded host finishes far sooner and is not mistaken for a lost one;
+    /// raise it for hardware, where one episode takes seconds.
     pub lease_deadline_ms: u64,
-    /// Most episodes granted at once to one worker, in one request and so in
-    /// one lease, from 1 to
-    /// [`MAX_EPISODES`](curio_proto::codec::limits::MAX_EPISODES). It caps
-    /// the capacity a worker is accepted with. Default 64: it spreads a
-    /// round of a few trials of 20 episodes over several workers, bounds the
-    /// work lost when a worker dies, and keeps a LocalREPS lease (a snapshot
-    /// per episode) to a few hundred kilobytes.
+    /// Most episodes one worker holds at once, and so in one request or
+    /// lease, from 1 to [`MAX_EPISODES`]: the capacity a worker is accepted
+    /// with is capped at this. Default 64: large enough that a worker's
+    /// announced capacity usually sizes its leases, small enough to bound
+    /// the work lost when a worker dies and to keep a LocalREPS lease (a
+    /// snapshot per episode) to a few hundred kilobytes.
     pub max_episodes_per_lease: u32,
     /// How many bad results a worker may send; one more quarantines it.
     /// Default 3: a glitch or two is tolerated, a broken worker is cut off
