@@ -167,7 +167,9 @@ pub fn start_with(
     options: RunOptions,
     dispatch: &mut dyn Dispatch,
 ) -> Result<Summary, RunError> {
-    if dir.join("checkpoint.bin").exists() || dir.join("config.toml").exists() {
+    // A directory with a checkpoint holds a run to resume; one without (a
+    // run killed before its first iteration finished) is started afresh.
+    if dir.join("checkpoint.bin").exists() {
         return Err(RunError::Exists(dir.display().to_string()));
     }
     std::fs::create_dir_all(dir).map_err(io_error(dir))?;
