@@ -9,8 +9,8 @@ use curio_learner::experiment::ExperimentFile;
 use curio_learner::run::{self, Dispatch, DispatchError, LeasePool, LeaseSettings, RunOptions, TaskShape};
 use curio_proto::wire::version::PROTOCOL_VERSION;
 use curio_proto::{
-    ActionMode, EpisodeBatch, EpisodeResult, EpisodeSpec, GaussianSnapshot, Hello, Lease, LeasePolicy,
-    PolicySnapshot, Results, WorkerId,
+    ActionMode, EpisodeBatch, EpisodeResult, EpisodeSpec, GaussianSnapshot, Hello, Lease, PolicySnapshot,
+    Results, WorkerId,
 };
 use curio_worker::{EpisodeRunner, make_env};
 use proptest::prelude::*;
@@ -38,29 +38,8 @@ fn join(pool: &mut LeasePool, capacity: u32) -> WorkerId {
 /// What a worker does with a lease: rebuild the batch from the lease alone
 /// and run it.
 fn run_lease(runner: &mut EpisodeRunner, lease: &Lease) -> Vec<EpisodeResult> {
-    let policies = lease
-        .policies
-        .iter()
-        .map(|p| match p {
-            LeasePolicy::Inline(s) => s.clone(),
-            LeasePolicy::Published(id) => panic!("the pool sends policies inline, got {id:?}"),
-        })
-        .collect();
-    let episodes = lease
-        .episodes
-        .iter()
-        .map(|e| EpisodeSpec {
-            trial: lease.trial,
-            iteration: lease.iteration,
-            episode: e.episode,
-            context: e.context.clone(),
-            policy: e.policy,
-            mode: e.mode,
-        })
-        .collect();
-    let batch = EpisodeBatch { seed: lease.seed, policies, episodes };
-    runner.reset();
-    runner.run(&batch, &batch.episodes)
+    // The pool sends every policy inline.
+    runner.run_lease(lease, &|id| panic!("the pool sends policies inline, got {id:?}"))
 }
 
 fn results(worker: WorkerId, lease: &Lease, results: Vec<EpisodeResult>) -> Results {

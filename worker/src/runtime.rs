@@ -7,7 +7,8 @@
 //! re-dispatched episode gives the same bits.
 
 use curio_proto::{
-    ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec, Purpose, StreamKey,
+    ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec, Lease, LeasePolicy,
+    PolicyId, PolicySnapshot, Purpose, StreamKey,
 };
 
 use crate::env::Env;
@@ -41,6 +42,58 @@ impl EpisodeRunner {
             self.samplers = vec![None; batch.policies.len()];
         }
         specs.iter().map(|spec| self.run_one(batch, spec)).collect()
+    }
+
+    /// Runs every episode of a lease. Inline policies travel with the lease;
+    /// `published` resolves the ones the learner sent earlier in a policy
+    /// update. An episode whose policy cannot be resolved fails with
+    /// [`EpisodeFailure::UnknownPolicy`], as does one naming a position the
+    /// lease does not have.
+    pub fn run_lease(
+        &mut self,
+        lease: &Lease,
+        published: &dyn Fn(&PolicyId) -> Option<PolicySnapshot>,
+    ) -> Vec<EpisodeResult> {
+        let mut known = vec![true; lease.policies.len()];
+        let policies = lease
+            .policies
+            .iter()
+            .enumerate()
+            .map(|(i, p)| match p {
+                LeasePolicy::Inline(s) => s.clone(),
+                LeasePolicy::Published(id) => published(id).unwrap_or_else(|| {
+                    // A placeholder that no episode runs: its results are
+                    // replaced by `UnknownPolicy` below.
+                    known[i] = false;
+                    PolicySnapshot::Gaussian(curio_proto::GaussianSnapshot {
+                        mean: Vec::new(),
+                        chol: Vec::new(),
+                    })
+                }),
+            })
+            .collect();
+        let episodes: Vec<EpisodeSpec> = lease
+            .episodes
+            .iter()
+            .map(|e| EpisodeSpec {
+                trial: lease.trial,
+                iteration: lease.iteration,
+                episode: e.episode,
+                context: e.context.clone(),
+                policy: e.policy,
+                mode: e.mode,
+            })
+            .collect();
+        let batch = EpisodeBatch { seed: lease.seed, policies, episodes };
+        self.reset();
+        let mut results = self.run(&batch, &batch.episodes);
+        for (r, spec) in results.iter_mut().zip(&batch.episodes) {
+            if known.get(spec.policy as usize) == Some(&false) {
+                r.action.clear();
+                r.outcome = Err(EpisodeFailure::UnknownPolicy(spec.policy));
+            }
+        }
+        results
     }
 
     /// Forgets the samplers of the previous batch.
@@ -130,6 +183,38 @@ mod tests {
         assert_ne!(all[0].action, all[1].action);
         assert_eq!(all[5].outcome, Err(EpisodeFailure::UnknownPolicy(7)));
         assert!(all[..5].iter().all(|r| r.finite_reward().is_some()));
+    }
+
+    #[test]
+    fn a_lease_runs_like_the_batch_it_came_from() {
+        use curio_proto::{LeaseId, LeasedEpisode};
+        let b = batch();
+        let lease = Lease {
+            lease_id: LeaseId(4),
+            run_id: "r".into(),
+            seed: b.seed,
+            trial: 1,
+            iteration: 2,
+            policies: vec![LeasePolicy::Published(PolicyId { trial: 1, iteration: 2, index: 0 })],
+            episodes: b.episodes[..5]
+                .iter()
+                .map(|e| LeasedEpisode {
+                    episode: e.episode,
+                    context: e.context.clone(),
+                    policy: 0,
+                    mode: e.mode,
+                })
+                .collect(),
+            deadline_ms: 1000,
+        };
+        let direct = EpisodeRunner::new(make_env("toy").unwrap()).run(&b, &b.episodes[..5]);
+        let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+        let resolved = runner.run_lease(&lease, &|id| (id.index == 0).then(|| b.policies[0].clone()));
+        assert_eq!(resolved, direct);
+        let missing = runner.run_lease(&lease, &|_| None);
+        assert!(
+            missing.iter().all(|r| r.outcome == Err(EpisodeFailure::UnknownPolicy(0)) && r.action.is_empty())
+        );
     }
 
     #[test]
