@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use curio_learner::experiment::ExperimentFile;
 use curio_learner::run::{self, Dispatch, DispatchError, LeasePool, LeaseSettings, RunOptions, TaskShape};
-use curio_proto::wire::version::PROTOCOL_VERSION;
 use curio_proto::{
     ActionMode, EpisodeBatch, EpisodeResult, EpisodeSpec, GaussianSnapshot, Hello, Lease, PolicySnapshot,
     Results, WorkerId,
@@ -20,15 +19,7 @@ fn toy_shape() -> TaskShape {
 }
 
 fn hello(capacity: u32) -> Hello {
-    Hello {
-        protocol_version: PROTOCOL_VERSION,
-        worker_name: "sim".to_owned(),
-        task_id: "toy".to_owned(),
-        context_dim: 2,
-        action_dim: 3,
-        capacity,
-        hardware: false,
-    }
+    curio_worker::runtime::hello(make_env("toy").unwrap().as_ref(), "sim", capacity, false)
 }
 
 fn join(pool: &mut LeasePool, capacity: u32) -> WorkerId {

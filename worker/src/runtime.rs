@@ -12,6 +12,21 @@ use curio_proto::{
 };
 
 use crate::env::Env;
+
+/// The hello a worker sends for `env`: its task id and dimensions, the
+/// protocol version, and how many episodes it runs at once.
+#[must_use]
+pub fn hello(env: &dyn Env, worker_name: &str, capacity: u32, hardware: bool) -> curio_proto::Hello {
+    curio_proto::Hello {
+        protocol_version: curio_proto::wire::version::PROTOCOL_VERSION,
+        worker_name: worker_name.to_owned(),
+        task_id: env.task_id().to_owned(),
+        context_dim: env.context_dim() as u32,
+        action_dim: env.action_dim() as u32,
+        capacity,
+        hardware,
+    }
+}
 use crate::sampling::Sampler;
 
 /// Runs episodes of batches on one environment, caching one validated

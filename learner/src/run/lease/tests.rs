@@ -46,15 +46,7 @@ fn shape() -> TaskShape {
 }
 
 fn hello(capacity: u32) -> Hello {
-    Hello {
-        protocol_version: PROTOCOL_VERSION,
-        worker_name: "host-a".to_owned(),
-        task_id: "toy".to_owned(),
-        context_dim: 2,
-        action_dim: 3,
-        capacity,
-        hardware: false,
-    }
+    curio_worker::runtime::hello(make_env("toy").unwrap().as_ref(), "host-a", capacity, false)
 }
 
 fn join(pool: &mut LeasePool, capacity: u32) -> WorkerId {
