@@ -32,14 +32,14 @@ run() {
 }
 
 presets=(reaching-reps reaching-localreps reaching-1d-reps reaching-1d-localreps reaching-localreps-active
-         table-tennis-reps table-tennis-active table-tennis-sagg-riac)
+         table-tennis-reps table-tennis-active table-tennis-sagg-riac table-tennis-active-explore)
 for p in "${presets[@]}"; do run "$p"; done
 
 "$curio" plot "$out/reaching-reps" "$out/reaching-localreps" --out "$out/reaching-2d.png"
 "$curio" plot "$out/reaching-1d-reps" "$out/reaching-1d-localreps" --out "$out/reaching-1d.png"
 "$curio" plot "$out/reaching-localreps" "$out/reaching-localreps-active" --out "$out/reaching-active.png"
-"$curio" plot "$out/table-tennis-reps" "$out/table-tennis-active" "$out/table-tennis-sagg-riac" \
-    --out "$out/table-tennis.png"
+"$curio" plot "$out/table-tennis-reps" "$out/table-tennis-active" "$out/table-tennis-active-explore" \
+    "$out/table-tennis-sagg-riac" --out "$out/table-tennis.png"
 
 python3 - "$out" "${presets[@]}" <<'PY' > "$out/results.md"
 import json, sys, tomllib

@@ -203,3 +203,25 @@ fn bad_input_stops_before_any_work_with_a_message_naming_the_key() {
     assert!(!second.status.success());
     assert!(String::from_utf8_lossy(&second.stderr).contains("curio resume"));
 }
+
+#[test]
+fn active_reps_with_full_exploration_samples_exactly_the_uniform_contexts() {
+    use curio_learner::experiment::SamplerKind;
+    // Mode a leaves the policy to REPS, so drawing every context uniformly
+    // must reproduce the uniform sampler's run bit for bit, while the
+    // context steps still run in the background.
+    let mut uniform = small_toy();
+    uniform.trials = 2;
+    uniform.iterations = 6;
+    let mut active = uniform.clone();
+    active.contexts.sampler = SamplerKind::ActiveReps;
+    active.contexts.exploration = 1.0;
+    let a = run::start(&uniform, &scratch("explore-uniform"), RunOptions::default()).unwrap();
+    let b = run::start(&active, &scratch("explore-active"), RunOptions::default()).unwrap();
+    assert_eq!(a.policy_digest, b.policy_digest);
+    // Without exploration the learned distribution takes over and the
+    // contexts differ.
+    active.contexts.exploration = 0.0;
+    let c = run::start(&active, &scratch("explore-none"), RunOptions::default()).unwrap();
+    assert_ne!(c.policy_digest, a.policy_digest);
+}

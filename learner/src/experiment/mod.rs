@@ -181,6 +181,12 @@ pub struct ContextSection {
     /// `active-reps`: features of the fixed part.
     #[serde(default = "defaults::mean_features")]
     pub features: FeaturesSection,
+    /// `active-reps`: probability in `[0, 1]` that a training context is
+    /// drawn uniformly from the box instead of from the learned distribution
+    /// (the ε-greedy exploration the thesis suggests as future work; 0, the
+    /// default, is the thesis' algorithm).
+    #[serde(default)]
+    pub exploration: f64,
     /// `sagg-riac`: points a region holds before it splits (thesis: 150).
     #[serde(default = "defaults::region_max_points")]
     pub region_max_points: usize,
@@ -279,6 +285,7 @@ impl Default for ContextSection {
             kde_bandwidth: defaults::kde_bandwidth(),
             fixed_dims: Vec::new(),
             features: defaults::mean_features(),
+            exploration: 0.0,
             region_max_points: defaults::region_max_points(),
             window: defaults::window(),
         }

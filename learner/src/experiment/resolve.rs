@@ -84,6 +84,8 @@ pub enum ContextSampler {
         fixed_dims: Vec<usize>,
         /// Features of the fixed part (`None` without fixed dimensions).
         features: Option<FeatureMap>,
+        /// Probability of a uniform context instead of a learned one.
+        exploration: f64,
     },
     /// SAGG-RIAC.
     SaggRiac {
@@ -288,7 +290,14 @@ impl ExperimentFile {
                     let hi: Vec<f64> = fixed.iter().map(|&j| high[j]).collect();
                     Some(feature_map("contexts.features", &c.features, &lo, &hi)?)
                 };
+                if !(0.0..=1.0).contains(&c.exploration) {
+                    return Err(invalid(
+                        "contexts.exploration",
+                        format!("must be a probability in [0, 1], got {}", c.exploration),
+                    ));
+                }
                 ContextSampler::ActiveReps {
+                    exploration: c.exploration,
                     epsilon: positive("contexts.epsilon", c.epsilon)?,
                     mode: c.mode,
                     kde_bandwidth,
@@ -399,6 +408,10 @@ mod tests {
                 "contexts.kde_bandwidth",
             ),
             (format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nwindow = 1"), "contexts.window"),
+            (
+                format!("{REACHING}\n[contexts]\nsampler = \"active-reps\"\nexploration = 1.5"),
+                "contexts.exploration",
+            ),
             (
                 format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nregion_max_points = 20"),
                 "contexts.region_max_points",

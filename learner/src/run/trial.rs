@@ -373,10 +373,12 @@ impl TrialState {
         let episodes = 0..u64::from(exp.file.episodes);
         match (&exp.contexts, &self.contexts) {
             (
-                ContextSampler::ActiveReps { fixed_dims, .. },
+                ContextSampler::ActiveReps { fixed_dims, exploration, .. },
                 ContextState::Active { points, weights, bandwidth, .. },
             ) => {
                 let bounds = self.context_box(exp)?;
+                let uniform = ContextDistribution::uniform(bounds.clone(), fixed_dims.clone())
+                    .map_err(|e| self.context_error(e))?;
                 let distribution = if points.is_empty() {
                     ContextDistribution::uniform(bounds, fixed_dims.clone())
                         .map_err(|e| self.context_error(e))?
@@ -393,7 +395,13 @@ impl TrialState {
                             .iter()
                             .map(|&j| task.uniform_in(exp.context_low[j], exp.context_high[j]))
                             .collect();
-                        distribution
+                        // The exploration coin has a stream of its own, so that
+                        // without exploration the draws are the thesis' exactly.
+                        let explore = *exploration > 0.0
+                            && key(Purpose::CONTEXT, e + 2 * EVAL_INDEX_BASE).stream().uniform()
+                                < *exploration;
+                        let source = if explore { &uniform } else { &distribution };
+                        source
                             .sample(&mut key(Purpose::CONTEXT, e).stream(), Some(&fixed))
                             .map_err(|e| self.context_error(e))
                     })
