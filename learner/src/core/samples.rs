@@ -71,7 +71,8 @@ impl TrainingSet {
         if capacity == 0 {
             return Err(SampleError::ZeroCapacity);
         }
-        Ok(Self { context_dim, action_dim, capacity, samples: VecDeque::with_capacity(capacity) })
+        // The bound may be large; the set grows as samples arrive.
+        Ok(Self { context_dim, action_dim, capacity, samples: VecDeque::with_capacity(capacity.min(4096)) })
     }
 
     /// Appends samples (in the order given, which the caller makes the

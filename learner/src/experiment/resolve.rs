@@ -34,6 +34,35 @@ fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid { key: key.to_owned(), message: message.into() }
 }
 
+/// Upper limits of sizes an experiment may ask for. They keep a typo (one
+/// zero too many) from exhausting memory; each is far above what the method
+/// is used with.
+pub mod limits {
+    /// Training episodes per iteration.
+    pub const EPISODES: u32 = 100_000;
+    /// Trials of one run.
+    pub const TRIALS: u32 = 1024;
+    /// Evaluation contexts.
+    pub const EVAL_CONTEXTS: u32 = 100_000;
+    /// The training set bound M.
+    pub const MAX_SAMPLES: usize = 1_000_000;
+    /// RBF centres (the product of `per_dim`).
+    pub const RBF_CENTRES: usize = 4096;
+    /// Mixture components.
+    pub const COMPONENTS: usize = 256;
+    /// EM iterations per fit.
+    pub const EM_ITERATIONS: usize = 10_000;
+    /// SAGG-RIAC region size and window.
+    pub const REGION_POINTS: usize = 1_000_000;
+}
+
+fn at_most<T: PartialOrd + std::fmt::Display>(key: &str, value: T, max: T) -> Result<T, ConfigError> {
+    if value > max {
+        return Err(invalid(key, format!("is {value}, at most {max} is supported")));
+    }
+    Ok(value)
+}
+
 fn positive(key: &str, value: f64) -> Result<f64, ConfigError> {
     if value.is_finite() && value > 0.0 {
         Ok(value)
@@ -169,6 +198,8 @@ fn feature_map(
                 ));
             }
             positive(&format!("{key}.width_scale"), section.width_scale)?;
+            let centres = per_dim.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n)).unwrap_or(usize::MAX);
+            at_most(&format!("{key}.per_dim (centres in all)"), centres, limits::RBF_CENTRES)?;
             FeatureMap::rbf_grid(low, high, &per_dim, section.width_scale)
                 .map_err(|e| invalid(&format!("{key}.per_dim"), e.to_string()))
         }
@@ -195,6 +226,14 @@ impl ExperimentFile {
         if self.evaluation.contexts == 0 {
             return Err(invalid("evaluation.contexts", "must be at least 1"));
         }
+        at_most("episodes", self.episodes, limits::EPISODES)?;
+        at_most("trials", self.trials, limits::TRIALS)?;
+        at_most("evaluation.contexts", self.evaluation.contexts, limits::EVAL_CONTEXTS)?;
+        at_most("training_set.max_samples", self.training_set.max_samples, limits::MAX_SAMPLES)?;
+        at_most("policy.components", self.policy.components, limits::COMPONENTS)?;
+        at_most("policy.em_iterations", self.policy.em_iterations, limits::EM_ITERATIONS)?;
+        at_most("contexts.region_max_points", self.contexts.region_max_points, limits::REGION_POINTS)?;
+        at_most("contexts.window", self.contexts.window, limits::REGION_POINTS)?;
         let p = &self.policy;
         let epsilon = positive("policy.epsilon", p.epsilon)?;
         let features = feature_map("policy.features", &p.features, &low, &high)?;
@@ -398,6 +437,9 @@ mod tests {
             (REACHING.replace("episodes = 20", "episodes = 0"), "episodes"),
             (REACHING.replace("\"reaching\"", "\"juggling\""), "task.id"),
             (REACHING.replace("per_dim = [5, 5]", "per_dim = [5]"), "policy.features.per_dim"),
+            (REACHING.replace("per_dim = [5, 5]", "per_dim = [100, 100]"), "policy.features.per_dim"),
+            (format!("{REACHING}\n[training_set]\nmax_samples = 1000000000000"), "training_set.max_samples"),
+            (REACHING.replace("episodes = 20", "episodes = 4000000000"), "episodes"),
             (format!("{REACHING}\n[training_set]\nmax_samples = 5"), "training_set.max_samples"),
             (
                 format!("{REACHING}\n[contexts]\nsampler = \"active-reps\"\nfixed_dims = [0, 1]"),
@@ -422,5 +464,109 @@ mod tests {
             assert!(e.to_string().contains(key), "expected {key} in: {e}");
         }
         assert!(with("").is_ok());
+    }
+}
+
+#[cfg(test)]
+mod fuzz {
+    use proptest::prelude::*;
+
+    use super::super::ExperimentFile;
+
+    const KEYS: &[&str] = &[
+        "iterations",
+        "episodes",
+        "trials",
+        "seed",
+        "epsilon",
+        "components",
+        "em_iterations",
+        "bandwidth",
+        "max_samples",
+        "window",
+        "region_max_points",
+        "exploration",
+        "kde_bandwidth",
+        "per_dim",
+        "fixed_dims",
+        "init_std",
+        "init_mean",
+        "activation_bound",
+    ];
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+
+        /// Arbitrary text never panics the parser or the validation.
+        #[test]
+        fn arbitrary_text_is_an_error_or_an_experiment(text in ".{0,400}") {
+            if let Ok(file) = ExperimentFile::from_toml(&text) {
+                let _ = file.resolve();
+            }
+        }
+
+        /// A valid file with one value replaced by an extreme or odd one is
+        /// refused with an error or accepted within the limits, never a
+        /// panic, and an accepted one can start its trials.
+        #[test]
+        fn odd_values_are_errors_not_panics(
+            key in proptest::sample::select(KEYS),
+            value in proptest::sample::select(&[
+                "0", "-1", "1e308", "-1e308", "nan", "inf", "18446744073709551615", "4294967295", "[]",
+                "[0, 0, 0]", "[100000, 100000]", "\"cv\"", "\"x\"", "0.5", "1", "[1]", "[0]", "[2, 2]",
+            ][..]),
+        ) {
+            let text = BASE
+                .lines()
+                .map(|l| match l.split_once(" = ") {
+                    Some((k, _)) if k == key => format!("{key} = {value}"),
+                    _ => l.replace(&format!("@{key}@"), value),
+                })
+                .map(|l| l.replace("@per_dim@", "[3, 3]"))
+                .collect::<Vec<_>>()
+                .join("\n");
+            if let Ok(file) = ExperimentFile::from_toml(&text) {
+                if let Ok(exp) = file.resolve() {
+                    for t in 0..exp.file.trials.min(2) {
+                        let _ = crate::run::trial::TrialState::new(&exp, t);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every fuzzed key, in its section, with a valid value.
+    const BASE: &str = "iterations = 2
+episodes = 4
+trials = 1
+seed = 1
+[task]
+id = \"toy\"
+[policy]
+learner = \"local-reps\"
+epsilon = 1.0
+features = { kind = \"rbf\", per_dim = @per_dim@ }
+model = \"gmm\"
+components = 2
+em_iterations = 2
+bandwidth = 1.5
+init_std = [0.5]
+init_mean = [0.0, 0.0, 0.0]
+[contexts]
+sampler = \"active-reps\"
+window = 4
+region_max_points = 10
+exploration = 0.1
+kde_bandwidth = \"cv\"
+fixed_dims = [0]
+[training_set]
+max_samples = 50
+activation_bound = 5.0
+";
+
+    #[test]
+    fn the_fuzz_base_is_valid() {
+        let text = BASE.replace("@per_dim@", "[3, 3]");
+        ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
     }
 }
