@@ -525,11 +525,9 @@ mod fuzz {
                 .map(|l| l.replace("@per_dim@", "[3, 3]"))
                 .collect::<Vec<_>>()
                 .join("\n");
-            if let Ok(file) = ExperimentFile::from_toml(&text) {
-                if let Ok(exp) = file.resolve() {
-                    for t in 0..exp.file.trials.min(2) {
-                        let _ = crate::run::trial::TrialState::new(&exp, t);
-                    }
+            if let Ok(exp) = ExperimentFile::from_toml(&text).and_then(|f| f.resolve()) {
+                for t in 0..exp.file.trials.min(2) {
+                    let _ = crate::run::trial::TrialState::new(&exp, t);
                 }
             }
         }
