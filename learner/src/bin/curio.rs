@@ -12,7 +12,7 @@ use curio_learner::run::{self, RunOptions, Summary};
 /// Contextual policy search with artificial curiosity (REPS, LocalREPS,
 /// ActiveREPS, SAGG-RIAC).
 #[derive(Debug, Parser)]
-#[command(name = "curio", version, about, long_about = None)]
+#[command(name = "curio", version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -70,6 +70,16 @@ enum Command {
     },
 }
 
+/// More threads than this are surely a typo.
+const MAX_THREADS: usize = 1024;
+
+fn check_threads(threads: usize) -> Result<()> {
+    if threads == 0 || threads > MAX_THREADS {
+        bail!("--threads must be between 1 and {MAX_THREADS}, got {threads}");
+    }
+    Ok(())
+}
+
 fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
@@ -114,18 +124,14 @@ fn run(cli: Cli) -> Result<()> {
             file.seed = seed.unwrap_or(file.seed);
             file.trials = trials.unwrap_or(file.trials);
             file.iterations = iterations.unwrap_or(file.iterations);
-            if threads == 0 {
-                bail!("--threads must be at least 1");
-            }
+            check_threads(threads)?;
             let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
             let summary = run::start(&file, &dir, RunOptions { threads, progress: !quiet, stop_after: None })
                 .with_context(|| format!("run of {}", experiment.display()))?;
             print_summary(&dir, &summary);
         }
         Command::Resume { dir, threads, quiet } => {
-            if threads == 0 {
-                bail!("--threads must be at least 1");
-            }
+            check_threads(threads)?;
             let summary = run::resume(&dir, RunOptions { threads, progress: !quiet, stop_after: None })
                 .with_context(|| format!("resume of {}", dir.display()))?;
             print_summary(&dir, &summary);
