@@ -12,6 +12,8 @@
 //! - [`codec`]: the only module that knows the byte encoding: framing,
 //!   size-limited [`decode`](codec::decode) of untrusted bytes, and
 //!   [`validate`](codec::validate) of what they mean.
+//! - `shm` (feature `shm`): same-host channels for codec frames over
+//!   iceoryx2 shared memory.
 //!
 //! This crate depends on neither the learner nor the worker.
 
@@ -21,6 +23,8 @@ pub mod episode;
 pub mod features;
 pub mod policy;
 pub mod rng;
+#[cfg(feature = "shm")]
+pub mod shm;
 pub mod wire;
 
 pub use bounds::{BoundsError, BoxBounds};

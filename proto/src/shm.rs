@@ -1,0 +1,588 @@
+//! Same-host channels for codec frames over iceoryx2 shared memory.
+//!
+//! A frame is the byte string that [`codec::encode`](crate::codec::encode)
+//! produces; this module moves frames and never looks inside them.
+//!
+//! # Routes and service names
+//!
+//! Every run has its own namespace, so concurrent runs (and concurrent tests)
+//! never see each other's frames. A [`Route`] names one direction:
+//!
+//! | route | data service | wake-up service | writers → readers |
+//! |---|---|---|---|
+//! | [`Route::ToLearner`] | `curio/<run>/to-learner` | `curio/<run>/to-learner/wake` | every worker → the learner |
+//! | [`Route::ToWorker`] | `curio/<run>/to-worker/<id>` | `curio/<run>/to-worker/<id>/wake` | the learner → one worker |
+//!
+//! One service per worker (rather than one broadcast service) keeps leases
+//! private to their worker: a worker never wakes up for, or copies, another
+//! worker's lease.
+//!
+//! # Delivery
+//!
+//! Frames are delivered in order and never dropped while the reader is alive:
+//! the data service disables safe overflow and the writer retries until the
+//! frame fits the reader's buffer, so a live reader that stops reading
+//! eventually blocks [`Sender::send`]. A frame sent while no reader is
+//! connected is not kept (iceoryx2 history is off); [`Sender::receivers`]
+//! tells whether one is connected.
+//!
+//! A reader connects to a new writer lazily, on its next receive. Frames of a
+//! writer that is closed before then are lost with it, so keep a [`Sender`]
+//! open until the peer has answered its last frame (for a worker: until the
+//! learner's `Shutdown` or the end of the run), not just until `send` returns.
+//!
+//! # Threads and signals
+//!
+//! Ports use [`ipc_threadsafe::Service`], so a [`Sender`] or [`Receiver`] may
+//! move between threads or live inside an async task. iceoryx2's own signal
+//! handling is disabled: the host program owns SIGINT and SIGTERM.
+//!
+//! # Dead peers
+//!
+//! A process that dies without closing its node leaves stale ports that still
+//! count as connected. iceoryx2 does not detect this by itself; the learner
+//! calls [`ShmNode::cleanup_dead_nodes`] periodically (and creating a node or
+//! opening a service also cleans up).
+//!
+//! State lives in `/tmp/iceoryx2` and `/dev/shm/iox2_*`; containers must
+//! share both.
+
+use core::time::Duration;
+use std::time::Instant;
+
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::wire::WorkerId;
+
+/// The iceoryx2 service flavour of every port here: inter-process and
+/// `Send + Sync`.
+type Flavour = ipc_threadsafe::Service;
+type DataFactory = PubSubFactory<Flavour, [u8], ()>;
+type WakeFactory = EventFactory<Flavour>;
+
+/// Longest accepted run id; keeps service names well inside iceoryx2's limit.
+pub const MAX_RUN_ID_LEN: usize = 64;
+
+/// Tuning shared by both ends of a route. Both ends must use the same values:
+/// iceoryx2 refuses to open a service whose settings differ from its creator's.
+pub mod limits {
+    /// Frames a reader may hold unread before writers wait.
+    pub const READER_BUFFER: usize = 64;
+    /// Writers per route (workers on one host, plus slack for restarts).
+    pub const MAX_WRITERS: usize = 256;
+    /// Readers per route (one, plus slack while a replacement starts).
+    pub const MAX_READERS: usize = 2;
+    /// Nodes per service.
+    pub const MAX_NODES: usize = MAX_WRITERS + MAX_READERS;
+    /// Bytes a writer reserves up front; larger frames grow its segment.
+    pub const INITIAL_FRAME_BYTES: usize = 64 * 1024;
+}
+
+/// Errors of the shared-memory channels.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ShmError {
+    /// The run id is empty, too long or has characters other than ASCII
+    /// letters, digits, `-` and `_`.
+    #[error("run id {0:?} is invalid: use 1 to 64 ASCII letters, digits, '-' or '_'")]
+    InvalidRunId(String),
+    /// iceoryx2 rejected a node or service name.
+    #[error("iceoryx2 rejected the name {name:?}")]
+    InvalidName {
+        /// The rejected name.
+        name: String,
+    },
+    /// The iceoryx2 node could not be created.
+    #[error("cannot create the iceoryx2 node: {0:?}; check that /tmp/iceoryx2 and /dev/shm are writable")]
+    Node(NodeCreationFailure),
+    /// The data service could not be opened or created.
+    #[error("cannot open the data service {service:?}: {source:?}")]
+    DataService {
+        /// The service name.
+        service: String,
+        /// What iceoryx2 reported.
+        source: PublishSubscribeOpenOrCreateError,
+    },
+    /// The wake-up service could not be opened or created.
+    #[error("cannot open the wake-up service {service:?}: {source:?}")]
+    WakeService {
+        /// The service name.
+        service: String,
+        /// What iceoryx2 reported.
+        source: EventOpenOrCreateError,
+    },
+    /// A writer port could not be created (too many writers on the route?).
+    #[error("cannot create a writer port: {0:?}")]
+    Publisher(PublisherCreateError),
+    /// A reader port could not be created (is another reader open?).
+    #[error("cannot create a reader port: {0:?}")]
+    Subscriber(SubscriberCreateError),
+    /// The wake-up notifier could not be created.
+    #[error("cannot create a wake-up notifier: {0:?}")]
+    Notifier(NotifierCreateError),
+    /// The wake-up listener could not be created.
+    #[error("cannot create a wake-up listener: {0:?}")]
+    Listener(ListenerCreateError),
+    /// No shared-memory slot for the frame.
+    #[error("cannot loan {len} bytes of shared memory: {source:?}")]
+    Loan {
+        /// The frame length.
+        len: usize,
+        /// What iceoryx2 reported.
+        source: LoanError,
+    },
+    /// The frame could not be delivered.
+    #[error("cannot send the frame: {0:?}")]
+    Send(SendError),
+    /// The readers could not be woken up.
+    #[error("cannot wake up the reader: {0:?}")]
+    Notify(NotifierNotifyError),
+    /// A frame could not be taken from shared memory.
+    #[error("cannot receive a frame: {0:?}")]
+    Receive(ReceiveError),
+    /// Waiting for a wake-up failed.
+    #[error("cannot wait for a wake-up: {0:?}")]
+    Wait(ListenerWaitError),
+}
+
+/// A validated run id: the namespace of all of a run's services.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct RunId(String);
+
+impl RunId {
+    /// Checks that `id` is 1 to [`MAX_RUN_ID_LEN`] ASCII letters, digits,
+    /// `-` or `_`.
+    pub fn new(id: &str) -> Result<Self, ShmError> {
+        let ok = !id.is_empty()
+            && id.len() <= MAX_RUN_ID_LEN
+            && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+        if ok { Ok(Self(id.to_owned())) } else { Err(ShmError::InvalidRunId(id.to_owned())) }
+    }
+
+    /// The id as given.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+/// One direction of a run's traffic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Route {
+    /// From any worker to the learner.
+    ToLearner,
+    /// From the learner to one worker.
+    ToWorker(WorkerId),
+}
+
+impl Route {
+    /// The data service's name within `run` (see the module docs).
+    pub fn service_name(self, run: &RunId) -> String {
+        match self {
+            Route::ToLearner => format!("curio/{}/to-learner", run.as_str()),
+            Route::ToWorker(WorkerId(id)) => format!("curio/{}/to-worker/{id}", run.as_str()),
+        }
+    }
+
+    /// The wake-up (event) service's name within `run`.
+    pub fn wake_service_name(self, run: &RunId) -> String {
+        format!("{}/wake", self.service_name(run))
+    }
+}
+
+/// One process's (or thread's) attachment to a run: an iceoryx2 node from
+/// which [`Sender`]s and [`Receiver`]s are opened.
+#[derive(Debug)]
+pub struct ShmNode {
+    node: Node<Flavour>,
+    run: RunId,
+}
+
+impl ShmNode {
+    /// Creates a node named `name` (for `iox2 node list`) attached to `run`,
+    /// with iceoryx2's signal handling disabled.
+    ///
+    /// The first call lowers iceoryx2's log level to `Error` unless
+    /// `IOX2_LOG_LEVEL` says otherwise, which silences the warning about a
+    /// missing `iceoryx2.toml`.
+    pub fn open(run: &RunId, name: &str) -> Result<Self, ShmError> {
+        static QUIET: std::sync::Once = std::sync::Once::new();
+        QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+        let node_name = NodeName::new(name).map_err(|_| ShmError::InvalidName { name: name.to_owned() })?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Flavour>()
+            .map_err(ShmError::Node)?;
+        Ok(Self { node, run: run.clone() })
+    }
+
+    /// The run this node belongs to.
+    pub fn run(&self) -> &RunId {
+        &self.run
+    }
+
+    /// Opens a writer on `route`.
+    pub fn sender(&self, route: Route) -> Result<Sender, ShmError> {
+        let (data, wake) = self.services(route)?;
+        let publisher = data
+            .publisher_builder()
+            .initial_max_slice_len(limits::INITIAL_FRAME_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(ShmError::Publisher)?;
+        let notifier = wake.notifier_builder().create().map_err(ShmError::Notifier)?;
+        Ok(Sender { publisher, notifier, data })
+    }
+
+    /// Opens the reader of `route`.
+    pub fn receiver(&self, route: Route) -> Result<Receiver, ShmError> {
+        let (data, wake) = self.services(route)?;
+        let subscriber = data
+            .subscriber_builder()
+            .buffer_size(limits::READER_BUFFER)
+            .create()
+            .map_err(ShmError::Subscriber)?;
+        let listener = wake.listener_builder().create().map_err(ShmError::Listener)?;
+        Ok(Receiver { subscriber, listener, data })
+    }
+
+    /// Removes what dead processes left behind (their nodes' ports, locks and
+    /// shared memory) and returns how many dead nodes were cleaned up.
+    ///
+    /// Dead nodes that could not be cleaned up (another process is cleaning
+    /// them, or permissions) are left for a later call.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    fn services(&self, route: Route) -> Result<(DataFactory, WakeFactory), ShmError> {
+        let name = route.service_name(&self.run);
+        let data = self
+            .node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(limits::MAX_WRITERS)
+            .max_subscribers(limits::MAX_READERS)
+            .max_nodes(limits::MAX_NODES)
+            .subscriber_max_buffer_size(limits::READER_BUFFER)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|source| ShmError::DataService { service: name, source })?;
+        let name = route.wake_service_name(&self.run);
+        let wake = self
+            .node
+            .service_builder(&service_name(&name)?)
+            .event()
+            .max_notifiers(limits::MAX_WRITERS)
+            .max_listeners(limits::MAX_READERS)
+            .max_nodes(limits::MAX_NODES)
+            .open_or_create()
+            .map_err(|source| ShmError::WakeService { service: name, source })?;
+        Ok((data, wake))
+    }
+}
+
+fn service_name(name: &str) -> Result<ServiceName, ShmError> {
+    ServiceName::new(name).map_err(|_| ShmError::InvalidName { name: name.to_owned() })
+}
+
+/// Writes frames into one route.
+#[derive(Debug)]
+pub struct Sender {
+    publisher: Publisher<Flavour, [u8], ()>,
+    notifier: Notifier<Flavour>,
+    data: DataFactory,
+}
+
+impl Sender {
+    /// Copies `frame` into a shared-memory slot of exactly its length, hands
+    /// the slot to the route's reader and wakes the reader up. Returns how
+    /// many readers received it (0 when none is connected).
+    ///
+    /// Blocks while a live reader's buffer is full (see the module docs).
+    pub fn send(&self, frame: &[u8]) -> Result<usize, ShmError> {
+        let slot = self
+            .publisher
+            .loan_slice_uninit(frame.len())
+            .map_err(|source| ShmError::Loan { len: frame.len(), source })?;
+        let delivered = slot.write_from_slice(frame).send().map_err(ShmError::Send)?;
+        self.notifier.notify().map_err(ShmError::Notify)?;
+        Ok(delivered)
+    }
+
+    /// How many readers are connected to the route, dead ones included until
+    /// [`ShmNode::cleanup_dead_nodes`] removes them.
+    pub fn receivers(&self) -> usize {
+        self.data.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// Reads frames from one route.
+#[derive(Debug)]
+pub struct Receiver {
+    subscriber: Subscriber<Flavour, [u8], ()>,
+    listener: Listener<Flavour>,
+    data: DataFactory,
+}
+
+impl Receiver {
+    /// How many writers are connected to the route, dead ones included until
+    /// [`ShmNode::cleanup_dead_nodes`] removes them.
+    pub fn senders(&self) -> usize {
+        self.data.dynamic_config().number_of_publishers()
+    }
+
+    /// Calls `f` on every frame available now, in order, borrowing it from
+    /// shared memory; returns how many there were. Never blocks.
+    pub fn drain_with(&self, mut f: impl FnMut(&[u8])) -> Result<usize, ShmError> {
+        let mut n = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ShmError::Receive)? {
+            f(sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Waits up to `timeout` for frames, then calls `f` on every available
+    /// one and returns how many there were: 0 means the timeout passed with
+    /// nothing sent.
+    ///
+    /// Sleeps on the wake-up service between checks; wake-ups coalesce, so
+    /// each one drains everything that arrived.
+    pub fn recv_with(&self, timeout: Duration, mut f: impl FnMut(&[u8])) -> Result<usize, ShmError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            // Drain first: a frame may have arrived with a wake-up consumed
+            // by an earlier call.
+            let n = self.drain_with(&mut f)?;
+            if n > 0 {
+                return Ok(n);
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(0);
+            }
+            self.listener.timed_wait(|_| {}, left).map_err(ShmError::Wait)?;
+        }
+    }
+
+    /// Like [`recv_with`](Self::recv_with), but copies the frames out of
+    /// shared memory; an empty vector means the timeout passed.
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Vec<Vec<u8>>, ShmError> {
+        let mut frames = Vec::new();
+        self.recv_with(timeout, |frame| frames.push(frame.to_vec()))?;
+        Ok(frames)
+    }
+}
+
+#[cfg(all(test, feature = "shm"))]
+mod tests {
+    use super::*;
+    use crate::codec;
+    use crate::wire::{Heartbeat, Hello, Message};
+
+    /// A run id unique to this process and call, so tests never share services.
+    fn unique_run(tag: &str) -> RunId {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static NEXT: AtomicU32 = AtomicU32::new(0);
+        let n = NEXT.fetch_add(1, Ordering::Relaxed);
+        RunId::new(&format!("test-{tag}-{}-{n}", std::process::id())).unwrap()
+    }
+
+    use std::sync::RwLock;
+    use std::thread;
+
+    /// Creating or dropping a node cleans up every dead node on the host, so
+    /// the dead-node test holds this exclusively between killing its child
+    /// and cleaning up; every other test holds it shared.
+    static NODES: RwLock<()> = RwLock::new(());
+
+    const WAIT: Duration = Duration::from_secs(30);
+
+    /// A frame of about `len` bytes (a `Hello` with a long worker name).
+    fn frame(len: usize, tag: u8) -> (Message, Vec<u8>) {
+        let msg = Message::Hello(Hello {
+            protocol_version: 1,
+            worker_name: char::from(b'a' + tag % 26).to_string().repeat(len.saturating_sub(32)),
+            task_id: "reaching".into(),
+            context_dim: 2,
+            action_dim: 3,
+            capacity: u32::from(tag),
+            hardware: false,
+        });
+        let bytes = codec::encode(&msg);
+        (msg, bytes)
+    }
+
+    fn decode_all(frames: &[Vec<u8>]) -> Vec<Message> {
+        frames
+            .iter()
+            .map(|f| {
+                let (msg, used) = codec::decode(f).unwrap();
+                assert_eq!(used, f.len(), "one message per frame");
+                msg
+            })
+            .collect()
+    }
+
+    /// Receives until `n` frames arrived, or fails after [`WAIT`].
+    fn recv_n(rx: &Receiver, n: usize) -> Vec<Vec<u8>> {
+        let deadline = Instant::now() + WAIT;
+        let mut frames = Vec::new();
+        while frames.len() < n {
+            let left = deadline.saturating_duration_since(Instant::now());
+            assert!(!left.is_zero(), "only {} of {n} frames arrived", frames.len());
+            frames.extend(rx.recv_timeout(left).unwrap());
+        }
+        frames
+    }
+
+    #[test]
+    fn frames_of_many_sizes_round_trip_between_threads() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("sizes");
+        let sizes = [64, 1000, 4096, 64 * 1024, 64 * 1024 + 1, 300_000, 1 << 20, 100, 1 << 20, 64];
+        let sent: Vec<(Message, Vec<u8>)> =
+            sizes.iter().enumerate().map(|(i, &len)| frame(len, i as u8)).collect();
+        assert!(sent.iter().any(|(_, b)| b.len() >= 1 << 20), "a frame of at least 1 MiB");
+
+        let node = ShmNode::open(&run, "learner").unwrap();
+        let rx = node.receiver(Route::ToLearner).unwrap();
+        let frames: Vec<Vec<u8>> = sent.iter().map(|(_, b)| b.clone()).collect();
+        let writer_run = run.clone();
+        let writer = thread::spawn(move || {
+            let node = ShmNode::open(&writer_run, "worker").unwrap();
+            let tx = node.sender(Route::ToLearner).unwrap();
+            assert_eq!(tx.receivers(), 1);
+            for f in &frames {
+                assert_eq!(tx.send(f).unwrap(), 1, "delivered to the one reader");
+            }
+            // Hand the ports back rather than closing them: frames of a
+            // writer that closes before the reader connected are lost.
+            (node, tx)
+        });
+        let got = recv_n(&rx, sent.len());
+        let _writer_ports = writer.join().unwrap();
+
+        let got_lens: Vec<usize> = got.iter().map(Vec::len).collect();
+        let sent_lens: Vec<usize> = sent.iter().map(|(_, b)| b.len()).collect();
+        assert_eq!(got_lens, sent_lens, "exact lengths, in order");
+        let sent_msgs: Vec<Message> = sent.into_iter().map(|(m, _)| m).collect();
+        assert_eq!(decode_all(&got), sent_msgs);
+        assert!(rx.recv_timeout(Duration::from_millis(20)).unwrap().is_empty(), "nothing extra");
+    }
+
+    #[test]
+    fn timeout_without_frames_is_empty() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("timeout");
+        let node = ShmNode::open(&run, "learner").unwrap();
+        let rx = node.receiver(Route::ToWorker(WorkerId(3))).unwrap();
+        let _tx = node.sender(Route::ToWorker(WorkerId(3))).unwrap();
+        let timeout = Duration::from_millis(100);
+        let start = Instant::now();
+        assert!(rx.recv_timeout(timeout).unwrap().is_empty());
+        assert!(start.elapsed() >= timeout, "returned after {:?}", start.elapsed());
+        assert_eq!(rx.recv_with(Duration::ZERO, |_| panic!("no frame expected")).unwrap(), 0);
+    }
+
+    #[test]
+    fn concurrent_runs_do_not_see_each_other() {
+        let _shared = NODES.read().unwrap();
+        let runs = [unique_run("iso"), unique_run("iso")];
+        let handles: Vec<_> = runs
+            .iter()
+            .enumerate()
+            .map(|(k, run)| {
+                let run = run.clone();
+                thread::spawn(move || {
+                    let node = ShmNode::open(&run, "node").unwrap();
+                    let route = Route::ToWorker(WorkerId(1));
+                    let rx = node.receiver(route).unwrap();
+                    let tx = node.sender(route).unwrap();
+                    let sent: Vec<(Message, Vec<u8>)> = (0..20).map(|i| frame(64 + i, k as u8)).collect();
+                    for (_, b) in &sent {
+                        assert_eq!(tx.send(b).unwrap(), 1);
+                    }
+                    let got = recv_n(&rx, sent.len());
+                    let sent_msgs: Vec<Message> = sent.into_iter().map(|(m, _)| m).collect();
+                    assert_eq!(decode_all(&got), sent_msgs, "run {k} got only its own frames");
+                    assert!(rx.recv_timeout(Duration::from_millis(50)).unwrap().is_empty());
+                    assert_eq!(rx.senders(), 1);
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().unwrap();
+        }
+    }
+
+    /// Set in the child process of [`killed_sender_is_cleaned_up`] to the run
+    /// id it joins.
+    const CHILD_RUN_ENV: &str = "CURIO_SHM_TEST_CHILD_RUN";
+
+    #[test]
+    fn killed_sender_is_cleaned_up() {
+        if let Ok(run) = std::env::var(CHILD_RUN_ENV) {
+            // Child: announce a live sender, then wait to be killed.
+            let run = RunId::new(&run).unwrap();
+            let node = ShmNode::open(&run, "doomed-worker").unwrap();
+            let tx = node.sender(Route::ToLearner).unwrap();
+            tx.send(&codec::encode(&Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })))
+                .unwrap();
+            // Should the test process die first, do not linger.
+            let parent = std::os::unix::process::parent_id();
+            let give_up = Instant::now() + 2 * WAIT;
+            while std::os::unix::process::parent_id() == parent && Instant::now() < give_up {
+                thread::park_timeout(Duration::from_millis(200));
+            }
+            std::process::exit(1);
+        }
+
+        let shared = NODES.read().unwrap();
+        let run = unique_run("dead");
+        let node = ShmNode::open(&run, "learner").unwrap();
+        let rx = node.receiver(Route::ToLearner).unwrap();
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "shm::tests::killed_sender_is_cleaned_up", "--nocapture", "--test-threads=1"])
+            .env(CHILD_RUN_ENV, run.as_str())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let got = recv_n(&rx, 1);
+        assert_eq!(decode_all(&got), [Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })]);
+        assert_eq!(rx.senders(), 1);
+
+        drop(shared);
+        let _exclusive = NODES.write().unwrap();
+        child.kill().unwrap(); // SIGKILL: the child's node is never closed
+        child.wait().unwrap();
+        assert_eq!(rx.senders(), 1, "a dead sender still counts until cleanup");
+        let cleaned = node.cleanup_dead_nodes();
+        assert!(cleaned >= 1, "cleaned up {cleaned} dead nodes");
+        assert_eq!(rx.senders(), 0);
+    }
+
+    #[test]
+    fn run_ids_are_validated() {
+        assert!(RunId::new("r-1_a").is_ok());
+        for bad in ["", "a/b", "a b", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
+            assert!(matches!(RunId::new(bad), Err(ShmError::InvalidRunId(_))), "{bad:?}");
+        }
+        let run = RunId::new("r").unwrap();
+        assert_eq!(Route::ToLearner.service_name(&run), "curio/r/to-learner");
+        assert_eq!(Route::ToWorker(WorkerId(7)).wake_service_name(&run), "curio/r/to-worker/7/wake");
+    }
+}
