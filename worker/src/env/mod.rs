@@ -47,8 +47,11 @@ pub trait Env: Send + Sync + fmt::Debug {
     /// Number of action entries.
     fn action_dim(&self) -> usize;
 
-    /// The box actions must lie in, if the task has one. Samplers clip to it.
-    fn action_bounds(&self) -> Option<&BoxBounds>;
+    /// The box actions must lie in, if the task has one (none by default).
+    /// Samplers clip to it.
+    fn action_bounds(&self) -> Option<&BoxBounds> {
+        None
+    }
 
     /// Names of the diagnostics every [`Outcome`] of this task carries, in
     /// order (fixed per task, so they can be columns of a table).

@@ -104,10 +104,6 @@ impl Env for Reaching {
         LINKS * self.dmp.n_basis()
     }
 
-    fn action_bounds(&self) -> Option<&BoxBounds> {
-        None
-    }
-
     fn diagnostic_names(&self) -> &'static [&'static str] {
         NAMES
     }

@@ -65,10 +65,6 @@ impl Env for Toy {
         3
     }
 
-    fn action_bounds(&self) -> Option<&BoxBounds> {
-        None
-    }
-
     fn diagnostic_names(&self) -> &'static [&'static str] {
         NAMES
     }
