@@ -191,7 +191,7 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let exp = file.resolve()?;
     let mut dispatch = InProcess::new(&file.task.id, options.threads)?;
     let ck = checkpoint::read(dir)?;
-    let outputs = output::Outputs::reopen(dir, exp.context_dim(), ck.metrics_len, ck.contexts_len)?;
+    let outputs = output::Outputs::reopen(dir, ck.metrics_len, ck.contexts_len)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),

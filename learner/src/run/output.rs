@@ -78,12 +78,7 @@ impl Outputs {
         Ok(out)
     }
 
-    pub(crate) fn reopen(
-        dir: &Path,
-        _context_dim: usize,
-        metrics_len: u64,
-        contexts_len: u64,
-    ) -> Result<Self, RunError> {
+    pub(crate) fn reopen(dir: &Path, metrics_len: u64, contexts_len: u64) -> Result<Self, RunError> {
         let metrics_path = dir.join("metrics.csv");
         let contexts_path = dir.join("contexts.csv");
         Ok(Self {

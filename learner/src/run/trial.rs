@@ -9,6 +9,7 @@ use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, C
 use crate::core::context_box::ContextBox;
 use crate::core::features::feature_matrix;
 use crate::core::kde::{BandwidthRule, Kde};
+use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
 use crate::core::reps::{DualSolver, RepsError, RepsProblem};
@@ -107,18 +108,14 @@ fn from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64> {
     Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
 }
 
-fn to_row_major(m: &Mat<f64>) -> Vec<f64> {
-    (0..m.nrows()).flat_map(|i| (0..m.ncols()).map(move |j| m[(i, j)])).collect()
-}
-
 impl PolicyState {
     fn from_linear(p: &LinearGaussian, features: FeatureMap) -> Self {
         Self::LinearGaussian {
             features,
             context_dim: p.context_dim(),
             action_dim: p.action_dim(),
-            gain: to_row_major(&p.gain().to_owned()),
-            cov: to_row_major(&p.covariance().to_owned()),
+            gain: to_row_major(p.gain()),
+            cov: to_row_major(p.covariance()),
         }
     }
 
@@ -127,7 +124,7 @@ impl PolicyState {
             context_dim,
             weights: g.weights().to_vec(),
             means: g.means().to_vec(),
-            covs: g.covariances().iter().map(to_row_major).collect(),
+            covs: g.covariances().iter().map(|c| to_row_major(c.as_ref())).collect(),
         }
     }
 
