@@ -173,6 +173,37 @@ pub fn encode(msg: &Message) -> Vec<u8> {
     }
 }
 
+/// Why a datagram (a transport unit that holds exactly one frame) was
+/// refused.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum DatagramError {
+    /// The bytes are not a frame.
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
+    /// Bytes follow the frame.
+    #[error("{extra} bytes follow the frame")]
+    Trailing {
+        /// How many.
+        extra: usize,
+    },
+    /// The message breaks a rule of [`validate`].
+    #[error(transparent)]
+    Invalid(#[from] ValidationError),
+}
+
+/// Decodes a datagram that must hold exactly one frame (a shared-memory
+/// sample, a zenoh payload) and [`validate`]s the message: what a transport
+/// does with every untrusted input before acting on it.
+pub fn decode_datagram(buf: &[u8]) -> Result<Message, DatagramError> {
+    let (msg, used) = decode(buf)?;
+    if used != buf.len() {
+        return Err(DatagramError::Trailing { extra: buf.len() - used });
+    }
+    validate(&msg)?;
+    Ok(msg)
+}
+
 /// Decodes the frame at the start of `buf`, returning the message and the
 /// number of bytes it took; bytes after the frame are left for the next call.
 ///

@@ -28,7 +28,7 @@ pub mod shm;
 pub mod wire;
 
 pub use bounds::{BoundsError, BoxBounds};
-pub use codec::{DecodeError, EncodeError, ValidationError};
+pub use codec::{DatagramError, DecodeError, EncodeError, ValidationError};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
 pub use policy::{

@@ -11,20 +11,27 @@
 //! | route | data service | wake-up service | writers → readers |
 //! |---|---|---|---|
 //! | [`Route::ToLearner`] | `curio/<run>/to-learner` | `curio/<run>/to-learner/wake` | every worker → the learner |
-//! | [`Route::ToWorker`] | `curio/<run>/to-worker/<id>` | `curio/<run>/to-worker/<id>/wake` | the learner → one worker |
+//! | [`Route::ToWorker`] | `curio/<run>/to-worker/<mailbox>` | `curio/<run>/to-worker/<mailbox>/wake` | the learner → one worker |
 //!
 //! One service per worker (rather than one broadcast service) keeps leases
 //! private to their worker: a worker never wakes up for, or copies, another
-//! worker's lease.
+//! worker's lease. A worker's service is named by its [`Mailbox`], a random
+//! number the worker draws before it has a learner-assigned id, and every
+//! frame carries its sender's mailbox in the sample's user header, so the
+//! learner knows where a frame came from and where to answer.
 //!
 //! # Delivery
 //!
-//! Frames are delivered in order and never dropped while the reader is alive:
-//! the data service disables safe overflow and the writer retries until the
-//! frame fits the reader's buffer, so a live reader that stops reading
-//! eventually blocks [`Sender::send`]. A frame sent while no reader is
-//! connected is not kept (iceoryx2 history is off); [`Sender::receivers`]
-//! tells whether one is connected.
+//! Frames are delivered in order. Towards the learner they are never dropped
+//! while the learner is alive: the data service disables safe overflow and
+//! the writer retries until the frame fits the reader's buffer, so a learner
+//! that stops reading eventually blocks [`Sender::send`]. Towards a worker a
+//! frame that does not fit the worker's buffer is dropped instead
+//! ([`Sender::send`] then returns 0): a worker whose buffer is full is stuck
+//! or dead, and the learner must never wait for it; the lease deadline takes
+//! care of what was lost. A frame sent while no reader is connected is not
+//! kept (iceoryx2 history is off); [`Sender::receivers`] tells whether one is
+//! connected.
 //!
 //! A reader connects to a new writer lazily, on its next receive. Frames of a
 //! writer that is closed before then are lost with it, so keep a [`Sender`]
@@ -42,7 +49,12 @@
 //! A process that dies without closing its node leaves stale ports that still
 //! count as connected. iceoryx2 does not detect this by itself; the learner
 //! calls [`ShmNode::cleanup_dead_nodes`] periodically (and creating a node or
-//! opening a service also cleans up).
+//! opening a service also cleans up). Peers find out whether the other side
+//! lives by its node: [`ShmNode::alive_node_names`] lists the nodes whose
+//! processes live, and [`learner_node_name`] and [`worker_node_name`] are the
+//! names the two sides use. A node that is missing from the list is as gone
+//! as a dead one: any process that creates a node may clean up dead nodes
+//! before anyone else sees them.
 //!
 //! State lives in `/tmp/iceoryx2` and `/dev/shm/iox2_*`; containers must
 //! share both.
@@ -62,12 +74,14 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateE
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use crate::wire::WorkerId;
+use std::collections::BTreeSet;
+
+use iceoryx2::node::{NodeListFailure, NodeState, NodeView};
 
 /// The iceoryx2 service flavour of every port here: inter-process and
 /// `Send + Sync`.
 type Flavour = ipc_threadsafe::Service;
-type DataFactory = PubSubFactory<Flavour, [u8], ()>;
+type DataFactory = PubSubFactory<Flavour, [u8], u64>;
 type WakeFactory = EventFactory<Flavour>;
 
 /// Longest accepted run id; keeps service names well inside iceoryx2's limit.
@@ -153,6 +167,49 @@ pub enum ShmError {
     /// Waiting for a wake-up failed.
     #[error("cannot wait for a wake-up: {0:?}")]
     Wait(ListenerWaitError),
+    /// The host's nodes could not be listed.
+    #[error("cannot list the iceoryx2 nodes: {0:?}")]
+    List(NodeListFailure),
+}
+
+/// Where a worker receives its frames, and the sender tag of every frame
+/// (see the module docs). Workers draw theirs at random
+/// ([`Mailbox::random`]); the learner's is [`Mailbox::LEARNER`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Mailbox(pub u64);
+
+impl Mailbox {
+    /// The learner's tag.
+    pub const LEARNER: Mailbox = Mailbox(0);
+
+    /// A random mailbox other than [`LEARNER`](Self::LEARNER), from the
+    /// standard library's per-process random hash keys, the process id and
+    /// the clock. It identifies a worker session and never enters a result.
+    pub fn random() -> Self {
+        use std::hash::{BuildHasher, Hasher};
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(std::process::id());
+        if let Ok(t) = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH) {
+            h.write_u128(t.as_nanos());
+        }
+        Mailbox(h.finish().max(1))
+    }
+}
+
+impl std::fmt::Display for Mailbox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:016x}", self.0)
+    }
+}
+
+/// The node name of the learner of `run`.
+pub fn learner_node_name(run: &RunId) -> String {
+    format!("curio-learner-{}", run.as_str())
+}
+
+/// The node name of the worker with `mailbox` in `run`.
+pub fn worker_node_name(run: &RunId, mailbox: Mailbox) -> String {
+    format!("curio-worker-{}-{mailbox}", run.as_str())
 }
 
 /// A validated run id: the namespace of all of a run's services.
@@ -180,8 +237,8 @@ impl RunId {
 pub enum Route {
     /// From any worker to the learner.
     ToLearner,
-    /// From the learner to one worker.
-    ToWorker(WorkerId),
+    /// From the learner to the worker with this mailbox.
+    ToWorker(Mailbox),
 }
 
 impl Route {
@@ -189,7 +246,7 @@ impl Route {
     pub fn service_name(self, run: &RunId) -> String {
         match self {
             Route::ToLearner => format!("curio/{}/to-learner", run.as_str()),
-            Route::ToWorker(WorkerId(id)) => format!("curio/{}/to-worker/{id}", run.as_str()),
+            Route::ToWorker(mailbox) => format!("curio/{}/to-worker/{mailbox}", run.as_str()),
         }
     }
 
@@ -231,18 +288,22 @@ impl ShmNode {
         &self.run
     }
 
-    /// Opens a writer on `route`.
-    pub fn sender(&self, route: Route) -> Result<Sender, ShmError> {
+    /// Opens a writer on `route` whose frames carry `from` as their sender.
+    pub fn sender(&self, route: Route, from: Mailbox) -> Result<Sender, ShmError> {
         let (data, wake) = self.services(route)?;
+        let backpressure = match route {
+            Route::ToLearner => BackpressureStrategy::RetryUntilDelivered,
+            Route::ToWorker(_) => BackpressureStrategy::DiscardData,
+        };
         let publisher = data
             .publisher_builder()
             .initial_max_slice_len(limits::INITIAL_FRAME_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .backpressure_strategy(backpressure)
             .create()
             .map_err(ShmError::Publisher)?;
         let notifier = wake.notifier_builder().create().map_err(ShmError::Notifier)?;
-        Ok(Sender { publisher, notifier, data })
+        Ok(Sender { publisher, notifier, data, from })
     }
 
     /// Opens the reader of `route`.
@@ -266,12 +327,29 @@ impl ShmNode {
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
+    /// The names of the host's nodes whose processes are alive, this one's
+    /// included. Dead nodes and nodes without a name are left out.
+    pub fn alive_node_names(&self) -> Result<BTreeSet<String>, ShmError> {
+        let mut names = BTreeSet::new();
+        Node::<Flavour>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = &state
+                && let Some(details) = view.details()
+            {
+                names.insert(details.name().as_str().to_owned());
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(ShmError::List)?;
+        Ok(names)
+    }
+
     fn services(&self, route: Route) -> Result<(DataFactory, WakeFactory), ShmError> {
         let name = route.service_name(&self.run);
         let data = self
             .node
             .service_builder(&service_name(&name)?)
             .publish_subscribe::<[u8]>()
+            .user_header::<u64>()
             .max_publishers(limits::MAX_WRITERS)
             .max_subscribers(limits::MAX_READERS)
             .max_nodes(limits::MAX_NODES)
@@ -301,22 +379,26 @@ fn service_name(name: &str) -> Result<ServiceName, ShmError> {
 /// Writes frames into one route.
 #[derive(Debug)]
 pub struct Sender {
-    publisher: Publisher<Flavour, [u8], ()>,
+    publisher: Publisher<Flavour, [u8], u64>,
     notifier: Notifier<Flavour>,
     data: DataFactory,
+    from: Mailbox,
 }
 
 impl Sender {
-    /// Copies `frame` into a shared-memory slot of exactly its length, hands
-    /// the slot to the route's reader and wakes the reader up. Returns how
-    /// many readers received it (0 when none is connected).
+    /// Copies `frame` into a shared-memory slot of exactly its length, tags
+    /// it with the sender's mailbox, hands the slot to the route's reader and
+    /// wakes the reader up. Returns how many readers received it (0 when none
+    /// is connected, or when a worker's buffer is full).
     ///
-    /// Blocks while a live reader's buffer is full (see the module docs).
+    /// Towards the learner, blocks while its buffer is full (see the module
+    /// docs).
     pub fn send(&self, frame: &[u8]) -> Result<usize, ShmError> {
-        let slot = self
+        let mut slot = self
             .publisher
             .loan_slice_uninit(frame.len())
             .map_err(|source| ShmError::Loan { len: frame.len(), source })?;
+        *slot.user_header_mut() = self.from.0;
         let delivered = slot.write_from_slice(frame).send().map_err(ShmError::Send)?;
         self.notifier.notify().map_err(ShmError::Notify)?;
         Ok(delivered)
@@ -332,7 +414,7 @@ impl Sender {
 /// Reads frames from one route.
 #[derive(Debug)]
 pub struct Receiver {
-    subscriber: Subscriber<Flavour, [u8], ()>,
+    subscriber: Subscriber<Flavour, [u8], u64>,
     listener: Listener<Flavour>,
     data: DataFactory,
 }
@@ -344,12 +426,13 @@ impl Receiver {
         self.data.dynamic_config().number_of_publishers()
     }
 
-    /// Calls `f` on every frame available now, in order, borrowing it from
-    /// shared memory; returns how many there were. Never blocks.
-    pub fn drain_with(&self, mut f: impl FnMut(&[u8])) -> Result<usize, ShmError> {
+    /// Calls `f` on every frame available now, in order, with its sender's
+    /// mailbox, borrowing the frame from shared memory; returns how many
+    /// there were. Never blocks.
+    pub fn drain_with(&self, mut f: impl FnMut(Mailbox, &[u8])) -> Result<usize, ShmError> {
         let mut n = 0;
         while let Some(sample) = self.subscriber.receive().map_err(ShmError::Receive)? {
-            f(sample.payload());
+            f(Mailbox(*sample.user_header()), sample.payload());
             n += 1;
         }
         Ok(n)
@@ -361,7 +444,7 @@ impl Receiver {
     ///
     /// Sleeps on the wake-up service between checks; wake-ups coalesce, so
     /// each one drains everything that arrived.
-    pub fn recv_with(&self, timeout: Duration, mut f: impl FnMut(&[u8])) -> Result<usize, ShmError> {
+    pub fn recv_with(&self, timeout: Duration, mut f: impl FnMut(Mailbox, &[u8])) -> Result<usize, ShmError> {
         let deadline = Instant::now() + timeout;
         loop {
             // Drain first: a frame may have arrived with a wake-up consumed
@@ -380,9 +463,9 @@ impl Receiver {
 
     /// Like [`recv_with`](Self::recv_with), but copies the frames out of
     /// shared memory; an empty vector means the timeout passed.
-    pub fn recv_timeout(&self, timeout: Duration) -> Result<Vec<Vec<u8>>, ShmError> {
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Vec<(Mailbox, Vec<u8>)>, ShmError> {
         let mut frames = Vec::new();
-        self.recv_with(timeout, |frame| frames.push(frame.to_vec()))?;
+        self.recv_with(timeout, |from, frame| frames.push((from, frame.to_vec())))?;
         Ok(frames)
     }
 }
@@ -391,7 +474,7 @@ impl Receiver {
 mod tests {
     use super::*;
     use crate::codec;
-    use crate::wire::{Heartbeat, Hello, Message};
+    use crate::wire::{Heartbeat, Hello, Message, WorkerId};
 
     /// A run id unique to this process and call, so tests never share services.
     fn unique_run(tag: &str) -> RunId {
@@ -426,10 +509,10 @@ mod tests {
         (msg, bytes)
     }
 
-    fn decode_all(frames: &[Vec<u8>]) -> Vec<Message> {
+    fn decode_all(frames: &[(Mailbox, Vec<u8>)]) -> Vec<Message> {
         frames
             .iter()
-            .map(|f| {
+            .map(|(_, f)| {
                 let (msg, used) = codec::decode(f).unwrap();
                 assert_eq!(used, f.len(), "one message per frame");
                 msg
@@ -438,7 +521,7 @@ mod tests {
     }
 
     /// Receives until `n` frames arrived, or fails after [`WAIT`].
-    fn recv_n(rx: &Receiver, n: usize) -> Vec<Vec<u8>> {
+    fn recv_n(rx: &Receiver, n: usize) -> Vec<(Mailbox, Vec<u8>)> {
         let deadline = Instant::now() + WAIT;
         let mut frames = Vec::new();
         while frames.len() < n {
@@ -464,7 +547,7 @@ mod tests {
         let writer_run = run.clone();
         let writer = thread::spawn(move || {
             let node = ShmNode::open(&writer_run, "worker").unwrap();
-            let tx = node.sender(Route::ToLearner).unwrap();
+            let tx = node.sender(Route::ToLearner, Mailbox(0xfeed)).unwrap();
             assert_eq!(tx.receivers(), 1);
             for f in &frames {
                 assert_eq!(tx.send(f).unwrap(), 1, "delivered to the one reader");
@@ -476,7 +559,8 @@ mod tests {
         let got = recv_n(&rx, sent.len());
         let _writer_ports = writer.join().unwrap();
 
-        let got_lens: Vec<usize> = got.iter().map(Vec::len).collect();
+        assert!(got.iter().all(|(from, _)| *from == Mailbox(0xfeed)), "every frame names its sender");
+        let got_lens: Vec<usize> = got.iter().map(|(_, f)| f.len()).collect();
         let sent_lens: Vec<usize> = sent.iter().map(|(_, b)| b.len()).collect();
         assert_eq!(got_lens, sent_lens, "exact lengths, in order");
         let sent_msgs: Vec<Message> = sent.into_iter().map(|(m, _)| m).collect();
@@ -489,13 +573,32 @@ mod tests {
         let _shared = NODES.read().unwrap();
         let run = unique_run("timeout");
         let node = ShmNode::open(&run, "learner").unwrap();
-        let rx = node.receiver(Route::ToWorker(WorkerId(3))).unwrap();
-        let _tx = node.sender(Route::ToWorker(WorkerId(3))).unwrap();
+        let rx = node.receiver(Route::ToWorker(Mailbox(3))).unwrap();
+        let _tx = node.sender(Route::ToWorker(Mailbox(3)), Mailbox::LEARNER).unwrap();
         let timeout = Duration::from_millis(100);
         let start = Instant::now();
         assert!(rx.recv_timeout(timeout).unwrap().is_empty());
         assert!(start.elapsed() >= timeout, "returned after {:?}", start.elapsed());
-        assert_eq!(rx.recv_with(Duration::ZERO, |_| panic!("no frame expected")).unwrap(), 0);
+        assert_eq!(rx.recv_with(Duration::ZERO, |_, _| panic!("no frame expected")).unwrap(), 0);
+    }
+
+    #[test]
+    fn a_full_worker_buffer_drops_frames_instead_of_blocking_the_learner() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("full");
+        let node = ShmNode::open(&run, "learner").unwrap();
+        let route = Route::ToWorker(Mailbox(5));
+        let rx = node.receiver(route).unwrap();
+        let tx = node.sender(route, Mailbox::LEARNER).unwrap();
+        let (_, bytes) = frame(100, 1);
+        let delivered: Vec<usize> =
+            (0..limits::READER_BUFFER + 10).map(|_| tx.send(&bytes).unwrap()).collect();
+        assert!(delivered[..limits::READER_BUFFER].iter().all(|&d| d == 1));
+        assert!(delivered[limits::READER_BUFFER..].iter().all(|&d| d == 0), "{delivered:?}");
+        let got = recv_n(&rx, limits::READER_BUFFER);
+        assert!(got.iter().all(|(from, _)| *from == Mailbox::LEARNER));
+        assert!(rx.recv_timeout(Duration::from_millis(20)).unwrap().is_empty(), "the overflow was dropped");
+        assert_eq!(tx.send(&bytes).unwrap(), 1, "room again once read");
     }
 
     #[test]
@@ -509,9 +612,9 @@ mod tests {
                 let run = run.clone();
                 thread::spawn(move || {
                     let node = ShmNode::open(&run, "node").unwrap();
-                    let route = Route::ToWorker(WorkerId(1));
+                    let route = Route::ToWorker(Mailbox(1));
                     let rx = node.receiver(route).unwrap();
-                    let tx = node.sender(route).unwrap();
+                    let tx = node.sender(route, Mailbox::LEARNER).unwrap();
                     let sent: Vec<(Message, Vec<u8>)> = (0..20).map(|i| frame(64 + i, k as u8)).collect();
                     for (_, b) in &sent {
                         assert_eq!(tx.send(b).unwrap(), 1);
@@ -538,8 +641,8 @@ mod tests {
         if let Ok(run) = std::env::var(CHILD_RUN_ENV) {
             // Child: announce a live sender, then wait to be killed.
             let run = RunId::new(&run).unwrap();
-            let node = ShmNode::open(&run, "doomed-worker").unwrap();
-            let tx = node.sender(Route::ToLearner).unwrap();
+            let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(9))).unwrap();
+            let tx = node.sender(Route::ToLearner, Mailbox(9)).unwrap();
             tx.send(&codec::encode(&Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })))
                 .unwrap();
             // Should the test process die first, do not linger.
@@ -553,7 +656,7 @@ mod tests {
 
         let shared = NODES.read().unwrap();
         let run = unique_run("dead");
-        let node = ShmNode::open(&run, "learner").unwrap();
+        let node = ShmNode::open(&run, &learner_node_name(&run)).unwrap();
         let rx = node.receiver(Route::ToLearner).unwrap();
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
             .args(["--exact", "shm::tests::killed_sender_is_cleaned_up", "--nocapture", "--test-threads=1"])
@@ -564,11 +667,15 @@ mod tests {
         let got = recv_n(&rx, 1);
         assert_eq!(decode_all(&got), [Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })]);
         assert_eq!(rx.senders(), 1);
+        let doomed = worker_node_name(&run, Mailbox(9));
+        assert!(node.alive_node_names().unwrap().contains(&doomed), "the child's node is alive");
+        assert!(node.alive_node_names().unwrap().contains(&learner_node_name(&run)), "and so is ours");
 
         drop(shared);
         let _exclusive = NODES.write().unwrap();
         child.kill().unwrap(); // SIGKILL: the child's node is never closed
         child.wait().unwrap();
+        assert!(!node.alive_node_names().unwrap().contains(&doomed), "a killed node is not alive");
         assert_eq!(rx.senders(), 1, "a dead sender still counts until cleanup");
         let cleaned = node.cleanup_dead_nodes();
         assert!(cleaned >= 1, "cleaned up {cleaned} dead nodes");
@@ -583,6 +690,15 @@ mod tests {
         }
         let run = RunId::new("r").unwrap();
         assert_eq!(Route::ToLearner.service_name(&run), "curio/r/to-learner");
-        assert_eq!(Route::ToWorker(WorkerId(7)).wake_service_name(&run), "curio/r/to-worker/7/wake");
+        assert_eq!(
+            Route::ToWorker(Mailbox(7)).wake_service_name(&run),
+            "curio/r/to-worker/0000000000000007/wake"
+        );
+        assert_eq!(worker_node_name(&run, Mailbox(0xab)), "curio-worker-r-00000000000000ab");
+        let longest = RunId::new(&"x".repeat(MAX_RUN_ID_LEN)).unwrap();
+        assert!(NodeName::new(&worker_node_name(&longest, Mailbox(u64::MAX))).is_ok());
+        assert!(NodeName::new(&learner_node_name(&longest)).is_ok());
+        assert_ne!(Mailbox::random(), Mailbox::LEARNER);
+        assert_ne!(Mailbox::random(), Mailbox::random());
     }
 }

@@ -16,6 +16,10 @@
 //! - [`sampling`]: actions and policy means from a
 //!   [`PolicySnapshot`](curio_proto::PolicySnapshot), with a documented
 //!   stream order.
+//! - `serve` and `cli` (feature `shm`, on by default): the worker process,
+//!   which joins a learner over shared memory, and the `curio-worker`
+//!   command line. They are the crate's edge: the only code here that reads
+//!   the clock or touches a transport.
 //!
 //! **Same bits on every host.** Transcendental functions in simulators and
 //! sampling come from the pure-Rust `libm` crate, never from `f64::exp`,
@@ -25,10 +29,14 @@
 //! depend on whether the target fuses multiply-adds. A test
 //! (`tests/libm_only.rs`) scans the sources for the forbidden calls.
 
+#[cfg(feature = "shm")]
+pub mod cli;
 pub mod dmp;
 pub mod env;
 pub mod runtime;
 pub mod sampling;
+#[cfg(feature = "shm")]
+pub mod serve;
 
 pub use env::{Env, EnvError, Outcome, make_env};
 pub use runtime::EpisodeRunner;

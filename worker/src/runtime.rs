@@ -69,43 +69,67 @@ impl EpisodeRunner {
         lease: &Lease,
         published: &dyn Fn(&PolicyId) -> Option<PolicySnapshot>,
     ) -> Vec<EpisodeResult> {
-        let mut known = vec![true; lease.policies.len()];
-        let policies = lease
-            .policies
+        self.run_lease_part(lease, 0..lease.episodes.len(), published)
+    }
+
+    /// Runs the episodes `range` of a lease, as [`run_lease`](Self::run_lease)
+    /// would; a worker with several threads splits a lease this way. Only the
+    /// policies those episodes name are resolved. A range beyond the lease
+    /// is cut to it.
+    pub fn run_lease_part(
+        &mut self,
+        lease: &Lease,
+        range: std::ops::Range<usize>,
+        published: &dyn Fn(&PolicyId) -> Option<PolicySnapshot>,
+    ) -> Vec<EpisodeResult> {
+        let end = range.end.min(lease.episodes.len());
+        let part = &lease.episodes[range.start.min(end)..end];
+        // Lease position of each policy the part needs → position in the
+        // part's batch, in order of first use.
+        let mut needed: Vec<u32> = Vec::new();
+        for e in part {
+            if !needed.contains(&e.policy) {
+                needed.push(e.policy);
+            }
+        }
+        let mut known = Vec::with_capacity(needed.len());
+        let policies = needed
             .iter()
-            .enumerate()
-            .map(|(i, p)| match p {
-                LeasePolicy::Inline(s) => s.clone(),
-                LeasePolicy::Published(id) => published(id).unwrap_or_else(|| {
-                    // A placeholder that no episode runs: its results are
-                    // replaced by `UnknownPolicy` below.
-                    known[i] = false;
+            .map(|&p| {
+                let snapshot = match lease.policies.get(p as usize) {
+                    Some(LeasePolicy::Inline(s)) => Some(s.clone()),
+                    Some(LeasePolicy::Published(id)) => published(id),
+                    None => None,
+                };
+                known.push(snapshot.is_some());
+                // A placeholder that no episode runs: its results are
+                // replaced by `UnknownPolicy` below.
+                snapshot.unwrap_or_else(|| {
                     PolicySnapshot::Gaussian(curio_proto::GaussianSnapshot {
                         mean: Vec::new(),
                         chol: Vec::new(),
                     })
-                }),
+                })
             })
             .collect();
-        let episodes: Vec<EpisodeSpec> = lease
-            .episodes
+        let episodes: Vec<EpisodeSpec> = part
             .iter()
             .map(|e| EpisodeSpec {
                 trial: lease.trial,
                 iteration: lease.iteration,
                 episode: e.episode,
                 context: e.context.clone(),
-                policy: e.policy,
+                policy: needed.iter().position(|&p| p == e.policy).unwrap_or(0) as u32,
                 mode: e.mode,
             })
             .collect();
         let batch = EpisodeBatch { seed: lease.seed, policies, episodes };
         self.reset();
         let mut results = self.run(&batch, &batch.episodes);
-        for (r, spec) in results.iter_mut().zip(&batch.episodes) {
-            if known.get(spec.policy as usize) == Some(&false) {
+        for ((r, spec), leased) in results.iter_mut().zip(&batch.episodes).zip(part) {
+            if !known[spec.policy as usize] {
                 r.action.clear();
-                r.outcome = Err(EpisodeFailure::UnknownPolicy(spec.policy));
+                r.outcome = Err(EpisodeFailure::UnknownPolicy(leased.policy));
             }
         }
         results
@@ -226,6 +250,16 @@ mod tests {
         let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
         let resolved = runner.run_lease(&lease, &|id| (id.index == 0).then(|| b.policies[0].clone()));
         assert_eq!(resolved, direct);
+        let resolve = |id: &PolicyId| (id.index == 0).then(|| b.policies[0].clone());
+        let mut parts = runner.run_lease_part(&lease, 0..2, &resolve);
+        parts.extend(runner.run_lease_part(&lease, 2..99, &resolve));
+        assert_eq!(parts, direct, "a lease split into parts runs like the whole");
+        assert!(runner.run_lease_part(&lease, 7..9, &resolve).is_empty());
+        let mut out_of_lease = lease.clone();
+        out_of_lease.episodes[1].policy = 3;
+        let r = runner.run_lease(&out_of_lease, &resolve);
+        assert_eq!(r[1].outcome, Err(EpisodeFailure::UnknownPolicy(3)));
+        assert_eq!(r[0], direct[0]);
         let missing = runner.run_lease(&lease, &|_| None);
         assert!(
             missing.iter().all(|r| r.outcome == Err(EpisodeFailure::UnknownPolicy(0)) && r.action.is_empty())

@@ -780,3 +780,23 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_datagram_holds_exactly_one_valid_frame() {
+    let msg = example("results");
+    let frame = encode(&msg);
+    assert_eq!(decode_datagram(&frame).unwrap(), msg);
+
+    let mut two = frame.clone();
+    two.extend_from_slice(&frame);
+    assert_eq!(decode_datagram(&two), Err(DatagramError::Trailing { extra: frame.len() }));
+    assert!(matches!(
+        decode_datagram(&frame[..frame.len() - 1]),
+        Err(DatagramError::Decode(DecodeError::Incomplete { .. }))
+    ));
+    assert!(matches!(decode_datagram(b"garbage!"), Err(DatagramError::Decode(DecodeError::BadMagic { .. }))));
+
+    let Message::Results(mut bad) = msg else { unreachable!() };
+    bad.results[0].outcome = Ok(crate::EpisodeOutcome { reward: f64::NAN, diagnostics: vec![] });
+    assert!(matches!(decode_datagram(&encode(&Message::Results(bad))), Err(DatagramError::Invalid(_))));
+}

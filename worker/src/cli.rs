@@ -1,0 +1,112 @@
+//! The `curio-worker` command line (also `curio worker`).
+
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use clap::Parser;
+
+use crate::serve::{EpisodeCost, Options, serve_shm};
+
+/// Runs episodes of a curio learner's run.
+///
+/// A worker simulates one task and runs the episodes the learner leases to
+/// it; which worker runs an episode never changes its result. With --shm it
+/// attaches to a learner on the same host (started with
+/// `curio run EXP.toml --transport shm`, which prints the run id and the
+/// command to start more workers). SIGINT or SIGTERM end the worker cleanly:
+/// its unfinished episodes go back to the learner.
+///
+/// Exit codes: 0 when the run finished, the learner stopped or a signal
+/// arrived; 1 when the learner was lost or never came (see --join-timeout);
+/// 2 when the learner refused the worker (wrong task or dimensions); 3 when
+/// the learner quarantined it.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "curio-worker", version)]
+pub struct WorkerArgs {
+    /// Attach to a learner on this host over shared memory (iceoryx2).
+    #[arg(long, requires = "run_id")]
+    pub shm: bool,
+    /// The run to join, as the learner prints it.
+    #[arg(long = "run", value_name = "RUN_ID")]
+    pub run_id: Option<String>,
+    /// The task this worker simulates: toy, reaching, reaching-1d or table-tennis.
+    #[arg(long, value_name = "TASK")]
+    pub task: String,
+    /// Threads running episodes.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub threads: u32,
+    /// Episodes each thread is leased at once (the worker asks for
+    /// threads × this many).
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub episodes_per_thread: u32,
+    /// The name the learner logs for this worker [default: curio-worker-PID].
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Give up when no learner has welcomed the worker after this many
+    /// seconds [default: wait for ever].
+    #[arg(long, value_name = "SECONDS")]
+    pub join_timeout: Option<u64>,
+    /// Busy-wait this many microseconds in every episode, as a heavier
+    /// simulator would (benchmarks).
+    #[arg(long, value_name = "MICROSECONDS", conflicts_with = "sleep_us")]
+    pub spin_us: Option<u64>,
+    /// Sleep this many microseconds in every episode, as a robot would
+    /// (tests).
+    #[arg(long, value_name = "MICROSECONDS")]
+    pub sleep_us: Option<u64>,
+    /// Print nothing but errors.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Parses the process arguments and runs the worker.
+#[must_use]
+pub fn main() -> ExitCode {
+    run(WorkerArgs::parse())
+}
+
+/// Runs a worker with parsed arguments until its session ends; SIGINT and
+/// SIGTERM end it cleanly.
+#[must_use]
+pub fn run(args: WorkerArgs) -> ExitCode {
+    let (Some(run_id), true) = (args.run_id.as_deref(), args.shm) else {
+        eprintln!(
+            "curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this host"
+        );
+        return ExitCode::from(64);
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            eprintln!("curio-worker: cannot install the signal handler: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
+    let mut options = Options::new(run_id, &args.task);
+    options.threads = args.threads as usize;
+    options.episodes_per_thread = args.episodes_per_thread;
+    if let Some(name) = args.name {
+        options.name = name;
+    }
+    options.join_timeout = args.join_timeout.map(Duration::from_secs);
+    options.cost = match (args.spin_us, args.sleep_us) {
+        (Some(us), _) => EpisodeCost::Spin(Duration::from_micros(us)),
+        (None, Some(us)) => EpisodeCost::Sleep(Duration::from_micros(us)),
+        (None, None) => EpisodeCost::None,
+    };
+    options.log = !args.quiet;
+    match serve_shm(&options, &stop) {
+        Ok(exit) => {
+            if exit.code() != 0 || !args.quiet {
+                eprintln!("curio-worker: {exit}");
+            }
+            ExitCode::from(exit.code())
+        }
+        Err(e) => {
+            eprintln!("curio-worker: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

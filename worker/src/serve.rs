@@ -1,0 +1,536 @@
+//! The worker process: joins a learner on the same host over shared memory
+//! and runs the episodes it leases.
+//!
+//! This is the edge of the worker crate. Unlike the rest of it, it reads the
+//! clock, for deadlines and liveness only; results depend on the leases
+//! alone, never on when or where they ran.
+//!
+//! # Session
+//!
+//! 1. Draw a random [`Mailbox`], open the node `curio-worker-<run>-<mailbox>`,
+//!    the inbox `Route::ToWorker(mailbox)` and the outbox to the learner.
+//! 2. Send [`Hello`] once a second until the learner answers: a learner that
+//!    starts after its workers is fine.
+//! 3. On [`Welcome`], ask for as many episodes as the worker's capacity
+//!    ([`WorkRequest`]). A [`Refusal`] ends the worker with the learner's
+//!    reasons.
+//! 4. Each [`Lease`] is split over the worker's threads; every thread sends
+//!    the [`Results`] of its part and then asks for as many episodes as are
+//!    free again.
+//! 5. [`Shutdown`] from the learner ends the worker; so do the stop flag (the
+//!    binary sets it on SIGINT and SIGTERM: the worker says it is leaving, and
+//!    its unfinished leases go back to the learner's queue) and the death of
+//!    the learner's node.
+//!
+//! Frames that do not decode, that fail validation or that claim to come
+//! from anyone but the learner are dropped: one bad frame must not end a
+//! worker.
+
+#![allow(clippy::disallowed_methods)] // the clock, for deadlines only (module docs)
+
+use std::collections::HashMap;
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::{Arc, Mutex, RwLock, mpsc};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use curio_proto::codec::{self, limits::MAX_EPISODES};
+use curio_proto::shm::{
+    Mailbox, Route, RunId, Sender, ShmError, ShmNode, learner_node_name, worker_node_name,
+};
+use curio_proto::{
+    Heartbeat, Lease, Message, PolicyId, PolicySnapshot, Refusal, Results, Shutdown, ShutdownReason,
+    WorkRequest, WorkerId,
+};
+
+use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
+use crate::runtime::{EpisodeRunner, hello};
+
+/// What an episode costs on top of its simulation: for benchmarks, and for
+/// tests that need episodes to take time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EpisodeCost {
+    /// Nothing extra.
+    #[default]
+    None,
+    /// Keep a core busy this long, like a heavier simulator.
+    Spin(Duration),
+    /// Sleep this long, like a robot or a remote simulator.
+    Sleep(Duration),
+}
+
+/// How a worker runs.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// The run to join.
+    pub run_id: String,
+    /// The task to run, e.g. `"reaching"`.
+    pub task_id: String,
+    /// Threads running episodes, at least 1.
+    pub threads: usize,
+    /// Episodes each thread is given at once; the worker's capacity is
+    /// `threads × episodes_per_thread`.
+    pub episodes_per_thread: u32,
+    /// The name the learner logs.
+    pub name: String,
+    /// Give up if no learner welcomes the worker this soon; `None` waits for
+    /// ever.
+    pub join_timeout: Option<Duration>,
+    /// Extra cost of every episode.
+    pub cost: EpisodeCost,
+    /// Print a line on stderr when the worker joins and leaves.
+    pub log: bool,
+}
+
+impl Options {
+    /// Options for `task_id` in `run_id` with one thread and defaults for the
+    /// rest.
+    #[must_use]
+    pub fn new(run_id: &str, task_id: &str) -> Self {
+        Self {
+            run_id: run_id.to_owned(),
+            task_id: task_id.to_owned(),
+            threads: 1,
+            episodes_per_thread: 32,
+            name: format!("curio-worker-{}", std::process::id()),
+            join_timeout: None,
+            cost: EpisodeCost::None,
+            log: true,
+        }
+    }
+
+    fn capacity(&self) -> u32 {
+        let c = (self.threads as u64).saturating_mul(u64::from(self.episodes_per_thread));
+        c.clamp(1, MAX_EPISODES as u64) as u32
+    }
+}
+
+/// How a worker's session ended.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum Exit {
+    /// The learner finished its run.
+    RunFinished,
+    /// The learner stopped (the run may be resumed later).
+    LearnerStopping,
+    /// The stop flag was set.
+    Interrupted,
+    /// The learner refused the worker.
+    Refused(Refusal),
+    /// The learner stopped leasing to the worker.
+    Quarantined(String),
+    /// The learner's process died.
+    LearnerGone,
+    /// No learner welcomed the worker within the join timeout.
+    NoLearner(Duration),
+}
+
+impl Exit {
+    /// The process exit code: 0 for a normal end, 1 when the learner was
+    /// lost or never came, 2 for a refusal and 3 for a quarantine.
+    #[must_use]
+    pub fn code(&self) -> u8 {
+        match self {
+            Exit::RunFinished | Exit::LearnerStopping | Exit::Interrupted => 0,
+            Exit::LearnerGone | Exit::NoLearner(_) => 1,
+            Exit::Refused(_) => 2,
+            Exit::Quarantined(_) => 3,
+        }
+    }
+}
+
+impl std::fmt::Display for Exit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Exit::RunFinished => write!(f, "the run has finished"),
+            Exit::LearnerStopping => write!(f, "the learner stopped; the run can be resumed"),
+            Exit::Interrupted => write!(f, "stopped by a signal; unfinished episodes go back to the learner"),
+            Exit::Refused(r) => {
+                write!(f, "the learner of run {:?} refused this worker: ", r.run_id)?;
+                for (i, reason) in r.reasons.iter().enumerate() {
+                    if i > 0 {
+                        write!(f, "; ")?;
+                    }
+                    write!(f, "{reason}")?;
+                }
+                Ok(())
+            }
+            Exit::Quarantined(why) => write!(f, "the learner stopped leasing to this worker: {why}"),
+            Exit::LearnerGone => write!(f, "the learner's process is gone"),
+            Exit::NoLearner(t) => {
+                write!(f, "no learner welcomed this worker within {} s; is the run id right?", t.as_secs())
+            }
+        }
+    }
+}
+
+/// Why a worker could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServeError {
+    /// The task is unknown.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// Shared memory failed.
+    #[error(transparent)]
+    Shm(#[from] ShmError),
+    /// A setting is unusable.
+    #[error("{0}")]
+    Options(String),
+    /// A thread could not be started.
+    #[error("cannot start a thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// How often the worker looks at the stop flag and the learner's health.
+const TICK: Duration = Duration::from_millis(100);
+/// How often a worker that has not been welcomed repeats its hello.
+const HELLO_EVERY: Duration = Duration::from_secs(1);
+/// How often a welcomed worker checks that the learner's node lives.
+const LIVENESS_EVERY: Duration = Duration::from_millis(250);
+/// How often a welcomed worker sends a heartbeat.
+const HEARTBEAT_EVERY: Duration = Duration::from_secs(2);
+
+/// Snapshots the learner published, by id, for leases that name them.
+type Published = Arc<RwLock<HashMap<PolicyId, PolicySnapshot>>>;
+
+struct Job {
+    worker: WorkerId,
+    lease: Arc<Lease>,
+    range: Range<usize>,
+}
+
+/// Joins run `options.run_id` over shared memory and runs its leases until
+/// the session ends (see the module docs). `stop` ends it from outside.
+///
+/// # Errors
+/// [`ServeError`] if the task is unknown, the options are unusable or shared
+/// memory fails.
+pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeError> {
+    if options.threads == 0 || options.episodes_per_thread == 0 {
+        return Err(ServeError::Options("threads and episodes per thread must be at least 1".into()));
+    }
+    let run = RunId::new(&options.run_id)?;
+    let envs = (0..options.threads)
+        .map(|_| make_env(&options.task_id).map(|env| with_cost(env, options.cost)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let capacity = options.capacity();
+    let hello = hello(envs[0].as_ref(), &options.name, capacity, false);
+
+    let mailbox = Mailbox::random();
+    let node = ShmNode::open(&run, &worker_node_name(&run, mailbox))?;
+    let inbox = node.receiver(Route::ToWorker(mailbox))?;
+    let outbox = Arc::new(node.sender(Route::ToLearner, mailbox)?);
+    let learner = learner_node_name(&run);
+
+    let published: Published = Arc::default();
+    let outstanding = Arc::new(AtomicU32::new(0));
+    let (jobs, job_rx) = mpsc::channel::<Job>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (failed_tx, failed) = mpsc::channel::<ShmError>();
+    for (i, env) in envs.into_iter().enumerate() {
+        let ctx = Runner {
+            runner: EpisodeRunner::new(env),
+            jobs: Arc::clone(&job_rx),
+            outbox: Arc::clone(&outbox),
+            published: Arc::clone(&published),
+            outstanding: Arc::clone(&outstanding),
+            capacity,
+            failed: failed_tx.clone(),
+        };
+        thread::Builder::new()
+            .name(format!("episodes-{i}"))
+            .spawn(move || ctx.serve())
+            .map_err(ServeError::Thread)?;
+    }
+
+    let started = Instant::now();
+    let mut worker: Option<WorkerId> = None;
+    let mut last_hello: Option<Instant> = None;
+    let mut last_liveness = Instant::now();
+    let mut last_heartbeat = Instant::now();
+    let mut heartbeats = 0u64;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            if let Some(id) = worker {
+                let _ = send(&outbox, &Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }));
+                log_line(options, &format!("worker {} leaves", id.0));
+            }
+            return Ok(Exit::Interrupted);
+        }
+        if let Ok(e) = failed.try_recv() {
+            return Err(e.into());
+        }
+        let now = Instant::now();
+        match worker {
+            None => {
+                if let Some(limit) = options.join_timeout
+                    && now.duration_since(started) >= limit
+                {
+                    return Ok(Exit::NoLearner(limit));
+                }
+                if last_hello.is_none_or(|t| now.duration_since(t) >= HELLO_EVERY) {
+                    send(&outbox, &Message::Hello(hello.clone()))?;
+                    last_hello = Some(now);
+                }
+            }
+            Some(id) => {
+                if now.duration_since(last_liveness) >= LIVENESS_EVERY {
+                    last_liveness = now;
+                    if !node.alive_node_names()?.contains(&learner) {
+                        return Ok(Exit::LearnerGone);
+                    }
+                }
+                if now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
+                    last_heartbeat = now;
+                    heartbeats += 1;
+                    send(&outbox, &Message::Heartbeat(Heartbeat { worker_id: id, sequence: heartbeats }))?;
+                }
+            }
+        }
+
+        let mut inbound = Vec::new();
+        inbox.recv_with(TICK, |from, frame| {
+            if from == Mailbox::LEARNER
+                && let Ok(msg) = codec::decode_datagram(frame)
+            {
+                inbound.push(msg);
+            }
+        })?;
+        for msg in inbound {
+            match msg {
+                Message::Welcome(w) if worker.is_none() && w.run_id == options.run_id => {
+                    worker = Some(w.worker_id);
+                    last_liveness = Instant::now();
+                    log_line(
+                        options,
+                        &format!(
+                            "joined run {} as worker {} ({} × {} episodes at once)",
+                            w.run_id, w.worker_id.0, options.threads, options.episodes_per_thread
+                        ),
+                    );
+                    let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                    send(&outbox, &work_request(w.worker_id, free))?;
+                }
+                Message::Refusal(r) if worker.is_none() => return Ok(Exit::Refused(r)),
+                Message::Lease(lease) => {
+                    let Some(id) = worker else { continue };
+                    let lease = Arc::new(lease);
+                    let n = lease.episodes.len();
+                    let parts = options.threads.min(n).max(1);
+                    let chunk = n.div_ceil(parts);
+                    outstanding.fetch_add(n as u32, Ordering::Relaxed);
+                    for start in (0..n).step_by(chunk.max(1)) {
+                        let job = Job {
+                            worker: id,
+                            lease: Arc::clone(&lease),
+                            range: start..(start + chunk).min(n),
+                        };
+                        if jobs.send(job).is_err() {
+                            return Err(ServeError::Options("the episode threads stopped".into()));
+                        }
+                    }
+                }
+                Message::PolicyUpdate(update) => {
+                    let mut map = published.write().unwrap_or_else(std::sync::PoisonError::into_inner);
+                    // Keep the newest update of each trial only.
+                    map.retain(|k, _| k.trial != update.trial || k.iteration >= update.iteration);
+                    for (index, snapshot) in update.snapshots.into_iter().enumerate() {
+                        let id = PolicyId {
+                            trial: update.trial,
+                            iteration: update.iteration,
+                            index: index as u32,
+                        };
+                        map.insert(id, snapshot);
+                    }
+                }
+                Message::Shutdown(s) => {
+                    return Ok(match s.reason {
+                        ShutdownReason::RunFinished => Exit::RunFinished,
+                        ShutdownReason::Quarantined(why) => Exit::Quarantined(why),
+                        ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {
+                            Exit::LearnerStopping
+                        }
+                    });
+                }
+                // Messages a learner does not send, or repeats of the
+                // session's first answer.
+                Message::Welcome(_)
+                | Message::Refusal(_)
+                | Message::Hello(_)
+                | Message::WorkRequest(_)
+                | Message::Results(_)
+                | Message::Heartbeat(_) => {}
+            }
+        }
+    }
+}
+
+fn work_request(worker: WorkerId, free: u32) -> Message {
+    Message::WorkRequest(WorkRequest { worker_id: worker, max_episodes: free })
+}
+
+fn send(outbox: &Sender, msg: &Message) -> Result<(), ShmError> {
+    match codec::try_encode(msg) {
+        Ok(frame) => outbox.send(&frame).map(|_| ()),
+        // Only an absurdly large results message could fail; its episodes
+        // come back to the learner's queue when the lease expires.
+        Err(_) => Ok(()),
+    }
+}
+
+fn log_line(options: &Options, line: &str) {
+    if options.log {
+        eprintln!("curio-worker: {line}");
+    }
+}
+
+/// One episode thread.
+struct Runner {
+    runner: EpisodeRunner,
+    jobs: Arc<Mutex<mpsc::Receiver<Job>>>,
+    outbox: Arc<Sender>,
+    published: Published,
+    outstanding: Arc<AtomicU32>,
+    capacity: u32,
+    failed: mpsc::Sender<ShmError>,
+}
+
+impl Runner {
+    fn serve(mut self) {
+        loop {
+            let job = {
+                let rx = self.jobs.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                rx.recv()
+            };
+            let Ok(job) = job else { return };
+            let published = Arc::clone(&self.published);
+            let lookup = move |id: &PolicyId| {
+                published.read().unwrap_or_else(std::sync::PoisonError::into_inner).get(id).cloned()
+            };
+            let results = self.runner.run_lease_part(&job.lease, job.range, &lookup);
+            let n = results.len() as u32;
+            let msg =
+                Message::Results(Results { worker_id: job.worker, lease_id: job.lease.lease_id, results });
+            let left = self.outstanding.fetch_sub(n, Ordering::Relaxed).saturating_sub(n);
+            let sent = send(&self.outbox, &msg).and_then(|()| {
+                send(&self.outbox, &work_request(job.worker, self.capacity.saturating_sub(left)))
+            });
+            if let Err(e) = sent {
+                let _ = self.failed.send(e);
+                return;
+            }
+        }
+    }
+}
+
+fn with_cost(env: Box<dyn Env>, cost: EpisodeCost) -> Box<dyn Env> {
+    match cost {
+        EpisodeCost::None => env,
+        cost => Box::new(Costly { inner: env, cost }),
+    }
+}
+
+/// An environment whose episodes cost extra time (see [`EpisodeCost`]).
+#[derive(Debug)]
+struct Costly {
+    inner: Box<dyn Env>,
+    cost: EpisodeCost,
+}
+
+impl Env for Costly {
+    fn task_id(&self) -> &str {
+        self.inner.task_id()
+    }
+
+    fn context_bounds(&self) -> &BoxBounds {
+        self.inner.context_bounds()
+    }
+
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+
+    fn action_bounds(&self) -> Option<&BoxBounds> {
+        self.inner.action_bounds()
+    }
+
+    fn diagnostic_names(&self) -> &'static [&'static str] {
+        self.inner.diagnostic_names()
+    }
+
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        match self.cost {
+            EpisodeCost::None => {}
+            EpisodeCost::Spin(d) => {
+                let start = Instant::now();
+                while start.elapsed() < d {
+                    std::hint::spin_loop();
+                }
+            }
+            EpisodeCost::Sleep(d) => thread::sleep(d),
+        }
+        self.inner.rollout(context, action)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_costly_env_gives_the_same_outcomes_and_takes_its_time() {
+        let plain = make_env("reaching").unwrap();
+        let costly = with_cost(make_env("reaching").unwrap(), EpisodeCost::Spin(Duration::from_millis(2)));
+        let (c, a) = ([1.0, 0.5], [0.01; 25]);
+        let start = Instant::now();
+        let got = costly.rollout(&c, &a).unwrap();
+        assert!(start.elapsed() >= Duration::from_millis(2));
+        let want = plain.rollout(&c, &a).unwrap();
+        assert_eq!(got.reward.to_bits(), want.reward.to_bits());
+        assert_eq!(costly.task_id(), "reaching");
+        assert_eq!(costly.context_dim(), plain.context_dim());
+        assert_eq!(costly.diagnostic_names(), plain.diagnostic_names());
+    }
+
+    #[test]
+    fn exits_say_what_happened_and_map_to_codes() {
+        use curio_proto::RefusalReason;
+        let refusal = Exit::Refused(Refusal {
+            run_id: "r".into(),
+            reasons: vec![RefusalReason::TaskId { expected: "reaching".into(), actual: "toy".into() }],
+        });
+        assert_eq!(refusal.code(), 2);
+        let text = refusal.to_string();
+        assert!(
+            text.contains("refused") && text.contains("\"reaching\"") && text.contains("\"toy\""),
+            "{text}"
+        );
+        assert_eq!(Exit::RunFinished.code(), 0);
+        assert_eq!(Exit::LearnerGone.code(), 1);
+        assert_eq!(Exit::Quarantined("bad".into()).code(), 3);
+    }
+
+    #[test]
+    fn bad_options_are_errors() {
+        let stop = AtomicBool::new(false);
+        let mut o = Options::new("run", "toy");
+        o.threads = 0;
+        assert!(matches!(serve_shm(&o, &stop), Err(ServeError::Options(_))));
+        let o = Options::new("bad/run", "toy");
+        assert!(matches!(serve_shm(&o, &stop), Err(ServeError::Shm(ShmError::InvalidRunId(_)))));
+        let o = Options::new("run", "chess");
+        assert!(matches!(serve_shm(&o, &stop), Err(ServeError::Env(EnvError::UnknownTask { .. }))));
+    }
+
+    #[test]
+    fn a_worker_without_a_learner_gives_up_after_its_join_timeout() {
+        let stop = AtomicBool::new(false);
+        let mut o = Options::new(&format!("lonely-{}", std::process::id()), "toy");
+        o.join_timeout = Some(Duration::from_millis(300));
+        let start = Instant::now();
+        assert_eq!(serve_shm(&o, &stop).unwrap(), Exit::NoLearner(Duration::from_millis(300)));
+        assert!(start.elapsed() >= Duration::from_millis(300));
+    }
+}
