@@ -6,6 +6,8 @@
 //! - [`run`]: the experiment loop, the dispatch seam, outputs and
 //!   checkpoints.
 //! - [`plot`]: PNG plots of runs.
+//! - [`cli`]: the `curio` command line.
+pub mod cli;
 pub mod core;
 pub mod experiment;
 pub mod plot;

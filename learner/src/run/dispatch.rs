@@ -2,8 +2,9 @@
 //!
 //! The loop hands a [`Dispatch`] an [`EpisodeBatch`] and gets back one
 //! result per episode, ordered by `(trial, episode)`. In-process threads
-//! ([`InProcess`]) are the embedded default; worker processes and remote
-//! hosts implement the same trait.
+//! ([`InProcess`]) are the embedded default; worker processes on the same
+//! host (`ShmDispatch`, feature `shm`) and remote hosts implement the same
+//! trait.
 
 use std::sync::Arc;
 use std::sync::mpsc;
@@ -22,6 +23,9 @@ pub enum DispatchError {
     /// Workers stopped before the batch was done.
     #[error("workers stopped before the batch was done")]
     Lost,
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(String),
     /// Results are missing or duplicated.
     #[error("the batch came back with {got} results for {expected} episodes")]
     Incomplete {
@@ -40,6 +44,13 @@ pub trait Dispatch {
     /// # Errors
     /// [`DispatchError`] when the batch could not be completed.
     fn run(&mut self, batch: EpisodeBatch) -> Result<Vec<EpisodeResult>, DispatchError>;
+
+    /// Called once when the loop stops: `finished` when the run is complete,
+    /// not when it stops early (to be resumed). Transports tell their workers
+    /// here; the default does nothing.
+    fn finish(&mut self, finished: bool) {
+        let _ = finished;
+    }
 }
 
 /// Sorts results into the order the loop reduces them in and checks that

@@ -600,13 +600,7 @@ impl LeasePool {
         let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active) else {
             return Vec::new();
         };
-        let held: usize = self
-            .round
-            .leases
-            .values()
-            .filter(|l| l.worker == worker && l.deadline_at.is_some())
-            .map(|l| l.pending.len())
-            .sum();
+        let held = self.held(worker);
         let n = (max_episodes.min(w.capacity) as usize).saturating_sub(held);
         let mut groups: Vec<((u32, u32), Vec<Key>)> = Vec::new();
         for key in self.round.queue.iter().take(n) {
@@ -828,6 +822,30 @@ impl LeasePool {
             WorkerState::Quarantined(why) => Some(why),
             _ => None,
         }
+    }
+
+    /// Episodes of the round waiting in the queue.
+    #[must_use]
+    pub fn queued(&self) -> usize {
+        self.round.queue.len()
+    }
+
+    /// Episodes of the round that `worker` holds in active leases.
+    #[must_use]
+    pub fn held(&self, worker: WorkerId) -> usize {
+        self.round
+            .leases
+            .values()
+            .filter(|l| l.worker == worker && l.deadline_at.is_some())
+            .map(|l| l.pending.len())
+            .sum()
+    }
+
+    /// Whether `worker` may be granted work: welcomed, and neither gone nor
+    /// quarantined.
+    #[must_use]
+    pub fn is_active(&self, worker: WorkerId) -> bool {
+        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active)
     }
 
     /// Whether every episode of the round has its result.

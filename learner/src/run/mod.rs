@@ -17,6 +17,8 @@ pub mod dispatch;
 pub mod lease;
 mod output;
 mod progress;
+#[cfg(feature = "shm")]
+pub mod shm;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
@@ -67,9 +69,23 @@ pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunError +
     move |source| RunError::Io { path: path.to_owned(), source }
 }
 
+/// Where episodes run.
+#[derive(Clone, Debug, Default)]
+#[non_exhaustive]
+pub enum Transport {
+    /// Worker threads in the learner's process (the embedded default).
+    #[default]
+    InProcess,
+    /// Worker processes on this host over shared memory.
+    #[cfg(feature = "shm")]
+    Shm(shm::ShmSettings),
+}
+
 /// How to run.
 #[derive(Clone, Debug)]
 pub struct RunOptions {
+    /// Where episodes run.
+    pub transport: Transport,
     /// Worker threads (and learner threads across trials).
     pub threads: usize,
     /// Draw a progress bar on stderr.
@@ -81,7 +97,7 @@ pub struct RunOptions {
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { threads: 1, progress: false, stop_after: None }
+        Self { transport: Transport::InProcess, threads: 1, progress: false, stop_after: None }
     }
 }
 
@@ -147,14 +163,30 @@ struct Run<'a> {
     elapsed_before: f64,
 }
 
-/// Starts a new run of `file` in `dir` with in-process workers.
+/// The dispatcher `options` ask for.
+fn open_dispatch(task_id: &str, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+    Ok(match &options.transport {
+        Transport::InProcess => Box::new(InProcess::new(task_id, options.threads)?),
+        #[cfg(feature = "shm")]
+        Transport::Shm(settings) => {
+            let mut settings = settings.clone();
+            settings.task_id = task_id.to_owned();
+            Box::new(shm::ShmDispatch::open(settings)?)
+        }
+    })
+}
+
+/// Starts a new run of `file` in `dir` with the transport of `options`.
 ///
 /// # Errors
 /// Any [`RunError`]; nothing is written for an invalid experiment.
 pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let exp = file.resolve()?;
-    let mut dispatch = InProcess::new(&file.task.id, options.threads)?;
-    start_with(exp, dir, options, &mut dispatch)
+    if dir.join("checkpoint.bin").exists() {
+        return Err(RunError::Exists(dir.display().to_string()));
+    }
+    let mut dispatch = open_dispatch(&file.task.id, &options)?;
+    start_with(exp, dir, options, dispatch.as_mut())
 }
 
 /// Starts a new run with a given dispatcher.
@@ -189,15 +221,15 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
     let file = ExperimentFile::from_toml(&text)?;
     let exp = file.resolve()?;
-    let mut dispatch = InProcess::new(&file.task.id, options.threads)?;
     let ck = checkpoint::read(dir)?;
+    let mut dispatch = open_dispatch(&file.task.id, &options)?;
     let outputs = output::Outputs::reopen(dir, ck.metrics_len, ck.contexts_len)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
         trials: ck.trials,
         outputs,
-        dispatch: &mut dispatch,
+        dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
     };
@@ -262,6 +294,7 @@ impl Run<'_> {
         progress.finish();
         let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
         let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
+        self.dispatch.finish(done);
         let summary = Summary::of(&self.trials, wall_s);
         if done {
             output::write_atomic(&self.dir.join("summary.json"), summary.to_json().as_bytes())?;

@@ -1,0 +1,290 @@
+//! The `curio` command line.
+
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::experiment::ExperimentFile;
+use crate::plot;
+use crate::run::{self, RunOptions, Summary, Transport};
+
+/// Contextual policy search with artificial curiosity (REPS, LocalREPS,
+/// ActiveREPS, SAGG-RIAC).
+///
+/// `curio run EXP.toml` runs an experiment with worker threads in this
+/// process; `--transport shm --workers N` runs its episodes in N worker
+/// processes on this host instead, with bit-identical results.
+#[derive(Debug, Parser)]
+#[command(name = "curio", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run an experiment file.
+    ///
+    /// Writes config.toml, metrics.csv, contexts.csv, checkpoint.bin (after
+    /// every iteration), summary.json and plots/ into the run directory.
+    /// The results do not depend on the transport, the number of workers or
+    /// threads, or on workers that die along the way.
+    Run {
+        /// The experiment file (TOML), e.g. deploy/experiments/reaching-reps.toml.
+        experiment: PathBuf,
+        /// Run directory [default: runs/<file stem>, or runs/<file stem>-N
+        /// with the first free N if that holds a run already].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Override the file's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the number of trials.
+        #[arg(long)]
+        trials: Option<u32>,
+        /// Override the number of iterations.
+        #[arg(long)]
+        iterations: Option<u32>,
+        /// Worker threads (also used for the trials' learner steps).
+        #[arg(long, default_value_t = default_threads())]
+        threads: usize,
+        #[command(flatten)]
+        transport: TransportArgs,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Continue an interrupted run from its last checkpoint; the result is
+    /// bit-identical to an uninterrupted run.
+    Resume {
+        /// The run directory.
+        dir: PathBuf,
+        /// Worker threads.
+        #[arg(long, default_value_t = default_threads())]
+        threads: usize,
+        #[command(flatten)]
+        transport: TransportArgs,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Run episodes for a learner: the same program as `curio-worker`.
+    #[cfg(feature = "shm")]
+    Worker(curio_worker::cli::WorkerArgs),
+    /// Overlay the eval learning curves of several runs in one PNG.
+    Plot {
+        /// Run directories.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The image to write.
+        #[arg(long, default_value = "comparison.png")]
+        out: PathBuf,
+    },
+}
+
+/// Where episodes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum TransportKind {
+    /// Worker threads in this process.
+    Inproc,
+    /// Worker processes on this host over shared memory (iceoryx2).
+    Shm,
+}
+
+#[derive(Debug, Args)]
+struct TransportArgs {
+    /// Where episodes run.
+    #[arg(long, value_enum, default_value_t = TransportKind::Inproc)]
+    transport: TransportKind,
+    /// Worker processes to start with --transport shm; 0 starts none and
+    /// waits for workers started by hand (the run id is printed).
+    #[arg(long, default_value_t = default_threads())]
+    workers: usize,
+    /// Threads of each started worker process.
+    #[arg(long, default_value_t = 1)]
+    worker_threads: u32,
+    /// The run id workers join with [default: the run directory's name and
+    /// this process's id].
+    #[arg(long)]
+    run_id: Option<String>,
+    /// The worker program to start [default: this program's `worker`
+    /// command].
+    #[arg(long, value_name = "PATH")]
+    worker_bin: Option<PathBuf>,
+    /// An extra argument for every started worker, e.g.
+    /// `--worker-arg=--sleep-us=500`; repeat for several.
+    #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
+    worker_arg: Vec<OsString>,
+    /// Milliseconds a worker has to report a lease before its episodes go
+    /// to another worker; raise it for slow simulators or hardware.
+    #[arg(long, default_value_t = 30_000)]
+    lease_deadline_ms: u64,
+}
+
+/// More threads or workers than this are surely a typo.
+const MAX_THREADS: usize = 1024;
+
+/// `name` reduced to the characters a run id may hold, with this process's
+/// id appended.
+fn default_run_id(dir: &Path) -> String {
+    let name = dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
+    let mut id: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .collect();
+    id.truncate(48);
+    format!("{id}-{}", std::process::id())
+}
+
+impl TransportArgs {
+    /// The transport, printing how to add workers for shm.
+    fn resolve(self, dir: &Path, task_id: &str, quiet: bool) -> Result<Transport> {
+        match self.transport {
+            TransportKind::Inproc => Ok(Transport::InProcess),
+            TransportKind::Shm => self.shm(dir, task_id, quiet),
+        }
+    }
+
+    #[cfg(feature = "shm")]
+    fn shm(self, dir: &Path, task_id: &str, quiet: bool) -> Result<Transport> {
+        use crate::run::shm::{ShmSettings, WorkerCommand};
+        if self.workers > MAX_THREADS {
+            bail!("--workers must be at most {MAX_THREADS}, got {}", self.workers);
+        }
+        if !(1..=MAX_THREADS as u32).contains(&self.worker_threads) {
+            bail!("--worker-threads must be between 1 and {MAX_THREADS}, got {}", self.worker_threads);
+        }
+        if self.lease_deadline_ms == 0 {
+            bail!("--lease-deadline-ms must be at least 1");
+        }
+        let run_id = self.run_id.unwrap_or_else(|| default_run_id(dir));
+        curio_proto::shm::RunId::new(&run_id).context("--run-id")?;
+        let mut settings = ShmSettings::new(&run_id, task_id);
+        settings.workers = self.workers;
+        settings.worker_threads = self.worker_threads;
+        settings.command = self.worker_bin.map(|program| WorkerCommand { program, args: Vec::new() });
+        settings.worker_args = self.worker_arg;
+        settings.lease.lease_deadline_ms = self.lease_deadline_ms;
+        if !quiet {
+            eprintln!(
+                "run id {run_id}: {} worker process(es); add more with `curio-worker --shm --run {run_id} --task {task_id}`",
+                self.workers
+            );
+        }
+        Ok(Transport::Shm(settings))
+    }
+
+    #[cfg(not(feature = "shm"))]
+    fn shm(self, _: &Path, _: &str, _: bool) -> Result<Transport> {
+        bail!("this curio was built without the `shm` feature; rebuild with default features")
+    }
+}
+
+fn check_threads(threads: usize) -> Result<()> {
+    if threads == 0 || threads > MAX_THREADS {
+        bail!("--threads must be between 1 and {MAX_THREADS}, got {threads}");
+    }
+    Ok(())
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// `base/stem`, or `base/stem-N` for the first `N ≥ 2` that is not taken.
+fn free_run_dir(base: &Path, stem: &str) -> PathBuf {
+    let first = base.join(stem);
+    if !first.exists() {
+        return first;
+    }
+    (2..).map(|n| base.join(format!("{stem}-{n}"))).find(|p| !p.exists()).expect("some name is free")
+}
+
+fn print_summary(dir: &Path, s: &Summary) {
+    println!(
+        "final eval reward {:.4} ± {:.4} over {} trial(s); {} episodes in {:.1} s ({:.0} episodes/s)",
+        s.final_eval_reward_mean,
+        s.final_eval_reward_std,
+        s.final_eval_reward.len(),
+        s.episodes,
+        s.wall_s,
+        s.episodes_per_s
+    );
+    println!(
+        "results in {}: metrics.csv, contexts.csv, summary.json, plots/learning_curve.png, plots/contexts.png",
+        dir.display()
+    );
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Run { experiment, out, seed, trials, iterations, threads, transport, quiet } => {
+            let text = std::fs::read_to_string(&experiment)
+                .with_context(|| format!("cannot read experiment file {}", experiment.display()))?;
+            let mut file =
+                ExperimentFile::from_toml(&text).with_context(|| format!("in {}", experiment.display()))?;
+            let stem =
+                experiment.file_stem().map_or_else(|| "run".to_owned(), |s| s.to_string_lossy().into_owned());
+            if file.name.is_empty() {
+                file.name = stem.clone();
+            }
+            file.seed = seed.unwrap_or(file.seed);
+            file.trials = trials.unwrap_or(file.trials);
+            file.iterations = iterations.unwrap_or(file.iterations);
+            check_threads(threads)?;
+            let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
+            let transport = transport.resolve(&dir, &file.task.id, quiet)?;
+            let options = RunOptions { transport, threads, progress: !quiet, stop_after: None };
+            let summary = run::start(&file, &dir, options)
+                .with_context(|| format!("run of {}", experiment.display()))?;
+            print_summary(&dir, &summary);
+        }
+        Command::Resume { dir, threads, transport, quiet } => {
+            check_threads(threads)?;
+            let config = dir.join("config.toml");
+            let text = std::fs::read_to_string(&config).with_context(|| {
+                format!("cannot read {}; is {} a run directory?", config.display(), dir.display())
+            })?;
+            let file =
+                ExperimentFile::from_toml(&text).with_context(|| format!("in {}", config.display()))?;
+            let transport = transport.resolve(&dir, &file.task.id, quiet)?;
+            let options = RunOptions { transport, threads, progress: !quiet, stop_after: None };
+            let summary =
+                run::resume(&dir, options).with_context(|| format!("resume of {}", dir.display()))?;
+            print_summary(&dir, &summary);
+        }
+        #[cfg(feature = "shm")]
+        Command::Worker(_) => unreachable!("handled in main"),
+        Command::Plot { dirs, out } => {
+            plot::overlay(&dirs, &out)?;
+            println!("wrote {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+/// Parses the process arguments and runs `curio`.
+#[must_use]
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    #[cfg(feature = "shm")]
+    if let Command::Worker(args) = cli.command {
+        return curio_worker::cli::run(args);
+    }
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("CURIO_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

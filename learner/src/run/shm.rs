@@ -1,0 +1,564 @@
+//! Worker processes on the learner's host, over iceoryx2 shared memory.
+//!
+//! [`ShmDispatch`] is the learner's end of the shared-memory transport: it
+//! owns the run's inbox (`Route::ToLearner`), one outbox per worker, the
+//! [`LeasePool`], and optionally the worker processes it started itself.
+//! Each [`Dispatch::run`] is one round of the pool: the loop below feeds the
+//! pool what workers send and sends workers what the pool grants, until every
+//! episode of the round has its result.
+//!
+//! # Decisions
+//!
+//! **Who a frame is from.** Every frame carries its sender's mailbox (the
+//! transport's, not the message's, idea of the sender). A worker is known by
+//! the mailbox its hello came from, and the pool judges every later message
+//! by that. Any process of the host's user can write the run's shared memory
+//! (that is how same-host IPC works), so this transport trusts the host;
+//! malformed, oversized and unexpected frames are dropped and counted, never
+//! acted on.
+//!
+//! **How much a worker gets.** A work request states the worker's free
+//! capacity; the learner remembers it and grants from it whenever episodes
+//! are queued (at the start of a round, after a re-queue), so a worker that
+//! asked while the queue was empty is served without asking again. Each
+//! grant is also capped at the worker's fair share of the queue (queued
+//! episodes over active workers, rounded up), so that the first worker to
+//! ask does not take a whole round while the others idle.
+//!
+//! **Dead workers.** Every [`LIVENESS_EVERY`] the learner lists the host's
+//! live iceoryx2 nodes; a welcomed worker whose node is not among them is
+//! dead, and its leases go back to the queue at once. Dead nodes are then
+//! cleaned up, so their stale ports neither count as connected nor hold
+//! memory. A worker that lives but stalls is caught by its lease deadline.
+//!
+//! **Never blocked by a worker.** Frames to a worker are dropped when its
+//! buffer is full (see `curio_proto::shm`): the learner never waits for a
+//! worker, and a lost lease comes back at its deadline.
+
+use std::collections::{BTreeMap, HashMap};
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use curio_proto::codec::{self, DatagramError};
+use curio_proto::shm::{
+    Mailbox, Receiver, Route, RunId, Sender, ShmError, ShmNode, learner_node_name, worker_node_name,
+};
+use curio_proto::{
+    EpisodeBatch, EpisodeResult, Hello, Message, Results, Shutdown, ShutdownReason, WorkRequest, WorkerId,
+};
+use curio_worker::make_env;
+
+use super::dispatch::{Dispatch, DispatchError, ordered};
+use super::lease::{LeasePool, LeaseSettings, TaskShape};
+
+/// How often the learner checks which workers live.
+pub const LIVENESS_EVERY: Duration = Duration::from_millis(100);
+/// Longest wait for a frame before the learner looks at deadlines and
+/// liveness again.
+const TICK: Duration = Duration::from_millis(50);
+/// How long a worker process may take to exit after the run's end before it
+/// is killed.
+const EXIT_GRACE: Duration = Duration::from_secs(5);
+/// How long a refused worker's outbox stays open for the refusal to arrive.
+const REFUSAL_LINGER: Duration = Duration::from_secs(5);
+/// How often a round without workers says so.
+const WAITING_EVERY: Duration = Duration::from_secs(10);
+
+/// How to start a worker process: a program and the arguments before the
+/// worker's own (`curio` itself with `worker`, or a `curio-worker` binary
+/// with none).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WorkerCommand {
+    /// The program.
+    pub program: PathBuf,
+    /// Arguments before `--shm --run …`.
+    pub args: Vec<OsString>,
+}
+
+/// How the shared-memory transport runs.
+#[derive(Clone, Debug)]
+pub struct ShmSettings {
+    /// The run's id: the namespace of its services, which external workers
+    /// pass as `--run`.
+    pub run_id: String,
+    /// The task every worker must run.
+    pub task_id: String,
+    /// Worker processes to start, 0 for none (external workers only).
+    pub workers: usize,
+    /// Threads of each started worker.
+    pub worker_threads: u32,
+    /// How to start a worker.
+    pub command: Option<WorkerCommand>,
+    /// Extra arguments for every started worker (e.g. `--sleep-us 500`).
+    pub worker_args: Vec<OsString>,
+    /// Lease deadlines, sizes and quarantine; `run_id` is set from above.
+    pub lease: LeaseSettings,
+}
+
+impl ShmSettings {
+    /// Settings for `task_id` in run `run_id`, starting no workers.
+    #[must_use]
+    pub fn new(run_id: &str, task_id: &str) -> Self {
+        Self {
+            run_id: run_id.to_owned(),
+            task_id: task_id.to_owned(),
+            workers: 0,
+            worker_threads: 1,
+            command: None,
+            worker_args: Vec::new(),
+            lease: LeaseSettings::default(),
+        }
+    }
+}
+
+/// Counters of what the transport saw, for logs and tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ShmStats {
+    /// Workers welcomed.
+    pub welcomed: u64,
+    /// Hellos refused.
+    pub refused: u64,
+    /// Workers found dead.
+    pub dead: u64,
+    /// Workers that said they leave.
+    pub left: u64,
+    /// Workers quarantined.
+    pub quarantined: u64,
+    /// Frames dropped because they were not valid messages.
+    pub bad_frames: u64,
+    /// Valid messages dropped because nobody expects them from their sender.
+    pub unexpected: u64,
+    /// Episodes given back to the queue (expiry, death, rejection).
+    pub requeued: u64,
+}
+
+struct Link {
+    mailbox: Mailbox,
+    outbox: Sender,
+    name: String,
+    node: String,
+    /// Free capacity the worker last announced, minus what was granted since.
+    free: u32,
+    welcome: Message,
+}
+
+/// The learner's end of the shared-memory transport (module docs).
+pub struct ShmDispatch {
+    run: RunId,
+    node: ShmNode,
+    inbox: Receiver,
+    shape: TaskShape,
+    pool: LeasePool,
+    links: BTreeMap<WorkerId, Link>,
+    by_mailbox: HashMap<Mailbox, WorkerId>,
+    refused: HashMap<Mailbox, (Sender, Instant)>,
+    children: Vec<Child>,
+    /// Workers were started and none may be left.
+    started_workers: bool,
+    clock: Instant,
+    last_liveness: Instant,
+    stats: ShmStats,
+    /// Where to grant first next time, so no worker is always first.
+    rotate: usize,
+    finished: bool,
+}
+
+impl std::fmt::Debug for ShmDispatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmDispatch")
+            .field("run", &self.run)
+            .field("workers", &self.links.len())
+            .field("children", &self.children.len())
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+fn shm(e: ShmError) -> DispatchError {
+    DispatchError::Transport(e.to_string())
+}
+
+impl ShmDispatch {
+    /// Opens the run's services and starts `settings.workers` worker
+    /// processes.
+    ///
+    /// # Errors
+    /// [`DispatchError::Start`] for an unknown task, a bad run id, a run id
+    /// another live learner uses, or a worker that cannot be started;
+    /// [`DispatchError::Transport`] if shared memory fails.
+    pub fn open(settings: ShmSettings) -> Result<Self, DispatchError> {
+        let run = RunId::new(&settings.run_id).map_err(|e| DispatchError::Start(e.to_string()))?;
+        let env = make_env(&settings.task_id).map_err(|e| DispatchError::Start(e.to_string()))?;
+        let mut lease = settings.lease.clone();
+        lease.run_id = settings.run_id.clone();
+        let pool =
+            LeasePool::new(EpisodeBatch { seed: 0, policies: Vec::new(), episodes: Vec::new() }, lease)
+                .map_err(|e| DispatchError::Start(e.to_string()))?;
+        let name = learner_node_name(&run);
+        // Node names are not unique in iceoryx2: look for a live learner of
+        // the run before becoming one.
+        let probe = ShmNode::open(&run, "curio-learner-probe").map_err(shm)?;
+        if probe.alive_node_names().map_err(shm)?.contains(&name) {
+            return Err(DispatchError::Start(format!(
+                "another learner is running with run id {:?}; choose another run id",
+                settings.run_id
+            )));
+        }
+        drop(probe);
+        let node = ShmNode::open(&run, &name).map_err(shm)?;
+        node.cleanup_dead_nodes();
+        let inbox = node.receiver(Route::ToLearner).map_err(shm)?;
+        let now = Instant::now();
+        let mut dispatch = Self {
+            run,
+            node,
+            inbox,
+            shape: TaskShape::of(env.as_ref()),
+            pool,
+            links: BTreeMap::new(),
+            by_mailbox: HashMap::new(),
+            refused: HashMap::new(),
+            children: Vec::new(),
+            started_workers: settings.workers > 0,
+            clock: now,
+            last_liveness: now,
+            stats: ShmStats::default(),
+            rotate: 0,
+            finished: false,
+        };
+        if settings.workers > 0 {
+            let command = match &settings.command {
+                Some(c) => c.clone(),
+                None => WorkerCommand {
+                    program: std::env::current_exe().map_err(|e| DispatchError::Start(e.to_string()))?,
+                    args: vec!["worker".into()],
+                },
+            };
+            for i in 0..settings.workers {
+                let child = Command::new(&command.program)
+                    .args(&command.args)
+                    .args(["--shm", "--quiet", "--run", &settings.run_id, "--task", &settings.task_id])
+                    .arg("--threads")
+                    .arg(settings.worker_threads.to_string())
+                    .arg("--name")
+                    .arg(format!("local-{i}"))
+                    .args(["--join-timeout", "60"])
+                    .args(&settings.worker_args)
+                    .stdin(Stdio::null())
+                    .stdout(Stdio::null())
+                    .spawn()
+                    .map_err(|e| {
+                        DispatchError::Start(format!("cannot start {}: {e}", command.program.display()))
+                    })?;
+                dispatch.children.push(child);
+            }
+        }
+        Ok(dispatch)
+    }
+
+    /// The run id workers join with.
+    #[must_use]
+    pub fn run_id(&self) -> &str {
+        self.run.as_str()
+    }
+
+    /// What the transport saw so far.
+    #[must_use]
+    pub fn stats(&self) -> ShmStats {
+        ShmStats { requeued: self.pool.progress().requeued, ..self.stats }
+    }
+
+    /// Workers that may be leased episodes now.
+    #[must_use]
+    pub fn active_workers(&self) -> usize {
+        self.links.keys().filter(|w| self.pool.is_active(**w)).count()
+    }
+
+    /// Process ids of the worker processes this dispatch started, in start
+    /// order (for logs and tests).
+    #[must_use]
+    pub fn child_pids(&self) -> Vec<u32> {
+        self.children.iter().map(Child::id).collect()
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.clock.elapsed().as_millis() as u64
+    }
+
+    /// Handles one frame.
+    fn handle(&mut self, from: Mailbox, msg: Result<Message, DatagramError>) {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) => {
+                self.stats.bad_frames += 1;
+                if self.stats.bad_frames <= 3 || self.stats.bad_frames.is_power_of_two() {
+                    tracing::warn!(
+                        "dropped a bad frame from mailbox {from} ({} so far): {e}",
+                        self.stats.bad_frames
+                    );
+                }
+                return;
+            }
+        };
+        if from == Mailbox::LEARNER {
+            self.stats.unexpected += 1;
+            return;
+        }
+        let known = self.by_mailbox.get(&from).copied();
+        match (msg, known) {
+            (Message::Hello(h), None) => self.hello(from, &h),
+            (Message::Hello(_), Some(w)) => {
+                // The welcome crossed a repeated hello: answer it again.
+                if let Some(link) = self.links.get(&w) {
+                    let _ = send(&link.outbox, &link.welcome);
+                }
+            }
+            (Message::WorkRequest(WorkRequest { worker_id, max_episodes }), Some(w)) if worker_id == w => {
+                if let Some(link) = self.links.get_mut(&w) {
+                    link.free = max_episodes;
+                }
+            }
+            (Message::Results(r), Some(w)) => self.results(w, &r),
+            (Message::Heartbeat(h), Some(w)) if h.worker_id == w => {}
+            (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
+                let revoked = self.pool.leave(w);
+                self.stats.left += 1;
+                if let Some(link) = self.links.remove(&w) {
+                    tracing::info!(
+                        "worker {} ({}) left; {} lease(s) back to the queue",
+                        w.0,
+                        link.name,
+                        revoked.len()
+                    );
+                }
+            }
+            _ => self.stats.unexpected += 1,
+        }
+    }
+
+    fn hello(&mut self, from: Mailbox, hello: &Hello) {
+        match self.pool.hello(hello, &self.shape) {
+            Ok(welcome) => {
+                let outbox = match self.node.sender(Route::ToWorker(from), Mailbox::LEARNER) {
+                    Ok(o) => o,
+                    Err(e) => {
+                        tracing::warn!("cannot answer worker {:?}: {e}", hello.worker_name);
+                        let _ = self.pool.leave(welcome.worker_id);
+                        return;
+                    }
+                };
+                let id = welcome.worker_id;
+                let capacity = welcome.accepted_capacity;
+                let welcome = Message::Welcome(welcome);
+                let _ = send(&outbox, &welcome);
+                tracing::info!("worker {} ({}) joined with capacity {capacity}", id.0, hello.worker_name);
+                self.stats.welcomed += 1;
+                self.by_mailbox.insert(from, id);
+                self.links.insert(
+                    id,
+                    Link {
+                        mailbox: from,
+                        outbox,
+                        name: hello.worker_name.clone(),
+                        node: worker_node_name(&self.run, from),
+                        free: 0,
+                        welcome,
+                    },
+                );
+            }
+            Err(refusal) => {
+                let first = !self.refused.contains_key(&from);
+                if first {
+                    let reasons: Vec<String> = refusal.reasons.iter().map(ToString::to_string).collect();
+                    tracing::warn!("refused worker {:?}: {}", hello.worker_name, reasons.join("; "));
+                    self.stats.refused += 1;
+                    match self.node.sender(Route::ToWorker(from), Mailbox::LEARNER) {
+                        Ok(o) => {
+                            self.refused.insert(from, (o, Instant::now()));
+                        }
+                        Err(e) => tracing::warn!("cannot answer worker {:?}: {e}", hello.worker_name),
+                    }
+                }
+                if let Some((outbox, _)) = self.refused.get(&from) {
+                    let _ = send(outbox, &Message::Refusal(refusal));
+                }
+            }
+        }
+    }
+
+    fn results(&mut self, worker: WorkerId, msg: &Results) {
+        let outcome = self.pool.results(worker, msg);
+        let name = self.links.get(&worker).map_or("?", |l| l.name.as_str()).to_owned();
+        for r in &outcome.rejected {
+            tracing::warn!(
+                "rejected the result of trial {} episode {} from worker {} ({name}): {}",
+                r.trial,
+                r.episode,
+                worker.0,
+                r.reason
+            );
+        }
+        if let Some(why) = outcome.quarantined {
+            tracing::warn!("quarantined worker {} ({name}): {why}", worker.0);
+            self.stats.quarantined += 1;
+            if let Some(link) = self.links.remove(&worker) {
+                let _ = send(
+                    &link.outbox,
+                    &Message::Shutdown(Shutdown { reason: ShutdownReason::Quarantined(why) }),
+                );
+                // Keep the outbox open a little, for the message to arrive.
+                self.refused.insert(link.mailbox, (link.outbox, Instant::now()));
+            }
+        }
+    }
+
+    /// Grants queued episodes to workers with free capacity.
+    fn grant(&mut self) {
+        let ids: Vec<WorkerId> = self.links.iter().filter(|(_, l)| l.free > 0).map(|(w, _)| *w).collect();
+        if ids.is_empty() {
+            return;
+        }
+        let active = self.active_workers().max(1);
+        let now = self.now_ms();
+        self.rotate = self.rotate.wrapping_add(1);
+        for k in 0..ids.len() {
+            let queued = self.pool.queued();
+            if queued == 0 {
+                break;
+            }
+            let w = ids[(k + self.rotate) % ids.len()];
+            let Some(link) = self.links.get_mut(&w) else { continue };
+            let want = (link.free as usize).min(queued.div_ceil(active));
+            let held = self.pool.held(w);
+            let max = u32::try_from(held + want).unwrap_or(u32::MAX);
+            for lease in self.pool.request(w, max, now) {
+                link.free = link.free.saturating_sub(lease.episodes.len() as u32);
+                let _ = send(&link.outbox, &Message::Lease(lease));
+            }
+        }
+    }
+
+    /// Finds dead workers (module docs) and finished worker processes.
+    fn check_liveness(&mut self) -> Result<(), DispatchError> {
+        self.last_liveness = Instant::now();
+        let alive = self.node.alive_node_names().map_err(shm)?;
+        let dead: Vec<WorkerId> =
+            self.links.iter().filter(|(_, l)| !alive.contains(&l.node)).map(|(w, _)| *w).collect();
+        for w in dead {
+            let revoked = self.pool.dead(w);
+            self.stats.dead += 1;
+            if let Some(link) = self.links.remove(&w) {
+                tracing::warn!(
+                    "worker {} ({}) is gone; {} lease(s) back to the queue",
+                    w.0,
+                    link.name,
+                    revoked.len()
+                );
+            }
+        }
+        self.refused.retain(|mailbox, (_, since)| {
+            since.elapsed() < REFUSAL_LINGER && alive.contains(&worker_node_name(&self.run, *mailbox))
+        });
+        self.node.cleanup_dead_nodes();
+        for child in &mut self.children {
+            if let Ok(Some(status)) = child.try_wait()
+                && !status.success()
+            {
+                tracing::warn!("worker process {} exited: {status}", child.id());
+            }
+        }
+        self.children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+        Ok(())
+    }
+
+    fn stop_workers(&mut self, reason: ShutdownReason) {
+        for link in self.links.values() {
+            let _ = send(&link.outbox, &Message::Shutdown(Shutdown { reason: reason.clone() }));
+        }
+        let deadline = Instant::now() + EXIT_GRACE;
+        while !self.children.is_empty() && Instant::now() < deadline {
+            self.children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            // Answer what arrives meanwhile (a late hello gets the same news).
+            let mut frames = Vec::new();
+            let _ = self.inbox.recv_with(Duration::from_millis(20), |from, frame| {
+                frames.push((from, codec::decode_datagram(frame)));
+            });
+            for (from, msg) in frames {
+                if let Ok(Message::Hello(_)) = msg
+                    && let Ok(outbox) = self.node.sender(Route::ToWorker(from), Mailbox::LEARNER)
+                {
+                    let _ = send(&outbox, &Message::Shutdown(Shutdown { reason: reason.clone() }));
+                    self.refused.insert(from, (outbox, Instant::now()));
+                }
+            }
+        }
+        for mut child in self.children.drain(..) {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+        self.links.clear();
+    }
+}
+
+fn send(outbox: &Sender, msg: &Message) -> Result<usize, DispatchError> {
+    let frame = codec::try_encode(msg).map_err(|e| DispatchError::Transport(e.to_string()))?;
+    outbox.send(&frame).map_err(shm)
+}
+
+impl Dispatch for ShmDispatch {
+    fn run(&mut self, batch: EpisodeBatch) -> Result<Vec<EpisodeResult>, DispatchError> {
+        let n = batch.episodes.len();
+        self.pool.start_round(batch).map_err(|e| DispatchError::Transport(e.to_string()))?;
+        let mut waiting_since = Instant::now();
+        while !self.pool.is_complete() {
+            self.grant();
+            let mut frames = Vec::new();
+            self.inbox
+                .recv_with(TICK, |from, frame| frames.push((from, codec::decode_datagram(frame))))
+                .map_err(shm)?;
+            for (from, msg) in frames {
+                self.handle(from, msg);
+            }
+            let expired = self.pool.expire(self.now_ms());
+            if !expired.is_empty() {
+                tracing::warn!(
+                    "{} lease(s) passed their deadline; their episodes go to other workers",
+                    expired.len()
+                );
+            }
+            if self.last_liveness.elapsed() >= LIVENESS_EVERY {
+                self.check_liveness()?;
+            }
+            if self.active_workers() > 0 {
+                waiting_since = Instant::now();
+            } else if self.started_workers && self.children.is_empty() {
+                return Err(DispatchError::Lost);
+            } else if waiting_since.elapsed() >= WAITING_EVERY {
+                waiting_since = Instant::now();
+                tracing::warn!(
+                    "no workers: start one with `curio-worker --shm --run {} --task {}`",
+                    self.run.as_str(),
+                    self.shape.task_id
+                );
+            }
+        }
+        let results = self.pool.take_results().map_err(|e| DispatchError::Transport(e.to_string()))?;
+        ordered(results, n)
+    }
+
+    fn finish(&mut self, finished: bool) {
+        if !self.finished {
+            self.finished = true;
+            let reason = if finished { ShutdownReason::RunFinished } else { ShutdownReason::LearnerStopping };
+            self.stop_workers(reason);
+        }
+    }
+}
+
+impl Drop for ShmDispatch {
+    fn drop(&mut self) {
+        self.finish(false);
+    }
+}
