@@ -440,7 +440,7 @@ impl Receiver {
 
     /// Waits up to `timeout` for frames, then calls `f` on every available
     /// one and returns how many there were: 0 means the timeout passed with
-    /// nothing sent.
+    /// nothing sent, or a signal interrupted the wait.
     ///
     /// Sleeps on the wake-up service between checks; wake-ups coalesce, so
     /// each one drains everything that arrived.
@@ -457,7 +457,13 @@ impl Receiver {
             if left.is_zero() {
                 return Ok(0);
             }
-            self.listener.timed_wait(|_| {}, left).map_err(ShmError::Wait)?;
+            match self.listener.timed_wait(|_| {}, left) {
+                Ok(_) => {}
+                // A signal woke the process: return to the caller, which
+                // decides whether it means to stop.
+                Err(ListenerWaitError::InterruptSignal) => return self.drain_with(&mut f),
+                Err(e) => return Err(ShmError::Wait(e)),
+            }
         }
     }
 
@@ -566,6 +572,25 @@ mod tests {
         let sent_msgs: Vec<Message> = sent.into_iter().map(|(m, _)| m).collect();
         assert_eq!(decode_all(&got), sent_msgs);
         assert!(rx.recv_timeout(Duration::from_millis(20)).unwrap().is_empty(), "nothing extra");
+    }
+
+    #[test]
+    fn a_writer_opened_before_its_reader_delivers_its_first_frame() {
+        let _shared = NODES.read().unwrap();
+        for round in 0..20 {
+            let run = unique_run("early");
+            let worker = ShmNode::open(&run, "worker").unwrap();
+            let tx = worker.sender(Route::ToLearner, Mailbox(round + 1)).unwrap();
+            assert_eq!(tx.receivers(), 0);
+            let learner = ShmNode::open(&run, "learner").unwrap();
+            let rx = learner.receiver(Route::ToLearner).unwrap();
+            assert_eq!(tx.receivers(), 1);
+            let (msg, bytes) = frame(100, 3);
+            assert_eq!(tx.send(&bytes).unwrap(), 1, "round {round}");
+            let got = recv_n(&rx, 1);
+            assert_eq!(decode_all(&got), [msg]);
+            assert_eq!(got[0].0, Mailbox(round + 1));
+        }
     }
 
     #[test]

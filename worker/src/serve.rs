@@ -187,6 +187,8 @@ pub enum ServeError {
 const TICK: Duration = Duration::from_millis(100);
 /// How often a worker that has not been welcomed repeats its hello.
 const HELLO_EVERY: Duration = Duration::from_secs(1);
+/// The same while no learner reads the run's inbox.
+const HELLO_UNHEARD_EVERY: Duration = Duration::from_millis(50);
 /// How often a welcomed worker checks that the learner's node lives.
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 /// How often a welcomed worker sends a heartbeat.
@@ -248,6 +250,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
     let started = Instant::now();
     let mut worker: Option<WorkerId> = None;
     let mut last_hello: Option<Instant> = None;
+    let mut hello_delivered = false;
     let mut last_liveness = Instant::now();
     let mut last_heartbeat = Instant::now();
     let mut heartbeats = 0u64;
@@ -270,8 +273,12 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                 {
                     return Ok(Exit::NoLearner(limit));
                 }
-                if last_hello.is_none_or(|t| now.duration_since(t) >= HELLO_EVERY) {
-                    send(&outbox, &Message::Hello(hello.clone()))?;
+                // A hello sent before the learner reads the run's inbox
+                // reaches nobody: repeat it often until one is delivered, and
+                // once a second after that until the learner answers.
+                let every = if hello_delivered { HELLO_EVERY } else { HELLO_UNHEARD_EVERY };
+                if last_hello.is_none_or(|t| now.duration_since(t) >= every) {
+                    hello_delivered = send(&outbox, &Message::Hello(hello.clone()))? > 0;
                     last_hello = Some(now);
                 }
             }
@@ -291,7 +298,8 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
         }
 
         let mut inbound = Vec::new();
-        inbox.recv_with(TICK, |from, frame| {
+        let tick = if worker.is_none() && !hello_delivered { HELLO_UNHEARD_EVERY } else { TICK };
+        inbox.recv_with(tick, |from, frame| {
             if from == Mailbox::LEARNER
                 && let Ok(msg) = codec::decode_datagram(frame)
             {
@@ -371,12 +379,13 @@ fn work_request(worker: WorkerId, free: u32) -> Message {
     Message::WorkRequest(WorkRequest { worker_id: worker, max_episodes: free })
 }
 
-fn send(outbox: &Sender, msg: &Message) -> Result<(), ShmError> {
+/// Sends `msg`; returns how many readers got it.
+fn send(outbox: &Sender, msg: &Message) -> Result<usize, ShmError> {
     match codec::try_encode(msg) {
-        Ok(frame) => outbox.send(&frame).map(|_| ()),
+        Ok(frame) => outbox.send(&frame),
         // Only an absurdly large results message could fail; its episodes
         // come back to the learner's queue when the lease expires.
-        Err(_) => Ok(()),
+        Err(_) => Ok(0),
     }
 }
 
@@ -414,7 +423,7 @@ impl Runner {
             let msg =
                 Message::Results(Results { worker_id: job.worker, lease_id: job.lease.lease_id, results });
             let left = self.outstanding.fetch_sub(n, Ordering::Relaxed).saturating_sub(n);
-            let sent = send(&self.outbox, &msg).and_then(|()| {
+            let sent = send(&self.outbox, &msg).and_then(|_| {
                 send(&self.outbox, &work_request(job.worker, self.capacity.saturating_sub(left)))
             });
             if let Err(e) = sent {

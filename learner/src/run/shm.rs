@@ -162,6 +162,8 @@ pub struct ShmDispatch {
     stats: ShmStats,
     /// Where to grant first next time, so no worker is always first.
     rotate: usize,
+    /// Every welcomed worker's name and how many results it had accepted.
+    ran: BTreeMap<WorkerId, (String, u64)>,
     finished: bool,
 }
 
@@ -226,6 +228,7 @@ impl ShmDispatch {
             last_liveness: now,
             stats: ShmStats::default(),
             rotate: 0,
+            ran: BTreeMap::new(),
             finished: false,
         };
         if settings.workers > 0 {
@@ -293,7 +296,7 @@ impl ShmDispatch {
             Ok(m) => m,
             Err(e) => {
                 self.stats.bad_frames += 1;
-                if self.stats.bad_frames <= 3 || self.stats.bad_frames.is_power_of_two() {
+                if self.stats.bad_frames <= 10 || self.stats.bad_frames.is_power_of_two() {
                     tracing::warn!(
                         "dropped a bad frame from mailbox {from} ({} so far): {e}",
                         self.stats.bad_frames
@@ -355,6 +358,7 @@ impl ShmDispatch {
                 let _ = send(&outbox, &welcome);
                 tracing::info!("worker {} ({}) joined with capacity {capacity}", id.0, hello.worker_name);
                 self.stats.welcomed += 1;
+                self.ran.insert(id, (hello.worker_name.clone(), 0));
                 self.by_mailbox.insert(from, id);
                 self.links.insert(
                     id,
@@ -390,6 +394,9 @@ impl ShmDispatch {
 
     fn results(&mut self, worker: WorkerId, msg: &Results) {
         let outcome = self.pool.results(worker, msg);
+        if let Some((_, n)) = self.ran.get_mut(&worker) {
+            *n += outcome.accepted as u64;
+        }
         let name = self.links.get(&worker).map_or("?", |l| l.name.as_str()).to_owned();
         for r in &outcome.rejected {
             tracing::warn!(
@@ -473,7 +480,17 @@ impl ShmDispatch {
         Ok(())
     }
 
+    /// Every worker welcomed so far, with its name and how many of its
+    /// results were accepted, by worker id.
+    #[must_use]
+    pub fn episodes_by_worker(&self) -> Vec<(WorkerId, String, u64)> {
+        self.ran.iter().map(|(w, (name, n))| (*w, name.clone(), *n)).collect()
+    }
+
     fn stop_workers(&mut self, reason: ShutdownReason) {
+        for (w, (name, n)) in &self.ran {
+            tracing::info!("worker {} ({name}) ran {n} episodes", w.0);
+        }
         for link in self.links.values() {
             let _ = send(&link.outbox, &Message::Shutdown(Shutdown { reason: reason.clone() }));
         }

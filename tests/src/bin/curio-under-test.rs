@@ -1,0 +1,5 @@
+//! `curio`, built inside this package so that its tests can start it.
+
+fn main() -> std::process::ExitCode {
+    curio_learner::cli::main()
+}

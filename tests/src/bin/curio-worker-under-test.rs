@@ -1,0 +1,5 @@
+//! `curio-worker`, built inside this package so that its tests can start it.
+
+fn main() -> std::process::ExitCode {
+    curio_worker::cli::main()
+}

@@ -1,0 +1,298 @@
+//! Process tests of the shared-memory transport: real `curio` and
+//! `curio-worker` processes, killed and misbehaving ones included. Every
+//! test compares its run with the same run on in-process threads.
+
+mod util;
+
+use std::thread;
+use std::time::{Duration, Instant};
+
+use curio_proto::codec;
+use curio_proto::shm::{Mailbox, Route, RunId, ShmNode};
+use curio_proto::{EpisodeFailure, EpisodeResult, Hello, LeaseId, Message, Results, WorkRequest, WorkerId};
+use util::*;
+
+/// Episodes sleep this long in the tests that kill workers, so that an
+/// iteration lasts long enough to be interrupted.
+const SLOW: &str = "--sleep-us=1500";
+
+#[test]
+fn shm_runs_equal_the_in_process_run_with_one_and_three_workers() {
+    let scratch = Scratch::new("digest");
+    for (preset_name, iterations) in [("toy", "12"), ("reaching-reps", "4")] {
+        let args = ["--iterations", iterations, "--trials", "3"];
+        let expected = reference(&scratch, preset_name, &args);
+        for workers in ["1", "3"] {
+            let out = scratch.path(&format!("{preset_name}-shm-{workers}"));
+            let run_id = scratch.run_id(&format!("{preset_name}-{workers}"));
+            let mut all = vec!["--transport", "shm", "--workers", workers, "--run-id", &run_id];
+            all.extend_from_slice(&args);
+            let mut learner = learner(preset_name, &out, &all);
+            learner.success();
+            assert_same_run(&expected, &out);
+            let joined = learner.log.matching(&["joined with capacity"]);
+            assert_eq!(joined.len(), workers.parse::<usize>().unwrap(), "{}", learner.text());
+            // Every started worker ran episodes: the fair share spreads them.
+            let ran = learner.log.matching(&["ran", "episodes"]);
+            assert_eq!(ran.len(), joined.len(), "{}", learner.text());
+            assert!(ran.iter().all(|l| !l.contains(" ran 0 episodes")), "{ran:?}");
+        }
+    }
+}
+
+#[test]
+fn a_worker_killed_mid_iteration_loses_nothing_and_changes_nothing() {
+    let scratch = Scratch::new("kill-once");
+    let args = ["--iterations", "6", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("kill-once");
+    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+    all.extend_from_slice(&args);
+    let mut learner = learner("toy", &out, &all);
+    let slower = "--sleep-us=5000";
+    let doomed = worker(&run_id, "toy", &[slower, "--name", "doomed"]);
+    let survivor = worker(&run_id, "toy", &[slower, "--name", "survivor"]);
+    learner.log.wait_for_or(&["joined"], 2, &[&doomed, &survivor]);
+    // Two iterations of both trials are done; the third's training round
+    // (40 episodes of 5 ms over two workers) has just begun.
+    wait_rows(&out, 2 * 2, &mut learner);
+    thread::sleep(Duration::from_millis(40));
+    doomed.signal("KILL");
+    let gone = learner.log.wait_for(&["(doomed) is gone"], 1);
+    assert!(!gone[0].contains(" 0 lease(s)"), "the kill landed mid-iteration: {gone:?}");
+    learner.success();
+    assert_same_run(&expected, &out);
+}
+
+#[test]
+fn a_worker_killed_in_every_iteration_loses_nothing_and_changes_nothing() {
+    let scratch = Scratch::new("kill-each");
+    let (iterations, trials) = (6, 2);
+    let args = ["--iterations", "6", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("kill-each");
+    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+    all.extend_from_slice(&args);
+    let mut learner = learner("toy", &out, &all);
+    let slower = "--sleep-us=10000";
+    let _steady = worker(&run_id, "toy", &[slower, "--name", "steady"]);
+    let mut victim = worker(&run_id, "toy", &[slower, "--name", "victim-0"]);
+    let mut in_their_iteration = 0;
+    for iteration in 0..iterations {
+        let name = format!("victim-{iteration}");
+        // Once iteration `iteration` has started and the victim has joined,
+        // let the victim take leases, kill it, and start the next victim.
+        wait_rows(&out, iteration * trials, &mut learner);
+        learner.log.wait_for(&[&format!("({name}) joined")], 1);
+        thread::sleep(Duration::from_millis(30));
+        victim.signal("KILL");
+        if metric_rows(&out) == iteration * trials {
+            in_their_iteration += 1;
+        }
+        learner.log.wait_for(&[&format!("({name}) is gone")], 1);
+        let next = format!("victim-{}", iteration + 1);
+        victim = worker(&run_id, "toy", &[slower, "--name", &next]);
+    }
+    learner.success();
+    assert_same_run(&expected, &out);
+    let gone = learner.log.matching(&["is gone"]);
+    assert_eq!(gone.len(), iterations, "{}", learner.text());
+    let held_leases = gone.iter().filter(|l| !l.contains(" 0 lease(s)")).count();
+    // One kill may miss its iteration or its leases on a loaded machine;
+    // more would mean the test no longer tests what it says.
+    assert!(in_their_iteration >= iterations - 1, "{in_their_iteration} kills in their iteration");
+    assert!(held_leases >= iterations - 1, "kills must hit workers holding leases: {gone:#?}");
+}
+
+#[test]
+fn a_late_worker_joins_and_gets_work() {
+    let scratch = Scratch::new("late");
+    let args = ["--iterations", "8", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("late");
+    let mut all = vec!["--transport", "shm", "--workers", "1", "--run-id", &run_id, "--worker-arg", SLOW];
+    all.extend_from_slice(&args);
+    let mut learner = learner("toy", &out, &all);
+    wait_rows(&out, 2 * 2, &mut learner);
+    let mut late = worker(&run_id, "toy", &[SLOW, "--name", "late"]);
+    learner.success();
+    late.success();
+    assert_same_run(&expected, &out);
+    let ran = learner.log.wait_for(&["(late) ran"], 1);
+    assert!(!ran[0].contains(" ran 0 episodes"), "{ran:?}");
+    // It joined after the run had started.
+    let lines = learner.log.lines();
+    let first = lines.iter().position(|l| l.contains("(local-0) joined"));
+    let joined = lines.iter().position(|l| l.contains("(late) joined"));
+    assert!(matches!((first, joined), (Some(a), Some(b)) if a < b), "{}", learner.text());
+}
+
+#[test]
+fn a_worker_of_another_task_is_refused_on_both_sides() {
+    let scratch = Scratch::new("refuse");
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("refuse");
+    let mut learner = learner(
+        "reaching-reps",
+        &out,
+        &["--iterations", "2", "--trials", "1", "--transport", "shm", "--workers", "0", "--run-id", &run_id],
+    );
+    let mut wrong = worker(&run_id, "toy", &["--name", "wrong"]);
+    let status = wrong.wait();
+    assert_eq!(status.code(), Some(2), "{}", wrong.text());
+    let said = wrong.text();
+    assert!(said.contains("refused") && said.contains("\"reaching\"") && said.contains("\"toy\""), "{said}");
+    let logged = learner.log.wait_for(&["refused worker \"wrong\""], 1);
+    assert!(logged[0].contains("\"reaching\"") && logged[0].contains("\"toy\""), "{logged:?}");
+    // The run goes on with a worker of the right task.
+    let mut right = worker(&run_id, "reaching", &["--name", "right"]);
+    learner.success();
+    right.success();
+    assert!(learner.log.matching(&["(wrong) joined"]).is_empty());
+}
+
+#[test]
+fn workers_exit_when_the_learner_dies_and_on_sigterm() {
+    let scratch = Scratch::new("orphans");
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("orphans");
+    let mut learner = learner(
+        "toy",
+        &out,
+        &["--iterations", "400", "--transport", "shm", "--workers", "0", "--run-id", &run_id],
+    );
+    let mut leaving = worker(&run_id, "toy", &[SLOW, "--name", "leaving"]);
+    let mut orphan = worker(&run_id, "toy", &[SLOW, "--name", "orphan"]);
+    learner.log.wait_for(&["joined"], 2);
+    wait_rows(&out, 4, &mut learner);
+    leaving.signal("TERM");
+    assert_eq!(leaving.wait().code(), Some(0), "{}", leaving.text());
+    assert!(leaving.text().contains("stopped by a signal"), "{}", leaving.text());
+    learner.log.wait_for(&["(leaving) left"], 1);
+    learner.signal("KILL");
+    learner.wait();
+    let started = Instant::now();
+    assert_eq!(orphan.wait().code(), Some(1), "{}", orphan.text());
+    assert!(orphan.text().contains("learner's process is gone"), "{}", orphan.text());
+    assert!(started.elapsed() < Duration::from_secs(10), "took {:?}", started.elapsed());
+}
+
+#[test]
+fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run() {
+    let scratch = Scratch::new("malice");
+    let args = ["--iterations", "6", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("malice");
+    let mut all = vec![
+        "--transport",
+        "shm",
+        "--workers",
+        "1",
+        "--run-id",
+        &run_id,
+        "--worker-arg",
+        SLOW,
+        "--lease-deadline-ms",
+        "1500",
+    ];
+    all.extend_from_slice(&args);
+    let mut learner = learner("toy", &out, &all);
+    learner.log.wait_for(&["(local-0) joined"], 1);
+
+    // Mallory passes for a worker: a worker's node name and mailbox.
+    let run = RunId::new(&run_id).unwrap();
+    let me = Mailbox(0xbad);
+    let node = ShmNode::open(&run, &curio_proto::shm::worker_node_name(&run, me)).unwrap();
+    let inbox = node.receiver(Route::ToWorker(me)).unwrap();
+    let tx = node.sender(Route::ToLearner, me).unwrap();
+    let forged_learner = node.sender(Route::ToLearner, Mailbox::LEARNER).unwrap();
+    let hello = Hello {
+        protocol_version: curio_proto::wire::version::PROTOCOL_VERSION,
+        worker_name: "mallory".into(),
+        task_id: "toy".into(),
+        context_dim: 2,
+        action_dim: 3,
+        capacity: 8,
+        hardware: false,
+    };
+    // Garbage, a header that claims 2 GiB, a frame over the size limit, a
+    // frame with bytes after it, and a message with a NaN reward.
+    let mut huge_header = codec::encode(&Message::Hello(hello.clone()));
+    huge_header[8..12].copy_from_slice(&(1u32 << 31).to_le_bytes());
+    let oversized = {
+        let mut f = codec::encode(&Message::Hello(hello.clone()));
+        f.resize(codec::MAX_PAYLOAD + 4096, 0xAB);
+        let len = (f.len() - codec::HEADER_LEN) as u32;
+        f[8..12].copy_from_slice(&len.to_le_bytes());
+        f
+    };
+    let mut trailing = codec::encode(&Message::Hello(hello.clone()));
+    trailing.extend_from_slice(b"tail");
+    let nan = Message::Results(Results {
+        worker_id: WorkerId(1),
+        lease_id: LeaseId(0),
+        results: vec![EpisodeResult {
+            trial: 0,
+            iteration: 0,
+            episode: 0,
+            action: vec![0.0; 3],
+            outcome: Ok(curio_proto::EpisodeOutcome { reward: f64::NAN, diagnostics: vec![] }),
+        }],
+    });
+    for frame in [b"not a frame at all".to_vec(), huge_header, oversized, trailing, codec::encode(&nan)] {
+        tx.send(&frame).unwrap();
+    }
+    // Impersonating the learner, and claiming another worker's id.
+    forged_learner.send(&codec::encode(&Message::Hello(hello.clone()))).unwrap();
+    tx.send(&codec::encode(&Message::WorkRequest(WorkRequest { worker_id: WorkerId(1), max_episodes: 9 })))
+        .unwrap();
+    // Join for real, then answer every lease with results of the wrong
+    // shape until quarantined; the episodes go to the honest worker.
+    tx.send(&codec::encode(&Message::Hello(hello))).unwrap();
+    let mut me_id = None;
+    let mut quarantined = false;
+    let deadline = Instant::now() + PATIENCE;
+    while !quarantined && Instant::now() < deadline {
+        for (from, frame) in inbox.recv_timeout(Duration::from_millis(100)).unwrap() {
+            assert_eq!(from, Mailbox::LEARNER);
+            match codec::decode_datagram(&frame).unwrap() {
+                Message::Welcome(w) => {
+                    me_id = Some(w.worker_id);
+                    let request = WorkRequest { worker_id: w.worker_id, max_episodes: 8 };
+                    tx.send(&codec::encode(&Message::WorkRequest(request))).unwrap();
+                }
+                Message::Lease(lease) => {
+                    let results = lease
+                        .episodes
+                        .iter()
+                        .map(|e| EpisodeResult {
+                            trial: lease.trial,
+                            iteration: lease.iteration,
+                            episode: e.episode,
+                            action: vec![1.0; 7], // the task's action dimension is 3
+                            outcome: Err(EpisodeFailure::Environment("lies".into())),
+                        })
+                        .collect();
+                    let msg = Results { worker_id: me_id.unwrap(), lease_id: lease.lease_id, results };
+                    tx.send(&codec::encode(&Message::Results(msg))).unwrap();
+                }
+                Message::Shutdown(s) => {
+                    assert!(matches!(s.reason, curio_proto::ShutdownReason::Quarantined(_)), "{s:?}");
+                    quarantined = true;
+                }
+                _ => {}
+            }
+        }
+    }
+    assert!(quarantined, "mallory was never quarantined; log:\n{}", learner.text());
+    learner.success();
+    assert_same_run(&expected, &out);
+    // Garbage, the two oversized frames, the trailing bytes and the NaN.
+    assert_eq!(learner.log.matching(&["dropped a bad frame"]).len(), 5, "{}", learner.text());
+    assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
+    assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
+}
