@@ -1,0 +1,55 @@
+//! LocalREPS' mixture fit per query: the thesis' independent fit is
+//! bit-identical to the runs made before the warm-started fit existed.
+
+use std::path::{Path, PathBuf};
+
+use curio_learner::experiment::ExperimentFile;
+use curio_learner::run::{self, RunOptions};
+
+fn preset(name: &str) -> ExperimentFile {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/experiments").join(format!("{name}.toml"));
+    ExperimentFile::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("local-fit-tests").join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.parent().unwrap()).unwrap();
+    dir
+}
+
+/// Two trials of four iterations of a LocalREPS preset.
+fn tiny(name: &str) -> ExperimentFile {
+    let mut f = preset(name);
+    f.trials = 2;
+    f.iterations = 4;
+    f
+}
+
+/// Golden digests recorded with `curio run` on these settings before the
+/// warm-started fit was added (commit 3240725). A changed bit anywhere in the
+/// independent fits, the duals or the episodes changes them.
+#[test]
+fn the_independent_fit_gives_the_digests_recorded_before_the_warm_start() {
+    let cases = [
+        (
+            "reaching-localreps-active",
+            [
+                "0d4930f9e8b9e52d2a8206d2171959bd114fa1682ffc382fae15fdd3e6440853",
+                "416cbdf6117a197942f0496ca4bb99446b50bdd4154f292f5e85f2312ee0b337",
+            ],
+        ),
+        (
+            "reaching-localreps",
+            [
+                "968e40c26167868bcb9b34490e3de2607f8c22181fb80f0eae4aa1c1f6adfb73",
+                "f66a2a81ecbb59daec4eaa772eebaeb40ab943a7b74ca18c64377cdcae2d7621",
+            ],
+        ),
+    ];
+    for (name, golden) in cases {
+        let file = tiny(name);
+        let s = run::start(&file, &scratch(name), RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
+        assert_eq!(s.policy_digest, golden, "{name}");
+    }
+}
