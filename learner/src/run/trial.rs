@@ -241,17 +241,28 @@ pub struct Prepared {
     pub local_stats: Vec<(f64, f64)>,
 }
 
-fn uniform_context(exp: &Experiment, key: StreamKey) -> Vec<f64> {
-    let mut s = key.stream();
-    exp.context_low.iter().zip(&exp.context_high).map(|(l, h)| s.uniform_in(*l, *h)).collect()
-}
-
 /// The trial's fixed evaluation contexts: seeded, uniform, the same every
 /// iteration.
-pub(crate) fn eval_contexts(exp: &Experiment, trial: u32) -> Vec<Vec<f64>> {
-    (0..u64::from(exp.file.evaluation.contexts))
-        .map(|i| uniform_context(exp, StreamKey::new(exp.file.seed, trial, 0, Purpose::EVAL_CONTEXT, i)))
-        .collect()
+///
+/// # Errors
+/// If the task's context box is not valid.
+pub(crate) fn eval_contexts(exp: &Experiment, trial: u32) -> Result<Vec<Vec<f64>>, TrialError> {
+    let bounds = context_box(exp, trial, 0)?;
+    Ok((0..u64::from(exp.file.evaluation.contexts))
+        .map(|i| {
+            bounds.sample_uniform(
+                &mut StreamKey::new(exp.file.seed, trial, 0, Purpose::EVAL_CONTEXT, i).stream(),
+            )
+        })
+        .collect())
+}
+
+fn context_box(exp: &Experiment, trial: u32, iteration: u32) -> Result<ContextBox, TrialError> {
+    ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| TrialError::Contexts {
+        trial,
+        iteration,
+        message: e.to_string(),
+    })
 }
 
 impl TrialState {
@@ -357,7 +368,7 @@ impl TrialState {
     }
 
     fn context_box(&self, exp: &Experiment) -> Result<ContextBox, TrialError> {
-        ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| self.context_error(e))
+        context_box(exp, self.trial, self.next_iteration)
     }
 
     /// The contexts of this iteration's training episodes. Episode `e` draws
@@ -410,7 +421,10 @@ impl TrialState {
                     .map(|e| sampler.sample(&mut key(Purpose::SAGG_RIAC, e).stream()).context)
                     .collect())
             }
-            _ => Ok(episodes.map(|e| uniform_context(exp, key(Purpose::CONTEXT, e))).collect()),
+            _ => {
+                let bounds = self.context_box(exp)?;
+                Ok(episodes.map(|e| bounds.sample_uniform(&mut key(Purpose::CONTEXT, e).stream())).collect())
+            }
         }
     }
 
@@ -611,7 +625,7 @@ impl TrialState {
     /// # Errors
     /// LocalREPS or policy failures.
     pub fn prepare_evaluation(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
-        self.policies_at(exp, &eval_contexts(exp, self.trial), EVAL_INDEX_BASE, ActionMode::Mean)
+        self.policies_at(exp, &eval_contexts(exp, self.trial)?, EVAL_INDEX_BASE, ActionMode::Mean)
     }
 
     /// Step 4: records the evaluation and ends the iteration.
