@@ -44,6 +44,41 @@ pub(crate) fn cholesky(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
     Some(l)
 }
 
+/// The lower Cholesky factor of a small symmetric positive definite matrix
+/// by the unblocked right-looking algorithm on contiguous columns (reads the
+/// lower triangle only), or `None` if a pivot is not positive and finite.
+/// For the sizes of a mixture component (tens) it is several times faster
+/// than [`cholesky`], whose blocked factorisation allocates; it rounds
+/// differently, so estimators whose bits are pinned keep [`cholesky`].
+pub(crate) fn cholesky_small(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
+    let n = a.nrows();
+    // Column-major lower triangle; column j is buf[j n .. (j + 1) n].
+    let mut buf = vec![0.0; n * n];
+    for j in 0..n {
+        for i in j..n {
+            buf[j * n + i] = a[(i, j)];
+        }
+    }
+    for j in 0..n {
+        let pivot = buf[j * n + j];
+        if !(pivot > 0.0 && pivot.is_finite()) {
+            return None;
+        }
+        let d = pivot.sqrt();
+        buf[j * n + j] = d;
+        buf[j * n + j + 1..(j + 1) * n].iter_mut().for_each(|x| *x /= d);
+        for k in j + 1..n {
+            let (left, right) = buf.split_at_mut(k * n);
+            let src = &left[j * n + k..(j + 1) * n];
+            let factor = src[0];
+            for (x, y) in right[k..n].iter_mut().zip(src) {
+                *x -= factor * y;
+            }
+        }
+    }
+    Some(Mat::from_fn(n, n, |i, j| if j <= i { buf[j * n + i] } else { 0.0 }))
+}
+
 /// Cholesky factor of `a + jitter·I`, raising the jitter from
 /// `rel · mean(diag a)` by factors of 10 until the factorisation succeeds.
 /// Returns the factor and the jitter used (`0.0` when none was needed).
@@ -128,6 +163,23 @@ pub(crate) fn log_sum_exp(a: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_small_cholesky_agrees_with_faer_and_refuses_what_it_refuses() {
+        let n = 27;
+        let b =
+            Mat::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 11) as f64 - 5.0 + if i == j { 3.0 } else { 0.0 });
+        let a = &b * b.transpose() + Mat::<f64>::identity(n, n);
+        let (l, reference) = (cholesky_small(a.as_ref()).unwrap(), cholesky(a.as_ref()).unwrap());
+        let scale = (0..n).map(|i| a[(i, i)]).fold(0.0, f64::max).sqrt();
+        for i in 0..n {
+            for j in 0..n {
+                assert!((l[(i, j)] - reference[(i, j)]).abs() <= 1e-12 * scale, "({i}, {j})");
+            }
+        }
+        assert!(cholesky_small(faer::mat![[1.0, 2.0], [2.0, 1.0]].as_ref()).is_none());
+        assert!(cholesky_small(faer::mat![[f64::NAN, 0.0], [0.0, 1.0]].as_ref()).is_none());
+    }
 
     #[test]
     fn cholesky_solve_inverse_and_log_det() {

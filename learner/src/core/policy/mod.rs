@@ -12,7 +12,7 @@
 mod gmm;
 mod linear_gaussian;
 
-pub use gmm::{ConditionalGmm, Gmm, GmmFit, GmmParams, MixtureAt};
+pub use gmm::{ConditionalGmm, Gmm, GmmFit, GmmParams, MixtureAt, SharedFit};
 pub use linear_gaussian::{LinearGaussian, LinearGaussianParams};
 
 /// Why a policy could not be fitted.
