@@ -8,16 +8,25 @@ use std::hint::black_box;
 use std::path::Path;
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
-use curio_learner::experiment::{Experiment, ExperimentFile};
+use curio_learner::experiment::{Experiment, ExperimentFile, LocalFitKind};
 use curio_learner::run::trial::TrialState;
 use curio_learner::run::{Dispatch, InProcess};
 use curio_proto::EpisodeBatch;
 
-fn experiment(preset: &str, max_samples: usize) -> Experiment {
+/// A preset with room for `max_samples`; a name ending in `/independent`
+/// is the preset with the thesis' per-query mixture fits.
+fn experiment(name: &str, max_samples: usize) -> Experiment {
+    let (preset, independent) = match name.strip_suffix("/independent") {
+        Some(preset) => (preset, true),
+        None => (name, false),
+    };
     let path =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/experiments").join(format!("{preset}.toml"));
     let mut file = ExperimentFile::from_toml(&std::fs::read_to_string(path).unwrap()).unwrap();
     file.training_set.max_samples = max_samples;
+    if independent {
+        file.policy.local_fit = LocalFitKind::Independent;
+    }
     file.resolve().unwrap()
 }
 
@@ -38,7 +47,12 @@ fn iterate(exp: &Experiment, t: &mut TrialState, dispatch: &mut InProcess) {
 fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("learner_iteration_420_samples");
     group.sample_size(10);
-    for preset in ["reaching-reps", "reaching-localreps-active", "table-tennis-active"] {
+    for preset in [
+        "reaching-reps",
+        "reaching-localreps-active",
+        "reaching-localreps-active/independent",
+        "table-tennis-active",
+    ] {
         let exp = experiment(preset, 420);
         let mut dispatch = InProcess::new(&exp.file.task.id, 1).unwrap();
         let mut state = TrialState::new(&exp, 0).unwrap();

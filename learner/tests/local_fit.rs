@@ -1,13 +1,15 @@
 //! LocalREPS' mixture fit per query: the thesis' independent fit is
-//! bit-identical to the runs made before the warm-started fit existed.
+//! bit-identical to the runs made before the warm-started fit existed, and
+//! the warm-started fit is deterministic across thread counts.
 
 use std::path::{Path, PathBuf};
 
-use curio_learner::experiment::ExperimentFile;
+use curio_learner::experiment::{ExperimentFile, LocalFitKind};
 use curio_learner::run::{self, RunOptions};
 
 fn preset(name: &str) -> ExperimentFile {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/experiments").join(format!("{name}.toml"));
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/experiments").join(format!("{name}.toml"));
     ExperimentFile::from_toml(&std::fs::read_to_string(&path).unwrap()).unwrap()
 }
 
@@ -19,10 +21,11 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// Two trials of four iterations of a LocalREPS preset.
-fn tiny(name: &str) -> ExperimentFile {
+fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
     let mut f = preset(name);
     f.trials = 2;
     f.iterations = 4;
+    f.policy.local_fit = fit;
     f
 }
 
@@ -48,8 +51,25 @@ fn the_independent_fit_gives_the_digests_recorded_before_the_warm_start() {
         ),
     ];
     for (name, golden) in cases {
-        let file = tiny(name);
-        let s = run::start(&file, &scratch(name), RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
+        let file = tiny(name, LocalFitKind::Independent);
+        let s =
+            run::start(&file, &scratch(name), RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
         assert_eq!(s.policy_digest, golden, "{name}");
     }
+}
+
+#[test]
+fn the_warm_started_fit_gives_the_same_digest_with_1_and_2_threads() {
+    let file = tiny("reaching-localreps-active", LocalFitKind::WarmStart);
+    let digests: Vec<Vec<String>> = [1, 2]
+        .into_iter()
+        .map(|threads| {
+            let dir = scratch(&format!("warm-start-{threads}"));
+            run::start(&file, &dir, RunOptions { threads, ..RunOptions::default() }).unwrap().policy_digest
+        })
+        .collect();
+    assert_eq!(digests[0], digests[1]);
+    let independent = tiny("reaching-localreps-active", LocalFitKind::Independent);
+    let s = run::start(&independent, &scratch("independent"), RunOptions::default()).unwrap();
+    assert_ne!(s.policy_digest, digests[0]);
 }

@@ -25,7 +25,36 @@ pub enum LocalModel {
     /// A linear-Gaussian fit, evaluated at the query: one Gaussian.
     LinearGaussian(LinearGaussianParams),
     /// A joint GMM fit, conditioned on the query.
-    Gmm(GmmParams),
+    Gmm {
+        /// EM settings.
+        params: GmmParams,
+        /// How each query's mixture is fitted.
+        fit: LocalFit,
+    },
+}
+
+/// A warm-started query's policy keeps the components whose weight at the
+/// query is at least this fraction of the largest.
+const NEGLIGIBLE_COMPONENT: f64 = 1e-12;
+
+/// How LocalREPS fits the mixture at each query.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LocalFit {
+    /// The thesis: a fresh EM fit at every query (k-means++ start from the
+    /// query's own stream, every EM iteration on the query's weights).
+    Independent,
+    /// One EM fit over all samples per batch of queries, weighted by the
+    /// mean of the queries' local weights ([`GmmParams::fit_shared`]), then `iterations` EM iterations on each
+    /// query's weights started from it ([`GmmParams::refit`]). The first of
+    /// them reuses the shared E-step, so one iteration costs one M-step.
+    /// The conditional is read off the components' factors
+    /// ([`Gmm::conditional_from_factors`](crate::core::policy::Gmm::conditional_from_factors)),
+    /// and components whose weight at the query is below `1e-12` of the
+    /// largest are left out of its snapshot.
+    WarmStart {
+        /// EM iterations per query (≥ 1).
+        iterations: usize,
+    },
 }
 
 /// Settings of LocalREPS.
@@ -131,12 +160,17 @@ impl LocalReps {
         if !(self.kernel_cutoff.is_finite() && (0.0..1.0).contains(&self.kernel_cutoff)) {
             return Err(LocalRepsError::Param { name: "kernel_cutoff", reason: "must be in [0, 1)" });
         }
+        if let LocalModel::Gmm { fit: LocalFit::WarmStart { iterations: 0 }, .. } = self.model {
+            return Err(LocalRepsError::Param { name: "local_em_iterations", reason: "must be at least 1" });
+        }
         Ok(())
     }
 
     /// Solves LocalREPS at `query` over samples with contexts `S` (`N × d_s`),
     /// actions `A` (`N × d_a`) and returns `R`. `stream` initialises a GMM
-    /// model (unused for the linear-Gaussian one).
+    /// model (unused for the linear-Gaussian one); see
+    /// [`solve_batch`](Self::solve_batch) for many queries on the same
+    /// samples.
     ///
     /// # Errors
     /// Settings, the query, no support, the dual or the fit.
@@ -148,7 +182,89 @@ impl LocalReps {
         query: &[f64],
         stream: &mut Stream,
     ) -> Result<LocalSolution, LocalRepsError> {
+        if let LocalModel::Gmm { fit: LocalFit::WarmStart { .. }, .. } = self.model {
+            let queries = [query.to_vec()];
+            return Ok(self
+                .solve_batch(contexts, actions, returns, &queries, stream, |_| unreachable!())?
+                .remove(0));
+        }
         self.check()?;
+        let (reps, support) = self.local_dual(contexts, returns, query)?;
+        let policy = self.independent_fit(contexts, actions, &reps, &support, query, stream)?;
+        Ok(LocalSolution { reps, support, policy })
+    }
+
+    /// Solves LocalREPS at every query of `queries` over the same samples.
+    /// Query `k`'s independent GMM fit draws from `stream_of(k)`; with
+    /// [`LocalFit::WarmStart`] the shared fit draws from `shared_stream`
+    /// instead and uses as its sample weights the mean over the queries of
+    /// their normalised local weights (after all local duals are solved), so
+    /// that its components sit where the queries' weights are.
+    ///
+    /// # Errors
+    /// Settings, a query, no support, a dual or a fit.
+    pub fn solve_batch(
+        &self,
+        contexts: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        returns: &[f64],
+        queries: &[Vec<f64>],
+        shared_stream: &mut Stream,
+        mut stream_of: impl FnMut(usize) -> Stream,
+    ) -> Result<Vec<LocalSolution>, LocalRepsError> {
+        self.check()?;
+        let n = contexts.nrows();
+        if actions.nrows() != n {
+            return Err(PolicyError::Shape { what: "actions", expected: n, got: actions.nrows() }.into());
+        }
+        let ds = contexts.ncols();
+        match &self.model {
+            LocalModel::Gmm { params, fit: LocalFit::WarmStart { iterations } } => {
+                let duals: Vec<(RepsSolution, Vec<usize>)> = queries
+                    .iter()
+                    .map(|q| self.local_dual(contexts, returns, q))
+                    .collect::<Result<_, _>>()?;
+                let mut mean_weight = vec![0.0; n];
+                for (reps, support) in &duals {
+                    let total: f64 = reps.weights.iter().sum();
+                    for (&i, w) in support.iter().zip(&reps.weights) {
+                        mean_weight[i] += w / total;
+                    }
+                }
+                let joint = joint_rows(contexts, actions, &(0..n).collect::<Vec<_>>());
+                let shared = params.fit_shared(joint.as_ref(), &mean_weight, shared_stream)?;
+                duals
+                    .into_iter()
+                    .zip(queries)
+                    .map(|((reps, support), query)| {
+                        let model = params.refit(&shared, &support, &reps.weights, *iterations)?;
+                        let mut policy = model.conditional_from_factors(ds)?;
+                        // The snapshot is sampled at the query only.
+                        policy.retain_near(query, NEGLIGIBLE_COMPONENT)?;
+                        Ok(LocalSolution { reps, support, policy: LocalPolicy::Mixture(policy) })
+                    })
+                    .collect()
+            }
+            _ => queries
+                .iter()
+                .enumerate()
+                .map(|(k, query)| {
+                    let (reps, support) = self.local_dual(contexts, returns, query)?;
+                    let policy =
+                        self.independent_fit(contexts, actions, &reps, &support, query, &mut stream_of(k))?;
+                    Ok(LocalSolution { reps, support, policy })
+                })
+                .collect(),
+        }
+    }
+
+    /// The local dual at `query` and the samples it is over.
+    fn local_dual(
+        &self,
+        contexts: MatRef<'_, f64>,
+        returns: &[f64],
+        query: &[f64],
+    ) -> Result<(RepsSolution, Vec<usize>), LocalRepsError> {
         let ds = contexts.ncols();
         if query.len() != ds || query.iter().any(|x| !x.is_finite()) {
             return Err(LocalRepsError::Query {
@@ -175,28 +291,50 @@ impl LocalReps {
             return Err(LocalRepsError::NoSupport);
         }
         let sub_contexts = Mat::from_fn(support.len(), ds, |i, j| contexts[(support[i], j)]);
-        let sub_actions = Mat::from_fn(support.len(), actions.ncols(), |i, j| actions[(support[i], j)]);
         let sub_returns: Vec<f64> = support.iter().map(|&i| returns[i]).collect();
         let sub_k: Vec<f64> = support.iter().map(|&i| k[i]).collect();
         let phi = feature_matrix(&self.features, sub_contexts.as_ref()).map_err(PolicyError::from)?;
         let problem =
             RepsProblem::builder(&sub_returns, phi.as_ref()).base(&sub_k).epsilon(self.epsilon).build()?;
-        let reps = self.solver.solve(&problem)?;
-        let policy = match &self.model {
+        Ok((self.solver.solve(&problem)?, support))
+    }
+
+    /// The thesis' local fit: the model fitted afresh on the support with
+    /// the dual's weights, evaluated at the query.
+    fn independent_fit(
+        &self,
+        contexts: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        reps: &RepsSolution,
+        support: &[usize],
+        query: &[f64],
+        stream: &mut Stream,
+    ) -> Result<LocalPolicy, LocalRepsError> {
+        let ds = contexts.ncols();
+        let sub_contexts = Mat::from_fn(support.len(), ds, |i, j| contexts[(support[i], j)]);
+        let sub_actions = Mat::from_fn(support.len(), actions.ncols(), |i, j| actions[(support[i], j)]);
+        Ok(match &self.model {
             LocalModel::LinearGaussian(params) => {
                 let fit = params.fit(sub_contexts.as_ref(), sub_actions.as_ref(), &reps.weights)?;
                 LocalPolicy::Gaussian { mean: fit.mean(query)?, covariance: fit.covariance().to_owned() }
             }
-            LocalModel::Gmm(params) => {
+            LocalModel::Gmm { params, .. } => {
                 let joint = Mat::from_fn(support.len(), ds + actions.ncols(), |i, j| {
                     if j < ds { sub_contexts[(i, j)] } else { sub_actions[(i, j - ds)] }
                 });
                 let fit = params.fit(joint.as_ref(), &reps.weights, stream)?;
                 LocalPolicy::Mixture(fit.model.conditional(ds)?)
             }
-        };
-        Ok(LocalSolution { reps, support, policy })
+        })
     }
+}
+
+/// The rows `rows` of `(S, A)` side by side.
+fn joint_rows(contexts: MatRef<'_, f64>, actions: MatRef<'_, f64>, rows: &[usize]) -> Mat<f64> {
+    let ds = contexts.ncols();
+    Mat::from_fn(rows.len(), ds + actions.ncols(), |i, j| {
+        if j < ds { contexts[(rows[i], j)] } else { actions[(rows[i], j - ds)] }
+    })
 }
 
 #[cfg(test)]
@@ -284,12 +422,47 @@ mod tests {
     fn gmm_model_gives_a_conditional_mixture() {
         let (c, a, r) = data(150);
         let mut lr = local(1.5);
-        lr.model = LocalModel::Gmm(GmmParams::new(3).unwrap());
+        lr.model = LocalModel::Gmm { params: GmmParams::new(3).unwrap(), fit: LocalFit::Independent };
         let mut stream = StreamKey::new(0, 0, 0, Purpose::GMM_INIT, 0).stream();
         let loc = lr.solve_at(c.as_ref(), a.as_ref(), &r, &[1.0, 0.0], &mut stream).unwrap();
         let LocalPolicy::Mixture(m) = &loc.policy else { panic!("expected a mixture") };
         assert_eq!(m.mean(&[1.0, 0.0]).unwrap().len(), 3);
         loc.policy.snapshot().unwrap().validate(2, 3).unwrap();
+    }
+
+    #[test]
+    fn warm_started_queries_give_mixtures_at_the_query_and_one_query_is_a_batch_of_one() {
+        let (c, a, r) = data(150);
+        let mut lr = local(1.5);
+        lr.model = LocalModel::Gmm {
+            params: GmmParams::new(4).unwrap(),
+            fit: LocalFit::WarmStart { iterations: 2 },
+        };
+        let stream = |i| StreamKey::new(0, 0, 0, Purpose::GMM_INIT, i).stream();
+        let queries = vec![vec![1.0, 0.0], vec![2.5, -2.0], vec![0.2, 2.8]];
+        let batch = lr
+            .solve_batch(c.as_ref(), a.as_ref(), &r, &queries, &mut stream(99), |_| {
+                panic!("no per-query stream")
+            })
+            .unwrap();
+        assert_eq!(batch.len(), 3);
+        for (sol, q) in batch.iter().zip(&queries) {
+            let LocalPolicy::Mixture(m) = &sol.policy else { panic!("expected a mixture") };
+            assert!(m.n_components() >= 1);
+            assert!(m.mean(q).unwrap().iter().all(|x| x.is_finite()));
+            sol.policy.snapshot().unwrap().validate(2, 3).unwrap();
+        }
+        let one = lr.solve_at(c.as_ref(), a.as_ref(), &r, &queries[0], &mut stream(99)).unwrap();
+        let again = lr
+            .solve_batch(c.as_ref(), a.as_ref(), &r, &queries[..1], &mut stream(99), |_| unreachable!())
+            .unwrap();
+        assert_eq!(one, again[0]);
+        lr.model = LocalModel::Gmm {
+            params: GmmParams::new(4).unwrap(),
+            fit: LocalFit::WarmStart { iterations: 0 },
+        };
+        let e = lr.solve_at(c.as_ref(), a.as_ref(), &r, &queries[0], &mut stream(0)).unwrap_err();
+        assert!(matches!(e, LocalRepsError::Param { name: "local_em_iterations", .. }));
     }
 
     #[test]

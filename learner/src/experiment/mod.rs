@@ -101,6 +101,18 @@ pub struct PolicySection {
     /// `gmm`: EM iterations per fit.
     #[serde(default = "defaults::components")]
     pub em_iterations: usize,
+    /// `local-reps` with `gmm`: how the mixture at each query is fitted.
+    /// `independent` (the thesis): a fresh EM fit of `em_iterations`
+    /// iterations on every query's weights. `warm-start` (the default, about
+    /// ten times faster, see REPRODUCTION.md for its learning curves): one EM
+    /// fit of `em_iterations` iterations over all samples with equal weights
+    /// per batch of queries, then `local_em_iterations` iterations on each
+    /// query's weights starting from it.
+    #[serde(default = "defaults::local_fit")]
+    pub local_fit: LocalFitKind,
+    /// `warm-start`: EM iterations on each query's weights (≥ 1).
+    #[serde(default = "defaults::local_em_iterations")]
+    pub local_em_iterations: usize,
     /// Variance added to fitted covariances (linear-Gaussian: `σ²I`; GMM:
     /// the prior `λI` of every component).
     #[serde(default = "defaults::covariance_regulariser")]
@@ -144,6 +156,16 @@ pub enum ModelKind {
     LinearGaussian,
     /// Gaussian mixture.
     Gmm,
+}
+
+/// How LocalREPS fits its mixture at each query.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LocalFitKind {
+    /// A fresh fit per query (the thesis).
+    Independent,
+    /// A shared fit per batch of queries, refined at each.
+    WarmStart,
 }
 
 /// Dual solvers.
@@ -326,6 +348,12 @@ mod defaults {
     }
     pub fn components() -> usize {
         10
+    }
+    pub fn local_fit() -> LocalFitKind {
+        LocalFitKind::WarmStart
+    }
+    pub fn local_em_iterations() -> usize {
+        1
     }
     pub fn covariance_regulariser() -> f64 {
         1e-6

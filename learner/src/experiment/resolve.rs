@@ -3,11 +3,11 @@
 use curio_worker::make_env;
 
 use super::{
-    ActiveMode, Bandwidth, ExperimentFile, FeatureKind, FeaturesSection, LearnerKind, ModelKind,
-    RetentionKind, SamplerKind, SolverKind,
+    ActiveMode, Bandwidth, ExperimentFile, FeatureKind, FeaturesSection, LearnerKind, LocalFitKind,
+    ModelKind, RetentionKind, SamplerKind, SolverKind,
 };
 use crate::core::features::FeatureMap;
-use crate::core::local_reps::{LocalModel, LocalReps};
+use crate::core::local_reps::{LocalFit, LocalModel, LocalReps};
 use crate::core::policy::{GmmParams, LinearGaussianParams};
 use crate::core::reps::Solver;
 use crate::core::reps::conic::ConicSettings;
@@ -232,6 +232,7 @@ impl ExperimentFile {
         at_most("training_set.max_samples", self.training_set.max_samples, limits::MAX_SAMPLES)?;
         at_most("policy.components", self.policy.components, limits::COMPONENTS)?;
         at_most("policy.em_iterations", self.policy.em_iterations, limits::EM_ITERATIONS)?;
+        at_most("policy.local_em_iterations", self.policy.local_em_iterations, limits::EM_ITERATIONS)?;
         at_most("contexts.region_max_points", self.contexts.region_max_points, limits::REGION_POINTS)?;
         at_most("contexts.window", self.contexts.window, limits::REGION_POINTS)?;
         let p = &self.policy;
@@ -269,7 +270,18 @@ impl ExperimentFile {
                 features,
                 model: match &model {
                     PolicyModel::LinearGaussian(m) => LocalModel::LinearGaussian(m.clone()),
-                    PolicyModel::Gmm(m) => LocalModel::Gmm(m.clone()),
+                    PolicyModel::Gmm(m) => LocalModel::Gmm {
+                        params: m.clone(),
+                        fit: match p.local_fit {
+                            LocalFitKind::Independent => LocalFit::Independent,
+                            LocalFitKind::WarmStart => {
+                                if p.local_em_iterations == 0 {
+                                    return Err(invalid("policy.local_em_iterations", "must be at least 1"));
+                                }
+                                LocalFit::WarmStart { iterations: p.local_em_iterations }
+                            }
+                        },
+                    },
                 },
                 kernel_cutoff: 1e-6,
                 solver,
@@ -428,6 +440,11 @@ mod tests {
         let e =
             ExperimentFile::from_toml(&format!("{REACHING}\n[contexts]\nsampler = \"curious\"")).unwrap_err();
         assert!(e.to_string().contains("curious"), "{e}");
+        let e = ExperimentFile::from_toml(
+            &REACHING.replace("epsilon = 0.8", "epsilon = 0.8\nlocal_fit = \"joint\""),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("joint"), "{e}");
     }
 
     #[test]
@@ -458,6 +475,13 @@ mod tests {
                 format!("{REACHING}\n[contexts]\nsampler = \"sagg-riac\"\nregion_max_points = 20"),
                 "contexts.region_max_points",
             ),
+            (
+                REACHING.replace(
+                    "learner = \"reps\"",
+                    "learner = \"local-reps\"\nmodel = \"gmm\"\nlocal_em_iterations = 0",
+                ),
+                "policy.local_em_iterations",
+            ),
         ];
         for (text, key) in cases {
             let e = ExperimentFile::from_toml(&text).and_then(|f| f.resolve()).unwrap_err();
@@ -481,6 +505,7 @@ mod fuzz {
         "epsilon",
         "components",
         "em_iterations",
+        "local_em_iterations",
         "bandwidth",
         "max_samples",
         "window",
@@ -547,6 +572,7 @@ features = { kind = \"rbf\", per_dim = @per_dim@ }
 model = \"gmm\"
 components = 2
 em_iterations = 2
+local_em_iterations = 1
 bandwidth = 1.5
 init_std = [0.5]
 init_mean = [0.0, 0.0, 0.0]

@@ -21,6 +21,10 @@ use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, P
 /// Evaluation episodes get indices from here on, apart from training ones.
 pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
 
+/// The `GMM_INIT` index of a warm-started LocalREPS batch's shared fit is
+/// this plus the batch's first episode index (0 or [`EVAL_INDEX_BASE`]).
+pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
+
 /// Why an iteration failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -324,14 +328,21 @@ impl TrialState {
                 let contexts = self.training.contexts();
                 let actions = self.training.actions();
                 let rewards = self.training.rewards();
+                let init = |index| {
+                    StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream()
+                };
+                let solutions = local
+                    .solve_batch(
+                        contexts.as_ref(),
+                        actions.as_ref(),
+                        &rewards,
+                        queries,
+                        &mut init(SHARED_FIT_INDEX + first_index),
+                        |k| init(first_index + k as u64),
+                    )
+                    .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
                 let mut out = Prepared::default();
-                for (k, q) in queries.iter().enumerate() {
-                    let index = first_index + k as u64;
-                    let mut stream =
-                        StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream();
-                    let sol = local
-                        .solve_at(contexts.as_ref(), actions.as_ref(), &rewards, q, &mut stream)
-                        .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
+                for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
                     out.local_stats.push((sol.reps.eta, sol.reps.kl));
                     out.episodes.push(spec(k, q.clone(), k as u32));
