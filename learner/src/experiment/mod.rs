@@ -103,11 +103,13 @@ pub struct PolicySection {
     pub em_iterations: usize,
     /// `local-reps` with `gmm`: how the mixture at each query is fitted.
     /// `independent` (the thesis): a fresh EM fit of `em_iterations`
-    /// iterations on every query's weights. `warm-start` (the default, about
-    /// ten times faster, see REPRODUCTION.md for its learning curves): one EM
-    /// fit of `em_iterations` iterations over all samples with equal weights
-    /// per batch of queries, then `local_em_iterations` iterations on each
-    /// query's weights starting from it.
+    /// iterations on every query's weights. `warm-start` (the default, over
+    /// ten times faster and no worse in REPRODUCTION.md's comparison): per
+    /// batch of queries (an iteration's training or evaluation contexts) one
+    /// EM fit of at most `em_iterations` iterations over all samples,
+    /// weighted by the mean of the queries' normalised local weights, then
+    /// `local_em_iterations` iterations on each query's own weights starting
+    /// from it.
     #[serde(default = "defaults::local_fit")]
     pub local_fit: LocalFitKind,
     /// `warm-start`: EM iterations on each query's weights (≥ 1).
