@@ -21,6 +21,10 @@ use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, P
 /// Evaluation episodes get indices from here on, apart from training ones.
 pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
 
+/// The `GMM_INIT` index of a warm-started LocalREPS batch's shared fit is
+/// this plus the batch's first episode index (0 or [`EVAL_INDEX_BASE`]).
+pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
+
 /// Why an iteration failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -241,17 +245,28 @@ pub struct Prepared {
     pub local_stats: Vec<(f64, f64)>,
 }
 
-fn uniform_context(exp: &Experiment, key: StreamKey) -> Vec<f64> {
-    let mut s = key.stream();
-    exp.context_low.iter().zip(&exp.context_high).map(|(l, h)| s.uniform_in(*l, *h)).collect()
-}
-
 /// The trial's fixed evaluation contexts: seeded, uniform, the same every
 /// iteration.
-pub(crate) fn eval_contexts(exp: &Experiment, trial: u32) -> Vec<Vec<f64>> {
-    (0..u64::from(exp.file.evaluation.contexts))
-        .map(|i| uniform_context(exp, StreamKey::new(exp.file.seed, trial, 0, Purpose::EVAL_CONTEXT, i)))
-        .collect()
+///
+/// # Errors
+/// If the task's context box is not valid.
+pub(crate) fn eval_contexts(exp: &Experiment, trial: u32) -> Result<Vec<Vec<f64>>, TrialError> {
+    let bounds = context_box(exp, trial, 0)?;
+    Ok((0..u64::from(exp.file.evaluation.contexts))
+        .map(|i| {
+            bounds.sample_uniform(
+                &mut StreamKey::new(exp.file.seed, trial, 0, Purpose::EVAL_CONTEXT, i).stream(),
+            )
+        })
+        .collect())
+}
+
+fn context_box(exp: &Experiment, trial: u32, iteration: u32) -> Result<ContextBox, TrialError> {
+    ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| TrialError::Contexts {
+        trial,
+        iteration,
+        message: e.to_string(),
+    })
 }
 
 impl TrialState {
@@ -313,14 +328,21 @@ impl TrialState {
                 let contexts = self.training.contexts();
                 let actions = self.training.actions();
                 let rewards = self.training.rewards();
+                let init = |index| {
+                    StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream()
+                };
+                let solutions = local
+                    .solve_batch(
+                        contexts.as_ref(),
+                        actions.as_ref(),
+                        &rewards,
+                        queries,
+                        &mut init(SHARED_FIT_INDEX + first_index),
+                        |k| init(first_index + k as u64),
+                    )
+                    .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
                 let mut out = Prepared::default();
-                for (k, q) in queries.iter().enumerate() {
-                    let index = first_index + k as u64;
-                    let mut stream =
-                        StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream();
-                    let sol = local
-                        .solve_at(contexts.as_ref(), actions.as_ref(), &rewards, q, &mut stream)
-                        .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
+                for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
                     out.local_stats.push((sol.reps.eta, sol.reps.kl));
                     out.episodes.push(spec(k, q.clone(), k as u32));
@@ -357,7 +379,7 @@ impl TrialState {
     }
 
     fn context_box(&self, exp: &Experiment) -> Result<ContextBox, TrialError> {
-        ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| self.context_error(e))
+        context_box(exp, self.trial, self.next_iteration)
     }
 
     /// The contexts of this iteration's training episodes. Episode `e` draws
@@ -410,7 +432,10 @@ impl TrialState {
                     .map(|e| sampler.sample(&mut key(Purpose::SAGG_RIAC, e).stream()).context)
                     .collect())
             }
-            _ => Ok(episodes.map(|e| uniform_context(exp, key(Purpose::CONTEXT, e))).collect()),
+            _ => {
+                let bounds = self.context_box(exp)?;
+                Ok(episodes.map(|e| bounds.sample_uniform(&mut key(Purpose::CONTEXT, e).stream())).collect())
+            }
         }
     }
 
@@ -611,7 +636,7 @@ impl TrialState {
     /// # Errors
     /// LocalREPS or policy failures.
     pub fn prepare_evaluation(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
-        self.policies_at(exp, &eval_contexts(exp, self.trial), EVAL_INDEX_BASE, ActionMode::Mean)
+        self.policies_at(exp, &eval_contexts(exp, self.trial)?, EVAL_INDEX_BASE, ActionMode::Mean)
     }
 
     /// Step 4: records the evaluation and ends the iteration.
