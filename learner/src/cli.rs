@@ -129,6 +129,7 @@ const MAX_THREADS: usize = 1024;
 
 /// `name` reduced to the characters a run id may hold, with this process's
 /// id appended.
+#[cfg(feature = "shm")]
 fn default_run_id(dir: &Path) -> String {
     let name = dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
     let mut id: String = name

@@ -155,29 +155,49 @@ fn a_worker_of_another_task_is_refused_on_both_sides() {
 }
 
 #[test]
-fn workers_exit_when_the_learner_dies_and_on_sigterm() {
+fn workers_exit_on_sigterm_and_when_the_learner_dies_and_a_resumed_run_is_unchanged() {
     let scratch = Scratch::new("orphans");
+    let args = ["--iterations", "30", "--trials", "1"];
+    let expected = reference(&scratch, "toy", &args);
     let out = scratch.path("shm");
     let run_id = scratch.run_id("orphans");
-    let mut learner = learner(
-        "toy",
-        &out,
-        &["--iterations", "400", "--transport", "shm", "--workers", "0", "--run-id", &run_id],
-    );
+    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+    all.extend_from_slice(&args);
+    let mut learner = learner("toy", &out, &all);
     let mut leaving = worker(&run_id, "toy", &[SLOW, "--name", "leaving"]);
     let mut orphan = worker(&run_id, "toy", &[SLOW, "--name", "orphan"]);
     learner.log.wait_for(&["joined"], 2);
-    wait_rows(&out, 4, &mut learner);
+    wait_rows(&out, 2, &mut learner);
     leaving.signal("TERM");
     assert_eq!(leaving.wait().code(), Some(0), "{}", leaving.text());
     assert!(leaving.text().contains("stopped by a signal"), "{}", leaving.text());
     learner.log.wait_for(&["(leaving) left"], 1);
+    wait_rows(&out, 4, &mut learner);
     learner.signal("KILL");
     learner.wait();
+    assert!(metric_rows(&out) < 30, "the learner was killed before the end");
     let started = Instant::now();
     assert_eq!(orphan.wait().code(), Some(1), "{}", orphan.text());
     assert!(orphan.text().contains("learner's process is gone"), "{}", orphan.text());
     assert!(started.elapsed() < Duration::from_secs(10), "took {:?}", started.elapsed());
+
+    // The killed run resumes over shared memory to the uninterrupted result.
+    let mut resumed = Proc::start(
+        CURIO,
+        &[
+            "resume",
+            out.to_str().unwrap(),
+            "--quiet",
+            "--transport",
+            "shm",
+            "--workers",
+            "2",
+            "--run-id",
+            &run_id,
+        ],
+    );
+    resumed.success();
+    assert_same_run(&expected, &out);
 }
 
 #[test]

@@ -27,7 +27,8 @@
 //!
 //! **Dead workers.** Every [`LIVENESS_EVERY`] the learner lists the host's
 //! live iceoryx2 nodes; a welcomed worker whose node is not among them is
-//! dead, and its leases go back to the queue at once. Dead nodes are then
+//! dead, and its leases go back to the queue at once. (So a worker must
+//! name its node `worker_node_name(run, mailbox)`, as `curio-worker` does.) Dead nodes are then
 //! cleaned up, so their stale ports neither count as connected nor hold
 //! memory. A worker that lives but stalls is caught by its lease deadline.
 //!
@@ -442,7 +443,15 @@ impl ShmDispatch {
             let max = u32::try_from(held + want).unwrap_or(u32::MAX);
             for lease in self.pool.request(w, max, now) {
                 link.free = link.free.saturating_sub(lease.episodes.len() as u32);
-                let _ = send(&link.outbox, &Message::Lease(lease));
+                let id = lease.lease_id;
+                if let Ok(0) = send(&link.outbox, &Message::Lease(lease)) {
+                    tracing::warn!(
+                        "worker {} ({}) does not read its inbox; lease {} comes back at its deadline",
+                        w.0,
+                        link.name,
+                        id.0
+                    );
+                }
             }
         }
     }
@@ -551,7 +560,11 @@ impl Dispatch for ShmDispatch {
             if self.active_workers() > 0 {
                 waiting_since = Instant::now();
             } else if self.started_workers && self.children.is_empty() {
-                return Err(DispatchError::Lost);
+                return Err(DispatchError::Transport(
+                    "every worker process this run started has exited (their messages are above); \
+                     fix the cause and continue with `curio resume`"
+                        .to_owned(),
+                ));
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
                 tracing::warn!(
