@@ -48,28 +48,16 @@ enum Command {
         /// Override the number of iterations.
         #[arg(long)]
         iterations: Option<u32>,
-        /// Worker threads (also used for the trials' learner steps).
-        #[arg(long, default_value_t = default_threads())]
-        threads: usize,
         #[command(flatten)]
-        transport: TransportArgs,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        exec: ExecArgs,
     },
     /// Continue an interrupted run from its last checkpoint; the result is
     /// bit-identical to an uninterrupted run.
     Resume {
         /// The run directory.
         dir: PathBuf,
-        /// Worker threads.
-        #[arg(long, default_value_t = default_threads())]
-        threads: usize,
         #[command(flatten)]
-        transport: TransportArgs,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        exec: ExecArgs,
     },
     /// Run episodes for a learner: the same program as `curio-worker`.
     #[cfg(feature = "shm")]
@@ -92,6 +80,28 @@ enum TransportKind {
     Inproc,
     /// Worker processes on this host over shared memory (iceoryx2).
     Shm,
+}
+
+/// How a run executes: the same for `run` and `resume`, none of it changes
+/// the results.
+#[derive(Debug, Args)]
+struct ExecArgs {
+    /// Worker threads (also used for the trials' learner steps).
+    #[arg(long, default_value_t = default_threads())]
+    threads: usize,
+    #[command(flatten)]
+    transport: TransportArgs,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl ExecArgs {
+    fn options(self, dir: &Path, task_id: &str) -> Result<RunOptions> {
+        check_threads(self.threads)?;
+        let transport = self.transport.resolve(dir, task_id, self.quiet)?;
+        Ok(RunOptions { transport, threads: self.threads, progress: !self.quiet, stop_after: None })
+    }
 }
 
 #[derive(Debug, Args)]
@@ -222,7 +232,7 @@ fn print_summary(dir: &Path, s: &Summary) {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run { experiment, out, seed, trials, iterations, threads, transport, quiet } => {
+        Command::Run { experiment, out, seed, trials, iterations, exec } => {
             let text = std::fs::read_to_string(&experiment)
                 .with_context(|| format!("cannot read experiment file {}", experiment.display()))?;
             let mut file =
@@ -235,24 +245,20 @@ fn run(cli: Cli) -> Result<()> {
             file.seed = seed.unwrap_or(file.seed);
             file.trials = trials.unwrap_or(file.trials);
             file.iterations = iterations.unwrap_or(file.iterations);
-            check_threads(threads)?;
             let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
-            let transport = transport.resolve(&dir, &file.task.id, quiet)?;
-            let options = RunOptions { transport, threads, progress: !quiet, stop_after: None };
+            let options = exec.options(&dir, &file.task.id)?;
             let summary = run::start(&file, &dir, options)
                 .with_context(|| format!("run of {}", experiment.display()))?;
             print_summary(&dir, &summary);
         }
-        Command::Resume { dir, threads, transport, quiet } => {
-            check_threads(threads)?;
+        Command::Resume { dir, exec } => {
             let config = dir.join("config.toml");
             let text = std::fs::read_to_string(&config).with_context(|| {
                 format!("cannot read {}; is {} a run directory?", config.display(), dir.display())
             })?;
             let file =
                 ExperimentFile::from_toml(&text).with_context(|| format!("in {}", config.display()))?;
-            let transport = transport.resolve(&dir, &file.task.id, quiet)?;
-            let options = RunOptions { transport, threads, progress: !quiet, stop_after: None };
+            let options = exec.options(&dir, &file.task.id)?;
             let summary =
                 run::resume(&dir, options).with_context(|| format!("resume of {}", dir.display()))?;
             print_summary(&dir, &summary);

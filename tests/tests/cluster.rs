@@ -43,13 +43,8 @@ fn shm_runs_equal_the_in_process_run_with_one_and_three_workers() {
 #[test]
 fn a_worker_killed_mid_iteration_loses_nothing_and_changes_nothing() {
     let scratch = Scratch::new("kill-once");
-    let args = ["--iterations", "6", "--trials", "2"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("shm");
-    let run_id = scratch.run_id("kill-once");
-    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
-    all.extend_from_slice(&args);
-    let mut learner = learner("toy", &out, &all);
+    let ShmRun { expected, out, run_id, mut learner } =
+        shm_run(&scratch, "toy", "0", &["--iterations", "6", "--trials", "2"], &[]);
     let slower = "--sleep-us=5000";
     let doomed = worker(&run_id, "toy", &[slower, "--name", "doomed"]);
     let survivor = worker(&run_id, "toy", &[slower, "--name", "survivor"]);
@@ -69,13 +64,8 @@ fn a_worker_killed_mid_iteration_loses_nothing_and_changes_nothing() {
 fn a_worker_killed_in_every_iteration_loses_nothing_and_changes_nothing() {
     let scratch = Scratch::new("kill-each");
     let (iterations, trials) = (6, 2);
-    let args = ["--iterations", "6", "--trials", "2"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("shm");
-    let run_id = scratch.run_id("kill-each");
-    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
-    all.extend_from_slice(&args);
-    let mut learner = learner("toy", &out, &all);
+    let ShmRun { expected, out, run_id, mut learner } =
+        shm_run(&scratch, "toy", "0", &["--iterations", "6", "--trials", "2"], &[]);
     let slower = "--sleep-us=10000";
     let _steady = worker(&run_id, "toy", &[slower, "--name", "steady"]);
     let mut victim = worker(&run_id, "toy", &[slower, "--name", "victim-0"]);
@@ -109,13 +99,8 @@ fn a_worker_killed_in_every_iteration_loses_nothing_and_changes_nothing() {
 #[test]
 fn a_late_worker_joins_and_gets_work() {
     let scratch = Scratch::new("late");
-    let args = ["--iterations", "8", "--trials", "2"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("shm");
-    let run_id = scratch.run_id("late");
-    let mut all = vec!["--transport", "shm", "--workers", "1", "--run-id", &run_id, "--worker-arg", SLOW];
-    all.extend_from_slice(&args);
-    let mut learner = learner("toy", &out, &all);
+    let ShmRun { expected, out, run_id, mut learner } =
+        shm_run(&scratch, "toy", "1", &["--iterations", "8", "--trials", "2"], &["--worker-arg", SLOW]);
     wait_rows(&out, 2 * 2, &mut learner);
     let mut late = worker(&run_id, "toy", &[SLOW, "--name", "late"]);
     learner.success();
@@ -157,13 +142,8 @@ fn a_worker_of_another_task_is_refused_on_both_sides() {
 #[test]
 fn workers_exit_on_sigterm_and_when_the_learner_dies_and_a_resumed_run_is_unchanged() {
     let scratch = Scratch::new("orphans");
-    let args = ["--iterations", "30", "--trials", "1"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("shm");
-    let run_id = scratch.run_id("orphans");
-    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
-    all.extend_from_slice(&args);
-    let mut learner = learner("toy", &out, &all);
+    let ShmRun { expected, out, run_id, mut learner } =
+        shm_run(&scratch, "toy", "0", &["--iterations", "30", "--trials", "1"], &[]);
     let mut leaving = worker(&run_id, "toy", &[SLOW, "--name", "leaving"]);
     let mut orphan = worker(&run_id, "toy", &[SLOW, "--name", "orphan"]);
     learner.log.wait_for(&["joined"], 2);
@@ -203,24 +183,13 @@ fn workers_exit_on_sigterm_and_when_the_learner_dies_and_a_resumed_run_is_unchan
 #[test]
 fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run() {
     let scratch = Scratch::new("malice");
-    let args = ["--iterations", "6", "--trials", "2"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("shm");
-    let run_id = scratch.run_id("malice");
-    let mut all = vec![
-        "--transport",
-        "shm",
-        "--workers",
+    let ShmRun { expected, out, run_id, mut learner } = shm_run(
+        &scratch,
+        "toy",
         "1",
-        "--run-id",
-        &run_id,
-        "--worker-arg",
-        SLOW,
-        "--lease-deadline-ms",
-        "1500",
-    ];
-    all.extend_from_slice(&args);
-    let mut learner = learner("toy", &out, &all);
+        &["--iterations", "6", "--trials", "2"],
+        &["--worker-arg", SLOW, "--lease-deadline-ms", "1500"],
+    );
     learner.log.wait_for(&["(local-0) joined"], 1);
 
     // Mallory passes for a worker: a worker's node name and mailbox.

@@ -327,16 +327,7 @@ impl ShmDispatch {
             (Message::Results(r), Some(w)) => self.results(w, &r),
             (Message::Heartbeat(h), Some(w)) if h.worker_id == w => {}
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
-                let revoked = self.pool.leave(w);
-                self.stats.left += 1;
-                if let Some(link) = self.links.remove(&w) {
-                    tracing::info!(
-                        "worker {} ({}) left; {} lease(s) back to the queue",
-                        w.0,
-                        link.name,
-                        revoked.len()
-                    );
-                }
+                self.retire(w, false);
             }
             _ => self.stats.unexpected += 1,
         }
@@ -456,6 +447,31 @@ impl ShmDispatch {
         }
     }
 
+    /// Takes `w` out of the run because it left or (`dead`) its node died;
+    /// its leases go back to the queue.
+    fn retire(&mut self, w: WorkerId, dead: bool) {
+        let revoked = if dead { self.pool.dead(w) } else { self.pool.leave(w) };
+        if dead {
+            self.stats.dead += 1;
+        } else {
+            self.stats.left += 1;
+        }
+        if let Some(link) = self.links.remove(&w) {
+            let what = if dead { "is gone" } else { "left" };
+            let line = format!(
+                "worker {} ({}) {what}; {} lease(s) back to the queue",
+                w.0,
+                link.name,
+                revoked.len()
+            );
+            if dead {
+                tracing::warn!("{line}");
+            } else {
+                tracing::info!("{line}");
+            }
+        }
+    }
+
     /// Finds dead workers (module docs) and finished worker processes.
     fn check_liveness(&mut self) -> Result<(), DispatchError> {
         self.last_liveness = Instant::now();
@@ -463,16 +479,7 @@ impl ShmDispatch {
         let dead: Vec<WorkerId> =
             self.links.iter().filter(|(_, l)| !alive.contains(&l.node)).map(|(w, _)| *w).collect();
         for w in dead {
-            let revoked = self.pool.dead(w);
-            self.stats.dead += 1;
-            if let Some(link) = self.links.remove(&w) {
-                tracing::warn!(
-                    "worker {} ({}) is gone; {} lease(s) back to the queue",
-                    w.0,
-                    link.name,
-                    revoked.len()
-                );
-            }
+            self.retire(w, true);
         }
         self.refused.retain(|mailbox, (_, since)| {
             since.elapsed() < REFUSAL_LINGER && alive.contains(&worker_node_name(&self.run, *mailbox))

@@ -266,3 +266,29 @@ pub fn assert_same_run(expected: &Path, got: &Path) {
     assert_eq!(metrics(got), metrics(expected), "metrics of {}", got.display());
     assert!(contexts(got) == contexts(expected), "contexts.csv of {} differs", got.display());
 }
+
+/// A run over shared memory and its in-process reference.
+pub struct ShmRun {
+    /// The reference run's directory.
+    pub expected: PathBuf,
+    /// This run's directory.
+    pub out: PathBuf,
+    /// Its run id, for workers the test starts.
+    pub run_id: String,
+    /// The learner.
+    pub learner: Proc,
+}
+
+/// Runs the in-process reference of `preset_name` with `args`, then starts
+/// the same run over shared memory with `workers` worker processes (0: the
+/// test starts them) and the learner options `extra`.
+pub fn shm_run(scratch: &Scratch, preset_name: &str, workers: &str, args: &[&str], extra: &[&str]) -> ShmRun {
+    let expected = reference(scratch, preset_name, args);
+    let out = scratch.path(&format!("{preset_name}-shm-{workers}"));
+    let run_id = scratch.run_id(&format!("{preset_name}-{workers}"));
+    let mut all = vec!["--transport", "shm", "--workers", workers, "--run-id", &run_id];
+    all.extend_from_slice(args);
+    all.extend_from_slice(extra);
+    let learner = learner(preset_name, &out, &all);
+    ShmRun { expected, out, run_id, learner }
+}
