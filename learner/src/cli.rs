@@ -286,6 +286,7 @@ pub fn main() -> ExitCode {
             tracing_subscriber::EnvFilter::try_from_env("CURIO_LOG").unwrap_or_else(|_| "warn".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -127,7 +127,7 @@ fn a_worker_of_another_task_is_refused_on_both_sides() {
     );
     let mut wrong = worker(&run_id, "toy", &["--name", "wrong"]);
     let status = wrong.wait();
-    assert_eq!(status.code(), Some(2), "{}", wrong.text());
+    assert_eq!(status.code(), Some(3), "{}", wrong.text());
     let said = wrong.text();
     assert!(said.contains("refused") && said.contains("\"reaching\"") && said.contains("\"toy\""), "{said}");
     let logged = learner.log.wait_for(&["refused worker \"wrong\""], 1);

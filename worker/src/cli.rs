@@ -20,8 +20,8 @@ use crate::serve::{EpisodeCost, Options, serve_shm};
 ///
 /// Exit codes: 0 when the run finished, the learner stopped or a signal
 /// arrived; 1 when the learner was lost or never came (see --join-timeout);
-/// 2 when the learner refused the worker (wrong task or dimensions); 3 when
-/// the learner quarantined it.
+/// 2 for a usage error; 3 when the learner refused the worker (wrong task or
+/// dimensions); 4 when the learner quarantined it.
 #[derive(Debug, Clone, Parser)]
 #[command(name = "curio-worker", version)]
 pub struct WorkerArgs {
@@ -75,7 +75,7 @@ pub fn run(args: WorkerArgs) -> ExitCode {
         eprintln!(
             "curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this host"
         );
-        return ExitCode::from(64);
+        return ExitCode::from(2);
     };
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

@@ -128,14 +128,15 @@ pub enum Exit {
 
 impl Exit {
     /// The process exit code: 0 for a normal end, 1 when the learner was
-    /// lost or never came, 2 for a refusal and 3 for a quarantine.
+    /// lost or never came, 3 for a refusal and 4 for a quarantine (2 is a
+    /// usage error of the command line).
     #[must_use]
     pub fn code(&self) -> u8 {
         match self {
             Exit::RunFinished | Exit::LearnerStopping | Exit::Interrupted => 0,
             Exit::LearnerGone | Exit::NoLearner(_) => 1,
-            Exit::Refused(_) => 2,
-            Exit::Quarantined(_) => 3,
+            Exit::Refused(_) => 3,
+            Exit::Quarantined(_) => 4,
         }
     }
 }
@@ -510,7 +511,7 @@ mod tests {
             run_id: "r".into(),
             reasons: vec![RefusalReason::TaskId { expected: "reaching".into(), actual: "toy".into() }],
         });
-        assert_eq!(refusal.code(), 2);
+        assert_eq!(refusal.code(), 3);
         let text = refusal.to_string();
         assert!(
             text.contains("refused") && text.contains("\"reaching\"") && text.contains("\"toy\""),
@@ -518,7 +519,7 @@ mod tests {
         );
         assert_eq!(Exit::RunFinished.code(), 0);
         assert_eq!(Exit::LearnerGone.code(), 1);
-        assert_eq!(Exit::Quarantined("bad".into()).code(), 3);
+        assert_eq!(Exit::Quarantined("bad".into()).code(), 4);
     }
 
     #[test]
