@@ -422,3 +422,26 @@ fn an_empty_batch_is_complete_at_once() {
     assert!(pool.is_complete());
     assert!(pool.into_results().unwrap().is_empty());
 }
+
+#[test]
+fn queued_held_and_active_follow_grants_results_and_departures() {
+    let b = batch(2, 5);
+    let expected = reference(&b);
+    let mut p = pool(&b, LeaseSettings::default());
+    let (a, c) = (join(&mut p, 4), join(&mut p, 8));
+    assert_eq!((p.queued(), p.held(a), p.held(c)), (10, 0, 0));
+    assert!(p.is_active(a) && p.is_active(c) && !p.is_active(WorkerId(99)));
+    let leases = p.request(a, 4, 0);
+    assert_eq!((p.queued(), p.held(a)), (6, 4));
+    // Asking again grants only the capacity left.
+    assert!(p.request(a, 4, 0).is_empty());
+    let first = &leases[0];
+    let part = correct(&expected, first)[..2].to_vec();
+    p.results(a, &msg(a, first, part));
+    assert_eq!(p.held(a), 2, "two results came back");
+    p.leave(a);
+    assert!(!p.is_active(a));
+    assert_eq!((p.queued(), p.held(a)), (8, 0), "the unfinished two go back");
+    p.request(c, 8, 0);
+    assert_eq!((p.queued(), p.held(c)), (0, 8));
+}
