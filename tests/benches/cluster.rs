@@ -9,6 +9,9 @@
 //!   per-episode overhead is (time per batch − direct time) / 4096.
 //! - `scaling/*`: 400 episodes that each keep a core busy for 1 ms, on one
 //!   and on two worker processes.
+//! - `round/*`: one round of 20 `toy` episodes (a thesis iteration of one
+//!   trial) in process and on one or two worker processes: the latency a
+//!   transport adds to every iteration.
 
 use std::ffi::OsString;
 use std::hint::black_box;
@@ -92,5 +95,20 @@ fn scaling(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, overhead, scaling);
+fn round(c: &mut Criterion) {
+    let batch = toy_batch(20);
+    let mut group = c.benchmark_group("round");
+    group.measurement_time(Duration::from_secs(4));
+    let mut inproc = InProcess::new("toy", 1).unwrap();
+    group.bench_function("inproc_1_thread", |b| b.iter(|| black_box(inproc.run(batch.clone()).unwrap())));
+    for workers in [1, 2] {
+        let mut dispatch = shm(&format!("round{workers}"), workers, &[], 64);
+        group.bench_function(format!("shm_{workers}_workers"), |b| {
+            b.iter(|| black_box(dispatch.run(batch.clone()).unwrap()));
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, overhead, scaling, round);
 criterion_main!(benches);
