@@ -114,31 +114,9 @@ impl ShmSettings {
     }
 }
 
-/// Counters of what the transport saw, for logs and tests.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct ShmStats {
-    /// Workers welcomed.
-    pub welcomed: u64,
-    /// Hellos refused.
-    pub refused: u64,
-    /// Workers found dead.
-    pub dead: u64,
-    /// Workers that said they leave.
-    pub left: u64,
-    /// Workers quarantined.
-    pub quarantined: u64,
-    /// Frames dropped because they were not valid messages.
-    pub bad_frames: u64,
-    /// Valid messages dropped because nobody expects them from their sender.
-    pub unexpected: u64,
-    /// Episodes given back to the queue (expiry, death, rejection).
-    pub requeued: u64,
-}
-
 struct Link {
     mailbox: Mailbox,
     outbox: Sender,
-    name: String,
     node: String,
     /// Free capacity the worker last announced, minus what was granted since.
     free: u32,
@@ -160,10 +138,12 @@ pub struct ShmDispatch {
     started_workers: bool,
     clock: Instant,
     last_liveness: Instant,
-    stats: ShmStats,
+    /// Frames dropped because they were not valid messages.
+    bad_frames: u64,
     /// Where to grant first next time, so no worker is always first.
     rotate: usize,
-    /// Every welcomed worker's name and how many results it had accepted.
+    /// Every welcomed worker's name and how many of its results were
+    /// accepted; kept when the worker is gone, for the closing log.
     ran: BTreeMap<WorkerId, (String, u64)>,
     finished: bool,
 }
@@ -174,7 +154,7 @@ impl std::fmt::Debug for ShmDispatch {
             .field("run", &self.run)
             .field("workers", &self.links.len())
             .field("children", &self.children.len())
-            .field("stats", &self.stats)
+            .field("bad_frames", &self.bad_frames)
             .finish_non_exhaustive()
     }
 }
@@ -227,7 +207,7 @@ impl ShmDispatch {
             started_workers: settings.workers > 0,
             clock: now,
             last_liveness: now,
-            stats: ShmStats::default(),
+            bad_frames: 0,
             rotate: 0,
             ran: BTreeMap::new(),
             finished: false,
@@ -262,29 +242,15 @@ impl ShmDispatch {
         Ok(dispatch)
     }
 
-    /// The run id workers join with.
-    #[must_use]
-    pub fn run_id(&self) -> &str {
-        self.run.as_str()
-    }
-
-    /// What the transport saw so far.
-    #[must_use]
-    pub fn stats(&self) -> ShmStats {
-        ShmStats { requeued: self.pool.progress().requeued, ..self.stats }
-    }
-
     /// Workers that may be leased episodes now.
     #[must_use]
     pub fn active_workers(&self) -> usize {
         self.links.keys().filter(|w| self.pool.is_active(**w)).count()
     }
 
-    /// Process ids of the worker processes this dispatch started, in start
-    /// order (for logs and tests).
-    #[must_use]
-    pub fn child_pids(&self) -> Vec<u32> {
-        self.children.iter().map(Child::id).collect()
+    /// The name a welcomed worker announced.
+    fn name(&self, w: WorkerId) -> &str {
+        self.ran.get(&w).map_or("?", |(name, _)| name.as_str())
     }
 
     fn now_ms(&self) -> u64 {
@@ -296,18 +262,18 @@ impl ShmDispatch {
         let msg = match msg {
             Ok(m) => m,
             Err(e) => {
-                self.stats.bad_frames += 1;
-                if self.stats.bad_frames <= 10 || self.stats.bad_frames.is_power_of_two() {
+                self.bad_frames += 1;
+                if self.bad_frames <= 10 || self.bad_frames.is_power_of_two() {
                     tracing::warn!(
                         "dropped a bad frame from mailbox {from} ({} so far): {e}",
-                        self.stats.bad_frames
+                        self.bad_frames
                     );
                 }
                 return;
             }
         };
+        // Nobody but the learner sends as the learner.
         if from == Mailbox::LEARNER {
-            self.stats.unexpected += 1;
             return;
         }
         let known = self.by_mailbox.get(&from).copied();
@@ -329,7 +295,8 @@ impl ShmDispatch {
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }
-            _ => self.stats.unexpected += 1,
+            // Nobody expects this message from its sender.
+            _ => {}
         }
     }
 
@@ -349,19 +316,11 @@ impl ShmDispatch {
                 let welcome = Message::Welcome(welcome);
                 let _ = send(&outbox, &welcome);
                 tracing::info!("worker {} ({}) joined with capacity {capacity}", id.0, hello.worker_name);
-                self.stats.welcomed += 1;
                 self.ran.insert(id, (hello.worker_name.clone(), 0));
                 self.by_mailbox.insert(from, id);
                 self.links.insert(
                     id,
-                    Link {
-                        mailbox: from,
-                        outbox,
-                        name: hello.worker_name.clone(),
-                        node: worker_node_name(&self.run, from),
-                        free: 0,
-                        welcome,
-                    },
+                    Link { mailbox: from, outbox, node: worker_node_name(&self.run, from), free: 0, welcome },
                 );
             }
             Err(refusal) => {
@@ -369,7 +328,6 @@ impl ShmDispatch {
                 if first {
                     let reasons: Vec<String> = refusal.reasons.iter().map(ToString::to_string).collect();
                     tracing::warn!("refused worker {:?}: {}", hello.worker_name, reasons.join("; "));
-                    self.stats.refused += 1;
                     match self.node.sender(Route::ToWorker(from), Mailbox::LEARNER) {
                         Ok(o) => {
                             self.refused.insert(from, (o, Instant::now()));
@@ -389,7 +347,7 @@ impl ShmDispatch {
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
         }
-        let name = self.links.get(&worker).map_or("?", |l| l.name.as_str()).to_owned();
+        let name = self.name(worker).to_owned();
         for r in &outcome.rejected {
             tracing::warn!(
                 "rejected the result of trial {} episode {} from worker {} ({name}): {}",
@@ -401,7 +359,6 @@ impl ShmDispatch {
         }
         if let Some(why) = outcome.quarantined {
             tracing::warn!("quarantined worker {} ({name}): {why}", worker.0);
-            self.stats.quarantined += 1;
             if let Some(link) = self.links.remove(&worker) {
                 let _ = send(
                     &link.outbox,
@@ -429,6 +386,7 @@ impl ShmDispatch {
             }
             let w = ids[(k + self.rotate) % ids.len()];
             let Some(link) = self.links.get_mut(&w) else { continue };
+            let name = self.ran.get(&w).map_or("?", |(name, _)| name.as_str());
             let want = (link.free as usize).min(queued.div_ceil(active));
             let held = self.pool.held(w);
             let max = u32::try_from(held + want).unwrap_or(u32::MAX);
@@ -437,9 +395,8 @@ impl ShmDispatch {
                 let id = lease.lease_id;
                 if let Ok(0) = send(&link.outbox, &Message::Lease(lease)) {
                     tracing::warn!(
-                        "worker {} ({}) does not read its inbox; lease {} comes back at its deadline",
+                        "worker {} ({name}) does not read its inbox; lease {} comes back at its deadline",
                         w.0,
-                        link.name,
                         id.0
                     );
                 }
@@ -451,17 +408,12 @@ impl ShmDispatch {
     /// its leases go back to the queue.
     fn retire(&mut self, w: WorkerId, dead: bool) {
         let revoked = if dead { self.pool.dead(w) } else { self.pool.leave(w) };
-        if dead {
-            self.stats.dead += 1;
-        } else {
-            self.stats.left += 1;
-        }
-        if let Some(link) = self.links.remove(&w) {
+        if self.links.remove(&w).is_some() {
             let what = if dead { "is gone" } else { "left" };
             let line = format!(
                 "worker {} ({}) {what}; {} lease(s) back to the queue",
                 w.0,
-                link.name,
+                self.name(w),
                 revoked.len()
             );
             if dead {
@@ -485,22 +437,16 @@ impl ShmDispatch {
             since.elapsed() < REFUSAL_LINGER && alive.contains(&worker_node_name(&self.run, *mailbox))
         });
         self.node.cleanup_dead_nodes();
-        for child in &mut self.children {
-            if let Ok(Some(status)) = child.try_wait()
-                && !status.success()
-            {
-                tracing::warn!("worker process {} exited: {status}", child.id());
+        self.children.retain_mut(|child| match child.try_wait() {
+            Ok(Some(status)) => {
+                if !status.success() {
+                    tracing::warn!("worker process {} exited: {status}", child.id());
+                }
+                false
             }
-        }
-        self.children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            _ => true,
+        });
         Ok(())
-    }
-
-    /// Every worker welcomed so far, with its name and how many of its
-    /// results were accepted, by worker id.
-    #[must_use]
-    pub fn episodes_by_worker(&self) -> Vec<(WorkerId, String, u64)> {
-        self.ran.iter().map(|(w, (name, n))| (*w, name.clone(), *n)).collect()
     }
 
     fn stop_workers(&mut self, reason: ShutdownReason) {
