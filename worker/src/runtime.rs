@@ -27,6 +27,18 @@ pub fn hello(env: &dyn Env, worker_name: &str, capacity: u32, hardware: bool) ->
         hardware,
     }
 }
+/// `0..n` cut into at most `parts` contiguous ranges of equal length (the
+/// last one shorter), in order; empty for `n == 0`. How a batch or a lease
+/// is split over threads.
+#[must_use]
+pub fn split_evenly(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let chunk = n.div_ceil(parts.clamp(1, n));
+    (0..n).step_by(chunk).map(|start| start..(start + chunk).min(n)).collect()
+}
+
 use crate::sampling::Sampler;
 
 /// Runs episodes of batches on one environment, caching one validated
@@ -264,6 +276,15 @@ mod tests {
         assert!(
             missing.iter().all(|r| r.outcome == Err(EpisodeFailure::UnknownPolicy(0)) && r.action.is_empty())
         );
+    }
+
+    #[test]
+    fn batches_split_evenly_into_contiguous_parts() {
+        assert_eq!(split_evenly(10, 3), [0..4, 4..8, 8..10]);
+        assert_eq!(split_evenly(2, 5), [0..1, 1..2]);
+        assert_eq!(split_evenly(7, 1), [0..7]);
+        assert_eq!(split_evenly(7, 0), [0..7]);
+        assert!(split_evenly(0, 4).is_empty());
     }
 
     #[test]

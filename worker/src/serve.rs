@@ -45,7 +45,7 @@ use curio_proto::{
 };
 
 use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
-use crate::runtime::{EpisodeRunner, hello};
+use crate::runtime::{EpisodeRunner, hello, split_evenly};
 
 /// What an episode costs on top of its simulation: for benchmarks, and for
 /// tests that need episodes to take time.
@@ -327,15 +327,9 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                     let Some(id) = worker else { continue };
                     let lease = Arc::new(lease);
                     let n = lease.episodes.len();
-                    let parts = options.threads.min(n).max(1);
-                    let chunk = n.div_ceil(parts);
                     outstanding.fetch_add(n as u32, Ordering::Relaxed);
-                    for start in (0..n).step_by(chunk.max(1)) {
-                        let job = Job {
-                            worker: id,
-                            lease: Arc::clone(&lease),
-                            range: start..(start + chunk).min(n),
-                        };
+                    for range in split_evenly(n, options.threads) {
+                        let job = Job { worker: id, lease: Arc::clone(&lease), range };
                         if jobs.send(job).is_err() {
                             return Err(ServeError::Options("the episode threads stopped".into()));
                         }

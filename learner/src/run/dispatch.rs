@@ -11,6 +11,7 @@ use std::sync::mpsc;
 use std::thread;
 
 use curio_proto::{EpisodeBatch, EpisodeResult};
+use curio_worker::runtime::split_evenly;
 use curio_worker::{EpisodeRunner, make_env};
 
 /// Why a batch could not be run.
@@ -127,13 +128,10 @@ impl Dispatch for InProcess {
             return ordered(out, n);
         }
         let batch = Arc::new(batch);
-        let workers = self.jobs.len();
-        let chunk = n.div_ceil(workers).max(1);
-        let mut sent = 0;
-        for (w, start) in (0..n).step_by(chunk).enumerate() {
-            let range = start..(start + chunk).min(n);
-            self.jobs[w % workers].send((Arc::clone(&batch), range)).map_err(|_| DispatchError::Lost)?;
-            sent += 1;
+        let parts = split_evenly(n, self.jobs.len());
+        let sent = parts.len();
+        for (job, range) in self.jobs.iter().zip(parts) {
+            job.send((Arc::clone(&batch), range)).map_err(|_| DispatchError::Lost)?;
         }
         let mut all = Vec::with_capacity(n);
         for _ in 0..sent {
