@@ -311,17 +311,16 @@ impl LocalReps {
         stream: &mut Stream,
     ) -> Result<LocalPolicy, LocalRepsError> {
         let ds = contexts.ncols();
-        let sub_contexts = Mat::from_fn(support.len(), ds, |i, j| contexts[(support[i], j)]);
-        let sub_actions = Mat::from_fn(support.len(), actions.ncols(), |i, j| actions[(support[i], j)]);
         Ok(match &self.model {
             LocalModel::LinearGaussian(params) => {
+                let sub_contexts = Mat::from_fn(support.len(), ds, |i, j| contexts[(support[i], j)]);
+                let sub_actions =
+                    Mat::from_fn(support.len(), actions.ncols(), |i, j| actions[(support[i], j)]);
                 let fit = params.fit(sub_contexts.as_ref(), sub_actions.as_ref(), &reps.weights)?;
                 LocalPolicy::Gaussian { mean: fit.mean(query)?, covariance: fit.covariance().to_owned() }
             }
             LocalModel::Gmm { params, .. } => {
-                let joint = Mat::from_fn(support.len(), ds + actions.ncols(), |i, j| {
-                    if j < ds { sub_contexts[(i, j)] } else { sub_actions[(i, j - ds)] }
-                });
+                let joint = joint_rows(contexts, actions, support);
                 let fit = params.fit(joint.as_ref(), &reps.weights, stream)?;
                 LocalPolicy::Mixture(fit.model.conditional(ds)?)
             }
