@@ -137,28 +137,16 @@ impl LeaseSettings {
     /// # Errors
     /// [`LeaseError::Setting`] naming the first bad field.
     pub fn validate(&self) -> Result<(), LeaseError> {
-        let len = self.run_id.len() as u64;
-        if !(1..=MAX_NAME_LEN as u64).contains(&len) {
-            return Err(LeaseError::Setting {
-                field: "run_id length",
-                value: len,
-                min: 1,
-                max: MAX_NAME_LEN as u64,
-            });
-        }
-        if self.lease_deadline_ms == 0 {
-            return Err(LeaseError::Setting { field: "lease_deadline_ms", value: 0, min: 1, max: u64::MAX });
-        }
-        let max = u64::from(self.max_episodes_per_lease);
-        if !(1..=MAX_EPISODES as u64).contains(&max) {
-            return Err(LeaseError::Setting {
-                field: "max_episodes_per_lease",
-                value: max,
-                min: 1,
-                max: MAX_EPISODES as u64,
-            });
-        }
-        Ok(())
+        let within = |field: &'static str, value: u64, min: u64, max: u64| {
+            if (min..=max).contains(&value) {
+                Ok(())
+            } else {
+                Err(LeaseError::Setting { field, value, min, max })
+            }
+        };
+        within("run_id length", self.run_id.len() as u64, 1, MAX_NAME_LEN as u64)?;
+        within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
+        within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
     }
 }
 

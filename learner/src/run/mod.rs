@@ -176,15 +176,23 @@ fn open_dispatch(task_id: &str, options: &RunOptions) -> Result<Box<dyn Dispatch
     })
 }
 
+/// A directory with a checkpoint holds a run to resume; one without (a run
+/// killed before its first iteration finished) is started afresh.
+fn check_fresh(dir: &Path) -> Result<(), RunError> {
+    if dir.join("checkpoint.bin").exists() {
+        return Err(RunError::Exists(dir.display().to_string()));
+    }
+    Ok(())
+}
+
 /// Starts a new run of `file` in `dir` with the transport of `options`.
 ///
 /// # Errors
 /// Any [`RunError`]; nothing is written for an invalid experiment.
 pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let exp = file.resolve()?;
-    if dir.join("checkpoint.bin").exists() {
-        return Err(RunError::Exists(dir.display().to_string()));
-    }
+    // Before any worker is started for it.
+    check_fresh(dir)?;
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
     start_with(exp, dir, options, dispatch.as_mut())
 }
@@ -199,11 +207,7 @@ pub fn start_with(
     options: RunOptions,
     dispatch: &mut dyn Dispatch,
 ) -> Result<Summary, RunError> {
-    // A directory with a checkpoint holds a run to resume; one without (a
-    // run killed before its first iteration finished) is started afresh.
-    if dir.join("checkpoint.bin").exists() {
-        return Err(RunError::Exists(dir.display().to_string()));
-    }
+    check_fresh(dir)?;
     std::fs::create_dir_all(dir).map_err(io_error(dir))?;
     output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
