@@ -279,6 +279,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::single_range_in_vec_init)] // a list of one range is meant
     fn batches_split_evenly_into_contiguous_parts() {
         assert_eq!(split_evenly(10, 3), [0..4, 4..8, 8..10]);
         assert_eq!(split_evenly(2, 5), [0..1, 1..2]);
