@@ -5,12 +5,18 @@
 //! Text needs a TrueType font; the first of `$CURIO_FONT` and the usual
 //! system locations that exists is used (`fonts-dejavu-core` on Debian).
 //! Without one, plots are drawn without labels and a warning says so.
+//!
+//! Any table draws and returns: values that are not finite are left out,
+//! values beyond ±1e300 are drawn at ±1e300, and an axis is never narrower
+//! than its values' magnitude allows ticks on (one row, all values equal).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
+
+use crate::core::stats::mean_std;
 
 /// Why a plot could not be drawn.
 #[derive(Debug, thiserror::Error)]
@@ -101,24 +107,68 @@ impl Table {
     }
 }
 
-/// `(iteration, mean, std)` over trials of a metrics column.
+/// Values beyond this magnitude are drawn at it: the chart's axis and tick
+/// arithmetic must stay finite (the range's width, its padding, tick
+/// steps), which it does with a margin for values up to 1e300.
+const PLOT_LIMIT: f64 = 1e300;
+
+/// `v` clamped into `±PLOT_LIMIT`; `None` if it is NaN or infinite.
+fn plottable(v: f64) -> Option<f64> {
+    v.is_finite().then(|| v.clamp(-PLOT_LIMIT, PLOT_LIMIT))
+}
+
+/// An axis range holding `values` (the finite ones, clamped into
+/// `±PLOT_LIMIT`) with `pad` of its width on both sides, or `None` if none
+/// is finite. The width is at least 1e-9 and at least 1e-9 of the largest
+/// magnitude, so that the axis has room for ticks however close the values
+/// are (one value, all equal, or equal but for the last bits).
+fn axis_range(values: impl IntoIterator<Item = f64>, pad: f64) -> Option<std::ops::Range<f64>> {
+    let (lo, hi) = values.into_iter().filter_map(plottable).fold(None, |acc: Option<(f64, f64)>, v| {
+        Some(acc.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))))
+    })?;
+    let width = (hi - lo).max(1e-9).max(1e-9 * lo.abs().max(hi.abs()));
+    Some((lo - pad * width)..(hi + pad * width))
+}
+
+/// A tick label: plain for moderate magnitudes, scientific beyond them (an
+/// axis near 1e300 would otherwise be labelled with 300 digits).
+fn tick_label(v: &f64) -> String {
+    let a = v.abs();
+    if a != 0.0 && !(1e-3..1e6).contains(&a) {
+        format!("{v:.3e}")
+    } else {
+        let s = format!("{v:.4}");
+        s.trim_end_matches('0').trim_end_matches('.').to_owned()
+    }
+}
+
+/// `(iteration, mean, std)` over trials of a metrics column. Rows whose
+/// value is not finite are left out; mean and std are finite for any finite
+/// values ([`mean_std`]).
 fn curve(metrics: &Table, column: &str) -> Curve {
     let (Some(it), Some(c)) = (metrics.col("iteration"), metrics.col(column)) else { return Vec::new() };
     let mut by_iteration: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
     for row in &metrics.rows {
-        if row[c].is_finite() {
+        if row[c].is_finite() && row[it].is_finite() && row[it] >= 0.0 {
             by_iteration.entry(row[it] as u64).or_default().push(row[c]);
         }
     }
     by_iteration
         .into_iter()
         .map(|(i, v)| {
-            let n = v.len() as f64;
-            let m = v.iter().sum::<f64>() / n;
-            let s = (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n).sqrt();
+            let (m, s) = mean_std(&v);
             (i as f64, m, s)
         })
         .collect()
+}
+
+/// The band `(iteration, mean + std, mean − std)` and line `(iteration,
+/// mean)` of a curve, every value clamped into `±PLOT_LIMIT`.
+fn band_and_line(points: &Curve) -> (Vec<(f64, f64, f64)>, Vec<(f64, f64)>) {
+    let clamp = |v: f64| v.clamp(-PLOT_LIMIT, PLOT_LIMIT);
+    let band = points.iter().map(|&(i, m, s)| (i, clamp(m + s), clamp(m - s))).collect();
+    let line = points.iter().map(|&(i, m, _)| (i, clamp(m))).collect();
+    (band, line)
 }
 
 const PALETTE: [RGBColor; 6] = [
@@ -138,14 +188,20 @@ fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(
     let draw_err =
         |e: &dyn std::fmt::Display| PlotError::Draw { path: path.to_owned(), message: e.to_string() };
     let labels = font_available();
-    let points: Vec<&(f64, f64, f64)> = curves.iter().flat_map(|c| &c.1).collect();
-    if points.is_empty() {
-        return Err(PlotError::Draw { path: path.to_owned(), message: "no finite values to plot".into() });
-    }
-    let x_max = points.iter().map(|p| p.0).fold(1.0, f64::max);
-    let y_min = points.iter().map(|p| p.1 - p.2).fold(f64::INFINITY, f64::min);
-    let y_max = points.iter().map(|p| p.1 + p.2).fold(f64::NEG_INFINITY, f64::max);
-    let pad = 0.05 * (y_max - y_min).max(1e-9);
+    let drawn: Vec<(&String, Vec<(f64, f64, f64)>, Vec<(f64, f64)>)> = curves
+        .iter()
+        .map(|(label, pts)| {
+            let pts: Curve = pts.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+            let (band, line) = band_and_line(&pts);
+            (label, band, line)
+        })
+        .collect();
+    let bands = || drawn.iter().flat_map(|d| &d.1);
+    let y_range = axis_range(bands().flat_map(|p| [p.1, p.2]), 0.05).ok_or_else(|| PlotError::Draw {
+        path: path.to_owned(),
+        message: "no finite values to plot".into(),
+    })?;
+    let x_max = bands().map(|p| p.0).fold(1.0, f64::max);
     let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw_err(&e))?;
     let mut builder = ChartBuilder::on(&root);
@@ -157,23 +213,29 @@ fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(
     if labels {
         builder.caption(title, ("sans-serif", 24));
     }
-    let mut chart =
-        builder.build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad)).map_err(|e| draw_err(&e))?;
+    let mut chart = builder.build_cartesian_2d(0.0..x_max, y_range).map_err(|e| draw_err(&e))?;
     let mut mesh = chart.configure_mesh();
     if labels {
-        mesh.x_desc("iteration").y_desc("reward");
+        mesh.x_desc("iteration").y_desc("reward").y_label_formatter(&tick_label);
     } else {
         mesh.disable_x_axis().disable_y_axis();
     }
     mesh.draw().map_err(|e| draw_err(&e))?;
-    for (k, (label, pts)) in curves.iter().enumerate() {
+    for (k, (label, band, line)) in drawn.into_iter().enumerate() {
         let colour = PALETTE[k % PALETTE.len()];
-        let band: Vec<(f64, f64)> =
-            pts.iter().map(|p| (p.0, p.1 + p.2)).chain(pts.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
-        chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15)))).map_err(|e| draw_err(&e))?;
-        let series = chart
-            .draw_series(LineSeries::new(pts.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))
+        let outline: Vec<(f64, f64)> =
+            band.iter().map(|p| (p.0, p.1)).chain(band.iter().rev().map(|p| (p.0, p.2))).collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(outline, colour.mix(0.15))))
             .map_err(|e| draw_err(&e))?;
+        if line.len() == 1 {
+            // A single iteration has no line to draw: mark it.
+            chart
+                .draw_series(line.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                .map_err(|e| draw_err(&e))?;
+        }
+        let series =
+            chart.draw_series(LineSeries::new(line, colour.stroke_width(2))).map_err(|e| draw_err(&e))?;
         if labels {
             series
                 .label(label.clone())
@@ -205,23 +267,23 @@ fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
         .col("context_0")
         .ok_or_else(|| PlotError::Table { path: path.to_owned(), message: "no context_0 column".into() })?;
     let c1 = contexts.col("context_1");
+    // Rows with a coordinate that is not finite cannot be placed and are
+    // left out; huge ones are drawn at the edge of the plottable range.
     let pts: Vec<(f64, f64, f64)> = contexts
         .rows
         .iter()
-        .map(|r| match c1 {
-            Some(c1) => (r[c0], r[c1], r[it]),
-            None => (r[it], r[c0], r[it]),
+        .filter_map(|r| {
+            let (x, y) = match c1 {
+                Some(c1) => (r[c0], r[c1]),
+                None => (r[it], r[c0]),
+            };
+            Some((plottable(x)?, plottable(y)?, if r[it].is_finite() { r[it].max(0.0) } else { 0.0 }))
         })
         .collect();
-    if pts.is_empty() {
-        return Err(PlotError::Draw { path: path.to_owned(), message: "no contexts".into() });
-    }
-    let range = |f: fn(&(f64, f64, f64)) -> f64| {
-        let lo = pts.iter().map(f).fold(f64::INFINITY, f64::min);
-        let hi = pts.iter().map(f).fold(f64::NEG_INFINITY, f64::max);
-        let pad = 0.03 * (hi - lo).max(1e-9);
-        (lo - pad)..(hi + pad)
-    };
+    let no_contexts =
+        || PlotError::Draw { path: path.to_owned(), message: "no finite contexts to plot".into() };
+    let x_range = axis_range(pts.iter().map(|p| p.0), 0.03).ok_or_else(no_contexts)?;
+    let y_range = axis_range(pts.iter().map(|p| p.1), 0.03).ok_or_else(no_contexts)?;
     let it_max = pts.iter().map(|p| p.2).fold(1.0, f64::max);
     let root = BitMapBackend::new(path, (800, 720)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw_err(&e))?;
@@ -234,21 +296,20 @@ fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
     if labels {
         builder.caption("sampled contexts (colour: iteration)", ("sans-serif", 22));
     }
-    let mut chart = builder.build_cartesian_2d(range(|p| p.0), range(|p| p.1)).map_err(|e| draw_err(&e))?;
+    let mut chart = builder.build_cartesian_2d(x_range, y_range).map_err(|e| draw_err(&e))?;
     let mut mesh = chart.configure_mesh();
     if labels {
-        mesh.x_desc(if c1.is_some() { "context_0" } else { "iteration" }).y_desc(if c1.is_some() {
-            "context_1"
-        } else {
-            "context_0"
-        });
+        mesh.x_desc(if c1.is_some() { "context_0" } else { "iteration" })
+            .y_desc(if c1.is_some() { "context_1" } else { "context_0" })
+            .x_label_formatter(&tick_label)
+            .y_label_formatter(&tick_label);
     } else {
         mesh.disable_x_axis().disable_y_axis();
     }
     mesh.draw().map_err(|e| draw_err(&e))?;
     chart
         .draw_series(pts.iter().map(|&(x, y, i)| {
-            let t = i / it_max;
+            let t = (i / it_max).clamp(0.0, 1.0);
             let colour = RGBColor((68.0 + 185.0 * t) as u8, (1.0 + 230.0 * t) as u8, (84.0 - 48.0 * t) as u8);
             Circle::new((x, y), 2, colour.filled())
         }))

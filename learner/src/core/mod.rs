@@ -15,3 +15,4 @@ pub mod reps;
 pub mod retention;
 pub mod sagg_riac;
 pub mod samples;
+pub mod stats;

@@ -165,9 +165,7 @@ pub(crate) fn digest(t: &TrialState) -> String {
 impl Summary {
     pub(crate) fn of(trials: &[TrialState], wall_s: f64) -> Self {
         let finals: Vec<f64> = trials.iter().map(|t| t.last_eval_reward).collect();
-        let n = finals.len() as f64;
-        let mean = finals.iter().sum::<f64>() / n;
-        let std = (finals.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n).sqrt();
+        let (mean, std) = crate::core::stats::mean_std(&finals);
         let episodes = trials.iter().map(|t| t.episodes).sum();
         Self {
             final_eval_reward: finals,

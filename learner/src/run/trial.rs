@@ -16,6 +16,7 @@ use crate::core::reps::{DualSolver, RepsError, RepsProblem};
 use crate::core::retention::LocalActivation;
 use crate::core::sagg_riac::{SaggRiac, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
+use crate::core::stats::{self, mean_std};
 use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, PolicyModel};
 
 /// Evaluation episodes get indices from here on, apart from training ones.
@@ -548,11 +549,7 @@ impl TrialState {
                 }
             }
         }
-        let train_reward_mean = if batch.is_empty() {
-            f64::NAN
-        } else {
-            batch.iter().map(|s| s.reward).sum::<f64>() / batch.len() as f64
-        };
+        let train_reward_mean = stats::mean(&batch.iter().map(|s| s.reward).collect::<Vec<_>>());
         if let ContextState::SaggRiac { history } = &mut self.contexts {
             history.extend(batch.iter().map(|s| (s.context.clone(), s.reward)));
         }
@@ -647,11 +644,11 @@ impl TrialState {
         report: &mut IterationReport,
     ) {
         let rewards: Vec<f64> = results.iter().map(|r| r.finite_reward().unwrap_or(f64::NAN)).collect();
-        let n = rewards.len() as f64;
-        let mean = rewards.iter().sum::<f64>() / n;
-        let var = rewards.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n;
+        // Finite rewards give a finite mean and std however large they are;
+        // a failed evaluation episode makes both NaN.
+        let (mean, std) = mean_std(&rewards);
         report.eval_reward_mean = mean;
-        report.eval_reward_std = var.sqrt();
+        report.eval_reward_std = std;
         self.last_eval_policies = prepared.policies;
         self.last_eval_reward = mean;
         self.next_iteration += 1;
@@ -701,5 +698,34 @@ mod tests {
         assert_eq!(t.episodes, 20);
         assert_eq!(report.contexts.len(), 20);
         assert!(report.contexts[3].2.is_nan());
+    }
+
+    #[test]
+    fn huge_finite_rewards_give_a_finite_mean_and_std() {
+        let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
+        let mut t = TrialState::new(&exp, 0).unwrap();
+        let prepared = t.prepare_training(&exp).unwrap();
+        let batch = EpisodeBatch {
+            seed: 1,
+            policies: prepared.policies.clone(),
+            episodes: prepared.episodes.clone(),
+        };
+        let mut results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        for (k, r) in results.iter_mut().enumerate() {
+            let reward = if k % 2 == 0 { 1e300 } else { -1e300 };
+            r.outcome = Ok(EpisodeOutcome { reward, diagnostics: Vec::new() });
+        }
+        let mut report = t.absorb_training(&exp, &prepared, &results).unwrap();
+        assert_eq!(report.train_reward_mean, 0.0);
+        let evaluation = t.prepare_evaluation(&exp).unwrap();
+        let mut results: Vec<EpisodeResult> =
+            results.into_iter().take(exp.file.evaluation.contexts as usize).collect();
+        for (r, s) in results.iter_mut().zip(&evaluation.episodes) {
+            r.episode = s.episode;
+        }
+        t.absorb_evaluation(evaluation, &results, &mut report);
+        // The naive sums overflow here: Σ(x − m)² = 20 · 1e600.
+        assert_eq!(report.eval_reward_mean, 0.0);
+        assert_eq!(report.eval_reward_std, 1e300);
     }
 }
