@@ -104,11 +104,14 @@ pub enum BandwidthRule {
     },
 }
 
+/// The folds of [`BandwidthRule::cross_validated`].
+pub const CV_FOLDS: usize = 5;
+
 impl BandwidthRule {
     /// Five-fold cross-validation, as in the thesis (§5.1.2).
     #[must_use]
     pub fn cross_validated() -> Self {
-        Self::CrossValidated { folds: 5 }
+        Self::CrossValidated { folds: CV_FOLDS }
     }
 }
 

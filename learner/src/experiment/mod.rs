@@ -6,7 +6,9 @@
 //! it alone. [`ExperimentFile::resolve`] validates it against the task and
 //! builds the [`Experiment`]: feature maps, estimator settings, bounds. All
 //! checks happen there, before any work starts, and every error names the
-//! key and what to change.
+//! key and what to change. Every key is checked, also those the chosen
+//! learner, model, sampler or retention rule does not read; `per_dim` of a
+//! feature map other than `rbf` is refused, since it would do nothing.
 
 mod resolve;
 
@@ -88,7 +90,9 @@ pub struct PolicySection {
     /// `reps` (one global policy per iteration) or `local-reps` (a dual
     /// solve at every episode's context).
     pub learner: LearnerKind,
-    /// Relative-entropy bound ε (> 0).
+    /// Relative-entropy bound ε (> 0, at most 100: no weights over the
+    /// training set are further than about 28 from their base, so a larger
+    /// bound could never be active).
     pub epsilon: f64,
     /// Context features of the REPS constraint.
     pub features: FeaturesSection,
@@ -188,7 +192,7 @@ pub struct ContextSection {
     /// or `sagg-riac`.
     #[serde(default = "defaults::sampler")]
     pub sampler: SamplerKind,
-    /// `active-reps`: its own relative-entropy bound.
+    /// `active-reps`: its own relative-entropy bound (> 0, at most 100).
     #[serde(default = "defaults::one_f")]
     pub epsilon: f64,
     /// `active-reps`: `a` (contexts only; the policy learner above learns
@@ -196,7 +200,10 @@ pub struct ContextSection {
     #[serde(default = "defaults::mode")]
     pub mode: ActiveMode,
     /// `active-reps`: KDE bandwidth, a number or `"cv"` (5-fold
-    /// cross-validation).
+    /// cross-validation, which needs at least 5 samples at the first context
+    /// step: `2 × episodes`, at most `training_set.max_samples`).
+    /// ActiveREPS needs `episodes ≥ 2` either way (its value model is fitted
+    /// to the previous iteration's episodes).
     #[serde(default = "defaults::kde_bandwidth")]
     pub kde_bandwidth: Bandwidth,
     /// `active-reps`: context dimensions the learner cannot choose (eq. 4.3).

@@ -7,6 +7,7 @@ use super::{
     ModelKind, RetentionKind, SamplerKind, SolverKind,
 };
 use crate::core::features::FeatureMap;
+use crate::core::kde::CV_FOLDS;
 use crate::core::local_reps::{LocalFit, LocalModel, LocalReps};
 use crate::core::policy::{GmmParams, LinearGaussianParams};
 use crate::core::reps::Solver;
@@ -63,11 +64,21 @@ fn at_most<T: PartialOrd + std::fmt::Display>(key: &str, value: T, max: T) -> Re
     Ok(value)
 }
 
+/// `value` as written in a message: plain, or in scientific notation when a
+/// plain one would run to hundreds of digits.
+fn number(value: f64) -> String {
+    if value.is_finite() && value != 0.0 && !(1e-6..1e9).contains(&value.abs()) {
+        format!("{value:e}")
+    } else {
+        value.to_string()
+    }
+}
+
 fn positive(key: &str, value: f64) -> Result<f64, ConfigError> {
     if value.is_finite() && value > 0.0 {
         Ok(value)
     } else {
-        Err(invalid(key, format!("must be a finite number > 0, got {value}")))
+        Err(invalid(key, format!("must be a finite number > 0, got {}", number(value))))
     }
 }
 
@@ -179,12 +190,34 @@ fn task_initial_policy(task: &str, action_dim: usize) -> (Vec<f64>, Vec<f64>) {
     }
 }
 
+/// `per_dim` and `width_scale` of a feature section, whatever its kind:
+/// `per_dim` places RBF centres and means nothing to the other kinds, so it
+/// is refused there rather than ignored.
+fn check_features_section(key: &str, section: &FeaturesSection) -> Result<(), ConfigError> {
+    positive(&format!("{key}.width_scale"), section.width_scale)?;
+    if section.kind != FeatureKind::Rbf && !section.per_dim.is_empty() {
+        return Err(invalid(
+            &format!("{key}.per_dim"),
+            format!(
+                "places RBF centres and is not used by kind = \"{}\"; remove it or use kind = \"rbf\"",
+                match section.kind {
+                    FeatureKind::Linear => "linear",
+                    FeatureKind::Quadratic => "quadratic",
+                    FeatureKind::Rbf => "rbf",
+                }
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn feature_map(
     key: &str,
     section: &FeaturesSection,
     low: &[f64],
     high: &[f64],
 ) -> Result<FeatureMap, ConfigError> {
+    check_features_section(key, section)?;
     match section.kind {
         FeatureKind::Linear => Ok(FeatureMap::Linear),
         FeatureKind::Quadratic => Ok(FeatureMap::Quadratic),
@@ -197,7 +230,6 @@ fn feature_map(
                     format!("needs one entry per context dimension ({}), got {}", low.len(), per_dim.len()),
                 ));
             }
-            positive(&format!("{key}.width_scale"), section.width_scale)?;
             let centres = per_dim.iter().try_fold(1usize, |acc, &n| acc.checked_mul(n)).unwrap_or(usize::MAX);
             at_most(&format!("{key}.per_dim (centres in all)"), centres, limits::RBF_CENTRES)?;
             FeatureMap::rbf_grid(low, high, &per_dim, section.width_scale)
@@ -206,8 +238,39 @@ fn feature_map(
     }
 }
 
+/// The largest relative-entropy bound accepted for `policy.epsilon` and
+/// `contexts.epsilon`. The relative entropy of weights over `N` samples
+/// with respect to a base `q` is at most `ln(1 / min q)`: `ln N ≤ ln 10⁶ ≈
+/// 13.8` for the uniform base and at most `ln(10⁶ · 10⁶) ≈ 27.6` for
+/// LocalREPS' kernel base (cut off at 10⁻⁶ of its largest weight). A larger
+/// bound cannot be active and gives the same weights as this one, while
+/// bounds near 1e14 and above make the dual's `η ε` term swamp its other
+/// terms and the solver fail.
+pub const MAX_EPSILON: f64 = 100.0;
+
+fn relative_entropy_bound(key: &str, value: f64) -> Result<f64, ConfigError> {
+    positive(key, value)?;
+    if value > MAX_EPSILON {
+        return Err(invalid(
+            key,
+            format!(
+                "is {}, at most {MAX_EPSILON} is supported: weights over at most {} samples are never further than about 28 from their base, so a larger bound cannot be active and acts as {MAX_EPSILON} does",
+                number(value),
+                limits::MAX_SAMPLES
+            ),
+        ));
+    }
+    Ok(value)
+}
+
 impl ExperimentFile {
     /// Validates the file against its task and resolves every setting.
+    ///
+    /// Every key is checked, also those the chosen learner, model, sampler
+    /// or retention rule does not read (a `bandwidth = nan` next to
+    /// `learner = "reps"` is a mistake either way, and would bite the day
+    /// the learner is switched); `per_dim` of a feature map that is not
+    /// `rbf` is refused, since it does nothing.
     ///
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first offending key.
@@ -235,37 +298,41 @@ impl ExperimentFile {
         at_most("policy.local_em_iterations", self.policy.local_em_iterations, limits::EM_ITERATIONS)?;
         at_most("contexts.region_max_points", self.contexts.region_max_points, limits::REGION_POINTS)?;
         at_most("contexts.window", self.contexts.window, limits::REGION_POINTS)?;
+
+        // [policy]: every key, whichever learner and model read it.
         let p = &self.policy;
-        let epsilon = positive("policy.epsilon", p.epsilon)?;
+        let epsilon = relative_entropy_bound("policy.epsilon", p.epsilon)?;
         let features = feature_map("policy.features", &p.features, &low, &high)?;
         let solver = match p.solver {
             SolverKind::Newton => Solver::default(),
             SolverKind::Conic => Solver::Conic(ConicSettings::default()),
         };
+        let mean_features = feature_map("policy.mean_features", &p.mean_features, &low, &high)?;
+        let linear = LinearGaussianParams::new(mean_features)
+            .ridge(p.ridge)
+            .map_err(|e| invalid("policy.ridge", e.to_string()))?
+            .covariance_regulariser(p.covariance_regulariser)
+            .map_err(|e| invalid("policy.covariance_regulariser", e.to_string()))?;
+        let gmm = GmmParams::new(p.components)
+            .map_err(|e| invalid("policy.components", e.to_string()))?
+            .iterations(p.em_iterations)
+            .map_err(|e| invalid("policy.em_iterations", e.to_string()))?;
+        if p.local_em_iterations == 0 {
+            return Err(invalid("policy.local_em_iterations", "must be at least 1"));
+        }
+        let bandwidth = positive("policy.bandwidth", p.bandwidth)?;
         let model = match p.model {
-            ModelKind::LinearGaussian => {
-                let mean = feature_map("policy.mean_features", &p.mean_features, &low, &high)?;
-                PolicyModel::LinearGaussian(
-                    LinearGaussianParams::new(mean)
-                        .ridge(p.ridge)
-                        .map_err(|e| invalid("policy.ridge", e.to_string()))?
-                        .covariance_regulariser(p.covariance_regulariser)
-                        .map_err(|e| invalid("policy.covariance_regulariser", e.to_string()))?,
-                )
-            }
+            ModelKind::LinearGaussian => PolicyModel::LinearGaussian(linear),
+            // The mixture's prior needs λ > 0; the linear-Gaussian σ² may be 0.
             ModelKind::Gmm => PolicyModel::Gmm(
-                GmmParams::new(p.components)
-                    .map_err(|e| invalid("policy.components", e.to_string()))?
-                    .iterations(p.em_iterations)
-                    .map_err(|e| invalid("policy.em_iterations", e.to_string()))?
-                    .covariance_regulariser(p.covariance_regulariser)
+                gmm.covariance_regulariser(p.covariance_regulariser)
                     .map_err(|e| invalid("policy.covariance_regulariser", e.to_string()))?,
             ),
         };
         let learner = match p.learner {
             LearnerKind::Reps => PolicyLearner::Reps { epsilon, features, solver },
             LearnerKind::LocalReps => PolicyLearner::LocalReps(LocalReps {
-                bandwidth: positive("policy.bandwidth", p.bandwidth)?,
+                bandwidth,
                 epsilon,
                 features,
                 model: match &model {
@@ -275,9 +342,6 @@ impl ExperimentFile {
                         fit: match p.local_fit {
                             LocalFitKind::Independent => LocalFit::Independent,
                             LocalFitKind::WarmStart => {
-                                if p.local_em_iterations == 0 {
-                                    return Err(invalid("policy.local_em_iterations", "must be at least 1"));
-                                }
                                 LocalFit::WarmStart { iterations: p.local_em_iterations }
                             }
                         },
@@ -305,19 +369,55 @@ impl ExperimentFile {
             return Err(invalid("policy.init_std", "every value must be finite and > 0"));
         }
 
+        // [contexts]: every key, whichever sampler reads it.
         let c = &self.contexts;
+        let mut fixed = c.fixed_dims.clone();
+        fixed.sort_unstable();
+        fixed.dedup();
+        if fixed.len() != c.fixed_dims.len() || fixed.iter().any(|&j| j >= ds) {
+            return Err(invalid(
+                "contexts.fixed_dims",
+                format!("must list distinct context dimensions below {ds}"),
+            ));
+        }
+        let fixed_features = if fixed.is_empty() {
+            check_features_section("contexts.features", &c.features)?;
+            if c.features.kind == FeatureKind::Rbf && !c.features.per_dim.is_empty() {
+                return Err(invalid(
+                    "contexts.features.per_dim",
+                    "places RBF centres over contexts.fixed_dims, which is empty; remove it or fix a dimension",
+                ));
+            }
+            None
+        } else {
+            let lo: Vec<f64> = fixed.iter().map(|&j| low[j]).collect();
+            let hi: Vec<f64> = fixed.iter().map(|&j| high[j]).collect();
+            Some(feature_map("contexts.features", &c.features, &lo, &hi)?)
+        };
+        let context_epsilon = relative_entropy_bound("contexts.epsilon", c.epsilon)?;
+        let kde_bandwidth = match c.kde_bandwidth {
+            Bandwidth::Fixed(h) => Some(positive("contexts.kde_bandwidth", h)?),
+            Bandwidth::Rule(_) => None,
+        };
+        if !(0.0..=1.0).contains(&c.exploration) {
+            return Err(invalid(
+                "contexts.exploration",
+                format!("must be a probability in [0, 1], got {}", number(c.exploration)),
+            ));
+        }
+        if c.window < 2 {
+            return Err(invalid("contexts.window", format!("must be at least 2, got {}", c.window)));
+        }
+        if c.region_max_points + 1 < 2 * c.window {
+            return Err(invalid(
+                "contexts.region_max_points",
+                "must be at least 2 × contexts.window − 1, so that both halves of a split hold a window",
+            ));
+        }
+        let t = &self.training_set;
         let contexts = match c.sampler {
             SamplerKind::Uniform => ContextSampler::Uniform,
             SamplerKind::ActiveReps => {
-                let mut fixed = c.fixed_dims.clone();
-                fixed.sort_unstable();
-                fixed.dedup();
-                if fixed.len() != c.fixed_dims.len() || fixed.iter().any(|&j| j >= ds) {
-                    return Err(invalid(
-                        "contexts.fixed_dims",
-                        format!("must list distinct context dimensions below {ds}"),
-                    ));
-                }
                 if fixed.len() == ds {
                     return Err(invalid(
                         "contexts.fixed_dims",
@@ -330,46 +430,39 @@ impl ExperimentFile {
                         "mode \"b\" fits the policy with the context weights and needs policy.learner = \"reps\"",
                     ));
                 }
-                let kde_bandwidth = match c.kde_bandwidth {
-                    Bandwidth::Fixed(h) => Some(positive("contexts.kde_bandwidth", h)?),
-                    Bandwidth::Rule(_) => None,
-                };
-                let features = if fixed.is_empty() {
-                    None
-                } else {
-                    let lo: Vec<f64> = fixed.iter().map(|&j| low[j]).collect();
-                    let hi: Vec<f64> = fixed.iter().map(|&j| high[j]).collect();
-                    Some(feature_map("contexts.features", &c.features, &lo, &hi)?)
-                };
-                if !(0.0..=1.0).contains(&c.exploration) {
+                if self.episodes < 2 {
                     return Err(invalid(
-                        "contexts.exploration",
-                        format!("must be a probability in [0, 1], got {}", c.exploration),
+                        "episodes",
+                        "must be at least 2 with contexts.sampler = \"active-reps\": its value model is fitted to the previous iteration's episodes",
+                    ));
+                }
+                // The first context step fits the KDE to the training set
+                // after two iterations.
+                let first_step = (2 * self.episodes as usize).min(t.max_samples);
+                if kde_bandwidth.is_none() && first_step < CV_FOLDS {
+                    return Err(invalid(
+                        "contexts.kde_bandwidth",
+                        format!(
+                            "\"cv\" splits the training set into {CV_FOLDS} folds, but the first context step has only {first_step} samples (2 × episodes, at most training_set.max_samples); raise episodes to at least {} or set a fixed bandwidth",
+                            CV_FOLDS.div_ceil(2)
+                        ),
                     ));
                 }
                 ContextSampler::ActiveReps {
                     exploration: c.exploration,
-                    epsilon: positive("contexts.epsilon", c.epsilon)?,
+                    epsilon: context_epsilon,
                     mode: c.mode,
                     kde_bandwidth,
                     fixed_dims: fixed,
-                    features,
+                    features: fixed_features,
                 }
             }
             SamplerKind::SaggRiac => {
-                if c.window < 2 {
-                    return Err(invalid("contexts.window", format!("must be at least 2, got {}", c.window)));
-                }
-                if c.region_max_points + 1 < 2 * c.window {
-                    return Err(invalid(
-                        "contexts.region_max_points",
-                        "must be at least 2 × contexts.window − 1, so that both halves of a split hold a window",
-                    ));
-                }
                 ContextSampler::SaggRiac { region_max_points: c.region_max_points, window: c.window }
             }
         };
-        let t = &self.training_set;
+
+        // [training_set]
         if t.max_samples < self.episodes as usize {
             return Err(invalid(
                 "training_set.max_samples",
@@ -379,12 +472,11 @@ impl ExperimentFile {
                 ),
             ));
         }
+        let activation_bandwidth = positive("training_set.activation_bandwidth", t.activation_bandwidth)?;
+        let activation_bound = positive("training_set.activation_bound", t.activation_bound)?;
         let local_activation = match t.rule {
             RetentionKind::Newest => None,
-            RetentionKind::LocalActivation => Some((
-                positive("training_set.activation_bandwidth", t.activation_bandwidth)?,
-                positive("training_set.activation_bound", t.activation_bound)?,
-            )),
+            RetentionKind::LocalActivation => Some((activation_bandwidth, activation_bound)),
         };
         Ok(Experiment {
             file: self.clone(),
@@ -488,6 +580,160 @@ mod tests {
             assert!(e.to_string().contains(key), "expected {key} in: {e}");
         }
         assert!(with("").is_ok());
+    }
+}
+
+#[cfg(test)]
+mod unused_keys {
+    use super::*;
+
+    /// Contextual REPS, linear-Gaussian, uniform contexts, newest samples:
+    /// none of the keys below is read by this configuration.
+    const REPS_UNIFORM: &str = r#"
+        iterations = 10
+        episodes = 20
+        [task]
+        id = "reaching"
+        [policy]
+        learner = "reps"
+        epsilon = 0.8
+        features = { kind = "rbf", per_dim = [5, 5] }
+        @policy@
+        [contexts]
+        sampler = "uniform"
+        @contexts@
+        [training_set]
+        rule = "newest"
+        @training_set@
+    "#;
+
+    fn resolve(policy: &str, contexts: &str, training_set: &str) -> Result<Experiment, ConfigError> {
+        let text = REPS_UNIFORM
+            .replace("@policy@", policy)
+            .replace("@contexts@", contexts)
+            .replace("@training_set@", training_set);
+        ExperimentFile::from_toml(&text)?.resolve()
+    }
+
+    #[test]
+    fn the_base_resolves() {
+        resolve("", "", "").unwrap();
+    }
+
+    #[test]
+    fn keys_this_configuration_does_not_read_are_checked_all_the_same() {
+        let cases = [
+            ("bandwidth = nan", "", "", "policy.bandwidth"),
+            ("components = 0", "", "", "policy.components"),
+            ("", "exploration = 7", "", "contexts.exploration"),
+            ("bandwidth = 0", "", "", "policy.bandwidth"),
+            ("em_iterations = 0", "", "", "policy.em_iterations"),
+            ("local_em_iterations = 0", "", "", "policy.local_em_iterations"),
+            (
+                "mean_features = { kind = \"rbf\", per_dim = [0, 3] }\nmodel = \"gmm\"",
+                "",
+                "",
+                "policy.mean_features.per_dim",
+            ),
+            (
+                "mean_features = { kind = \"rbf\", width_scale = -1 }\nmodel = \"gmm\"",
+                "",
+                "",
+                "policy.mean_features.width_scale",
+            ),
+            ("ridge = nan\nmodel = \"gmm\"", "", "", "policy.ridge"),
+            ("", "epsilon = inf", "", "contexts.epsilon"),
+            ("", "epsilon = -1", "", "contexts.epsilon"),
+            ("", "kde_bandwidth = -0.5", "", "contexts.kde_bandwidth"),
+            ("", "kde_bandwidth = nan", "", "contexts.kde_bandwidth"),
+            ("", "fixed_dims = [2]", "", "contexts.fixed_dims"),
+            ("", "fixed_dims = [0, 0]", "", "contexts.fixed_dims"),
+            (
+                "",
+                "fixed_dims = [0]\nfeatures = { kind = \"rbf\", per_dim = [2, 2] }",
+                "",
+                "contexts.features.per_dim",
+            ),
+            ("", "features = { kind = \"rbf\", per_dim = [3] }", "", "contexts.features.per_dim"),
+            ("", "window = 1", "", "contexts.window"),
+            ("", "window = 20\nregion_max_points = 10", "", "contexts.region_max_points"),
+            ("", "", "activation_bandwidth = nan", "training_set.activation_bandwidth"),
+            ("", "", "activation_bound = 0", "training_set.activation_bound"),
+            // `per_dim` places RBF centres: with another kind it does nothing.
+            (
+                "mean_features = { kind = \"quadratic\", per_dim = [3, 3] }",
+                "",
+                "",
+                "policy.mean_features.per_dim",
+            ),
+        ];
+        for (policy, contexts, training_set, key) in cases {
+            let e = resolve(policy, contexts, training_set).unwrap_err();
+            assert!(e.to_string().contains(&format!("`{key}`")), "expected {key} in: {e}");
+        }
+        // The same keys with valid values are accepted.
+        resolve(
+            "bandwidth = 0.5\ncomponents = 3\nem_iterations = 5\nlocal_em_iterations = 2",
+            "exploration = 0.5\nepsilon = 2.0\nkde_bandwidth = 0.3\nfixed_dims = [1]\nwindow = 4\nregion_max_points = 7",
+            "activation_bandwidth = 0.2\nactivation_bound = 3.0",
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn the_policy_features_per_dim_is_refused_for_a_kind_other_than_rbf() {
+        let text = REPS_UNIFORM
+            .replace("kind = \"rbf\", per_dim = [5, 5]", "kind = \"linear\", per_dim = [5, 5]")
+            .replace("@policy@", "")
+            .replace("@contexts@", "")
+            .replace("@training_set@", "");
+        let e = ExperimentFile::from_toml(&text).unwrap().resolve().unwrap_err();
+        assert!(e.to_string().contains("`policy.features.per_dim`") && e.to_string().contains("rbf"), "{e}");
+    }
+
+    #[test]
+    fn a_relative_entropy_bound_that_cannot_be_active_is_refused_up_front() {
+        for (policy, contexts, key) in
+            [("", "", "policy.epsilon"), ("", "epsilon = 1e300", "contexts.epsilon")]
+        {
+            let text = REPS_UNIFORM
+                .replace(
+                    "epsilon = 0.8",
+                    if key == "policy.epsilon" { "epsilon = 1e300" } else { "epsilon = 0.8" },
+                )
+                .replace("@policy@", policy)
+                .replace("@contexts@", contexts)
+                .replace("@training_set@", "");
+            let e = ExperimentFile::from_toml(&text).unwrap().resolve().unwrap_err().to_string();
+            assert!(e.contains(&format!("`{key}`")) && e.contains("at most 100"), "{e}");
+            assert!(e.contains("1e300"), "the value is written short: {e}");
+        }
+        let text = REPS_UNIFORM
+            .replace("epsilon = 0.8", "epsilon = 100")
+            .replace("@policy@", "")
+            .replace("@contexts@", "epsilon = 100")
+            .replace("@training_set@", "");
+        ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
+    }
+
+    #[test]
+    fn cross_validated_kde_needs_enough_samples_at_the_first_context_step() {
+        let active = |episodes: u32, bandwidth: &str| {
+            let text = REPS_UNIFORM
+                .replace("episodes = 20", &format!("episodes = {episodes}"))
+                .replace("sampler = \"uniform\"", "sampler = \"active-reps\"")
+                .replace("@policy@", "")
+                .replace("@contexts@", &format!("kde_bandwidth = {bandwidth}"))
+                .replace("@training_set@", "");
+            ExperimentFile::from_toml(&text).unwrap().resolve()
+        };
+        let e = active(2, "\"cv\"").unwrap_err().to_string();
+        assert!(e.contains("`contexts.kde_bandwidth`") && e.contains("4 samples"), "{e}");
+        active(3, "\"cv\"").unwrap();
+        active(2, "0.5").unwrap();
+        // One episode gives the value model nothing to fit.
+        let e = active(1, "0.5").unwrap_err().to_string();
+        assert!(e.contains("`episodes`") && e.contains("active-reps"), "{e}");
     }
 }
 

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
 use crate::core::context_box::ContextBox;
 use crate::core::features::feature_matrix;
-use crate::core::kde::{BandwidthRule, Kde};
+use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
@@ -31,7 +31,9 @@ pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
 #[non_exhaustive]
 pub enum TrialError {
     /// The policy update failed.
-    #[error("trial {trial}, iteration {iteration}: REPS failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: REPS failed: {source} (experiment keys: policy.epsilon, policy.features, policy.solver)"
+    )]
     Reps {
         /// Trial.
         trial: u32,
@@ -41,7 +43,9 @@ pub enum TrialError {
         source: RepsError,
     },
     /// LocalREPS failed at a context.
-    #[error("trial {trial}, iteration {iteration}: LocalREPS failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: LocalREPS failed: {source} (experiment keys: policy.epsilon, policy.bandwidth, policy.features, policy.model)"
+    )]
     LocalReps {
         /// Trial.
         trial: u32,
@@ -51,7 +55,9 @@ pub enum TrialError {
         source: LocalRepsError,
     },
     /// The policy fit failed.
-    #[error("trial {trial}, iteration {iteration}: policy fit failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: policy fit failed: {source} (experiment keys: policy.model, policy.components, policy.covariance_regulariser, policy.ridge, policy.init_std)"
+    )]
     Policy {
         /// Trial.
         trial: u32,
@@ -61,15 +67,15 @@ pub enum TrialError {
         source: PolicyError,
     },
     /// Samples could not be stored.
-    #[error("trial {trial}: {source}")]
+    #[error("trial {trial}: {source} (experiment keys: training_set)")]
     Samples {
         /// Trial.
         trial: u32,
         /// Cause.
         source: SampleError,
     },
-    /// The context sampler failed.
-    #[error("trial {trial}, iteration {iteration}: context sampler failed: {message}")]
+    /// The context sampler or the retention rule failed.
+    #[error("trial {trial}, iteration {iteration}: {message} (experiment keys: {keys})")]
     Contexts {
         /// Trial.
         trial: u32,
@@ -77,6 +83,8 @@ pub enum TrialError {
         iteration: u32,
         /// Cause.
         message: String,
+        /// The experiment keys that shape the failed step.
+        keys: &'static str,
     },
 }
 
@@ -266,7 +274,8 @@ fn context_box(exp: &Experiment, trial: u32, iteration: u32) -> Result<ContextBo
     ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| TrialError::Contexts {
         trial,
         iteration,
-        message: e.to_string(),
+        message: format!("the task's context box: {e}"),
+        keys: "task.id",
     })
 }
 
@@ -371,11 +380,14 @@ impl TrialState {
         self.policies_at(exp, &contexts, 0, ActionMode::Sample)
     }
 
-    fn context_error(&self, message: impl std::fmt::Display) -> TrialError {
+    /// A failure of the context sampler (`keys` are the experiment keys
+    /// that shape it).
+    fn context_error(&self, keys: &'static str, message: impl std::fmt::Display) -> TrialError {
         TrialError::Contexts {
             trial: self.trial,
             iteration: self.next_iteration,
-            message: message.to_string(),
+            message: format!("context sampler failed: {message}"),
+            keys,
         }
     }
 
@@ -398,14 +410,14 @@ impl TrialState {
             ) => {
                 let bounds = self.context_box(exp)?;
                 let uniform = ContextDistribution::uniform(bounds.clone(), fixed_dims.clone())
-                    .map_err(|e| self.context_error(e))?;
+                    .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?;
                 let distribution = if points.is_empty() {
                     ContextDistribution::uniform(bounds, fixed_dims.clone())
-                        .map_err(|e| self.context_error(e))?
+                        .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?
                 } else {
                     let pts = Mat::from_fn(points.len(), exp.context_dim(), |i, j| points[i][j]);
                     let kde =
-                        Kde::new(pts.as_ref(), weights, bandwidth).map_err(|e| self.context_error(e))?;
+                        Kde::new(pts.as_ref(), weights, bandwidth).map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?;
                     ContextDistribution::Kde { kde, bounds, fixed_dims: fixed_dims.clone() }
                 };
                 episodes
@@ -423,7 +435,7 @@ impl TrialState {
                         let source = if explore { &uniform } else { &distribution };
                         source
                             .sample(&mut key(Purpose::CONTEXT, e).stream(), Some(&fixed))
-                            .map_err(|e| self.context_error(e))
+                            .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))
                     })
                     .collect()
             }
@@ -448,10 +460,12 @@ impl TrialState {
         let params = SaggRiacParams::new()
             .max_points(region_max_points)
             .and_then(|p| p.window(window))
-            .map_err(|e| self.context_error(e))?;
+            .map_err(|e| self.context_error("contexts.region_max_points, contexts.window", e))?;
         let mut sampler = SaggRiac::new(params, self.context_box(exp)?);
         for (c, r) in history {
-            sampler.record(c, *r).map_err(|e| self.context_error(e))?;
+            sampler
+                .record(c, *r)
+                .map_err(|e| self.context_error("contexts.region_max_points, contexts.window", e))?;
         }
         Ok(sampler)
     }
@@ -476,9 +490,12 @@ impl TrialState {
         let prev_returns: Vec<f64> = previous.iter().map(|s| s.reward).collect();
         let contexts = self.training.contexts();
         let rewards = self.training.rewards();
-        let mut params = ActiveRepsParams::new(*epsilon).map_err(|e| self.context_error(e))?;
+        let mut params =
+            ActiveRepsParams::new(*epsilon).map_err(|e| self.context_error("contexts.epsilon", e))?;
         if let Some(f) = features {
-            params = params.fixed(fixed_dims.clone(), f.clone()).map_err(|e| self.context_error(e))?;
+            params = params
+                .fixed(fixed_dims.clone(), f.clone())
+                .map_err(|e| self.context_error("contexts.fixed_dims, contexts.features", e))?;
         }
         params = params.bandwidth(match kde_bandwidth {
             Some(h) => BandwidthRule::Fixed(vec![*h]),
@@ -494,7 +511,20 @@ impl TrialState {
                 &bounds,
                 &mut folds,
             )
-            .map_err(|e: ActiveRepsError| self.context_error(e))?;
+            .map_err(|e: ActiveRepsError| {
+                let keys = match &e {
+                    ActiveRepsError::Kde(KdeError::TooFewForCv { .. }) => {
+                        "contexts.kde_bandwidth, episodes, training_set"
+                    }
+                    ActiveRepsError::Kde(_) => "contexts.kde_bandwidth",
+                    ActiveRepsError::Gp(_) => {
+                        "episodes (the value model is fitted to the previous iteration's)"
+                    }
+                    ActiveRepsError::Reps(_) => "contexts.epsilon, contexts.features",
+                    _ => "contexts",
+                };
+                self.context_error(keys, e)
+            })?;
         let (eta, kl) = (step.reps.eta, step.reps.kl);
         if let ContextDistribution::Kde { kde, .. } = &step.distribution {
             let pts = kde.points();
@@ -555,9 +585,16 @@ impl TrialState {
         }
         self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
         if let Some((bandwidth, bound)) = exp.retention.local_activation {
-            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| self.context_error(e))?;
+            let keys = "training_set.activation_bandwidth, training_set.activation_bound";
+            let retention_error = |e: &dyn std::fmt::Display| TrialError::Contexts {
+                trial: self.trial,
+                iteration,
+                message: format!("retention rule failed: {e}"),
+                keys,
+            };
+            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| retention_error(&e))?;
             let delete =
-                rule.deletions(self.training.contexts().as_ref()).map_err(|e| self.context_error(e))?;
+                rule.deletions(self.training.contexts().as_ref()).map_err(|e| retention_error(&e))?;
             self.training.remove_positions(&delete);
         }
         let context_step = self.context_step(exp)?;
@@ -727,5 +764,35 @@ mod tests {
         // The naive sums overflow here: Σ(x − m)² = 20 · 1e600.
         assert_eq!(report.eval_reward_mean, 0.0);
         assert_eq!(report.eval_reward_std, 1e300);
+    }
+
+    #[test]
+    fn a_context_step_with_too_few_samples_for_cross_validation_names_the_keys() {
+        // Three episodes pass the up-front check (six samples at the first
+        // context step), but two failed episodes leave four.
+        let text = TOY.replace("episodes = 20", "episodes = 3") + "\n[contexts]\nsampler = \"active-reps\"\n";
+        let exp = ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
+        let mut t = TrialState::new(&exp, 0).unwrap();
+        let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+        let mut run = |prepared: &Prepared| {
+            let batch = EpisodeBatch {
+                seed: 1,
+                policies: prepared.policies.clone(),
+                episodes: prepared.episodes.clone(),
+            };
+            runner.run(&batch, &batch.episodes)
+        };
+        let prepared = t.prepare_training(&exp).unwrap();
+        let mut report = t.absorb_training(&exp, &prepared, &run(&prepared)).unwrap();
+        let evaluation = t.prepare_evaluation(&exp).unwrap();
+        let results = run(&evaluation);
+        t.absorb_evaluation(evaluation, &results, &mut report);
+        let prepared = t.prepare_training(&exp).unwrap();
+        let mut results = run(&prepared);
+        for r in &mut results[1..] {
+            r.outcome = Err(EpisodeFailure::Environment("arm stalled".into()));
+        }
+        let e = t.absorb_training(&exp, &prepared, &results).unwrap_err().to_string();
+        assert!(e.contains("cross-validation folds") && e.contains("contexts.kde_bandwidth"), "{e}");
     }
 }
