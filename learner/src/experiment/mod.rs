@@ -11,10 +11,14 @@
 //! feature map other than `rbf` is refused, since it would do nothing.
 
 mod resolve;
+mod resources;
 
 use serde::{Deserialize, Serialize};
 
-pub use resolve::{ConfigError, ContextSampler, Experiment, PolicyLearner, PolicyModel, Retention};
+pub use resolve::{
+    ConfigError, ContextSampler, Experiment, MAX_EPSILON, PolicyLearner, PolicyModel, Retention,
+};
+pub use resources::{FALLBACK_MEMORY_BYTES, MAX_SECONDS, Machine, ResourceEstimate, Term};
 
 /// An experiment file. Keys are `snake_case`; see each field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

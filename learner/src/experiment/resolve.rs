@@ -29,6 +29,17 @@ pub enum ConfigError {
         /// What is wrong and how to fix it.
         message: String,
     },
+    /// The experiment needs more memory than the machine has, or more
+    /// computing time than is accepted (see [`Experiment::estimate`]).
+    #[error("the experiment needs {needed}, but {limit}; most of it is {drivers}: lower these keys")]
+    Resources {
+        /// The estimate, e.g. `about 3.1 TiB of memory`.
+        needed: String,
+        /// What the machine offers.
+        limit: String,
+        /// The largest terms of the estimate with the keys behind them.
+        drivers: String,
+    },
 }
 
 fn invalid(key: &str, message: impl Into<String>) -> ConfigError {

@@ -34,7 +34,7 @@ pub use lease::{
 pub use output::Summary;
 use trial::{Prepared, TrialError, TrialState};
 
-use crate::experiment::{ConfigError, Experiment, ExperimentFile};
+use crate::experiment::{ConfigError, Experiment, ExperimentFile, Machine};
 
 /// Why a run stopped.
 #[derive(Debug, thiserror::Error)]
@@ -191,6 +191,7 @@ fn check_fresh(dir: &Path) -> Result<(), RunError> {
 /// Any [`RunError`]; nothing is written for an invalid experiment.
 pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let exp = file.resolve()?;
+    exp.check_resources(options.threads, &Machine::this())?;
     // Before any worker is started for it.
     check_fresh(dir)?;
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
@@ -225,6 +226,7 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
     let file = ExperimentFile::from_toml(&text)?;
     let exp = file.resolve()?;
+    exp.check_resources(options.threads, &Machine::this())?;
     let ck = checkpoint::read(dir)?;
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
     let outputs = output::Outputs::reopen(dir, ck.metrics_len, ck.contexts_len)?;
