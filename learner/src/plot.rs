@@ -162,9 +162,14 @@ fn curve(metrics: &Table, column: &str) -> Curve {
         .collect()
 }
 
-/// The band `(iteration, mean + std, mean − std)` and line `(iteration,
-/// mean)` of a curve, every value clamped into `±PLOT_LIMIT`.
-fn band_and_line(points: &Curve) -> (Vec<(f64, f64, f64)>, Vec<(f64, f64)>) {
+/// `(iteration, mean + std, mean − std)` points of a curve's band.
+type Band = Vec<(f64, f64, f64)>;
+
+/// `(iteration, mean)` points of a curve's line.
+type Line = Vec<(f64, f64)>;
+
+/// The band and line of a curve, every value clamped into `±PLOT_LIMIT`.
+fn band_and_line(points: &Curve) -> (Band, Line) {
     let clamp = |v: f64| v.clamp(-PLOT_LIMIT, PLOT_LIMIT);
     let band = points.iter().map(|&(i, m, s)| (i, clamp(m + s), clamp(m - s))).collect();
     let line = points.iter().map(|&(i, m, _)| (i, clamp(m))).collect();
@@ -188,7 +193,7 @@ fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(
     let draw_err =
         |e: &dyn std::fmt::Display| PlotError::Draw { path: path.to_owned(), message: e.to_string() };
     let labels = font_available();
-    let drawn: Vec<(&String, Vec<(f64, f64, f64)>, Vec<(f64, f64)>)> = curves
+    let drawn: Vec<(&String, Band, Line)> = curves
         .iter()
         .map(|(label, pts)| {
             let pts: Curve = pts.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();

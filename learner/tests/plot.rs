@@ -20,9 +20,11 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// A run directory holding `metrics.csv` with these rows `(trial,
-/// iteration, train, eval)`.
-fn run_dir(root: &Path, name: &str, rows: &[(u32, u32, &str, &str)]) -> PathBuf {
+/// A `metrics.csv` row: `(trial, iteration, train reward, eval reward)`.
+type Row = (u32, u32, &'static str, &'static str);
+
+/// A run directory holding `metrics.csv` with these rows.
+fn run_dir(root: &Path, name: &str, rows: &[Row]) -> PathBuf {
     let dir = root.join(name);
     std::fs::create_dir_all(&dir).unwrap();
     let mut text = format!("{HEADER}\n");
@@ -61,7 +63,7 @@ fn assert_png(path: &Path) {
 #[test]
 fn curio_plot_returns_and_draws_for_huge_infinite_nan_single_and_equal_values() {
     let root = scratch("odd-values");
-    let cases: Vec<(&str, Vec<(u32, u32, &str, &str)>)> = vec![
+    let cases: Vec<(&str, Vec<Row>)> = vec![
         // mean ± std of ±1e308 overflows to infinity unless computed with care.
         ("huge", vec![(0, 0, "1e308", "1e308"), (1, 0, "-1e308", "-1e308"), (0, 1, "1e308", "1e308")]),
         ("huge-band", vec![(0, 0, "1e300", "1e300"), (1, 0, "-1e300", "-1e300")]),
