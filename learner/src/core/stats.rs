@@ -98,7 +98,9 @@ mod tests {
         /// Where the naive formula neither overflows nor underflows, the
         /// scaled one gives its bits exactly.
         #[test]
-        fn same_bits_as_the_naive_formula_in_range(values in proptest::collection::vec(-1e100..1e100f64, 1..40)) {
+        fn same_bits_as_the_naive_formula_in_range(
+            values in proptest::collection::vec(-1e100..1e100f64, 1..40),
+        ) {
             let (m, s) = mean_std(&values);
             let (nm, ns) = naive(&values);
             prop_assert_eq!(m.to_bits(), nm.to_bits());
@@ -108,7 +110,12 @@ mod tests {
         /// Any finite values give a finite mean within their range and a
         /// finite standard deviation at most half the range (plus rounding).
         #[test]
-        fn finite_in_finite_out(values in proptest::collection::vec(proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO, 1..40)) {
+        fn finite_in_finite_out(
+            values in proptest::collection::vec(
+                proptest::num::f64::NORMAL | proptest::num::f64::SUBNORMAL | proptest::num::f64::ZERO,
+                1..40,
+            ),
+        ) {
             let (m, s) = mean_std(&values);
             let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);

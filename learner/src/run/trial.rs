@@ -26,6 +26,13 @@ pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
 /// this plus the batch's first episode index (0 or [`EVAL_INDEX_BASE`]).
 pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
 
+/// The experiment keys of an ActiveREPS context draw.
+const ACTIVE_SAMPLER_KEYS: &str =
+    "contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration";
+
+/// The experiment keys of the SAGG-RIAC sampler.
+const SAGG_RIAC_KEYS: &str = "contexts.region_max_points, contexts.window";
+
 /// Why an iteration failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -410,14 +417,14 @@ impl TrialState {
             ) => {
                 let bounds = self.context_box(exp)?;
                 let uniform = ContextDistribution::uniform(bounds.clone(), fixed_dims.clone())
-                    .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?;
+                    .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?;
                 let distribution = if points.is_empty() {
                     ContextDistribution::uniform(bounds, fixed_dims.clone())
-                        .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?
+                        .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?
                 } else {
                     let pts = Mat::from_fn(points.len(), exp.context_dim(), |i, j| points[i][j]);
-                    let kde =
-                        Kde::new(pts.as_ref(), weights, bandwidth).map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))?;
+                    let kde = Kde::new(pts.as_ref(), weights, bandwidth)
+                        .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?;
                     ContextDistribution::Kde { kde, bounds, fixed_dims: fixed_dims.clone() }
                 };
                 episodes
@@ -435,7 +442,7 @@ impl TrialState {
                         let source = if explore { &uniform } else { &distribution };
                         source
                             .sample(&mut key(Purpose::CONTEXT, e).stream(), Some(&fixed))
-                            .map_err(|e| self.context_error("contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration", e))
+                            .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))
                     })
                     .collect()
             }
@@ -460,12 +467,10 @@ impl TrialState {
         let params = SaggRiacParams::new()
             .max_points(region_max_points)
             .and_then(|p| p.window(window))
-            .map_err(|e| self.context_error("contexts.region_max_points, contexts.window", e))?;
+            .map_err(|e| self.context_error(SAGG_RIAC_KEYS, e))?;
         let mut sampler = SaggRiac::new(params, self.context_box(exp)?);
         for (c, r) in history {
-            sampler
-                .record(c, *r)
-                .map_err(|e| self.context_error("contexts.region_max_points, contexts.window", e))?;
+            sampler.record(c, *r).map_err(|e| self.context_error(SAGG_RIAC_KEYS, e))?;
         }
         Ok(sampler)
     }
