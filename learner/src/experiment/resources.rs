@@ -385,6 +385,12 @@ impl Experiment {
                 drivers: drivers(&estimate.time, duration),
             });
         }
+        tracing::info!(
+            "estimated peak memory {} (this machine: {}), roughly {} of computing on {threads} thread(s)",
+            bytes(estimate.memory_bytes),
+            bytes(machine.memory_bytes as f64),
+            duration(estimate.seconds)
+        );
         Ok(estimate)
     }
 }
