@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
 use crate::core::context_box::ContextBox;
 use crate::core::features::feature_matrix;
-use crate::core::kde::{BandwidthRule, Kde};
+use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
@@ -16,6 +16,7 @@ use crate::core::reps::{DualSolver, RepsError, RepsProblem};
 use crate::core::retention::LocalActivation;
 use crate::core::sagg_riac::{SaggRiac, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
+use crate::core::stats::{self, mean_std};
 use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, PolicyModel};
 
 /// Evaluation episodes get indices from here on, apart from training ones.
@@ -25,12 +26,21 @@ pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
 /// this plus the batch's first episode index (0 or [`EVAL_INDEX_BASE`]).
 pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
 
+/// The experiment keys of an ActiveREPS context draw.
+const ACTIVE_SAMPLER_KEYS: &str =
+    "contexts.sampler, contexts.fixed_dims, contexts.kde_bandwidth, contexts.exploration";
+
+/// The experiment keys of the SAGG-RIAC sampler.
+const SAGG_RIAC_KEYS: &str = "contexts.region_max_points, contexts.window";
+
 /// Why an iteration failed.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum TrialError {
     /// The policy update failed.
-    #[error("trial {trial}, iteration {iteration}: REPS failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: REPS failed: {source} (experiment keys: policy.epsilon, policy.features, policy.solver)"
+    )]
     Reps {
         /// Trial.
         trial: u32,
@@ -40,7 +50,9 @@ pub enum TrialError {
         source: RepsError,
     },
     /// LocalREPS failed at a context.
-    #[error("trial {trial}, iteration {iteration}: LocalREPS failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: LocalREPS failed: {source} (experiment keys: policy.epsilon, policy.bandwidth, policy.features, policy.model)"
+    )]
     LocalReps {
         /// Trial.
         trial: u32,
@@ -50,7 +62,9 @@ pub enum TrialError {
         source: LocalRepsError,
     },
     /// The policy fit failed.
-    #[error("trial {trial}, iteration {iteration}: policy fit failed: {source}")]
+    #[error(
+        "trial {trial}, iteration {iteration}: policy fit failed: {source} (experiment keys: policy.model, policy.components, policy.covariance_regulariser, policy.ridge, policy.init_std)"
+    )]
     Policy {
         /// Trial.
         trial: u32,
@@ -60,15 +74,15 @@ pub enum TrialError {
         source: PolicyError,
     },
     /// Samples could not be stored.
-    #[error("trial {trial}: {source}")]
+    #[error("trial {trial}: {source} (experiment keys: training_set)")]
     Samples {
         /// Trial.
         trial: u32,
         /// Cause.
         source: SampleError,
     },
-    /// The context sampler failed.
-    #[error("trial {trial}, iteration {iteration}: context sampler failed: {message}")]
+    /// The context sampler or the retention rule failed.
+    #[error("trial {trial}, iteration {iteration}: {message} (experiment keys: {keys})")]
     Contexts {
         /// Trial.
         trial: u32,
@@ -76,6 +90,8 @@ pub enum TrialError {
         iteration: u32,
         /// Cause.
         message: String,
+        /// The experiment keys that shape the failed step.
+        keys: &'static str,
     },
 }
 
@@ -265,7 +281,8 @@ fn context_box(exp: &Experiment, trial: u32, iteration: u32) -> Result<ContextBo
     ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| TrialError::Contexts {
         trial,
         iteration,
-        message: e.to_string(),
+        message: format!("the task's context box: {e}"),
+        keys: "task.id",
     })
 }
 
@@ -370,11 +387,14 @@ impl TrialState {
         self.policies_at(exp, &contexts, 0, ActionMode::Sample)
     }
 
-    fn context_error(&self, message: impl std::fmt::Display) -> TrialError {
+    /// A failure of the context sampler (`keys` are the experiment keys
+    /// that shape it).
+    fn context_error(&self, keys: &'static str, message: impl std::fmt::Display) -> TrialError {
         TrialError::Contexts {
             trial: self.trial,
             iteration: self.next_iteration,
-            message: message.to_string(),
+            message: format!("context sampler failed: {message}"),
+            keys,
         }
     }
 
@@ -397,14 +417,14 @@ impl TrialState {
             ) => {
                 let bounds = self.context_box(exp)?;
                 let uniform = ContextDistribution::uniform(bounds.clone(), fixed_dims.clone())
-                    .map_err(|e| self.context_error(e))?;
+                    .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?;
                 let distribution = if points.is_empty() {
                     ContextDistribution::uniform(bounds, fixed_dims.clone())
-                        .map_err(|e| self.context_error(e))?
+                        .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?
                 } else {
                     let pts = Mat::from_fn(points.len(), exp.context_dim(), |i, j| points[i][j]);
-                    let kde =
-                        Kde::new(pts.as_ref(), weights, bandwidth).map_err(|e| self.context_error(e))?;
+                    let kde = Kde::new(pts.as_ref(), weights, bandwidth)
+                        .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))?;
                     ContextDistribution::Kde { kde, bounds, fixed_dims: fixed_dims.clone() }
                 };
                 episodes
@@ -422,7 +442,7 @@ impl TrialState {
                         let source = if explore { &uniform } else { &distribution };
                         source
                             .sample(&mut key(Purpose::CONTEXT, e).stream(), Some(&fixed))
-                            .map_err(|e| self.context_error(e))
+                            .map_err(|e| self.context_error(ACTIVE_SAMPLER_KEYS, e))
                     })
                     .collect()
             }
@@ -447,10 +467,10 @@ impl TrialState {
         let params = SaggRiacParams::new()
             .max_points(region_max_points)
             .and_then(|p| p.window(window))
-            .map_err(|e| self.context_error(e))?;
+            .map_err(|e| self.context_error(SAGG_RIAC_KEYS, e))?;
         let mut sampler = SaggRiac::new(params, self.context_box(exp)?);
         for (c, r) in history {
-            sampler.record(c, *r).map_err(|e| self.context_error(e))?;
+            sampler.record(c, *r).map_err(|e| self.context_error(SAGG_RIAC_KEYS, e))?;
         }
         Ok(sampler)
     }
@@ -475,9 +495,12 @@ impl TrialState {
         let prev_returns: Vec<f64> = previous.iter().map(|s| s.reward).collect();
         let contexts = self.training.contexts();
         let rewards = self.training.rewards();
-        let mut params = ActiveRepsParams::new(*epsilon).map_err(|e| self.context_error(e))?;
+        let mut params =
+            ActiveRepsParams::new(*epsilon).map_err(|e| self.context_error("contexts.epsilon", e))?;
         if let Some(f) = features {
-            params = params.fixed(fixed_dims.clone(), f.clone()).map_err(|e| self.context_error(e))?;
+            params = params
+                .fixed(fixed_dims.clone(), f.clone())
+                .map_err(|e| self.context_error("contexts.fixed_dims, contexts.features", e))?;
         }
         params = params.bandwidth(match kde_bandwidth {
             Some(h) => BandwidthRule::Fixed(vec![*h]),
@@ -493,7 +516,20 @@ impl TrialState {
                 &bounds,
                 &mut folds,
             )
-            .map_err(|e: ActiveRepsError| self.context_error(e))?;
+            .map_err(|e: ActiveRepsError| {
+                let keys = match &e {
+                    ActiveRepsError::Kde(KdeError::TooFewForCv { .. }) => {
+                        "contexts.kde_bandwidth, episodes, training_set"
+                    }
+                    ActiveRepsError::Kde(_) => "contexts.kde_bandwidth",
+                    ActiveRepsError::Gp(_) => {
+                        "episodes (the value model is fitted to the previous iteration's)"
+                    }
+                    ActiveRepsError::Reps(_) => "contexts.epsilon, contexts.features",
+                    _ => "contexts",
+                };
+                self.context_error(keys, e)
+            })?;
         let (eta, kl) = (step.reps.eta, step.reps.kl);
         if let ContextDistribution::Kde { kde, .. } = &step.distribution {
             let pts = kde.points();
@@ -548,19 +584,22 @@ impl TrialState {
                 }
             }
         }
-        let train_reward_mean = if batch.is_empty() {
-            f64::NAN
-        } else {
-            batch.iter().map(|s| s.reward).sum::<f64>() / batch.len() as f64
-        };
+        let train_reward_mean = stats::mean(&batch.iter().map(|s| s.reward).collect::<Vec<_>>());
         if let ContextState::SaggRiac { history } = &mut self.contexts {
             history.extend(batch.iter().map(|s| (s.context.clone(), s.reward)));
         }
         self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
         if let Some((bandwidth, bound)) = exp.retention.local_activation {
-            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| self.context_error(e))?;
+            let keys = "training_set.activation_bandwidth, training_set.activation_bound";
+            let retention_error = |e: &dyn std::fmt::Display| TrialError::Contexts {
+                trial: self.trial,
+                iteration,
+                message: format!("retention rule failed: {e}"),
+                keys,
+            };
+            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| retention_error(&e))?;
             let delete =
-                rule.deletions(self.training.contexts().as_ref()).map_err(|e| self.context_error(e))?;
+                rule.deletions(self.training.contexts().as_ref()).map_err(|e| retention_error(&e))?;
             self.training.remove_positions(&delete);
         }
         let context_step = self.context_step(exp)?;
@@ -647,11 +686,11 @@ impl TrialState {
         report: &mut IterationReport,
     ) {
         let rewards: Vec<f64> = results.iter().map(|r| r.finite_reward().unwrap_or(f64::NAN)).collect();
-        let n = rewards.len() as f64;
-        let mean = rewards.iter().sum::<f64>() / n;
-        let var = rewards.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n;
+        // Finite rewards give a finite mean and std however large they are;
+        // a failed evaluation episode makes both NaN.
+        let (mean, std) = mean_std(&rewards);
         report.eval_reward_mean = mean;
-        report.eval_reward_std = var.sqrt();
+        report.eval_reward_std = std;
         self.last_eval_policies = prepared.policies;
         self.last_eval_reward = mean;
         self.next_iteration += 1;
@@ -701,5 +740,64 @@ mod tests {
         assert_eq!(t.episodes, 20);
         assert_eq!(report.contexts.len(), 20);
         assert!(report.contexts[3].2.is_nan());
+    }
+
+    #[test]
+    fn huge_finite_rewards_give_a_finite_mean_and_std() {
+        let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
+        let mut t = TrialState::new(&exp, 0).unwrap();
+        let prepared = t.prepare_training(&exp).unwrap();
+        let batch = EpisodeBatch {
+            seed: 1,
+            policies: prepared.policies.clone(),
+            episodes: prepared.episodes.clone(),
+        };
+        let mut results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        for (k, r) in results.iter_mut().enumerate() {
+            let reward = if k % 2 == 0 { 1e300 } else { -1e300 };
+            r.outcome = Ok(EpisodeOutcome { reward, diagnostics: Vec::new() });
+        }
+        let mut report = t.absorb_training(&exp, &prepared, &results).unwrap();
+        assert_eq!(report.train_reward_mean, 0.0);
+        let evaluation = t.prepare_evaluation(&exp).unwrap();
+        let mut results: Vec<EpisodeResult> =
+            results.into_iter().take(exp.file.evaluation.contexts as usize).collect();
+        for (r, s) in results.iter_mut().zip(&evaluation.episodes) {
+            r.episode = s.episode;
+        }
+        t.absorb_evaluation(evaluation, &results, &mut report);
+        // The naive sums overflow here: Σ(x − m)² = 20 · 1e600.
+        assert_eq!(report.eval_reward_mean, 0.0);
+        assert_eq!(report.eval_reward_std, 1e300);
+    }
+
+    #[test]
+    fn a_context_step_with_too_few_samples_for_cross_validation_names_the_keys() {
+        // Three episodes pass the up-front check (six samples at the first
+        // context step), but two failed episodes leave four.
+        let text = TOY.replace("episodes = 20", "episodes = 3") + "\n[contexts]\nsampler = \"active-reps\"\n";
+        let exp = ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
+        let mut t = TrialState::new(&exp, 0).unwrap();
+        let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+        let mut run = |prepared: &Prepared| {
+            let batch = EpisodeBatch {
+                seed: 1,
+                policies: prepared.policies.clone(),
+                episodes: prepared.episodes.clone(),
+            };
+            runner.run(&batch, &batch.episodes)
+        };
+        let prepared = t.prepare_training(&exp).unwrap();
+        let mut report = t.absorb_training(&exp, &prepared, &run(&prepared)).unwrap();
+        let evaluation = t.prepare_evaluation(&exp).unwrap();
+        let results = run(&evaluation);
+        t.absorb_evaluation(evaluation, &results, &mut report);
+        let prepared = t.prepare_training(&exp).unwrap();
+        let mut results = run(&prepared);
+        for r in &mut results[1..] {
+            r.outcome = Err(EpisodeFailure::Environment("arm stalled".into()));
+        }
+        let e = t.absorb_training(&exp, &prepared, &results).unwrap_err().to_string();
+        assert!(e.contains("cross-validation folds") && e.contains("contexts.kde_bandwidth"), "{e}");
     }
 }
