@@ -36,9 +36,13 @@ enum Command {
         /// The experiment file (TOML), e.g. deploy/experiments/reaching-reps.toml.
         experiment: PathBuf,
         /// Run directory [default: runs/<file stem>, or runs/<file stem>-N
-        /// with the first free N if that holds a run already].
+        /// with the first free N if that holds a run already]. A directory
+        /// that holds run output is refused unless --overwrite.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Replace the run in --out: its outputs are removed first.
+        #[arg(long)]
+        overwrite: bool,
         /// Override the file's seed.
         #[arg(long)]
         seed: Option<u64>,
@@ -100,7 +104,7 @@ impl ExecArgs {
     fn options(self, dir: &Path, task_id: &str) -> Result<RunOptions> {
         check_threads(self.threads)?;
         let transport = self.transport.resolve(dir, task_id, self.quiet)?;
-        Ok(RunOptions { transport, threads: self.threads, progress: !self.quiet, stop_after: None })
+        Ok(RunOptions { transport, threads: self.threads, progress: !self.quiet, ..RunOptions::default() })
     }
 }
 
@@ -232,7 +236,7 @@ fn print_summary(dir: &Path, s: &Summary) {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run { experiment, out, seed, trials, iterations, exec } => {
+        Command::Run { experiment, out, overwrite, seed, trials, iterations, exec } => {
             let text = std::fs::read_to_string(&experiment)
                 .with_context(|| format!("cannot read experiment file {}", experiment.display()))?;
             let mut file =
@@ -246,7 +250,8 @@ fn run(cli: Cli) -> Result<()> {
             file.trials = trials.unwrap_or(file.trials);
             file.iterations = iterations.unwrap_or(file.iterations);
             let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
-            let options = exec.options(&dir, &file.task.id)?;
+            let mut options = exec.options(&dir, &file.task.id)?;
+            options.overwrite = overwrite;
             let summary = run::start(&file, &dir, options)
                 .with_context(|| format!("run of {}", experiment.display()))?;
             print_summary(&dir, &summary);

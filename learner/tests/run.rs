@@ -225,3 +225,129 @@ fn active_reps_with_full_exploration_samples_exactly_the_uniform_contexts() {
     let c = run::start(&active, &scratch("explore-none"), RunOptions::default()).unwrap();
     assert_ne!(c.policy_digest, a.policy_digest);
 }
+
+/// Rows of `metrics.csv` so far.
+fn metric_rows(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1))
+}
+
+/// Waits (at most 60 s) until `metrics.csv` has `rows` rows while `child`
+/// runs.
+fn await_rows(dir: &Path, rows: usize, child: &mut std::process::Child) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while metric_rows(dir) < rows {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before {rows} rows");
+        assert!(std::time::Instant::now() < deadline, "no {rows} rows in {}", dir.display());
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// A long in-process toy run of `curio` into `dir`, from `exp_path`.
+fn long_run(exp_path: &Path, dir: &Path, iterations: u32) -> std::process::Child {
+    let mut file = small_toy();
+    file.trials = 1;
+    file.iterations = iterations;
+    std::fs::write(exp_path, file.to_toml()).unwrap();
+    Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args([
+            "run",
+            exp_path.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--threads",
+            "1",
+            "--quiet",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn a_second_learner_on_a_locked_run_directory_fails_at_once_naming_the_holder() {
+    let dir = scratch("locked");
+    let exp = scratch("locked-exp").with_extension("toml");
+    let mut first = long_run(&exp, &dir, 100_000);
+    await_rows(&dir, 2, &mut first);
+    let pid = first.id().to_string();
+    let attempts: [&[&str]; 3] = [
+        &["run", exp.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--quiet"],
+        &["run", exp.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--quiet", "--overwrite"],
+        &["resume", dir.to_str().unwrap(), "--quiet"],
+    ];
+    for args in attempts {
+        let started = std::time::Instant::now();
+        let out = Command::new(env!("CARGO_BIN_EXE_curio")).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} ran beside the first learner: {err}");
+        assert!(
+            err.contains("in use by another curio process") && err.contains(&format!("pid {pid}")),
+            "{err}"
+        );
+        assert!(started.elapsed() < std::time::Duration::from_secs(20), "{args:?} did not fail at once");
+    }
+    assert!(first.try_wait().unwrap().is_none(), "the first learner was disturbed");
+    let rows = metric_rows(&dir);
+    first.kill().unwrap();
+    first.wait().unwrap();
+    // The lock file names its holder, and the lock dies with it.
+    assert_eq!(std::fs::read_to_string(dir.join("lock")).unwrap().trim(), pid);
+    assert!(rows >= 2);
+    assert!(rundir_lock_is_free(&dir), "the lock outlived its holder");
+}
+
+/// Whether a new learner could take the lock of `dir` now.
+fn rundir_lock_is_free(dir: &Path) -> bool {
+    let f = std::fs::OpenOptions::new().write(true).open(dir.join("lock")).unwrap();
+    f.try_lock().is_ok()
+}
+
+#[test]
+fn a_directory_holding_run_output_is_reused_only_with_overwrite() {
+    let mut file = small_toy();
+    file.iterations = 3;
+    let dir = scratch("reuse");
+    let first = run::start(&file, &dir, RunOptions::default()).unwrap();
+    // A plausible clean-up that deletes the checkpoint of a finished run.
+    std::fs::remove_file(dir.join("checkpoint.bin")).unwrap();
+    let before = std::fs::read(dir.join("metrics.csv")).unwrap();
+    let mut other = file.clone();
+    other.seed = 99;
+    let err = run::start(&other, &dir, RunOptions::default()).unwrap_err().to_string();
+    assert!(
+        err.contains("already holds a run")
+            && err.contains("config.toml")
+            && err.contains("summary.json")
+            && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(dir.join("metrics.csv")).unwrap(), before, "the old run was touched");
+    // Any single output is enough to refuse.
+    for name in ["summary.json", "metrics.csv", "plots"] {
+        let lone = scratch(&format!("reuse-lone-{name}"));
+        std::fs::create_dir_all(lone.join(name)).unwrap();
+        let err = run::start(&file, &lone, RunOptions::default()).unwrap_err().to_string();
+        assert!(err.contains("already holds a run") && err.contains(name), "{name}: {err}");
+    }
+    // --overwrite removes the old outputs and runs afresh.
+    std::fs::write(dir.join("plots/stale.png"), b"old").unwrap();
+    let replaced = run::start(&other, &dir, RunOptions { overwrite: true, ..RunOptions::default() }).unwrap();
+    assert_ne!(replaced.policy_digest, first.policy_digest);
+    assert!(!dir.join("plots/stale.png").exists());
+    let fresh = scratch("reuse-fresh");
+    let expected = run::start(&other, &fresh, RunOptions::default()).unwrap();
+    assert_eq!(replaced.policy_digest, expected.policy_digest);
+    assert_eq!(metrics_without_time(&dir), metrics_without_time(&fresh));
+    // An empty directory, or one with unrelated files, is fine.
+    let empty = scratch("reuse-empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("notes.txt"), b"mine").unwrap();
+    run::start(&file, &empty, RunOptions::default()).unwrap();
+    assert_eq!(std::fs::read(empty.join("notes.txt")).unwrap(), b"mine");
+    // A file is not a run directory.
+    let not_dir = scratch("reuse-file");
+    std::fs::write(&not_dir, b"x").unwrap();
+    let err = run::start(&file, &not_dir, RunOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("is not a directory"), "{err}");
+}

@@ -32,7 +32,7 @@ pub(crate) struct Checkpoint {
 pub enum CheckpointError {
     /// There is none.
     #[error(
-        "{0} has no checkpoint.bin: the run never finished an iteration; start it again with `curio run`"
+        "{0} has no checkpoint.bin: the run never finished an iteration; start it again with `curio run --out {0} --overwrite`"
     )]
     Missing(String),
     /// It does not decode.

@@ -10,13 +10,15 @@
 //!
 //! A run directory holds `config.toml` (the experiment with every default
 //! written out), `metrics.csv`, `contexts.csv`, `checkpoint.bin` (after every
-//! iteration, written atomically), `summary.json` and `plots/`.
+//! iteration, written atomically), `summary.json`, `plots/` and `lock`, which
+//! the learner holds locked for as long as it runs (see `rundir`).
 
 mod checkpoint;
 pub mod dispatch;
 pub mod lease;
 mod output;
 mod progress;
+mod rundir;
 #[cfg(feature = "shm")]
 pub mod shm;
 pub mod trial;
@@ -50,23 +52,48 @@ pub enum RunError {
     #[error(transparent)]
     Dispatch(#[from] DispatchError),
     /// Reading or writing the run directory failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// Cause.
-        source: std::io::Error,
+        /// Cause (printed in the message).
+        error: std::io::Error,
     },
     /// The checkpoint is unusable.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
     /// The output directory already holds a run.
-    #[error("{0} already holds a run; use `curio resume {0}` to continue it or choose another --out")]
-    Exists(String),
+    #[error(
+        "{dir} already holds a run ({}); continue it with `curio resume {dir}`, replace it with --overwrite or choose another --out",
+        found.join(", ")
+    )]
+    Exists {
+        /// The directory.
+        dir: String,
+        /// The run outputs in it.
+        found: Vec<String>,
+    },
+    /// Another process holds the run directory's lock.
+    #[error(
+        "{dir} is in use by another curio process ({}); wait for it to end or stop it",
+        pid.map_or_else(|| "pid unknown".to_owned(), |p| format!("pid {p}"))
+    )]
+    Locked {
+        /// The directory.
+        dir: String,
+        /// The holder's pid, as written in the lock file.
+        pid: Option<u32>,
+    },
+    /// The output path is not a directory.
+    #[error("{0} exists and is not a directory; choose another --out")]
+    NotADirectory(String),
+    /// The directory to resume holds no run.
+    #[error("{0} is not a run directory (it has no config.toml)")]
+    NotARun(String),
 }
 
 pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
-    move |source| RunError::Io { path: path.to_owned(), source }
+    move |error| RunError::Io { path: path.to_owned(), error }
 }
 
 /// Where episodes run.
@@ -93,11 +120,20 @@ pub struct RunOptions {
     /// Stop after this many iterations of this invocation (for tests of
     /// resume); `None` runs to the end.
     pub stop_after: Option<u32>,
+    /// [`start`]: replace the outputs of a run already in the directory
+    /// (they are removed first) instead of refusing.
+    pub overwrite: bool,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { transport: Transport::InProcess, threads: 1, progress: false, stop_after: None }
+        Self {
+            transport: Transport::InProcess,
+            threads: 1,
+            progress: false,
+            stop_after: None,
+            overwrite: false,
+        }
     }
 }
 
@@ -161,6 +197,8 @@ struct Run<'a> {
     dispatch: &'a mut dyn Dispatch,
     options: RunOptions,
     elapsed_before: f64,
+    /// Held for the life of the run.
+    _lock: rundir::RunLock,
 }
 
 /// The dispatcher `options` ask for.
@@ -176,28 +214,25 @@ fn open_dispatch(task_id: &str, options: &RunOptions) -> Result<Box<dyn Dispatch
     })
 }
 
-/// A directory with a checkpoint holds a run to resume; one without (a run
-/// killed before its first iteration finished) is started afresh.
-fn check_fresh(dir: &Path) -> Result<(), RunError> {
-    if dir.join("checkpoint.bin").exists() {
-        return Err(RunError::Exists(dir.display().to_string()));
-    }
-    Ok(())
-}
-
 /// Starts a new run of `file` in `dir` with the transport of `options`.
+///
+/// `dir` is created if needed and locked for the life of the run. A
+/// directory that already holds run output (`config.toml`, the tables,
+/// `checkpoint.bin`, `summary.json`, `plots/`) is refused unless
+/// `options.overwrite`, which removes that output first.
 ///
 /// # Errors
 /// Any [`RunError`]; nothing is written for an invalid experiment.
 pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
     let exp = file.resolve()?;
     // Before any worker is started for it.
-    check_fresh(dir)?;
+    let lock = rundir::claim_fresh(dir, options.overwrite)?;
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
-    start_with(exp, dir, options, dispatch.as_mut())
+    start_locked(exp, dir, options, dispatch.as_mut(), lock)
 }
 
-/// Starts a new run with a given dispatcher.
+/// Starts a new run with a given dispatcher; the directory is treated as
+/// in [`start`].
 ///
 /// # Errors
 /// Any [`RunError`].
@@ -207,20 +242,40 @@ pub fn start_with(
     options: RunOptions,
     dispatch: &mut dyn Dispatch,
 ) -> Result<Summary, RunError> {
-    check_fresh(dir)?;
-    std::fs::create_dir_all(dir).map_err(io_error(dir))?;
+    let lock = rundir::claim_fresh(dir, options.overwrite)?;
+    start_locked(exp, dir, options, dispatch, lock)
+}
+
+fn start_locked(
+    exp: Experiment,
+    dir: &Path,
+    options: RunOptions,
+    dispatch: &mut dyn Dispatch,
+    lock: rundir::RunLock,
+) -> Result<Summary, RunError> {
     output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
     let outputs = output::Outputs::create(dir, exp.context_dim())?;
-    let mut run = Run { exp, dir: dir.to_owned(), trials, outputs, dispatch, options, elapsed_before: 0.0 };
+    let mut run = Run {
+        exp,
+        dir: dir.to_owned(),
+        trials,
+        outputs,
+        dispatch,
+        options,
+        elapsed_before: 0.0,
+        _lock: lock,
+    };
     run.go()
 }
 
-/// Continues the run in `dir` from its last checkpoint.
+/// Continues the run in `dir` from its last checkpoint, holding the
+/// directory's lock while it runs.
 ///
 /// # Errors
 /// Any [`RunError`].
 pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+    let lock = rundir::claim_existing(dir)?;
     let config = dir.join("config.toml");
     let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
     let file = ExperimentFile::from_toml(&text)?;
@@ -236,6 +291,7 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
+        _lock: lock,
     };
     run.go()
 }
