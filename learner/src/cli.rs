@@ -57,9 +57,17 @@ enum Command {
     },
     /// Continue an interrupted run from its last checkpoint; the result is
     /// bit-identical to an uninterrupted run.
+    ///
+    /// config.toml must still hold the experiment the run started with;
+    /// only the number of iterations can change, with --iterations.
     Resume {
         /// The run directory.
         dir: PathBuf,
+        /// Set the number of iterations: more extends a finished or
+        /// interrupted run (bit-identically to a run started with that many),
+        /// fewer ends it sooner; recorded in config.toml.
+        #[arg(long)]
+        iterations: Option<u32>,
         #[command(flatten)]
         exec: ExecArgs,
     },
@@ -256,7 +264,7 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("run of {}", experiment.display()))?;
             print_summary(&dir, &summary);
         }
-        Command::Resume { dir, exec } => {
+        Command::Resume { dir, iterations, exec } => {
             let config = dir.join("config.toml");
             let text = std::fs::read_to_string(&config).with_context(|| {
                 format!("cannot read {}; is {} a run directory?", config.display(), dir.display())
@@ -264,8 +272,8 @@ fn run(cli: Cli) -> Result<()> {
             let file =
                 ExperimentFile::from_toml(&text).with_context(|| format!("in {}", config.display()))?;
             let options = exec.options(&dir, &file.task.id)?;
-            let summary =
-                run::resume(&dir, options).with_context(|| format!("resume of {}", dir.display()))?;
+            let summary = run::resume_to(&dir, iterations, options)
+                .with_context(|| format!("resume of {}", dir.display()))?;
             print_summary(&dir, &summary);
         }
         #[cfg(feature = "shm")]

@@ -351,3 +351,220 @@ fn a_directory_holding_run_output_is_reused_only_with_overwrite() {
     let err = run::start(&file, &not_dir, RunOptions::default()).unwrap_err().to_string();
     assert!(err.contains("is not a directory"), "{err}");
 }
+
+/// A small toy run of `iterations` stopped after `stop_after` of them.
+fn partial(name: &str, iterations: u32, stop_after: u32) -> (PathBuf, ExperimentFile) {
+    let mut file = small_toy();
+    file.iterations = iterations;
+    let dir = scratch(name);
+    run::start(&file, &dir, RunOptions { stop_after: Some(stop_after), ..RunOptions::default() }).unwrap();
+    (dir, file)
+}
+
+/// Flips, appends or cuts bytes: a small seeded generator.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+}
+
+#[test]
+fn a_damaged_checkpoint_is_refused_naming_the_file() {
+    let (dir, file) = partial("damaged", 8, 3);
+    let path = dir.join("checkpoint.bin");
+    let good = std::fs::read(&path).unwrap();
+    let metrics = std::fs::read(dir.join("metrics.csv")).unwrap();
+    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+    let mut damaged: Vec<Vec<u8>> = Vec::new();
+    // 300 random corruptions of 1 to 8 bytes each.
+    for _ in 0..300 {
+        let mut bytes = good.clone();
+        for _ in 0..1 + rng.below(8) {
+            let at = rng.below(bytes.len());
+            bytes[at] ^= 1 + rng.below(255) as u8;
+        }
+        damaged.push(bytes);
+    }
+    for extra in [1, 8, 1000] {
+        let mut bytes = good.clone();
+        bytes.extend((0..extra).map(|i| i as u8));
+        damaged.push(bytes);
+    }
+    for keep in [0, 1, 8, 12, good.len() / 2, good.len() - 32, good.len() - 1] {
+        damaged.push(good[..keep].to_vec());
+    }
+    for bytes in &damaged {
+        if *bytes == good {
+            continue;
+        }
+        std::fs::write(&path, bytes).unwrap();
+        let err = run::resume(&dir, RunOptions::default()).expect_err("a damaged checkpoint was resumed");
+        let msg = err.to_string();
+        assert!(msg.contains("checkpoint.bin"), "{msg}");
+        assert!(!dir.join("summary.json").exists());
+        assert_eq!(std::fs::read(dir.join("metrics.csv")).unwrap(), metrics, "{msg}");
+    }
+    // A checkpoint of the previous format is refused as such.
+    std::fs::write(&path, [&[1u8][..], &good[12..]].concat()).unwrap();
+    let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+    assert!(msg.contains("checkpoint.bin has format 1, this curio reads format 2"), "{msg}");
+    // The same through the command line: no exit 0.
+    let mut bytes = good.clone();
+    bytes[good.len() / 3] ^= 0x40;
+    std::fs::write(&path, &bytes).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["resume", dir.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("checkpoint.bin is damaged (checksum mismatch"), "{err}");
+    // The intact checkpoint still continues to the uninterrupted digest.
+    std::fs::write(&path, &good).unwrap();
+    let resumed = run::resume(&dir, RunOptions::default()).unwrap();
+    let whole = run::start(&file, &scratch("damaged-whole"), RunOptions::default()).unwrap();
+    assert_eq!(resumed.policy_digest, whole.policy_digest);
+}
+
+#[test]
+fn resume_refuses_missing_truncated_or_edited_tables_and_writes_nothing() {
+    let (dir, file) = partial("tables", 8, 3);
+    let metrics = dir.join("metrics.csv");
+    let contexts = dir.join("contexts.csv");
+    let (m, c) = (std::fs::read(&metrics).unwrap(), std::fs::read(&contexts).unwrap());
+    let cases: [(&Path, Vec<u8>, &str); 4] = [
+        (
+            &metrics,
+            m[..m.len() - 1].to_vec(),
+            &format!("has {} bytes; the checkpoint expects at least {}", m.len() - 1, m.len()),
+        ),
+        (&contexts, c[..10].to_vec(), &format!("has 10 bytes; the checkpoint expects at least {}", c.len())),
+        (&metrics, [&m[..40], b"9", &m[41..]].concat(), &format!("differs in its first {} bytes", m.len())),
+        (&contexts, Vec::new(), "has 0 bytes"),
+    ];
+    for (path, bytes, expected) in &cases {
+        std::fs::write(path, bytes).unwrap();
+        let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+        assert!(msg.contains(&path.display().to_string()) && msg.contains(expected), "{msg}");
+        assert_eq!(&std::fs::read(path).unwrap(), bytes, "resume wrote into {}", path.display());
+        std::fs::write(&metrics, &m).unwrap();
+        std::fs::write(&contexts, &c).unwrap();
+    }
+    for path in [&metrics, &contexts] {
+        std::fs::remove_file(path).unwrap();
+        let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+        assert!(
+            msg.contains(&path.display().to_string()) && msg.contains("is missing; the checkpoint expects"),
+            "{msg}"
+        );
+        assert!(!path.exists(), "resume created {}", path.display());
+        std::fs::write(&metrics, &m).unwrap();
+        std::fs::write(&contexts, &c).unwrap();
+    }
+    let resumed = run::resume(&dir, RunOptions::default()).unwrap();
+    let whole = scratch("tables-whole");
+    assert_eq!(
+        resumed.policy_digest,
+        run::start(&file, &whole, RunOptions::default()).unwrap().policy_digest
+    );
+    assert_eq!(std::fs::read(&contexts).unwrap(), std::fs::read(whole.join("contexts.csv")).unwrap());
+}
+
+#[test]
+fn resume_refuses_an_edited_config_naming_each_changed_key() {
+    let (dir, file) = partial("edited", 8, 3);
+    let config = dir.join("config.toml");
+    let original = std::fs::read_to_string(&config).unwrap();
+    let edits: Vec<(Box<dyn Fn(&mut ExperimentFile)>, &[&str])> = vec![
+        (Box::new(|f| f.task.id = "reaching".into()), &["task.id changed from \"toy\" to \"reaching\""]),
+        (Box::new(|f| f.seed = 7), &["seed changed from 1 to 7"]),
+        (Box::new(|f| f.episodes = 30), &["episodes changed from 20 to 30"]),
+        (Box::new(|f| f.trials = 2), &["trials changed from 3 to 2"]),
+        (
+            Box::new(|f| f.training_set.max_samples = 100),
+            &["training_set.max_samples changed from 200 to 100"],
+        ),
+        (Box::new(|f| f.evaluation.contexts += 1), &["evaluation.contexts changed"]),
+        (Box::new(|f| f.policy.epsilon = 0.5), &["policy.epsilon changed from 1.0 to 0.5"]),
+        (
+            Box::new(|f| {
+                f.seed = 2;
+                f.episodes = 10;
+            }),
+            &["seed changed from 1 to 2", "episodes changed from 20 to 10"],
+        ),
+        (Box::new(|f| f.iterations = 20), &["iterations changed from 8 to 20", "--iterations N"]),
+    ];
+    for (edit, expected) in &edits {
+        let mut edited = ExperimentFile::from_toml(&original).unwrap();
+        edit(&mut edited);
+        std::fs::write(&config, edited.to_toml()).unwrap();
+        let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+        for e in *expected {
+            assert!(msg.contains("config.toml differs") && msg.contains(e), "{e}: {msg}");
+        }
+    }
+    // The model, as a raw edit of the file.
+    std::fs::write(&config, original.replace("model = \"linear-gaussian\"", "model = \"gmm\"")).unwrap();
+    let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+    assert!(msg.contains("policy.model changed from \"linear-gaussian\" to \"gmm\""), "{msg}");
+    // A new name is only a label: the run continues to the same digest.
+    let mut renamed = ExperimentFile::from_toml(&original).unwrap();
+    renamed.name = "renamed".into();
+    std::fs::write(&config, renamed.to_toml()).unwrap();
+    let resumed = run::resume(&dir, RunOptions::default()).unwrap();
+    let whole = run::start(&file, &scratch("edited-whole"), RunOptions::default()).unwrap();
+    assert_eq!(resumed.policy_digest, whole.policy_digest);
+}
+
+#[test]
+fn resume_with_more_iterations_extends_a_run_bit_for_bit() {
+    let mut file = small_toy();
+    let reference_dir = scratch("extend-whole");
+    let reference = run::start(&file, &reference_dir, RunOptions::default()).unwrap();
+    // A finished run of fewer iterations, extended.
+    file.iterations = 5;
+    let finished = scratch("extend-finished");
+    run::start(&file, &finished, RunOptions::default()).unwrap();
+    let msg = run::resume_to(&finished, Some(4), RunOptions::default()).unwrap_err().to_string();
+    assert!(msg.contains("--iterations 4 is less than the 5 iterations"), "{msg}");
+    let extended =
+        run::resume_to(&finished, Some(12), RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
+    assert_eq!(extended.policy_digest, reference.policy_digest);
+    assert_eq!(metrics_without_time(&finished), metrics_without_time(&reference_dir));
+    assert_eq!(
+        std::fs::read(finished.join("contexts.csv")).unwrap(),
+        std::fs::read(reference_dir.join("contexts.csv")).unwrap()
+    );
+    let config =
+        ExperimentFile::from_toml(&std::fs::read_to_string(finished.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(config.iterations, 12);
+    // Recorded in the checkpoint too: a plain resume now agrees.
+    run::resume(&finished, RunOptions::default()).unwrap();
+    // An interrupted extension: summary.json goes, the extension is kept.
+    let (interrupted, _) = partial("extend-interrupted", 5, 5);
+    assert!(interrupted.join("summary.json").exists());
+    let partial_run =
+        run::resume_to(&interrupted, Some(12), RunOptions { stop_after: Some(3), ..RunOptions::default() })
+            .unwrap();
+    assert_ne!(partial_run.policy_digest, reference.policy_digest);
+    assert!(!interrupted.join("summary.json").exists(), "a stale summary was left");
+    let done = run::resume(&interrupted, RunOptions::default()).unwrap();
+    assert_eq!(done.policy_digest, reference.policy_digest);
+    // And on the command line.
+    let cli = scratch("extend-cli");
+    run::start(&file, &cli, RunOptions::default()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["resume", cli.to_str().unwrap(), "--iterations", "12", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(metrics_without_time(&cli), metrics_without_time(&reference_dir));
+}

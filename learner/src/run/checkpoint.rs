@@ -1,27 +1,51 @@
 //! Checkpoints: everything needed to continue a run bit for bit.
+//!
+//! `checkpoint.bin` is the magic `CURIO-CK`, the format [`VERSION`] (u32
+//! LE), a bincode payload and the SHA-256 of everything before it. A file
+//! whose digest does not match (a flipped byte, a truncation, appended
+//! bytes) or whose payload does not fill it exactly is refused, naming the
+//! file. Besides the trials' states, the payload holds the experiment file
+//! the run continues (so `resume` can refuse an edited `config.toml`) and
+//! the length and SHA-256 of both tables when it was taken (so `resume`
+//! can refuse a truncated or edited table instead of extending it).
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use super::trial::TrialState;
 use super::{RunError, io_error, output::write_atomic};
 
 /// Format version of `checkpoint.bin`.
-pub(crate) const VERSION: u32 = 1;
+pub(crate) const VERSION: u32 = 2;
+
+/// The first bytes of `checkpoint.bin` (format 2 on).
+const MAGIC: &[u8; 8] = b"CURIO-CK";
 
 /// Largest checkpoint read back (a training set of a million samples fits).
 const MAX_BYTES: usize = 1 << 30;
 
+/// Length and SHA-256 of the first `len` bytes of a table.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub(crate) struct TableMark {
+    /// Bytes.
+    pub len: u64,
+    /// SHA-256 of those bytes.
+    pub sha256: [u8; 32],
+}
+
 /// A checkpoint as stored.
 #[derive(Debug, Serialize, Deserialize)]
 pub(crate) struct Checkpoint {
-    pub version: u32,
+    /// The experiment file the run continues, as TOML with every default
+    /// written out (what `config.toml` must hold).
+    pub config: String,
     pub trials: Vec<TrialState>,
-    /// Length of `metrics.csv` when the checkpoint was taken.
-    pub metrics_len: u64,
-    /// Length of `contexts.csv`.
-    pub contexts_len: u64,
+    /// `metrics.csv` when the checkpoint was taken.
+    pub metrics: TableMark,
+    /// `contexts.csv`.
+    pub contexts: TableMark,
     /// Wall time so far.
     pub elapsed_s: f64,
 }
@@ -35,17 +59,23 @@ pub enum CheckpointError {
         "{0} has no checkpoint.bin: the run never finished an iteration; start it again with `curio run --out {0} --overwrite`"
     )]
     Missing(String),
-    /// It does not decode.
-    #[error("checkpoint.bin in {dir} is unreadable ({reason}); it was written by another version or damaged")]
+    /// It is damaged.
+    #[error(
+        "{path} is damaged ({reason}); restore it from a copy or start the run again with `curio run --overwrite`"
+    )]
     Corrupt {
-        /// Directory.
-        dir: String,
-        /// Decoder message.
+        /// The file.
+        path: String,
+        /// What is wrong.
         reason: String,
     },
     /// Another format version.
-    #[error("checkpoint.bin has format {found}, this curio reads {expected}")]
+    #[error(
+        "{path} has format {found}, this curio reads format {expected}; continue the run with the curio that started it, or start it again with `curio run --overwrite`"
+    )]
     Version {
+        /// The file.
+        path: String,
         /// Found.
         found: u32,
         /// Expected.
@@ -53,10 +83,67 @@ pub enum CheckpointError {
     },
 }
 
-pub(crate) fn write(dir: &Path, ck: &Checkpoint) -> Result<(), RunError> {
-    let bytes =
+/// The bytes of `checkpoint.bin` for `ck`.
+pub(crate) fn encode(ck: &Checkpoint) -> Vec<u8> {
+    let payload =
         bincode::serde::encode_to_vec(ck, bincode::config::standard()).expect("checkpoints serialise");
-    write_atomic(&dir.join("checkpoint.bin"), &bytes)
+    let mut bytes = Vec::with_capacity(MAGIC.len() + 4 + payload.len() + 32);
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&VERSION.to_le_bytes());
+    bytes.extend_from_slice(&payload);
+    let digest = Sha256::digest(&bytes);
+    bytes.extend_from_slice(&digest);
+    bytes
+}
+
+/// Reads back what [`encode`] wrote; `path` names the file in errors.
+pub(crate) fn decode(bytes: &[u8], path: &Path) -> Result<Checkpoint, CheckpointError> {
+    let corrupt = |reason: &str| CheckpointError::Corrupt {
+        path: path.display().to_string(),
+        reason: reason.to_owned(),
+    };
+    if bytes.len() > MAX_BYTES {
+        return Err(corrupt("larger than 1 GiB"));
+    }
+    if !bytes.starts_with(MAGIC) {
+        // Format 1 had no magic: it began with its version as a bincode
+        // varint, a single byte.
+        if bytes.first() == Some(&1) {
+            return Err(CheckpointError::Version {
+                path: path.display().to_string(),
+                found: 1,
+                expected: VERSION,
+            });
+        }
+        return Err(corrupt("not a curio checkpoint"));
+    }
+    let header = MAGIC.len() + 4;
+    if bytes.len() < header + 32 {
+        return Err(corrupt("truncated"));
+    }
+    let (body, digest) = bytes.split_at(bytes.len() - 32);
+    if Sha256::digest(body).as_slice() != digest {
+        return Err(corrupt("checksum mismatch: bytes were changed, cut off or appended"));
+    }
+    let version = u32::from_le_bytes(body[MAGIC.len()..header].try_into().expect("four bytes"));
+    if version != VERSION {
+        return Err(CheckpointError::Version {
+            path: path.display().to_string(),
+            found: version,
+            expected: VERSION,
+        });
+    }
+    let config = bincode::config::standard().with_limit::<MAX_BYTES>();
+    let (ck, used): (Checkpoint, usize) =
+        bincode::serde::decode_from_slice(&body[header..], config).map_err(|e| corrupt(&e.to_string()))?;
+    if used != body.len() - header {
+        return Err(corrupt("trailing bytes after the checkpoint"));
+    }
+    Ok(ck)
+}
+
+pub(crate) fn write(dir: &Path, ck: &Checkpoint) -> Result<(), RunError> {
+    write_atomic(&dir.join("checkpoint.bin"), &encode(ck))
 }
 
 pub(crate) fn read(dir: &Path) -> Result<Checkpoint, RunError> {
@@ -65,18 +152,5 @@ pub(crate) fn read(dir: &Path) -> Result<Checkpoint, RunError> {
         return Err(CheckpointError::Missing(dir.display().to_string()).into());
     }
     let bytes = std::fs::read(&path).map_err(io_error(&path))?;
-    if bytes.len() > MAX_BYTES {
-        return Err(CheckpointError::Corrupt {
-            dir: dir.display().to_string(),
-            reason: "larger than 1 GiB".into(),
-        }
-        .into());
-    }
-    let config = bincode::config::standard().with_limit::<MAX_BYTES>();
-    let (ck, _): (Checkpoint, usize) = bincode::serde::decode_from_slice(&bytes, config)
-        .map_err(|e| CheckpointError::Corrupt { dir: dir.display().to_string(), reason: e.to_string() })?;
-    if ck.version != VERSION {
-        return Err(CheckpointError::Version { found: ck.version, expected: VERSION }.into());
-    }
-    Ok(ck)
+    Ok(decode(&bytes, &path)?)
 }

@@ -87,6 +87,37 @@ pub enum RunError {
     /// The output path is not a directory.
     #[error("{0} exists and is not a directory; choose another --out")]
     NotADirectory(String),
+    /// A table does not match the checkpoint.
+    #[error(
+        "{path} {problem}: it was truncated, replaced or edited; restore it, or start the run again with `curio run --overwrite`"
+    )]
+    Table {
+        /// The table.
+        path: PathBuf,
+        /// What does not match.
+        problem: String,
+    },
+    /// `config.toml` is not the experiment the checkpoint continues.
+    #[error(
+        "{path} differs from the experiment this run's checkpoint continues: {}; restore it (a run continues only with the experiment it started with; only its number of iterations can change, with `curio resume DIR --iterations N`) or start a new run",
+        changes.join("; ")
+    )]
+    ConfigChanged {
+        /// `config.toml`.
+        path: PathBuf,
+        /// Each changed key, with its old and new value.
+        changes: Vec<String>,
+    },
+    /// `--iterations` asks for fewer iterations than the run has done.
+    #[error(
+        "--iterations {asked} is less than the {done} iterations this run has done; pass at least {done}"
+    )]
+    Iterations {
+        /// Iterations done.
+        done: u32,
+        /// Asked for.
+        asked: u32,
+    },
     /// The directory to resume holds no run.
     #[error("{0} is not a run directory (it has no config.toml)")]
     NotARun(String),
@@ -273,16 +304,67 @@ fn start_locked(
 /// directory's lock while it runs.
 ///
 /// # Errors
-/// Any [`RunError`].
+/// Any [`RunError`]; [`RunError::ConfigChanged`] if `config.toml` was
+/// edited since the run started.
 pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+    resume_to(dir, None, options)
+}
+
+/// [`resume`], and with `iterations` set the run's number of iterations
+/// first: more extends a finished or interrupted run, bit-identically to a
+/// run started with that many; fewer (but at least those done) ends it
+/// sooner. The new number is recorded in `config.toml` and the checkpoint.
+///
+/// The experiment `config.toml` holds must be the one the checkpoint
+/// continues, key for key; only `name` (a label for plots) may differ, and
+/// `iterations` only through this argument.
+///
+/// # Errors
+/// Any [`RunError`].
+pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Result<Summary, RunError> {
     let lock = rundir::claim_existing(dir)?;
     let config = dir.join("config.toml");
     let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
-    let file = ExperimentFile::from_toml(&text)?;
+    let written = ExperimentFile::from_toml(&text)?;
+    let mut ck = checkpoint::read(dir)?;
+    let ran = ExperimentFile::from_toml(&ck.config).map_err(|e| CheckpointError::Corrupt {
+        path: dir.join("checkpoint.bin").display().to_string(),
+        reason: format!("its experiment does not parse: {e}"),
+    })?;
+    let mut compared = written.clone();
+    if iterations.is_some() {
+        compared.iterations = ran.iterations;
+    }
+    let changes = config_changes(&ran, &compared);
+    if !changes.is_empty() {
+        return Err(RunError::ConfigChanged { path: config, changes });
+    }
+    let mut file = ran;
+    file.name = written.name.clone();
+    let done = ck.trials.iter().map(|t| t.next_iteration).max().unwrap_or(0);
+    if let Some(n) = iterations {
+        if n < done {
+            return Err(RunError::Iterations { done, asked: n });
+        }
+        file.iterations = n;
+    }
     let exp = file.resolve()?;
-    let ck = checkpoint::read(dir)?;
+    if file.iterations > done {
+        // The run is not finished (any more): a summary would be stale.
+        let summary = dir.join("summary.json");
+        if summary.exists() {
+            std::fs::remove_file(&summary).map_err(io_error(&summary))?;
+        }
+    }
+    if file != written {
+        output::write_atomic(&config, file.to_toml().as_bytes())?;
+    }
+    if file.to_toml() != ck.config {
+        ck.config = file.to_toml();
+        checkpoint::write(dir, &ck)?;
+    }
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
-    let outputs = output::Outputs::reopen(dir, ck.metrics_len, ck.contexts_len)?;
+    let outputs = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -294,6 +376,38 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
         _lock: lock,
     };
     run.go()
+}
+
+/// Every key whose value differs between `old` and `new` (but `name`), as
+/// "key changed from A to B".
+fn config_changes(old: &ExperimentFile, new: &ExperimentFile) -> Vec<String> {
+    fn walk(prefix: &str, old: &toml::Value, new: &toml::Value, out: &mut Vec<String>) {
+        match (old, new) {
+            (toml::Value::Table(a), toml::Value::Table(b)) => {
+                let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for key in keys {
+                    let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                    if path == "name" {
+                        continue;
+                    }
+                    match (a.get(key), b.get(key)) {
+                        (Some(x), Some(y)) => walk(&path, x, y, out),
+                        (Some(x), None) => out.push(format!("{path} = {x} was removed")),
+                        (None, Some(y)) => out.push(format!("{path} = {y} was added")),
+                        (None, None) => {}
+                    }
+                }
+            }
+            (a, b) if a != b => out.push(format!("{prefix} changed from {a} to {b}")),
+            _ => {}
+        }
+    }
+    let value = |f: &ExperimentFile| toml::Value::try_from(f).expect("an experiment always serialises");
+    let mut out = Vec::new();
+    walk("", &value(old), &value(new), &mut out);
+    out
 }
 
 impl Run<'_> {
@@ -338,14 +452,14 @@ impl Run<'_> {
                     tracing::warn!(trial = t.trial, iteration, episode, "episode excluded: {reason}");
                 }
             }
-            let (metrics_len, contexts_len) = self.outputs.sync()?;
+            let (metrics, contexts) = self.outputs.sync()?;
             checkpoint::write(
                 &self.dir,
                 &checkpoint::Checkpoint {
-                    version: checkpoint::VERSION,
+                    config: self.exp.file.to_toml(),
                     trials: self.trials.clone(),
-                    metrics_len,
-                    contexts_len,
+                    metrics,
+                    contexts,
                     elapsed_s: wall_s,
                 },
             )?;

@@ -1,12 +1,13 @@
 //! The run directory's tables and summary.
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Seek, Write};
+use std::io::{BufWriter, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
+use super::checkpoint::TableMark;
 use super::trial::{IterationReport, TrialState};
 use super::{RunError, io_error};
 
@@ -35,57 +36,104 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
     Ok(())
 }
 
+/// One table, appended to after every iteration; every byte written also
+/// goes into a running SHA-256, so a checkpoint can record what the file
+/// must start with.
+#[derive(Debug)]
+struct Table {
+    path: PathBuf,
+    file: BufWriter<File>,
+    hash: Sha256,
+}
+
+impl Table {
+    fn create(path: PathBuf) -> Result<Self, RunError> {
+        let file = File::create(&path).map_err(io_error(&path))?;
+        Ok(Self { file: BufWriter::new(file), path, hash: Sha256::new() })
+    }
+
+    /// Reopens a table a checkpoint recorded as `mark`, dropping rows
+    /// written after it (a crash between the tables and the checkpoint:
+    /// they are recomputed bit for bit). A table that is missing, shorter
+    /// than `mark` or whose first `mark.len` bytes differ is refused: it is
+    /// never padded or repaired.
+    fn reopen(path: PathBuf, mark: &TableMark) -> Result<Self, RunError> {
+        let mut f = OpenOptions::new().read(true).write(true).open(&path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                RunError::Table {
+                    path: path.clone(),
+                    problem: format!("is missing; the checkpoint expects {} bytes", mark.len),
+                }
+            } else {
+                RunError::Io { path: path.clone(), error: e }
+            }
+        })?;
+        let len = f.metadata().map_err(io_error(&path))?.len();
+        if len < mark.len {
+            return Err(RunError::Table {
+                path,
+                problem: format!("has {len} bytes; the checkpoint expects at least {}", mark.len),
+            });
+        }
+        let mut hash = Sha256::new();
+        let mut prefix = (&mut f).take(mark.len);
+        let mut buf = vec![0; 1 << 16];
+        loop {
+            let n = prefix.read(&mut buf).map_err(io_error(&path))?;
+            if n == 0 {
+                break;
+            }
+            hash.update(&buf[..n]);
+        }
+        if hash.clone().finalize().as_slice() != mark.sha256 {
+            return Err(RunError::Table {
+                path,
+                problem: format!("differs in its first {} bytes from what the run wrote", mark.len),
+            });
+        }
+        if len > mark.len {
+            f.set_len(mark.len).map_err(io_error(&path))?;
+        }
+        f.seek(std::io::SeekFrom::Start(mark.len)).map_err(io_error(&path))?;
+        Ok(Self { file: BufWriter::new(f), path, hash })
+    }
+
+    fn write(&mut self, text: &str) -> Result<(), RunError> {
+        self.hash.update(text.as_bytes());
+        self.file.write_all(text.as_bytes()).map_err(io_error(&self.path))
+    }
+
+    fn sync(&mut self) -> Result<TableMark, RunError> {
+        self.file.flush().map_err(io_error(&self.path))?;
+        self.file.get_ref().sync_data().map_err(io_error(&self.path))?;
+        let len = self.file.get_ref().metadata().map_err(io_error(&self.path))?.len();
+        Ok(TableMark { len, sha256: self.hash.clone().finalize().into() })
+    }
+}
+
 /// `metrics.csv` and `contexts.csv`, appended to after every iteration.
 #[derive(Debug)]
 pub(crate) struct Outputs {
-    metrics_path: PathBuf,
-    contexts_path: PathBuf,
-    metrics: BufWriter<File>,
-    contexts: BufWriter<File>,
-}
-
-fn open_append(path: &Path, keep: Option<u64>) -> Result<File, RunError> {
-    let mut f = OpenOptions::new()
-        .create(true)
-        .append(keep.is_some())
-        .write(true)
-        .truncate(keep.is_none())
-        .open(path)
-        .map_err(io_error(path))?;
-    if let Some(len) = keep {
-        // Drop rows written after the checkpoint (a crash between the tables
-        // and the checkpoint): they are recomputed bit for bit.
-        f.set_len(len).map_err(io_error(path))?;
-        f.seek(std::io::SeekFrom::End(0)).map_err(io_error(path))?;
-    }
-    Ok(f)
+    metrics: Table,
+    contexts: Table,
 }
 
 impl Outputs {
     pub(crate) fn create(dir: &Path, context_dim: usize) -> Result<Self, RunError> {
-        let metrics_path = dir.join("metrics.csv");
-        let contexts_path = dir.join("contexts.csv");
         let mut out = Self {
-            metrics: BufWriter::new(open_append(&metrics_path, None)?),
-            contexts: BufWriter::new(open_append(&contexts_path, None)?),
-            metrics_path,
-            contexts_path,
+            metrics: Table::create(dir.join("metrics.csv"))?,
+            contexts: Table::create(dir.join("contexts.csv"))?,
         };
-        writeln!(out.metrics, "{METRICS_HEADER}").map_err(io_error(&out.metrics_path))?;
+        out.metrics.write(&format!("{METRICS_HEADER}\n"))?;
         let columns: Vec<String> = (0..context_dim).map(|j| format!("context_{j}")).collect();
-        writeln!(out.contexts, "trial,iteration,episode,{},reward", columns.join(","))
-            .map_err(io_error(&out.contexts_path))?;
+        out.contexts.write(&format!("trial,iteration,episode,{},reward\n", columns.join(",")))?;
         Ok(out)
     }
 
-    pub(crate) fn reopen(dir: &Path, metrics_len: u64, contexts_len: u64) -> Result<Self, RunError> {
-        let metrics_path = dir.join("metrics.csv");
-        let contexts_path = dir.join("contexts.csv");
+    pub(crate) fn reopen(dir: &Path, metrics: &TableMark, contexts: &TableMark) -> Result<Self, RunError> {
         Ok(Self {
-            metrics: BufWriter::new(open_append(&metrics_path, Some(metrics_len))?),
-            contexts: BufWriter::new(open_append(&contexts_path, Some(contexts_len))?),
-            metrics_path,
-            contexts_path,
+            metrics: Table::reopen(dir.join("metrics.csv"), metrics)?,
+            contexts: Table::reopen(dir.join("contexts.csv"), contexts)?,
         })
     }
 
@@ -96,33 +144,21 @@ impl Outputs {
         r: &IterationReport,
         wall_s: f64,
     ) -> Result<(), RunError> {
-        writeln!(
-            self.metrics,
-            "{trial},{},{episodes},{},{},{},{},{},{},{wall_s:.3}",
+        self.metrics.write(&format!(
+            "{trial},{},{episodes},{},{},{},{},{},{},{wall_s:.3}\n",
             r.iteration, r.train_reward_mean, r.eval_reward_mean, r.eval_reward_std, r.eta, r.kl, r.samples
-        )
-        .map_err(io_error(&self.metrics_path))?;
+        ))?;
+        let mut rows = String::new();
         for (episode, context, reward) in &r.contexts {
             let c: Vec<String> = context.iter().map(f64::to_string).collect();
-            writeln!(self.contexts, "{trial},{},{episode},{},{reward}", r.iteration, c.join(","))
-                .map_err(io_error(&self.contexts_path))?;
+            rows.push_str(&format!("{trial},{},{episode},{},{reward}\n", r.iteration, c.join(",")));
         }
-        Ok(())
+        self.contexts.write(&rows)
     }
 
-    /// Flushes and fsyncs both tables; returns their lengths.
-    pub(crate) fn sync(&mut self) -> Result<(u64, u64), RunError> {
-        let mut lens = [0; 2];
-        for (k, (w, p)) in
-            [(&mut self.metrics, &self.metrics_path), (&mut self.contexts, &self.contexts_path)]
-                .into_iter()
-                .enumerate()
-        {
-            w.flush().map_err(io_error(p))?;
-            w.get_ref().sync_data().map_err(io_error(p))?;
-            lens[k] = w.get_ref().metadata().map_err(io_error(p))?.len();
-        }
-        Ok((lens[0], lens[1]))
+    /// Flushes and fsyncs both tables; returns their marks.
+    pub(crate) fn sync(&mut self) -> Result<(TableMark, TableMark), RunError> {
+        Ok((self.metrics.sync()?, self.contexts.sync()?))
     }
 }
 
