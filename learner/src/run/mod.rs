@@ -24,6 +24,8 @@ pub mod shm;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use curio_proto::{EpisodeBatch, EpisodeResult};
@@ -154,6 +156,10 @@ pub struct RunOptions {
     /// [`start`]: replace the outputs of a run already in the directory
     /// (they are removed first) instead of refusing.
     pub overwrite: bool,
+    /// Set to stop after the current iteration (it is finished and
+    /// checkpointed, workers are told the learner is stopping); the run can
+    /// be resumed. The command line sets it on SIGINT and SIGTERM.
+    pub stop: Arc<AtomicBool>,
 }
 
 impl Default for RunOptions {
@@ -164,19 +170,44 @@ impl Default for RunOptions {
             progress: false,
             stop_after: None,
             overwrite: false,
+            stop: Arc::new(AtomicBool::new(false)),
         }
     }
 }
 
+/// The message of a caught panic.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".to_owned())
+}
+
+/// Runs `f(position, trial)` for one trial, turning a panic into
+/// [`TrialError::Panicked`] naming the trial and iteration.
+fn guarded<T>(
+    f: &(impl Fn(usize, &mut TrialState) -> Result<T, TrialError> + Sync),
+    i: usize,
+    t: &mut TrialState,
+) -> Result<T, TrialError> {
+    let (trial, iteration) = (t.trial, t.next_iteration);
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(i, t))).unwrap_or_else(|payload| {
+        Err(TrialError::Panicked { trial, iteration, message: panic_message(&*payload) })
+    })
+}
+
 /// Runs `f(position, trial)` over the trials on up to `threads` threads,
-/// keeping their order.
+/// keeping their order. A trial whose step panics gives
+/// [`TrialError::Panicked`] (the run stops with it; the trial's state is
+/// not checkpointed).
 fn for_trials<T: Send>(
     trials: &mut [TrialState],
     threads: usize,
-    f: impl Fn(usize, &mut TrialState) -> T + Sync,
-) -> Vec<T> {
+    f: impl Fn(usize, &mut TrialState) -> Result<T, TrialError> + Sync,
+) -> Vec<Result<T, TrialError>> {
     if threads <= 1 || trials.len() <= 1 {
-        return trials.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect();
+        return trials.iter_mut().enumerate().map(|(i, t)| guarded(&f, i, t)).collect();
     }
     let chunk = trials.len().div_ceil(threads);
     std::thread::scope(|scope| {
@@ -186,11 +217,14 @@ fn for_trials<T: Send>(
             .map(|(c, part)| {
                 let f = &f;
                 scope.spawn(move || {
-                    part.iter_mut().enumerate().map(|(i, t)| f(c * chunk + i, t)).collect::<Vec<T>>()
+                    part.iter_mut().enumerate().map(|(i, t)| guarded(f, c * chunk + i, t)).collect::<Vec<_>>()
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("a trial thread panicked")).collect()
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("`guarded` catches every panic of a trial step"))
+            .collect()
     })
 }
 
@@ -464,18 +498,57 @@ impl Run<'_> {
                 },
             )?;
             progress.update(iteration, &reports, episodes, wall_s);
+            if self.options.stop.load(Ordering::SeqCst) {
+                break;
+            }
         }
         progress.finish();
         let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
         let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
         self.dispatch.finish(done);
-        let summary = Summary::of(&self.trials, wall_s);
+        let mut summary = Summary::of(&self.trials, wall_s, done);
         if done {
             output::write_atomic(&self.dir.join("summary.json"), summary.to_json().as_bytes())?;
-            if let Err(e) = crate::plot::run_plots(&self.dir) {
-                tracing::warn!("plots not written: {e}");
+            match crate::plot::run_plots(&self.dir) {
+                Ok(()) => {
+                    summary.plots = vec!["plots/learning_curve.png".into(), "plots/contexts.png".into()]
+                }
+                Err(e) => tracing::warn!("plots not written: {e}"),
             }
         }
         Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panicking_trial_step_is_an_error_naming_the_trial_and_the_message() {
+        let exp = crate::experiment::ExperimentFile::from_toml(
+            "iterations = 1\nepisodes = 4\ntrials = 3\n[task]\nid = \"toy\"\n[policy]\nlearner = \"reps\"\nepsilon = 1.0\nfeatures = { kind = \"linear\" }\n",
+        )
+        .unwrap()
+        .resolve()
+        .unwrap();
+        for threads in [1, 3] {
+            let mut trials: Vec<TrialState> = (0..3).map(|t| TrialState::new(&exp, t).unwrap()).collect();
+            trials[1].next_iteration = 4;
+            let out = for_trials(&mut trials, threads, |i, t| {
+                if t.trial == 1 {
+                    panic!("index {} out of bounds", i + 10);
+                }
+                Ok(t.trial)
+            });
+            assert_eq!(out.len(), 3);
+            assert_eq!(out[0].as_ref().unwrap(), &0);
+            assert_eq!(out[2].as_ref().unwrap(), &2);
+            let msg = out[1].as_ref().unwrap_err().to_string();
+            assert_eq!(
+                msg, "trial 1, iteration 4: the learner panicked: index 11 out of bounds",
+                "{threads}"
+            );
+        }
     }
 }

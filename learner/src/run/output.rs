@@ -180,6 +180,16 @@ pub struct Summary {
     pub episodes_per_s: f64,
     /// Wall time of the run, across resumes.
     pub wall_s: f64,
+    /// Iterations done per trial.
+    pub iterations: u32,
+    /// Whether the run is complete (otherwise it stopped early and can be
+    /// resumed; `summary.json` is written only for a complete run).
+    #[serde(skip)]
+    pub finished: bool,
+    /// The plots written at the end (paths relative to the run directory);
+    /// empty when the run is not complete or plotting failed.
+    #[serde(skip)]
+    pub plots: Vec<String>,
 }
 
 /// The digest of a trial: its final policies (their serialised bytes) and
@@ -199,7 +209,7 @@ pub(crate) fn digest(t: &TrialState) -> String {
 }
 
 impl Summary {
-    pub(crate) fn of(trials: &[TrialState], wall_s: f64) -> Self {
+    pub(crate) fn of(trials: &[TrialState], wall_s: f64, finished: bool) -> Self {
         let finals: Vec<f64> = trials.iter().map(|t| t.last_eval_reward).collect();
         let n = finals.len() as f64;
         let mean = finals.iter().sum::<f64>() / n;
@@ -213,6 +223,9 @@ impl Summary {
             episodes,
             episodes_per_s: if wall_s > 0.0 { episodes as f64 / wall_s } else { 0.0 },
             wall_s,
+            iterations: trials.iter().map(|t| t.next_iteration).min().unwrap_or(0),
+            finished,
+            plots: Vec::new(),
         }
     }
 

@@ -67,6 +67,17 @@ pub enum TrialError {
         /// Cause.
         source: SampleError,
     },
+    /// A step of the trial panicked (a defect of curio: please report it
+    /// with the experiment file).
+    #[error("trial {trial}, iteration {iteration}: the learner panicked: {message}")]
+    Panicked {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// The panic's message.
+        message: String,
+    },
     /// The context sampler failed.
     #[error("trial {trial}, iteration {iteration}: context sampler failed: {message}")]
     Contexts {
