@@ -1,8 +1,11 @@
 //! The `curio` command line.
 
 use std::ffi::OsString;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -10,6 +13,22 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use crate::experiment::ExperimentFile;
 use crate::plot;
 use crate::run::{self, RunOptions, Summary, Transport};
+
+/// `println!` that does not panic: a closed or full stdout (`curio … |
+/// head`) loses the line, nothing else; the results are in the run
+/// directory.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        let _ = writeln!(std::io::stdout().lock(), $($arg)*);
+    }};
+}
+
+/// `eprintln!` that does not panic on a closed or full stderr.
+macro_rules! tell {
+    ($($arg:tt)*) => {{
+        let _ = writeln!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
 
 /// Contextual policy search with artificial curiosity (REPS, LocalREPS,
 /// ActiveREPS, SAGG-RIAC).
@@ -192,7 +211,7 @@ impl TransportArgs {
         settings.worker_args = self.worker_arg;
         settings.lease.lease_deadline_ms = self.lease_deadline_ms;
         if !quiet {
-            eprintln!(
+            tell!(
                 "run id {run_id}: {} worker process(es); add more with `curio-worker --shm --run {run_id} --task {task_id}`",
                 self.workers
             );
@@ -226,8 +245,46 @@ fn free_run_dir(base: &Path, stem: &str) -> PathBuf {
     (2..).map(|n| base.join(format!("{stem}-{n}"))).find(|p| !p.exists()).expect("some name is free")
 }
 
+/// Exit status after a stop by signal `n` (130 for SIGINT, 143 for
+/// SIGTERM), the shell's convention.
+fn signal_status(n: i32) -> ExitCode {
+    ExitCode::from(u8::try_from(128 + n).unwrap_or(1))
+}
+
+/// On the first SIGINT or SIGTERM, sets the run's stop flag (the current
+/// iteration finishes and is checkpointed) and says so; on a second one,
+/// exits at once with the signal's status. Returns the flag and the number
+/// of the first signal (0 while none came).
+fn stop_on_signals(dir: &Path) -> Result<(Arc<AtomicBool>, Arc<AtomicI32>)> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let stop = Arc::new(AtomicBool::new(false));
+    let first = Arc::new(AtomicI32::new(0));
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])
+        .context("cannot install the signal handler")?;
+    let (flag, which) = (Arc::clone(&stop), Arc::clone(&first));
+    let dir = dir.display().to_string();
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            for signal in signals.forever() {
+                if flag.load(Ordering::SeqCst) {
+                    tell!("second signal: stopping now; continue with `curio resume {dir}`");
+                    std::process::exit(128 + signal);
+                }
+                which.store(signal, Ordering::SeqCst);
+                flag.store(true, Ordering::SeqCst);
+                let newline = if std::io::IsTerminal::is_terminal(&std::io::stderr()) { "\n" } else { "" };
+                tell!(
+                    "{newline}stopping after this iteration; continue with `curio resume {dir}` (a second signal stops at once)"
+                );
+            }
+        })
+        .context("cannot start the signal thread")?;
+    Ok((stop, first))
+}
+
 fn print_summary(dir: &Path, s: &Summary) {
-    println!(
+    say!(
         "final eval reward {:.4} ± {:.4} over {} trial(s); {} episodes in {:.1} s ({:.0} episodes/s)",
         s.final_eval_reward_mean,
         s.final_eval_reward_std,
@@ -236,13 +293,33 @@ fn print_summary(dir: &Path, s: &Summary) {
         s.wall_s,
         s.episodes_per_s
     );
-    println!(
-        "results in {}: metrics.csv, contexts.csv, summary.json, plots/learning_curve.png, plots/contexts.png",
-        dir.display()
-    );
+    let mut files = vec!["metrics.csv", "contexts.csv", "summary.json"];
+    files.extend(s.plots.iter().map(String::as_str));
+    say!("results in {}: {}", dir.display(), files.join(", "));
 }
 
-fn run(cli: Cli) -> Result<()> {
+/// What the command line reports at the end of `run` or `resume`.
+fn finish(dir: &Path, s: &Summary, signal: &AtomicI32) -> ExitCode {
+    if s.finished {
+        print_summary(dir, s);
+        return ExitCode::SUCCESS;
+    }
+    tell!(
+        "stopped after {} iteration(s) of {} trial(s): {} episodes in {:.1} s, checkpointed in {}; continue with `curio resume {}`",
+        s.iterations,
+        s.final_eval_reward.len(),
+        s.episodes,
+        s.wall_s,
+        dir.display(),
+        dir.display()
+    );
+    match signal.load(Ordering::SeqCst) {
+        0 => ExitCode::FAILURE,
+        n => signal_status(n),
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Run { experiment, out, overwrite, seed, trials, iterations, exec } => {
             let text = std::fs::read_to_string(&experiment)
@@ -260,9 +337,11 @@ fn run(cli: Cli) -> Result<()> {
             let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
             let mut options = exec.options(&dir, &file.task.id)?;
             options.overwrite = overwrite;
+            let signal;
+            (options.stop, signal) = stop_on_signals(&dir)?;
             let summary = run::start(&file, &dir, options)
                 .with_context(|| format!("run of {}", experiment.display()))?;
-            print_summary(&dir, &summary);
+            Ok(finish(&dir, &summary, &signal))
         }
         Command::Resume { dir, iterations, exec } => {
             let config = dir.join("config.toml");
@@ -271,19 +350,21 @@ fn run(cli: Cli) -> Result<()> {
             })?;
             let file =
                 ExperimentFile::from_toml(&text).with_context(|| format!("in {}", config.display()))?;
-            let options = exec.options(&dir, &file.task.id)?;
+            let mut options = exec.options(&dir, &file.task.id)?;
+            let signal;
+            (options.stop, signal) = stop_on_signals(&dir)?;
             let summary = run::resume_to(&dir, iterations, options)
                 .with_context(|| format!("resume of {}", dir.display()))?;
-            print_summary(&dir, &summary);
+            Ok(finish(&dir, &summary, &signal))
         }
         #[cfg(feature = "shm")]
         Command::Worker(_) => unreachable!("handled in main"),
         Command::Plot { dirs, out } => {
             plot::overlay(&dirs, &out)?;
-            println!("wrote {}", out.display());
+            say!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
         }
     }
-    Ok(())
 }
 
 /// Parses the process arguments and runs `curio`.
@@ -302,9 +383,9 @@ pub fn main() -> ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            tell!("error: {e:#}");
             ExitCode::FAILURE
         }
     }

@@ -285,3 +285,126 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
     assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
 }
+
+#[test]
+fn the_first_signal_stops_after_the_iteration_and_resume_reaches_the_uninterrupted_digest() {
+    let scratch = Scratch::new("signal");
+    let (iterations, trials) = (100, 1);
+    let args = ["--iterations", "100", "--trials", "1"];
+    let expected = reference(&scratch, "toy", &args);
+    let shm_id = scratch.run_id("signal-shm");
+    let cases: [(&str, Vec<&str>, &str, i32); 2] = [
+        ("inproc", vec!["--transport", "inproc"], "INT", 130),
+        (
+            "shm",
+            vec!["--transport", "shm", "--workers", "2", "--run-id", &shm_id, "--worker-arg", SLOW],
+            "TERM",
+            143,
+        ),
+    ];
+    for (name, transport, signal, code) in cases {
+        let out = scratch.path(name);
+        let mut all = transport.clone();
+        all.extend_from_slice(&args);
+        let mut learner = learner("toy", &out, &all);
+        wait_rows(&out, 3 * trials, &mut learner);
+        learner.signal(signal);
+        learner.log.wait_for(&["stopping after this iteration; continue with `curio resume"], 1);
+        let status = learner.wait();
+        assert_eq!(status.code(), Some(code), "{name}: {}", learner.text());
+        let said = learner.log.wait_for(&["stopped after", "checkpointed", "curio resume"], 1);
+        let rows = metric_rows(&out);
+        assert!(rows < iterations * trials, "{name}: the run finished before the signal: {said:?}");
+        assert!(said[0].contains(&format!("stopped after {} iteration(s)", rows / trials)), "{said:?}");
+        assert!(!out.join("summary.json").exists());
+        // The checkpoint holds every row written: nothing is recomputed.
+        let resume_id = scratch.run_id(&format!("signal-resume-{name}"));
+        let mut resume_args = vec!["resume", out.to_str().unwrap(), "--quiet", "--run-id", &resume_id];
+        resume_args.extend_from_slice(&transport[..2]);
+        let mut resumed = Proc::start(CURIO, &resume_args);
+        resumed.success();
+        assert_same_run(&expected, &out);
+    }
+}
+
+#[test]
+fn a_second_signal_stops_the_learner_at_once() {
+    let scratch = Scratch::new("signal-twice");
+    let out = scratch.path("twice");
+    let run_id = scratch.run_id("twice");
+    // Slow iterations: 40 episodes of 50 ms on one worker thread.
+    let mut learner = learner(
+        "toy",
+        &out,
+        &[
+            "--iterations",
+            "50",
+            "--trials",
+            "2",
+            "--transport",
+            "shm",
+            "--workers",
+            "1",
+            "--run-id",
+            &run_id,
+            "--worker-arg=--sleep-us=50000",
+        ],
+    );
+    wait_rows(&out, 2, &mut learner);
+    learner.signal("INT");
+    learner.log.wait_for(&["stopping after this iteration"], 1);
+    let rows = metric_rows(&out);
+    let second = Instant::now();
+    learner.signal("INT");
+    let status = learner.wait();
+    assert_eq!(status.code(), Some(130), "{}", learner.text());
+    // Well inside the two seconds the iteration takes.
+    assert!(second.elapsed() < Duration::from_secs(1), "{:?}", second.elapsed());
+    assert_eq!(metric_rows(&out), rows, "the iteration was finished after all");
+    learner.log.wait_for(&["second signal: stopping now"], 1);
+}
+
+/// Runs `curio` with `args`, its stdout a pipe whose reading end is closed
+/// and its stderr `stderr`.
+fn closed_stdout(args: &[&str], stderr: std::process::Stdio) -> std::process::ExitStatus {
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(CURIO).args(args).stdout(Stdio::piped()).stderr(stderr).spawn().unwrap();
+    drop(child.stdout.take());
+    child.wait().unwrap()
+}
+
+#[test]
+fn a_closed_stdout_or_a_full_stderr_ends_quietly_on_every_command() {
+    use std::process::Stdio;
+    let scratch = Scratch::new("closed");
+    let toy = preset("toy");
+    let toy = toy.to_str().unwrap();
+    let dir = scratch.path("run");
+    let dir = dir.to_str().unwrap();
+    let plot = scratch.path("cmp.png");
+    let full = || Stdio::from(std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap());
+    let run = ["run", toy, "--out", dir, "--iterations", "2", "--trials", "1"];
+    // A panic exits with 101; these end as they would with a terminal.
+    let status = closed_stdout(&run, Stdio::piped());
+    assert!(status.success(), "{status}");
+    let status = closed_stdout(&["resume", dir, "--iterations", "3"], full());
+    assert!(status.success(), "{status}");
+    let status = closed_stdout(&["plot", dir, "--out", plot.to_str().unwrap()], full());
+    assert!(status.success(), "{status}");
+    assert!(closed_stdout(&["--help"], full()).success());
+    assert!(closed_stdout(&["worker", "--help"], full()).success());
+    // Errors, with nowhere to say them: a plain failure.
+    let again = closed_stdout(&run, full());
+    assert_eq!(again.code(), Some(1), "{again}");
+    let worker =
+        closed_stdout(&["worker", "--shm", "--run", &scratch.run_id("closed"), "--task", "nope"], full());
+    assert_eq!(worker.code(), Some(1), "{worker}");
+    assert_eq!(closed_stdout(&["--no-such-flag"], full()).code(), Some(2));
+    // With stderr readable: nothing about a panic or a broken pipe.
+    let out = std::process::Command::new(CURIO)
+        .args(["plot", dir, "--out", plot.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(out.status.success() && out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -1,5 +1,6 @@
 //! The `curio-worker` command line (also `curio worker`).
 
+use std::io::Write;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -61,6 +62,13 @@ pub struct WorkerArgs {
     pub quiet: bool,
 }
 
+/// `eprintln!` that does not panic on a closed or full stderr.
+macro_rules! tell {
+    ($($arg:tt)*) => {{
+        let _ = writeln!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
+
 /// Parses the process arguments and runs the worker.
 #[must_use]
 pub fn main() -> ExitCode {
@@ -72,15 +80,13 @@ pub fn main() -> ExitCode {
 #[must_use]
 pub fn run(args: WorkerArgs) -> ExitCode {
     let (Some(run_id), true) = (args.run_id.as_deref(), args.shm) else {
-        eprintln!(
-            "curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this host"
-        );
+        tell!("curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this host");
         return ExitCode::from(2);
     };
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            eprintln!("curio-worker: cannot install the signal handler: {e}");
+            tell!("curio-worker: cannot install the signal handler: {e}");
             return ExitCode::FAILURE;
         }
     }
@@ -100,12 +106,12 @@ pub fn run(args: WorkerArgs) -> ExitCode {
     match serve_shm(&options, &stop) {
         Ok(exit) => {
             if exit.code() != 0 || !args.quiet {
-                eprintln!("curio-worker: {exit}");
+                tell!("curio-worker: {exit}");
             }
             ExitCode::from(exit.code())
         }
         Err(e) => {
-            eprintln!("curio-worker: {e}");
+            tell!("curio-worker: {e}");
             ExitCode::FAILURE
         }
     }

@@ -29,6 +29,7 @@
 #![allow(clippy::disallowed_methods)] // the clock, for deadlines only (module docs)
 
 use std::collections::HashMap;
+use std::io::Write;
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex, RwLock, mpsc};
@@ -386,7 +387,8 @@ fn send(outbox: &Sender, msg: &Message) -> Result<usize, ShmError> {
 
 fn log_line(options: &Options, line: &str) {
     if options.log {
-        eprintln!("curio-worker: {line}");
+        // A closed or full stderr loses the line, nothing else.
+        let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
     }
 }
 

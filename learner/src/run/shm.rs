@@ -38,6 +38,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::ffi::OsString;
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -232,6 +233,10 @@ impl ShmDispatch {
                     .args(&settings.worker_args)
                     .stdin(Stdio::null())
                     .stdout(Stdio::null())
+                    // Its own process group: a Ctrl-C meant for the learner
+                    // does not reach the workers, which the learner stops
+                    // after the iteration.
+                    .process_group(0)
                     .spawn()
                     .map_err(|e| {
                         DispatchError::Start(format!("cannot start {}: {e}", command.program.display()))
