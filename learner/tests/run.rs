@@ -568,3 +568,28 @@ fn resume_with_more_iterations_extends_a_run_bit_for_bit() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(metrics_without_time(&cli), metrics_without_time(&reference_dir));
 }
+
+#[test]
+fn the_summary_line_lists_only_the_plots_that_were_written() {
+    let (dir, _) = partial("no-plots", 6, 2);
+    // Something in the way of plots/: drawing fails, the run does not.
+    std::fs::write(dir.join("plots"), b"not a directory").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["resume", dir.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("plots not written"), "{stderr}");
+    let line = stdout.lines().find(|l| l.starts_with("results in")).unwrap_or_else(|| panic!("{stdout}"));
+    assert!(line.ends_with(": metrics.csv, contexts.csv, summary.json"), "{line}");
+    // With the way clear, both plots are listed.
+    std::fs::remove_file(dir.join("plots")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["resume", dir.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("summary.json, plots/learning_curve.png, plots/contexts.png"), "{stdout}");
+    assert!(dir.join("plots/contexts.png").exists());
+}

@@ -17,20 +17,28 @@ pub const METRICS_HEADER: &str =
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync,
 /// rename over `path`, fsync of the directory. A crash leaves either the old
-/// or the new file, never a torn one.
+/// or the new file, never a torn one; a failure (a full disk, a failed
+/// rename) leaves the old file and removes the temporary one.
 ///
 /// # Errors
 /// [`RunError::Io`].
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
     let tmp = path.with_extension("tmp");
-    {
-        let mut f = File::create(&tmp).map_err(io_error(&tmp))?;
-        f.write_all(bytes).map_err(io_error(&tmp))?;
-        f.sync_all().map_err(io_error(&tmp))?;
+    let written = write_and_rename(&tmp, path, bytes);
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path).map_err(io_error(path))?;
-    if let Ok(d) = File::open(dir) {
+    written
+}
+
+fn write_and_rename(tmp: &Path, path: &Path, bytes: &[u8]) -> Result<(), RunError> {
+    {
+        let mut f = File::create(tmp).map_err(io_error(tmp))?;
+        f.write_all(bytes).map_err(io_error(tmp))?;
+        f.sync_all().map_err(io_error(tmp))?;
+    }
+    std::fs::rename(tmp, path).map_err(io_error(path))?;
+    if let Ok(d) = File::open(path.parent().unwrap_or(Path::new("."))) {
         let _ = d.sync_all();
     }
     Ok(())
@@ -233,5 +241,42 @@ impl Summary {
     #[must_use]
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("a summary always serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("curio-output-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary() {
+        // A full disk: the temporary file is /dev/full, whose writes fail
+        // with ENOSPC (as root too).
+        let dir = scratch("enospc");
+        let path = dir.join("checkpoint.bin");
+        std::fs::write(&path, b"old").unwrap();
+        std::os::unix::fs::symlink("/dev/full", dir.join("checkpoint.tmp")).unwrap();
+        let err = write_atomic(&path, b"new").unwrap_err().to_string();
+        assert!(err.contains("checkpoint.tmp") && err.contains("No space left"), "{err}");
+        assert!(dir.join("checkpoint.tmp").symlink_metadata().is_err(), "checkpoint.tmp was left behind");
+        assert_eq!(std::fs::read(&path).unwrap(), b"old");
+        // A failed rename: the target is a directory that is not empty.
+        let dir = scratch("rename");
+        let path = dir.join("summary.json");
+        std::fs::create_dir_all(path.join("in-the-way")).unwrap();
+        assert!(write_atomic(&path, b"{}").is_err());
+        assert!(!dir.join("summary.tmp").exists(), "summary.tmp was left behind");
+        assert!(path.join("in-the-way").is_dir());
+        // And a write that works leaves only the file.
+        write_atomic(&dir.join("config.toml"), b"x").unwrap();
+        assert!(!dir.join("config.tmp").exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
