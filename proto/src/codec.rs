@@ -326,13 +326,12 @@ pub enum ValidationError {
         n_policies: usize,
     },
     /// A snapshot is unusable.
-    #[error("policy snapshot {item} is invalid: {source}")]
+    #[error("policy snapshot {item} is invalid: {cause}")]
     Snapshot {
         /// Position of the snapshot.
         item: usize,
         /// What is wrong with it.
-        #[source]
-        source: SnapshotError,
+        cause: SnapshotError,
     },
 }
 
@@ -404,7 +403,7 @@ fn snapshot(
     }
     same_len("policy action dimension", item, action_dim, pa)?;
     let ds = context_dim.or(pc).unwrap_or(0);
-    s.validate(ds, pa).map_err(|source| ValidationError::Snapshot { item, source })
+    s.validate(ds, pa).map_err(|cause| ValidationError::Snapshot { item, cause })
 }
 
 /// Checks what a decoded message means, so that a receiver can reject bad

@@ -120,20 +120,20 @@ pub enum ShmError {
     #[error("cannot create the iceoryx2 node: {0:?}; check that /tmp/iceoryx2 and /dev/shm are writable")]
     Node(NodeCreationFailure),
     /// The data service could not be opened or created.
-    #[error("cannot open the data service {service:?}: {source:?}")]
+    #[error("cannot open the data service {service:?}: {cause:?}")]
     DataService {
         /// The service name.
         service: String,
         /// What iceoryx2 reported.
-        source: PublishSubscribeOpenOrCreateError,
+        cause: PublishSubscribeOpenOrCreateError,
     },
     /// The wake-up service could not be opened or created.
-    #[error("cannot open the wake-up service {service:?}: {source:?}")]
+    #[error("cannot open the wake-up service {service:?}: {cause:?}")]
     WakeService {
         /// The service name.
         service: String,
         /// What iceoryx2 reported.
-        source: EventOpenOrCreateError,
+        cause: EventOpenOrCreateError,
     },
     /// A writer port could not be created (too many writers on the route?).
     #[error("cannot create a writer port: {0:?}")]
@@ -148,12 +148,12 @@ pub enum ShmError {
     #[error("cannot create a wake-up listener: {0:?}")]
     Listener(ListenerCreateError),
     /// No shared-memory slot for the frame.
-    #[error("cannot loan {len} bytes of shared memory: {source:?}")]
+    #[error("cannot loan {len} bytes of shared memory: {cause:?}")]
     Loan {
         /// The frame length.
         len: usize,
         /// What iceoryx2 reported.
-        source: LoanError,
+        cause: LoanError,
     },
     /// The frame could not be delivered.
     #[error("cannot send the frame: {0:?}")]
@@ -357,7 +357,7 @@ impl ShmNode {
             .history_size(0)
             .enable_safe_overflow(false)
             .open_or_create()
-            .map_err(|source| ShmError::DataService { service: name, source })?;
+            .map_err(|cause| ShmError::DataService { service: name, cause })?;
         let name = route.wake_service_name(&self.run);
         let wake = self
             .node
@@ -367,7 +367,7 @@ impl ShmNode {
             .max_listeners(limits::MAX_READERS)
             .max_nodes(limits::MAX_NODES)
             .open_or_create()
-            .map_err(|source| ShmError::WakeService { service: name, source })?;
+            .map_err(|cause| ShmError::WakeService { service: name, cause })?;
         Ok((data, wake))
     }
 }
@@ -397,7 +397,7 @@ impl Sender {
         let mut slot = self
             .publisher
             .loan_slice_uninit(frame.len())
-            .map_err(|source| ShmError::Loan { len: frame.len(), source })?;
+            .map_err(|cause| ShmError::Loan { len: frame.len(), cause })?;
         *slot.user_header_mut() = self.from.0;
         let delivered = slot.write_from_slice(frame).send().map_err(ShmError::Send)?;
         self.notifier.notify().map_err(ShmError::Notify)?;

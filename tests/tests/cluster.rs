@@ -408,3 +408,63 @@ fn a_closed_stdout_or_a_full_stderr_ends_quietly_on_every_command() {
         .unwrap();
     assert!(out.status.success() && out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// The error line `curio ARGS…` prints, after checking that it failed.
+fn error_line(program: &str, args: &[&str]) -> String {
+    let out = std::process::Command::new(program).args(args).output().unwrap();
+    assert!(!out.status.success(), "{args:?} succeeded");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    stderr
+        .lines()
+        .find(|l| l.starts_with("error: ") || l.starts_with("curio-worker: "))
+        .unwrap_or_else(|| panic!("{args:?} printed no error: {stderr}"))
+        .to_owned()
+}
+
+#[test]
+fn a_printed_error_names_each_cause_once() {
+    let scratch = Scratch::new("chain");
+    let toy = std::fs::read_to_string(preset("toy")).unwrap();
+    let loose = scratch.path("loose.toml");
+    std::fs::write(&loose, toy.replace("epsilon = 1.0", "epsilon = 1e300")).unwrap();
+    let a_file = scratch.path("a-file");
+    std::fs::write(&a_file, b"x").unwrap();
+    let odd = scratch.path("odd");
+    std::fs::create_dir_all(odd.join("config.toml")).unwrap();
+    let toy_path = preset("toy");
+    let (toy_path, loose, a_file, odd) = (
+        toy_path.to_str().unwrap(),
+        loose.to_str().unwrap(),
+        a_file.to_str().unwrap(),
+        odd.to_str().unwrap(),
+    );
+    let damaged = scratch.path("damaged");
+    let damaged = damaged.to_str().unwrap();
+    let run = ["run", toy_path, "--out", damaged, "--iterations", "2", "--trials", "1", "--quiet"];
+    assert!(std::process::Command::new(CURIO).args(run).status().unwrap().success());
+    let ck = std::path::Path::new(damaged).join("checkpoint.bin");
+    let mut bytes = std::fs::read(&ck).unwrap();
+    bytes[20] ^= 1;
+    std::fs::write(&ck, bytes).unwrap();
+    let run_id = scratch.run_id("chain");
+    let lines = [
+        error_line(CURIO, &["run", loose, "--out", &format!("{a_file}-out"), "--iterations", "2", "--quiet"]),
+        error_line(CURIO, &["run", toy_path, "--out", "/dev/null/x", "--quiet"]),
+        error_line(CURIO, &["run", toy_path, "--out", a_file, "--quiet"]),
+        error_line(CURIO, &["resume", odd, "--quiet"]),
+        error_line(CURIO, &["resume", damaged, "--quiet"]),
+        error_line(CURIO, &["resume", a_file, "--quiet"]),
+        error_line(WORKER, &["--shm", "--run", &run_id, "--task", "nope"]),
+    ];
+    for line in &lines {
+        let parts: Vec<&str> = line.split(": ").map(str::trim).filter(|p| p.len() >= 8).collect();
+        for (i, p) in parts.iter().enumerate() {
+            assert!(!parts[i + 1..].contains(p), "{p:?} is said twice in {line:?}");
+        }
+        assert!(line.matches("(os error").count() <= 1, "{line}");
+    }
+    // The causes are there, once.
+    assert!(lines[1].contains("/dev/null/x: Not a directory (os error 20)"), "{}", lines[1]);
+    assert!(lines[3].contains("Is a directory (os error 21)"), "{}", lines[3]);
+    assert!(lines[4].contains("checkpoint.bin is damaged"), "{}", lines[4]);
+}

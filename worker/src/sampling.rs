@@ -44,7 +44,7 @@ use crate::env::{BoxBounds, Env};
 pub enum SampleError {
     /// The snapshot is malformed or does not fit the task.
     #[error("policy snapshot unusable: {0}")]
-    Snapshot(#[from] SnapshotError),
+    Snapshot(SnapshotError),
     /// The action bounds have the wrong dimension.
     #[error("action bounds have {got} dimensions, the task's action has {expected}")]
     BoundsDim {
@@ -80,6 +80,14 @@ pub enum SampleError {
     /// Every mixture component's density underflows at this context.
     #[error("context is too far from every mixture component, check the context against the policy's")]
     Degenerate,
+}
+
+// Not `#[from]`: that would make the snapshot error the `source()` too,
+// and a printed chain would say it twice.
+impl From<SnapshotError> for SampleError {
+    fn from(e: SnapshotError) -> Self {
+        Self::Snapshot(e)
+    }
 }
 
 /// A validated policy plus scratch space; see the module docs.

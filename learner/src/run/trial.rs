@@ -30,42 +30,42 @@ pub(crate) const SHARED_FIT_INDEX: u64 = 1 << 41;
 #[non_exhaustive]
 pub enum TrialError {
     /// The policy update failed.
-    #[error("trial {trial}, iteration {iteration}: REPS failed: {source}")]
+    #[error("trial {trial}, iteration {iteration}: REPS failed: {cause}")]
     Reps {
         /// Trial.
         trial: u32,
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: RepsError,
+        cause: RepsError,
     },
     /// LocalREPS failed at a context.
-    #[error("trial {trial}, iteration {iteration}: LocalREPS failed: {source}")]
+    #[error("trial {trial}, iteration {iteration}: LocalREPS failed: {cause}")]
     LocalReps {
         /// Trial.
         trial: u32,
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: LocalRepsError,
+        cause: LocalRepsError,
     },
     /// The policy fit failed.
-    #[error("trial {trial}, iteration {iteration}: policy fit failed: {source}")]
+    #[error("trial {trial}, iteration {iteration}: policy fit failed: {cause}")]
     Policy {
         /// Trial.
         trial: u32,
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: PolicyError,
+        cause: PolicyError,
     },
     /// Samples could not be stored.
-    #[error("trial {trial}: {source}")]
+    #[error("trial {trial}: {cause}")]
     Samples {
         /// Trial.
         trial: u32,
         /// Cause.
-        source: SampleError,
+        cause: SampleError,
     },
     /// A step of the trial panicked (a defect of curio: please report it
     /// with the experiment file).
@@ -288,12 +288,12 @@ impl TrialState {
     pub fn new(exp: &Experiment, trial: u32) -> Result<Self, TrialError> {
         let ds = exp.context_dim();
         let policy = LinearGaussian::isotropic(FeatureMap::Linear, ds, &exp.init_mean, &exp.init_std)
-            .map_err(|source| TrialError::Policy { trial, iteration: 0, source })?;
+            .map_err(|cause| TrialError::Policy { trial, iteration: 0, cause })?;
         Ok(Self {
             trial,
             next_iteration: 0,
             training: TrainingSet::new(ds, exp.action_dim, exp.retention.max_samples)
-                .map_err(|source| TrialError::Samples { trial, source })?,
+                .map_err(|cause| TrialError::Samples { trial, cause })?,
             policy: PolicyState::from_linear(&policy, FeatureMap::Linear),
             rewards: Vec::new(),
             episodes: 0,
@@ -312,8 +312,8 @@ impl TrialState {
         })
     }
 
-    fn policy_error(&self, source: PolicyError) -> TrialError {
-        TrialError::Policy { trial: self.trial, iteration: self.next_iteration, source }
+    fn policy_error(&self, cause: PolicyError) -> TrialError {
+        TrialError::Policy { trial: self.trial, iteration: self.next_iteration, cause }
     }
 
     /// Policies at `queries` (LocalREPS) or the global one, as snapshots with
@@ -351,7 +351,7 @@ impl TrialState {
                         &mut init(SHARED_FIT_INDEX + first_index),
                         |k| init(first_index + k as u64),
                     )
-                    .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
+                    .map_err(|cause| TrialError::LocalReps { trial, iteration, cause })?;
                 let mut out = Prepared::default();
                 for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
@@ -567,7 +567,7 @@ impl TrialState {
         if let ContextState::SaggRiac { history } = &mut self.contexts {
             history.extend(batch.iter().map(|s| (s.context.clone(), s.reward)));
         }
-        self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
+        self.training.extend(batch).map_err(|cause| TrialError::Samples { trial: self.trial, cause })?;
         if let Some((bandwidth, bound)) = exp.retention.local_activation {
             let rule = LocalActivation::new(bandwidth, bound).map_err(|e| self.context_error(e))?;
             let delete =
@@ -586,7 +586,7 @@ impl TrialState {
                 let s = self.training.contexts();
                 let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
                 let rewards = self.training.rewards();
-                let reps_error = |source| TrialError::Reps { trial: self.trial, iteration, source };
+                let reps_error = |cause| TrialError::Reps { trial: self.trial, iteration, cause };
                 let problem = RepsProblem::builder(&rewards, phi.as_ref())
                     .epsilon(*epsilon)
                     .build()

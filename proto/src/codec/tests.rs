@@ -427,7 +427,7 @@ fn validate_rejects_wrong_length_contexts() {
     }
     assert!(matches!(
         validate(&Message::Lease(l)),
-        Err(ValidationError::Snapshot { item: 1, source: SnapshotError::Dims { .. } })
+        Err(ValidationError::Snapshot { item: 1, cause: SnapshotError::Dims { .. } })
     ));
 
     let mut l = lease();
@@ -441,7 +441,7 @@ fn validate_rejects_malformed_snapshots() {
     let PolicySnapshot::ConditionalGmm(g) = &mut u.snapshots[2] else { unreachable!() };
     g.components[0].chol[1] = 0.5;
     let e = validate(&Message::PolicyUpdate(u)).unwrap_err();
-    assert_eq!(e, ValidationError::Snapshot { item: 2, source: SnapshotError::NotCholesky("chol") });
+    assert_eq!(e, ValidationError::Snapshot { item: 2, cause: SnapshotError::NotCholesky("chol") });
     assert!(e.to_string().contains("policy snapshot 2 is invalid"), "{e}");
 
     // Forged dimensions are bounded before the snapshot's shape arithmetic.
