@@ -482,7 +482,8 @@ fn resume_refuses_an_edited_config_naming_each_changed_key() {
     let (dir, file) = partial("edited", 8, 3);
     let config = dir.join("config.toml");
     let original = std::fs::read_to_string(&config).unwrap();
-    let edits: Vec<(Box<dyn Fn(&mut ExperimentFile)>, &[&str])> = vec![
+    type Edit = Box<dyn Fn(&mut ExperimentFile)>;
+    let edits: Vec<(Edit, &[&str])> = vec![
         (Box::new(|f| f.task.id = "reaching".into()), &["task.id changed from \"toy\" to \"reaching\""]),
         (Box::new(|f| f.seed = 7), &["seed changed from 1 to 7"]),
         (Box::new(|f| f.episodes = 30), &["episodes changed from 20 to 30"]),
