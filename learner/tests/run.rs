@@ -242,26 +242,70 @@ fn await_rows(dir: &Path, rows: usize, child: &mut std::process::Child) {
     }
 }
 
+/// A child process killed when dropped, so a failing test leaves none
+/// behind.
+struct Killed(std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// A long in-process toy run of `curio` into `dir`, from `exp_path`.
-fn long_run(exp_path: &Path, dir: &Path, iterations: u32) -> std::process::Child {
+fn long_run(exp_path: &Path, dir: &Path, iterations: u32) -> Killed {
     let mut file = small_toy();
     file.trials = 1;
     file.iterations = iterations;
     std::fs::write(exp_path, file.to_toml()).unwrap();
-    Command::new(env!("CARGO_BIN_EXE_curio"))
-        .args([
-            "run",
-            exp_path.to_str().unwrap(),
-            "--out",
-            dir.to_str().unwrap(),
-            "--threads",
-            "1",
-            "--quiet",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap()
+    Killed(
+        Command::new(env!("CARGO_BIN_EXE_curio"))
+            .args([
+                "run",
+                exp_path.to_str().unwrap(),
+                "--out",
+                dir.to_str().unwrap(),
+                "--threads",
+                "1",
+                "--quiet",
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// Runs `curio ARGS…` to its end, killing it after `limit`; its status
+/// (`None` if it was killed) and stderr.
+fn run_within(args: &[&str], limit: std::time::Duration) -> (Option<std::process::ExitStatus>, String) {
+    let mut child = Killed(
+        Command::new(env!("CARGO_BIN_EXE_curio"))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut stderr = child.0.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut text = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut text);
+        text
+    });
+    let deadline = std::time::Instant::now() + limit;
+    let status = loop {
+        if let Some(status) = child.0.try_wait().unwrap() {
+            break Some(status);
+        }
+        if std::time::Instant::now() > deadline {
+            break None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    drop(child);
+    (status, reader.join().unwrap())
 }
 
 #[test]
@@ -269,28 +313,26 @@ fn a_second_learner_on_a_locked_run_directory_fails_at_once_naming_the_holder() 
     let dir = scratch("locked");
     let exp = scratch("locked-exp").with_extension("toml");
     let mut first = long_run(&exp, &dir, 100_000);
-    await_rows(&dir, 2, &mut first);
-    let pid = first.id().to_string();
+    await_rows(&dir, 2, &mut first.0);
+    let pid = first.0.id().to_string();
     let attempts: [&[&str]; 3] = [
         &["run", exp.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--quiet"],
         &["run", exp.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--quiet", "--overwrite"],
         &["resume", dir.to_str().unwrap(), "--quiet"],
     ];
     for args in attempts {
-        let started = std::time::Instant::now();
-        let out = Command::new(env!("CARGO_BIN_EXE_curio")).args(args).output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{args:?} ran beside the first learner: {err}");
+        // At once: well before the first learner's run could end.
+        let (status, err) = run_within(args, std::time::Duration::from_secs(20));
+        let status = status.unwrap_or_else(|| panic!("{args:?} ran beside the first learner: {err}"));
+        assert!(!status.success(), "{args:?} ran beside the first learner: {err}");
         assert!(
             err.contains("in use by another curio process") && err.contains(&format!("pid {pid}")),
             "{err}"
         );
-        assert!(started.elapsed() < std::time::Duration::from_secs(20), "{args:?} did not fail at once");
     }
-    assert!(first.try_wait().unwrap().is_none(), "the first learner was disturbed");
+    assert!(first.0.try_wait().unwrap().is_none(), "the first learner was disturbed");
     let rows = metric_rows(&dir);
-    first.kill().unwrap();
-    first.wait().unwrap();
+    drop(first);
     // The lock file names its holder, and the lock dies with it.
     assert_eq!(std::fs::read_to_string(dir.join("lock")).unwrap().trim(), pid);
     assert!(rows >= 2);

@@ -383,6 +383,8 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         file.iterations = n;
     }
     let exp = file.resolve()?;
+    // The tables are checked before anything is written or started.
+    let outputs = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
     if file.iterations > done {
         // The run is not finished (any more): a summary would be stale.
         let summary = dir.join("summary.json");
@@ -398,7 +400,6 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         checkpoint::write(dir, &ck)?;
     }
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
-    let outputs = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
