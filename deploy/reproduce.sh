@@ -26,8 +26,9 @@ run() {
         "$curio" resume "$out/$preset" --threads "$threads" --quiet
     else
         echo "== $preset"
+        # Without a checkpoint nothing of an earlier attempt can be kept.
         "$curio" run "deploy/experiments/$preset.toml" --trials "$trials" --threads "$threads" \
-            --out "$out/$preset" --quiet
+            --out "$out/$preset" --overwrite --quiet
     fi
 }
 
