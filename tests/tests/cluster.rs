@@ -285,3 +285,186 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
     assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
 }
+
+#[test]
+fn the_first_signal_stops_after_the_iteration_and_resume_reaches_the_uninterrupted_digest() {
+    let scratch = Scratch::new("signal");
+    let (iterations, trials) = (100, 1);
+    let args = ["--iterations", "100", "--trials", "1"];
+    let expected = reference(&scratch, "toy", &args);
+    let shm_id = scratch.run_id("signal-shm");
+    let cases: [(&str, Vec<&str>, &str, i32); 2] = [
+        ("inproc", vec!["--transport", "inproc"], "INT", 130),
+        (
+            "shm",
+            vec!["--transport", "shm", "--workers", "2", "--run-id", &shm_id, "--worker-arg", SLOW],
+            "TERM",
+            143,
+        ),
+    ];
+    for (name, transport, signal, code) in cases {
+        let out = scratch.path(name);
+        let mut all = transport.clone();
+        all.extend_from_slice(&args);
+        let mut learner = learner("toy", &out, &all);
+        wait_rows(&out, 3 * trials, &mut learner);
+        learner.signal(signal);
+        learner.log.wait_for(&["stopping after this iteration; continue with `curio resume"], 1);
+        let status = learner.wait();
+        assert_eq!(status.code(), Some(code), "{name}: {}", learner.text());
+        let said = learner.log.wait_for(&["stopped after", "checkpointed", "curio resume"], 1);
+        let rows = metric_rows(&out);
+        assert!(rows < iterations * trials, "{name}: the run finished before the signal: {said:?}");
+        assert!(said[0].contains(&format!("stopped after {} iteration(s)", rows / trials)), "{said:?}");
+        assert!(!out.join("summary.json").exists());
+        // The checkpoint holds every row written: nothing is recomputed.
+        let resume_id = scratch.run_id(&format!("signal-resume-{name}"));
+        let mut resume_args = vec!["resume", out.to_str().unwrap(), "--quiet", "--run-id", &resume_id];
+        resume_args.extend_from_slice(&transport[..2]);
+        let mut resumed = Proc::start(CURIO, &resume_args);
+        resumed.success();
+        assert_same_run(&expected, &out);
+    }
+}
+
+#[test]
+fn a_second_signal_stops_the_learner_at_once() {
+    let scratch = Scratch::new("signal-twice");
+    let out = scratch.path("twice");
+    let run_id = scratch.run_id("twice");
+    // Slow iterations: 40 episodes of 50 ms on one worker thread.
+    let mut learner = learner(
+        "toy",
+        &out,
+        &[
+            "--iterations",
+            "50",
+            "--trials",
+            "2",
+            "--transport",
+            "shm",
+            "--workers",
+            "1",
+            "--run-id",
+            &run_id,
+            "--worker-arg=--sleep-us=50000",
+        ],
+    );
+    wait_rows(&out, 2, &mut learner);
+    learner.signal("INT");
+    learner.log.wait_for(&["stopping after this iteration"], 1);
+    let rows = metric_rows(&out);
+    let second = Instant::now();
+    learner.signal("INT");
+    let status = learner.wait();
+    assert_eq!(status.code(), Some(130), "{}", learner.text());
+    // Well inside the two seconds the iteration takes.
+    assert!(second.elapsed() < Duration::from_secs(1), "{:?}", second.elapsed());
+    assert_eq!(metric_rows(&out), rows, "the iteration was finished after all");
+    learner.log.wait_for(&["second signal: stopping now"], 1);
+}
+
+/// Runs `curio` with `args`, its stdout a pipe whose reading end is closed
+/// and its stderr `stderr`.
+fn closed_stdout(args: &[&str], stderr: std::process::Stdio) -> std::process::ExitStatus {
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(CURIO).args(args).stdout(Stdio::piped()).stderr(stderr).spawn().unwrap();
+    drop(child.stdout.take());
+    child.wait().unwrap()
+}
+
+#[test]
+fn a_closed_stdout_or_a_full_stderr_ends_quietly_on_every_command() {
+    use std::process::Stdio;
+    let scratch = Scratch::new("closed");
+    let toy = preset("toy");
+    let toy = toy.to_str().unwrap();
+    let dir = scratch.path("run");
+    let dir = dir.to_str().unwrap();
+    let plot = scratch.path("cmp.png");
+    let full = || Stdio::from(std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap());
+    let run = ["run", toy, "--out", dir, "--iterations", "2", "--trials", "1"];
+    // A panic exits with 101; these end as they would with a terminal.
+    let status = closed_stdout(&run, Stdio::piped());
+    assert!(status.success(), "{status}");
+    let status = closed_stdout(&["resume", dir, "--iterations", "3"], full());
+    assert!(status.success(), "{status}");
+    let status = closed_stdout(&["plot", dir, "--out", plot.to_str().unwrap()], full());
+    assert!(status.success(), "{status}");
+    assert!(closed_stdout(&["--help"], full()).success());
+    assert!(closed_stdout(&["worker", "--help"], full()).success());
+    // Errors, with nowhere to say them: a plain failure.
+    let again = closed_stdout(&run, full());
+    assert_eq!(again.code(), Some(1), "{again}");
+    let worker =
+        closed_stdout(&["worker", "--shm", "--run", &scratch.run_id("closed"), "--task", "nope"], full());
+    assert_eq!(worker.code(), Some(1), "{worker}");
+    assert_eq!(closed_stdout(&["--no-such-flag"], full()).code(), Some(2));
+    // With stderr readable: nothing about a panic or a broken pipe.
+    let out = std::process::Command::new(CURIO)
+        .args(["plot", dir, "--out", plot.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(out.status.success() && out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The error line `curio ARGS…` prints, after checking that it failed.
+fn error_line(program: &str, args: &[&str]) -> String {
+    let out = std::process::Command::new(program).args(args).output().unwrap();
+    assert!(!out.status.success(), "{args:?} succeeded");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    stderr
+        .lines()
+        .find(|l| l.starts_with("error: ") || l.starts_with("curio-worker: "))
+        .unwrap_or_else(|| panic!("{args:?} printed no error: {stderr}"))
+        .to_owned()
+}
+
+#[test]
+fn a_printed_error_names_each_cause_once() {
+    let scratch = Scratch::new("chain");
+    let toy = std::fs::read_to_string(preset("toy")).unwrap();
+    let loose = scratch.path("loose.toml");
+    std::fs::write(&loose, toy.replace("epsilon = 1.0", "epsilon = 1e300")).unwrap();
+    let a_file = scratch.path("a-file");
+    std::fs::write(&a_file, b"x").unwrap();
+    let odd = scratch.path("odd");
+    std::fs::create_dir_all(odd.join("config.toml")).unwrap();
+    let toy_path = preset("toy");
+    let (toy_path, loose, a_file, odd) = (
+        toy_path.to_str().unwrap(),
+        loose.to_str().unwrap(),
+        a_file.to_str().unwrap(),
+        odd.to_str().unwrap(),
+    );
+    let damaged = scratch.path("damaged");
+    let damaged = damaged.to_str().unwrap();
+    let run = ["run", toy_path, "--out", damaged, "--iterations", "2", "--trials", "1", "--quiet"];
+    assert!(std::process::Command::new(CURIO).args(run).status().unwrap().success());
+    let ck = std::path::Path::new(damaged).join("checkpoint.bin");
+    let mut bytes = std::fs::read(&ck).unwrap();
+    bytes[20] ^= 1;
+    std::fs::write(&ck, bytes).unwrap();
+    let run_id = scratch.run_id("chain");
+    let lines = [
+        error_line(CURIO, &["run", loose, "--out", &format!("{a_file}-out"), "--iterations", "2", "--quiet"]),
+        error_line(CURIO, &["run", toy_path, "--out", "/dev/null/x", "--quiet"]),
+        error_line(CURIO, &["run", toy_path, "--out", a_file, "--quiet"]),
+        error_line(CURIO, &["resume", odd, "--quiet"]),
+        error_line(CURIO, &["resume", damaged, "--quiet"]),
+        error_line(CURIO, &["resume", a_file, "--quiet"]),
+        error_line(WORKER, &["--shm", "--run", &run_id, "--task", "nope"]),
+    ];
+    for line in &lines {
+        let parts: Vec<&str> = line.split(": ").map(str::trim).filter(|p| p.len() >= 8).collect();
+        for (i, p) in parts.iter().enumerate() {
+            assert!(!parts[i + 1..].contains(p), "{p:?} is said twice in {line:?}");
+        }
+        assert!(line.matches("(os error").count() <= 1, "{line}");
+    }
+    // The causes are there, once.
+    assert!(lines[1].contains("/dev/null/x: Not a directory (os error 20)"), "{}", lines[1]);
+    assert!(lines[3].contains("Is a directory (os error 21)"), "{}", lines[3]);
+    assert!(lines[4].contains("checkpoint.bin is damaged"), "{}", lines[4]);
+}

@@ -10,18 +10,22 @@
 //!
 //! A run directory holds `config.toml` (the experiment with every default
 //! written out), `metrics.csv`, `contexts.csv`, `checkpoint.bin` (after every
-//! iteration, written atomically), `summary.json` and `plots/`.
+//! iteration, written atomically), `summary.json`, `plots/` and `lock`, which
+//! the learner holds locked for as long as it runs (see `rundir`).
 
 mod checkpoint;
 pub mod dispatch;
 pub mod lease;
 mod output;
 mod progress;
+mod rundir;
 #[cfg(feature = "shm")]
 pub mod shm;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use curio_proto::{EpisodeBatch, EpisodeResult};
@@ -50,23 +54,79 @@ pub enum RunError {
     #[error(transparent)]
     Dispatch(#[from] DispatchError),
     /// Reading or writing the run directory failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
-        /// Cause.
-        source: std::io::Error,
+        /// Cause (printed in the message).
+        error: std::io::Error,
     },
     /// The checkpoint is unusable.
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
     /// The output directory already holds a run.
-    #[error("{0} already holds a run; use `curio resume {0}` to continue it or choose another --out")]
-    Exists(String),
+    #[error(
+        "{dir} already holds a run ({}); continue it with `curio resume {dir}`, replace it with --overwrite or choose another --out",
+        found.join(", ")
+    )]
+    Exists {
+        /// The directory.
+        dir: String,
+        /// The run outputs in it.
+        found: Vec<String>,
+    },
+    /// Another process holds the run directory's lock.
+    #[error(
+        "{dir} is in use by another curio process ({}); wait for it to end or stop it",
+        pid.map_or_else(|| "pid unknown".to_owned(), |p| format!("pid {p}"))
+    )]
+    Locked {
+        /// The directory.
+        dir: String,
+        /// The holder's pid, as written in the lock file.
+        pid: Option<u32>,
+    },
+    /// The output path is not a directory.
+    #[error("{0} exists and is not a directory; choose another --out")]
+    NotADirectory(String),
+    /// A table does not match the checkpoint.
+    #[error(
+        "{path} {problem}: it was truncated, replaced or edited; restore it, or start the run again with `curio run --overwrite`"
+    )]
+    Table {
+        /// The table.
+        path: PathBuf,
+        /// What does not match.
+        problem: String,
+    },
+    /// `config.toml` is not the experiment the checkpoint continues.
+    #[error(
+        "{path} differs from the experiment this run's checkpoint continues: {}; restore it (a run continues only with the experiment it started with; only its number of iterations can change, with `curio resume DIR --iterations N`) or start a new run",
+        changes.join("; ")
+    )]
+    ConfigChanged {
+        /// `config.toml`.
+        path: PathBuf,
+        /// Each changed key, with its old and new value.
+        changes: Vec<String>,
+    },
+    /// `--iterations` asks for fewer iterations than the run has done.
+    #[error(
+        "--iterations {asked} is less than the {done} iterations this run has done; pass at least {done}"
+    )]
+    Iterations {
+        /// Iterations done.
+        done: u32,
+        /// Asked for.
+        asked: u32,
+    },
+    /// The directory to resume holds no run.
+    #[error("{0} is not a run directory (it has no config.toml)")]
+    NotARun(String),
 }
 
 pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
-    move |source| RunError::Io { path: path.to_owned(), source }
+    move |error| RunError::Io { path: path.to_owned(), error }
 }
 
 /// Where episodes run.
@@ -93,23 +153,61 @@ pub struct RunOptions {
     /// Stop after this many iterations of this invocation (for tests of
     /// resume); `None` runs to the end.
     pub stop_after: Option<u32>,
+    /// [`start`]: replace the outputs of a run already in the directory
+    /// (they are removed first) instead of refusing.
+    pub overwrite: bool,
+    /// Set to stop after the current iteration (it is finished and
+    /// checkpointed, workers are told the learner is stopping); the run can
+    /// be resumed. The command line sets it on SIGINT and SIGTERM.
+    pub stop: Arc<AtomicBool>,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { transport: Transport::InProcess, threads: 1, progress: false, stop_after: None }
+        Self {
+            transport: Transport::InProcess,
+            threads: 1,
+            progress: false,
+            stop_after: None,
+            overwrite: false,
+            stop: Arc::new(AtomicBool::new(false)),
+        }
     }
 }
 
+/// The message of a caught panic.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".to_owned())
+}
+
+/// Runs `f(position, trial)` for one trial, turning a panic into
+/// [`TrialError::Panicked`] naming the trial and iteration.
+fn guarded<T>(
+    f: &(impl Fn(usize, &mut TrialState) -> Result<T, TrialError> + Sync),
+    i: usize,
+    t: &mut TrialState,
+) -> Result<T, TrialError> {
+    let (trial, iteration) = (t.trial, t.next_iteration);
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(i, t))).unwrap_or_else(|payload| {
+        Err(TrialError::Panicked { trial, iteration, message: panic_message(&*payload) })
+    })
+}
+
 /// Runs `f(position, trial)` over the trials on up to `threads` threads,
-/// keeping their order.
+/// keeping their order. A trial whose step panics gives
+/// [`TrialError::Panicked`] (the run stops with it; the trial's state is
+/// not checkpointed).
 fn for_trials<T: Send>(
     trials: &mut [TrialState],
     threads: usize,
-    f: impl Fn(usize, &mut TrialState) -> T + Sync,
-) -> Vec<T> {
+    f: impl Fn(usize, &mut TrialState) -> Result<T, TrialError> + Sync,
+) -> Vec<Result<T, TrialError>> {
     if threads <= 1 || trials.len() <= 1 {
-        return trials.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect();
+        return trials.iter_mut().enumerate().map(|(i, t)| guarded(&f, i, t)).collect();
     }
     let chunk = trials.len().div_ceil(threads);
     std::thread::scope(|scope| {
@@ -119,11 +217,14 @@ fn for_trials<T: Send>(
             .map(|(c, part)| {
                 let f = &f;
                 scope.spawn(move || {
-                    part.iter_mut().enumerate().map(|(i, t)| f(c * chunk + i, t)).collect::<Vec<T>>()
+                    part.iter_mut().enumerate().map(|(i, t)| guarded(f, c * chunk + i, t)).collect::<Vec<_>>()
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("a trial thread panicked")).collect()
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("`guarded` catches every panic of a trial step"))
+            .collect()
     })
 }
 
@@ -161,6 +262,8 @@ struct Run<'a> {
     dispatch: &'a mut dyn Dispatch,
     options: RunOptions,
     elapsed_before: f64,
+    /// Held for the life of the run.
+    _lock: rundir::RunLock,
 }
 
 /// The dispatcher `options` ask for.
@@ -176,16 +279,12 @@ fn open_dispatch(task_id: &str, options: &RunOptions) -> Result<Box<dyn Dispatch
     })
 }
 
-/// A directory with a checkpoint holds a run to resume; one without (a run
-/// killed before its first iteration finished) is started afresh.
-fn check_fresh(dir: &Path) -> Result<(), RunError> {
-    if dir.join("checkpoint.bin").exists() {
-        return Err(RunError::Exists(dir.display().to_string()));
-    }
-    Ok(())
-}
-
 /// Starts a new run of `file` in `dir` with the transport of `options`.
+///
+/// `dir` is created if needed and locked for the life of the run. A
+/// directory that already holds run output (`config.toml`, the tables,
+/// `checkpoint.bin`, `summary.json`, `plots/`) is refused unless
+/// `options.overwrite`, which removes that output first.
 ///
 /// # Errors
 /// Any [`RunError`]; nothing is written for an invalid experiment.
@@ -193,12 +292,13 @@ pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<S
     let exp = file.resolve()?;
     exp.check_resources(options.threads, &Machine::this())?;
     // Before any worker is started for it.
-    check_fresh(dir)?;
+    let lock = rundir::claim_fresh(dir, options.overwrite)?;
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
-    start_with(exp, dir, options, dispatch.as_mut())
+    start_locked(exp, dir, options, dispatch.as_mut(), lock)
 }
 
-/// Starts a new run with a given dispatcher.
+/// Starts a new run with a given dispatcher; the directory is treated as
+/// in [`start`].
 ///
 /// # Errors
 /// Any [`RunError`].
@@ -208,28 +308,100 @@ pub fn start_with(
     options: RunOptions,
     dispatch: &mut dyn Dispatch,
 ) -> Result<Summary, RunError> {
-    check_fresh(dir)?;
-    std::fs::create_dir_all(dir).map_err(io_error(dir))?;
+    let lock = rundir::claim_fresh(dir, options.overwrite)?;
+    start_locked(exp, dir, options, dispatch, lock)
+}
+
+fn start_locked(
+    exp: Experiment,
+    dir: &Path,
+    options: RunOptions,
+    dispatch: &mut dyn Dispatch,
+    lock: rundir::RunLock,
+) -> Result<Summary, RunError> {
     output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
     let outputs = output::Outputs::create(dir, exp.context_dim())?;
-    let mut run = Run { exp, dir: dir.to_owned(), trials, outputs, dispatch, options, elapsed_before: 0.0 };
+    let mut run = Run {
+        exp,
+        dir: dir.to_owned(),
+        trials,
+        outputs,
+        dispatch,
+        options,
+        elapsed_before: 0.0,
+        _lock: lock,
+    };
     run.go()
 }
 
-/// Continues the run in `dir` from its last checkpoint.
+/// Continues the run in `dir` from its last checkpoint, holding the
+/// directory's lock while it runs.
+///
+/// # Errors
+/// Any [`RunError`]; [`RunError::ConfigChanged`] if `config.toml` was
+/// edited since the run started.
+pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+    resume_to(dir, None, options)
+}
+
+/// [`resume`], and with `iterations` set the run's number of iterations
+/// first: more extends a finished or interrupted run, bit-identically to a
+/// run started with that many; fewer (but at least those done) ends it
+/// sooner. The new number is recorded in `config.toml` and the checkpoint.
+///
+/// The experiment `config.toml` holds must be the one the checkpoint
+/// continues, key for key; only `name` (a label for plots) may differ, and
+/// `iterations` only through this argument.
 ///
 /// # Errors
 /// Any [`RunError`].
-pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
+pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Result<Summary, RunError> {
+    let lock = rundir::claim_existing(dir)?;
     let config = dir.join("config.toml");
     let text = std::fs::read_to_string(&config).map_err(io_error(&config))?;
-    let file = ExperimentFile::from_toml(&text)?;
+    let written = ExperimentFile::from_toml(&text)?;
+    let mut ck = checkpoint::read(dir)?;
+    let ran = ExperimentFile::from_toml(&ck.config).map_err(|e| CheckpointError::Corrupt {
+        path: dir.join("checkpoint.bin").display().to_string(),
+        reason: format!("its experiment does not parse: {e}"),
+    })?;
+    let mut compared = written.clone();
+    if iterations.is_some() {
+        compared.iterations = ran.iterations;
+    }
+    let changes = config_changes(&ran, &compared);
+    if !changes.is_empty() {
+        return Err(RunError::ConfigChanged { path: config, changes });
+    }
+    let mut file = ran;
+    file.name = written.name.clone();
+    let done = ck.trials.iter().map(|t| t.next_iteration).max().unwrap_or(0);
+    if let Some(n) = iterations {
+        if n < done {
+            return Err(RunError::Iterations { done, asked: n });
+        }
+        file.iterations = n;
+    }
     let exp = file.resolve()?;
     exp.check_resources(options.threads, &Machine::this())?;
-    let ck = checkpoint::read(dir)?;
+    // The tables are checked before anything is written or started.
+    let outputs = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
+    if file.iterations > done {
+        // The run is not finished (any more): a summary would be stale.
+        let summary = dir.join("summary.json");
+        if summary.exists() {
+            std::fs::remove_file(&summary).map_err(io_error(&summary))?;
+        }
+    }
+    if file != written {
+        output::write_atomic(&config, file.to_toml().as_bytes())?;
+    }
+    if file.to_toml() != ck.config {
+        ck.config = file.to_toml();
+        checkpoint::write(dir, &ck)?;
+    }
     let mut dispatch = open_dispatch(&file.task.id, &options)?;
-    let outputs = output::Outputs::reopen(dir, ck.metrics_len, ck.contexts_len)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -238,8 +410,41 @@ pub fn resume(dir: &Path, options: RunOptions) -> Result<Summary, RunError> {
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
+        _lock: lock,
     };
     run.go()
+}
+
+/// Every key whose value differs between `old` and `new` (but `name`), as
+/// "key changed from A to B".
+fn config_changes(old: &ExperimentFile, new: &ExperimentFile) -> Vec<String> {
+    fn walk(prefix: &str, old: &toml::Value, new: &toml::Value, out: &mut Vec<String>) {
+        match (old, new) {
+            (toml::Value::Table(a), toml::Value::Table(b)) => {
+                let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for key in keys {
+                    let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+                    if path == "name" {
+                        continue;
+                    }
+                    match (a.get(key), b.get(key)) {
+                        (Some(x), Some(y)) => walk(&path, x, y, out),
+                        (Some(x), None) => out.push(format!("{path} = {x} was removed")),
+                        (None, Some(y)) => out.push(format!("{path} = {y} was added")),
+                        (None, None) => {}
+                    }
+                }
+            }
+            (a, b) if a != b => out.push(format!("{prefix} changed from {a} to {b}")),
+            _ => {}
+        }
+    }
+    let value = |f: &ExperimentFile| toml::Value::try_from(f).expect("an experiment always serialises");
+    let mut out = Vec::new();
+    walk("", &value(old), &value(new), &mut out);
+    out
 }
 
 impl Run<'_> {
@@ -284,30 +489,69 @@ impl Run<'_> {
                     tracing::warn!(trial = t.trial, iteration, episode, "episode excluded: {reason}");
                 }
             }
-            let (metrics_len, contexts_len) = self.outputs.sync()?;
+            let (metrics, contexts) = self.outputs.sync()?;
             checkpoint::write(
                 &self.dir,
                 &checkpoint::Checkpoint {
-                    version: checkpoint::VERSION,
+                    config: self.exp.file.to_toml(),
                     trials: self.trials.clone(),
-                    metrics_len,
-                    contexts_len,
+                    metrics,
+                    contexts,
                     elapsed_s: wall_s,
                 },
             )?;
             progress.update(iteration, &reports, episodes, wall_s);
+            if self.options.stop.load(Ordering::SeqCst) {
+                break;
+            }
         }
         progress.finish();
         let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
         let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
         self.dispatch.finish(done);
-        let summary = Summary::of(&self.trials, wall_s);
+        let mut summary = Summary::of(&self.trials, wall_s, done);
         if done {
             output::write_atomic(&self.dir.join("summary.json"), summary.to_json().as_bytes())?;
-            if let Err(e) = crate::plot::run_plots(&self.dir) {
-                tracing::warn!("plots not written: {e}");
+            match crate::plot::run_plots(&self.dir) {
+                Ok(()) => {
+                    summary.plots = vec!["plots/learning_curve.png".into(), "plots/contexts.png".into()]
+                }
+                Err(e) => tracing::warn!("plots not written: {e}"),
             }
         }
         Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panicking_trial_step_is_an_error_naming_the_trial_and_the_message() {
+        let exp = crate::experiment::ExperimentFile::from_toml(
+            "iterations = 1\nepisodes = 4\ntrials = 3\n[task]\nid = \"toy\"\n[policy]\nlearner = \"reps\"\nepsilon = 1.0\nfeatures = { kind = \"linear\" }\n",
+        )
+        .unwrap()
+        .resolve()
+        .unwrap();
+        for threads in [1, 3] {
+            let mut trials: Vec<TrialState> = (0..3).map(|t| TrialState::new(&exp, t).unwrap()).collect();
+            trials[1].next_iteration = 4;
+            let out = for_trials(&mut trials, threads, |i, t| {
+                if t.trial == 1 {
+                    panic!("index {} out of bounds", i + 10);
+                }
+                Ok(t.trial)
+            });
+            assert_eq!(out.len(), 3);
+            assert_eq!(out[0].as_ref().unwrap(), &0);
+            assert_eq!(out[2].as_ref().unwrap(), &2);
+            let msg = out[1].as_ref().unwrap_err().to_string();
+            assert_eq!(
+                msg, "trial 1, iteration 4: the learner panicked: index 11 out of bounds",
+                "{threads}"
+            );
+        }
     }
 }

@@ -39,7 +39,7 @@ const SAGG_RIAC_KEYS: &str = "contexts.region_max_points, contexts.window";
 pub enum TrialError {
     /// The policy update failed.
     #[error(
-        "trial {trial}, iteration {iteration}: REPS failed: {source} (experiment keys: policy.epsilon, policy.features, policy.solver)"
+        "trial {trial}, iteration {iteration}: REPS failed: {cause} (experiment keys: policy.epsilon, policy.features, policy.solver)"
     )]
     Reps {
         /// Trial.
@@ -47,11 +47,11 @@ pub enum TrialError {
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: RepsError,
+        cause: RepsError,
     },
     /// LocalREPS failed at a context.
     #[error(
-        "trial {trial}, iteration {iteration}: LocalREPS failed: {source} (experiment keys: policy.epsilon, policy.bandwidth, policy.features, policy.model)"
+        "trial {trial}, iteration {iteration}: LocalREPS failed: {cause} (experiment keys: policy.epsilon, policy.bandwidth, policy.features, policy.model)"
     )]
     LocalReps {
         /// Trial.
@@ -59,11 +59,11 @@ pub enum TrialError {
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: LocalRepsError,
+        cause: LocalRepsError,
     },
     /// The policy fit failed.
     #[error(
-        "trial {trial}, iteration {iteration}: policy fit failed: {source} (experiment keys: policy.model, policy.components, policy.covariance_regulariser, policy.ridge, policy.init_std)"
+        "trial {trial}, iteration {iteration}: policy fit failed: {cause} (experiment keys: policy.model, policy.components, policy.covariance_regulariser, policy.ridge, policy.init_std)"
     )]
     Policy {
         /// Trial.
@@ -71,15 +71,26 @@ pub enum TrialError {
         /// Iteration.
         iteration: u32,
         /// Cause.
-        source: PolicyError,
+        cause: PolicyError,
     },
     /// Samples could not be stored.
-    #[error("trial {trial}: {source} (experiment keys: training_set)")]
+    #[error("trial {trial}: {cause} (experiment keys: training_set)")]
     Samples {
         /// Trial.
         trial: u32,
         /// Cause.
-        source: SampleError,
+        cause: SampleError,
+    },
+    /// A step of the trial panicked (a defect of curio: please report it
+    /// with the experiment file).
+    #[error("trial {trial}, iteration {iteration}: the learner panicked: {message}")]
+    Panicked {
+        /// Trial.
+        trial: u32,
+        /// Iteration.
+        iteration: u32,
+        /// The panic's message.
+        message: String,
     },
     /// The context sampler or the retention rule failed.
     #[error("trial {trial}, iteration {iteration}: {message} (experiment keys: {keys})")]
@@ -294,12 +305,12 @@ impl TrialState {
     pub fn new(exp: &Experiment, trial: u32) -> Result<Self, TrialError> {
         let ds = exp.context_dim();
         let policy = LinearGaussian::isotropic(FeatureMap::Linear, ds, &exp.init_mean, &exp.init_std)
-            .map_err(|source| TrialError::Policy { trial, iteration: 0, source })?;
+            .map_err(|cause| TrialError::Policy { trial, iteration: 0, cause })?;
         Ok(Self {
             trial,
             next_iteration: 0,
             training: TrainingSet::new(ds, exp.action_dim, exp.retention.max_samples)
-                .map_err(|source| TrialError::Samples { trial, source })?,
+                .map_err(|cause| TrialError::Samples { trial, cause })?,
             policy: PolicyState::from_linear(&policy, FeatureMap::Linear),
             rewards: Vec::new(),
             episodes: 0,
@@ -318,8 +329,8 @@ impl TrialState {
         })
     }
 
-    fn policy_error(&self, source: PolicyError) -> TrialError {
-        TrialError::Policy { trial: self.trial, iteration: self.next_iteration, source }
+    fn policy_error(&self, cause: PolicyError) -> TrialError {
+        TrialError::Policy { trial: self.trial, iteration: self.next_iteration, cause }
     }
 
     /// Policies at `queries` (LocalREPS) or the global one, as snapshots with
@@ -357,7 +368,7 @@ impl TrialState {
                         &mut init(SHARED_FIT_INDEX + first_index),
                         |k| init(first_index + k as u64),
                     )
-                    .map_err(|source| TrialError::LocalReps { trial, iteration, source })?;
+                    .map_err(|cause| TrialError::LocalReps { trial, iteration, cause })?;
                 let mut out = Prepared::default();
                 for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
@@ -588,7 +599,7 @@ impl TrialState {
         if let ContextState::SaggRiac { history } = &mut self.contexts {
             history.extend(batch.iter().map(|s| (s.context.clone(), s.reward)));
         }
-        self.training.extend(batch).map_err(|source| TrialError::Samples { trial: self.trial, source })?;
+        self.training.extend(batch).map_err(|cause| TrialError::Samples { trial: self.trial, cause })?;
         if let Some((bandwidth, bound)) = exp.retention.local_activation {
             let keys = "training_set.activation_bandwidth, training_set.activation_bound";
             let retention_error = |e: &dyn std::fmt::Display| TrialError::Contexts {
@@ -614,7 +625,7 @@ impl TrialState {
                 let s = self.training.contexts();
                 let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
                 let rewards = self.training.rewards();
-                let reps_error = |source| TrialError::Reps { trial: self.trial, iteration, source };
+                let reps_error = |cause| TrialError::Reps { trial: self.trial, iteration, cause };
                 let problem = RepsProblem::builder(&rewards, phi.as_ref())
                     .epsilon(*epsilon)
                     .build()
