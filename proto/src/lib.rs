@@ -7,6 +7,8 @@
 //! - [`features`]: context feature maps, evaluated identically on both sides.
 //! - [`policy`]: serialisable policy snapshots that workers sample from.
 //! - [`episode`]: episode specs, batches and results.
+//! - [`task`]: tasks described as data ([`TaskSpec`]): what the learner
+//!   knows of a task without running it.
 //! - [`wire`]: the messages between learner and workers (hello, lease,
 //!   results, …) and the protocol [`version`](wire::version) constants.
 //! - [`codec`]: the only module that knows the byte encoding: framing,
@@ -25,6 +27,7 @@ pub mod policy;
 pub mod rng;
 #[cfg(feature = "shm")]
 pub mod shm;
+pub mod task;
 pub mod wire;
 
 pub use bounds::{BoundsError, BoxBounds};
@@ -36,6 +39,7 @@ pub use policy::{
     SnapshotError,
 };
 pub use rng::{Purpose, Stream, StreamKey};
+pub use task::{TaskSpec, TaskSpecError};
 pub use wire::{
     Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyUpdate, Refusal,
     RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,

@@ -38,6 +38,6 @@ pub mod sampling;
 #[cfg(feature = "shm")]
 pub mod serve;
 
-pub use env::{Env, EnvError, Outcome, make_env};
+pub use env::{Env, EnvError, Outcome, make_env, task_spec};
 pub use runtime::EpisodeRunner;
 pub use sampling::{SampleError, Sampler};

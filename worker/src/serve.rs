@@ -464,6 +464,10 @@ impl Env for Costly {
         self.inner.diagnostic_names()
     }
 
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        self.inner.initial_exploration()
+    }
+
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         match self.cost {
             EpisodeCost::None => {}

@@ -23,6 +23,8 @@ pub mod toy;
 
 use std::fmt;
 
+use curio_proto::TaskSpec;
+
 pub use reaching::Reaching;
 pub use table_tennis::{TableTennis, TableTennisConfig};
 pub use toy::Toy;
@@ -57,6 +59,26 @@ pub trait Env: Send + Sync + fmt::Debug {
     /// order (fixed per task, so they can be columns of a table).
     fn diagnostic_names(&self) -> &'static [&'static str];
 
+    /// Mean and standard deviation of the initial policy, one entry each per
+    /// action dimension: where exploration starts before anything is
+    /// learned (an experiment file may override both).
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>);
+
+    /// The task as data: what the learner needs to know of it without
+    /// running it.
+    fn spec(&self) -> TaskSpec {
+        let (initial_mean, initial_std) = self.initial_exploration();
+        TaskSpec {
+            task_id: self.task_id().to_owned(),
+            context_box: self.context_bounds().clone(),
+            action_dim: u32::try_from(self.action_dim()).unwrap_or(u32::MAX),
+            action_bounds: self.action_bounds().cloned(),
+            initial_mean,
+            initial_std,
+            diagnostics: self.diagnostic_names().iter().map(|&d| d.to_owned()).collect(),
+        }
+    }
+
     /// Runs one episode.
     ///
     /// # Errors
@@ -82,6 +104,14 @@ pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
         "table-tennis" => Ok(Box::new(TableTennis::new())),
         other => Err(EnvError::UnknownTask { given: other.to_owned() }),
     }
+}
+
+/// The [`TaskSpec`] of the built-in task with the given id.
+///
+/// # Errors
+/// [`EnvError::UnknownTask`] as in [`make_env`].
+pub fn task_spec(task_id: &str) -> Result<TaskSpec, EnvError> {
+    make_env(task_id).map(|env| env.spec())
 }
 
 /// Why an episode could not be run.
@@ -237,6 +267,43 @@ pub fn check_inputs(env: &dyn Env, context: &[f64], action: &[f64]) -> Result<()
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_built_in_spec_is_valid_and_describes_its_env() {
+        for id in KNOWN_TASKS {
+            let env = make_env(id).unwrap();
+            let spec = task_spec(id).unwrap();
+            spec.validate().unwrap_or_else(|e| panic!("{id}: {e}"));
+            assert_eq!(spec.task_id, id);
+            assert_eq!(spec.context_box, *env.context_bounds(), "{id}");
+            assert_eq!(spec.action_dim(), env.action_dim(), "{id}");
+            assert_eq!(spec.action_bounds.as_ref(), env.action_bounds(), "{id}");
+            assert_eq!(spec.diagnostics, env.diagnostic_names(), "{id}");
+            // A rollout at the initial mean is a valid episode.
+            let mid: Vec<f64> = env
+                .context_bounds()
+                .low()
+                .iter()
+                .zip(env.context_bounds().high())
+                .map(|(l, h)| 0.5 * (l + h))
+                .collect();
+            env.rollout(&mid, &spec.initial_mean).unwrap_or_else(|e| panic!("{id}: {e}"));
+        }
+        assert!(matches!(task_spec("pong"), Err(EnvError::UnknownTask { .. })));
+    }
+
+    #[test]
+    fn initial_exploration_keeps_the_values_runs_were_recorded_with() {
+        // The learner's initial policies before tasks declared them; the
+        // golden digests of every preset depend on these values.
+        let spec = |id| task_spec(id).unwrap();
+        assert_eq!((spec("toy").initial_mean, spec("toy").initial_std), (vec![0.0; 3], vec![1.0; 3]));
+        for id in ["reaching", "reaching-1d"] {
+            assert_eq!((spec(id).initial_mean, spec(id).initial_std), (vec![0.0; 25], vec![0.3; 25]));
+        }
+        let tt = spec("table-tennis");
+        assert_eq!((tt.initial_mean, tt.initial_std), (vec![-1.25, 0.4, 0.4], vec![0.2, 0.3, 0.15]));
+    }
 
     #[test]
     fn make_env_knows_every_listed_id_and_lists_them_on_error() {

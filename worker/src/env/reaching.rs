@@ -108,6 +108,12 @@ impl Env for Reaching {
         NAMES
     }
 
+    /// Forcing weights around zero (the stretched arm), 0.3 rad wide.
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        let n = self.action_dim();
+        (vec![0.0; n], vec![0.3; n])
+    }
+
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         check_inputs(self, context, action)?;
         let goal = self.goal(context);

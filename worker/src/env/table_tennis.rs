@@ -504,6 +504,12 @@ impl Env for TableTennis {
         NAMES
     }
 
+    /// The demonstrated stroke's end point, spread over a quarter of the
+    /// action box.
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![-1.25, 0.4, 0.4], vec![0.2, 0.3, 0.15])
+    }
+
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         check_inputs(self, context, action)?;
         let rally = self.simulate(&[context[0], context[1]], &[action[0], action[1], action[2]]);

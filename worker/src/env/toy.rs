@@ -69,6 +69,11 @@ impl Env for Toy {
         NAMES
     }
 
+    /// Centred on zero, one unit wide: the optimal actions lie in `[-1, 1]³`.
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![0.0; 3], vec![1.0; 3])
+    }
+
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         check_inputs(self, context, action)?;
         let s = [context[0], context[1]];
