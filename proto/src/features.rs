@@ -200,7 +200,7 @@ mod tests {
         assert_eq!(phi[0], 1.0);
         assert_eq!(phi[1 + 5 + 2], 1.0);
         // One spacing away along dimension 0: exp(-1/2).
-        assert!((phi[1 + 2] - (-0.5f64).exp()).abs() < 1e-15);
+        assert!((phi[1 + 2] - libm::exp(-0.5)).abs() < 1e-15);
     }
 
     #[test]

@@ -306,7 +306,8 @@ mod tests {
         }
         let nf = n as f64;
         let cov = sxy / nf - sx * sy / nf / nf;
-        let r = cov / ((sxx / nf - (sx / nf).powi(2)) * (syy / nf - (sy / nf).powi(2))).sqrt();
+        let (mx, my) = (sx / nf, sy / nf);
+        let r = cov / ((sxx / nf - mx * mx) * (syy / nf - my * my)).sqrt();
         assert!(r.abs() < 0.03, "r = {r}");
     }
 

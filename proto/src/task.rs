@@ -200,7 +200,8 @@ mod tests {
 
     #[test]
     fn every_bad_field_is_named() {
-        let cases: Vec<(Box<dyn Fn(&mut TaskSpec)>, &str)> = vec![
+        type Edit = Box<dyn Fn(&mut TaskSpec)>;
+        let cases: Vec<(Edit, &str)> = vec![
             (Box::new(|s| s.task_id = String::new()), "task id"),
             (Box::new(|s| s.task_id = "a b".into()), "task id"),
             (Box::new(|s| s.task_id = "x".repeat(MAX_NAME_LEN + 1)), "task id"),

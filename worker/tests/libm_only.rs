@@ -1,7 +1,9 @@
-//! The worker's floating point must give the same bits on every host, so its
-//! sources may not call the platform-libm-backed `f64` methods (see the crate
-//! docs). This test scans `src/` for them; `clippy.toml` enforces the same
-//! rule at lint time.
+//! What runs on workers must give the same bits on every host, so neither
+//! the worker's sources nor proto's (feature maps, random streams and
+//! snapshots are evaluated on workers) may call the platform-libm-backed
+//! `f64` methods (see the worker crate docs). This test scans both `src/`
+//! folders for them; each crate's `clippy.toml` enforces the same rule at
+//! lint time.
 
 use std::path::Path;
 
@@ -51,12 +53,20 @@ fn the_scanner_catches_what_it_should() {
     assert!(violations("let e = x.exponent(); let s = v.sinh_like;").is_empty());
 }
 
-#[test]
-fn worker_sources_use_libm_for_transcendentals() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+/// Every source file of `crate_dir/src`, at least `min` of them.
+fn sources(crate_dir: &Path, min: usize) -> Vec<std::path::PathBuf> {
     let mut files = Vec::new();
-    rust_files(&src, &mut files);
-    assert!(files.len() >= 5, "found only {files:?}");
+    rust_files(&crate_dir.join("src"), &mut files);
+    assert!(files.len() >= min, "found only {files:?}");
+    files
+}
+
+#[test]
+fn worker_and_proto_sources_use_libm_for_transcendentals() {
+    let worker = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = sources(worker, 5);
+    files.extend(sources(&worker.join("../proto"), 5));
+    assert!(files.iter().any(|f| f.ends_with("proto/src/features.rs")), "proto is scanned");
     let mut report = Vec::new();
     for f in &files {
         let text = std::fs::read_to_string(f).expect("readable source");
