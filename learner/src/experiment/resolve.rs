@@ -1,6 +1,6 @@
 //! Validation of an [`ExperimentFile`] into an [`Experiment`].
 
-use curio_worker::make_env;
+use curio_proto::TaskSpec;
 
 use super::{
     ActiveMode, Bandwidth, ExperimentFile, FeatureKind, FeaturesSection, LearnerKind, LocalFitKind,
@@ -161,6 +161,8 @@ pub struct Retention {
 pub struct Experiment {
     /// The file it came from, defaults filled in.
     pub file: ExperimentFile,
+    /// The task, as data: what every worker must run.
+    pub task: TaskSpec,
     /// Context box, low corner.
     pub context_low: Vec<f64>,
     /// Context box, high corner.
@@ -186,18 +188,6 @@ impl Experiment {
     #[must_use]
     pub fn context_dim(&self) -> usize {
         self.context_low.len()
-    }
-}
-
-/// The initial exploration of each task: `(mean, std)` per action dimension.
-fn task_initial_policy(task: &str, action_dim: usize) -> (Vec<f64>, Vec<f64>) {
-    match task {
-        // Optimal actions lie in [-1, 1]³.
-        "toy" => (vec![0.0; action_dim], vec![1.0; action_dim]),
-        // The demonstrated stroke's end point, a quarter of the action box.
-        "table-tennis" => (vec![-1.25, 0.4, 0.4], vec![0.2, 0.3, 0.15]),
-        // DMP forcing weights in radians around the stretched arm.
-        _ => (vec![0.0; action_dim], vec![0.3; action_dim]),
     }
 }
 
@@ -286,10 +276,29 @@ impl ExperimentFile {
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first offending key.
     pub fn resolve(&self) -> Result<Experiment, ConfigError> {
-        let env = make_env(&self.task.id).map_err(|e| invalid("task.id", e.to_string()))?;
-        let low = env.context_bounds().low().to_vec();
-        let high = env.context_bounds().high().to_vec();
-        let (ds, da) = (low.len(), env.action_dim());
+        let spec = curio_worker::task_spec(&self.task.id).map_err(|e| invalid("task.id", e.to_string()))?;
+        self.resolve_for(&spec)
+    }
+
+    /// [`resolve`](Self::resolve) against a task described as data: its
+    /// context box, action dimension and initial exploration come from
+    /// `spec`, whose id must be the file's `task.id`.
+    ///
+    /// # Errors
+    /// [`ConfigError::Invalid`] naming the first offending key (`task.id`
+    /// for a spec of another task or an invalid spec).
+    pub fn resolve_for(&self, spec: &TaskSpec) -> Result<Experiment, ConfigError> {
+        if spec.task_id != self.task.id {
+            return Err(invalid(
+                "task.id",
+                format!("is {:?}, but the task described is {:?}", self.task.id, spec.task_id),
+            ));
+        }
+        spec.validate()
+            .map_err(|e| invalid("task.id", format!("the task's description is unusable: {e}")))?;
+        let low = spec.context_box.low().to_vec();
+        let high = spec.context_box.high().to_vec();
+        let (ds, da) = (low.len(), spec.action_dim());
         for (key, value) in
             [("iterations", self.iterations), ("episodes", self.episodes), ("trials", self.trials)]
         {
@@ -362,8 +371,7 @@ impl ExperimentFile {
                 solver,
             }),
         };
-        let (task_mean, task_std) = task_initial_policy(&self.task.id, da);
-        let init_mean = if p.init_mean.is_empty() { task_mean } else { p.init_mean.clone() };
+        let init_mean = if p.init_mean.is_empty() { spec.initial_mean.clone() } else { p.init_mean.clone() };
         if init_mean.len() != da || init_mean.iter().any(|x| !x.is_finite()) {
             return Err(invalid(
                 "policy.init_mean",
@@ -371,7 +379,7 @@ impl ExperimentFile {
             ));
         }
         let init_std = match p.init_std.len() {
-            0 => task_std,
+            0 => spec.initial_std.clone(),
             1 => vec![p.init_std[0]; da],
             n if n == da => p.init_std.clone(),
             n => return Err(invalid("policy.init_std", format!("needs 1 or {da} values, got {n}"))),
@@ -491,6 +499,7 @@ impl ExperimentFile {
         };
         Ok(Experiment {
             file: self.clone(),
+            task: spec.clone(),
             context_low: low,
             context_high: high,
             action_dim: da,
@@ -533,6 +542,37 @@ mod tests {
         assert!(matches!(&exp.learner, PolicyLearner::Reps { features, .. } if features.n_features(2) == 26));
         let again = ExperimentFile::from_toml(&file.to_toml()).unwrap();
         assert_eq!(again, file);
+    }
+
+    #[test]
+    fn the_task_shape_comes_from_its_description() {
+        let file = ExperimentFile::from_toml(REACHING).unwrap();
+        let builtin = curio_worker::task_spec("reaching").unwrap();
+        let exp = file.resolve().unwrap();
+        assert_eq!(exp.task, builtin);
+        assert_eq!(
+            (exp.init_mean.clone(), exp.init_std.clone()),
+            (builtin.initial_mean.clone(), builtin.initial_std.clone())
+        );
+        // A described task, as a program outside curio would declare it:
+        // its box, dimension and initial policy are what the run uses.
+        let mut spec = builtin.clone();
+        spec.context_box = curio_proto::BoxBounds::new(vec![0.5, -1.0], vec![2.5, 1.0]).unwrap();
+        spec.initial_std = vec![0.1; 25];
+        let exp = file.resolve_for(&spec).unwrap();
+        assert_eq!(
+            (exp.context_low.as_slice(), exp.context_high.as_slice()),
+            (&[0.5, -1.0][..], &[2.5, 1.0][..])
+        );
+        assert_eq!(exp.init_std, vec![0.1; 25]);
+        let mut other = spec.clone();
+        other.task_id = "toy".into();
+        let e = file.resolve_for(&other).unwrap_err().to_string();
+        assert!(e.contains("task.id") && e.contains("toy"), "{e}");
+        let mut broken = spec;
+        broken.initial_std[3] = 0.0;
+        let e = file.resolve_for(&broken).unwrap_err().to_string();
+        assert!(e.contains("task.id") && e.contains("entry 3"), "{e}");
     }
 
     #[test]
