@@ -447,7 +447,7 @@ pub fn validate(msg: &Message) -> VResult {
             }
             Ok(())
         }
-        Message::WorkRequest(w) => range("max episodes", w.max_episodes.into(), 1, MAX_EPISODES as u64),
+        Message::WorkRequest(w) => range("max episodes", w.max_episodes.into(), 0, MAX_EPISODES as u64),
         Message::Lease(l) => {
             name("run id", &l.run_id)?;
             range("deadline_ms", l.deadline_ms, 1, u64::MAX)?;
@@ -501,7 +501,11 @@ pub fn validate(msg: &Message) -> VResult {
                         count("diagnostics", o.diagnostics.len(), 0, MAX_DIAGNOSTICS)?;
                         finite("diagnostics", i, &o.diagnostics)?;
                     }
-                    Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s)) => {
+                    Err(
+                        EpisodeFailure::Sampling(s)
+                        | EpisodeFailure::Environment(s)
+                        | EpisodeFailure::NonFinite(s),
+                    ) => {
                         text("failure message", s, MAX_TEXT_LEN)?;
                     }
                     Err(EpisodeFailure::UnknownPolicy(_)) => {}

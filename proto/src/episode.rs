@@ -84,6 +84,12 @@ pub enum EpisodeFailure {
     /// The environment refused or failed.
     #[error("environment failed: {0}")]
     Environment(String),
+    /// The task returned a NaN or infinite reward or diagnostic: an outcome
+    /// of the episode (the same inputs give it again), kept out of the
+    /// update like any failure. The text says which number, e.g.
+    /// `"reward is NaN"`.
+    #[error("the task returned a non-finite number: {0}")]
+    NonFinite(String),
 }
 
 impl EpisodeResult {

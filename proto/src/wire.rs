@@ -31,9 +31,14 @@ use crate::policy::PolicySnapshot;
 pub mod version {
     /// The protocol this build speaks: written into every frame header and
     /// announced in [`Hello`](super::Hello).
-    pub const PROTOCOL_VERSION: u32 = 1;
+    ///
+    /// Version 2 added [`EpisodeFailure::NonFinite`](crate::EpisodeFailure)
+    /// and allows a [`WorkRequest`](super::WorkRequest) for 0 episodes.
+    pub const PROTOCOL_VERSION: u32 = 2;
     /// The oldest protocol version whose frames this build still decodes.
-    pub const MIN_SUPPORTED: u32 = 1;
+    /// Version 1 workers report a task's NaN reward as a result with a NaN
+    /// in it, which no learner can accept, so they are not supported.
+    pub const MIN_SUPPORTED: u32 = 2;
 }
 
 /// A worker's id, assigned by the learner in [`Welcome`].
@@ -187,7 +192,8 @@ pub struct WorkRequest {
     /// Who asks.
     pub worker_id: WorkerId,
     /// At most this many episodes (the worker's free capacity); the learner
-    /// may answer with several leases that add up to no more.
+    /// may answer with several leases that add up to no more. 0 says the
+    /// worker is busy: the learner grants it nothing until it asks again.
     pub max_episodes: u32,
 }
 

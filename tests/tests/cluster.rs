@@ -285,3 +285,34 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
     assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
 }
+
+#[test]
+fn a_task_returning_nan_finishes_over_shm_with_the_in_process_result() {
+    let scratch = Scratch::new("nan");
+    // The toy task, with NaN rewards and infinite diagnostics in parts of
+    // the context box (worker/src/env/toy.rs).
+    let experiment = scratch.path("toy-non-finite.toml");
+    let toy = std::fs::read_to_string(preset("toy")).unwrap();
+    assert!(toy.contains("id = \"toy\""));
+    std::fs::write(&experiment, toy.replace("id = \"toy\"", "id = \"toy-non-finite\"")).unwrap();
+    let args = ["--iterations", "4", "--trials", "2"];
+    let expected = scratch.path("inproc");
+    let mut reference = vec!["--transport", "inproc", "--threads", "1"];
+    reference.extend_from_slice(&args);
+    learner_of(&experiment, &expected, &reference).success();
+    assert!(contexts(&expected).contains("NaN"), "the task returned NaN rewards:\n{}", contexts(&expected));
+    for workers in ["1", "2"] {
+        let out = scratch.path(&format!("shm-{workers}"));
+        let run_id = scratch.run_id(&format!("nan-{workers}"));
+        let mut all = vec!["--transport", "shm", "--workers", workers, "--run-id", &run_id];
+        all.extend_from_slice(&args);
+        let mut learner = learner_of(&experiment, &out, &all);
+        // Proc::wait gives up after PATIENCE: a run that re-leases its NaN
+        // episodes forever fails here.
+        learner.success();
+        assert_same_run(&expected, &out);
+        let text = learner.text();
+        assert!(!text.contains("bad frame") && !text.contains("rejected"), "{text}");
+        assert!(!text.contains("passed their deadline"), "{text}");
+    }
+}

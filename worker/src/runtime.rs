@@ -5,6 +5,10 @@
 //! run's seed and the task: the action of a sampled episode comes from the
 //! stream `(seed, trial, iteration, ACTION, episode)`, so a re-run or a
 //! re-dispatched episode gives the same bits.
+//!
+//! A NaN or infinite reward or diagnostic from the task becomes
+//! [`EpisodeFailure::NonFinite`] here, the one place every transport
+//! shares, so that in-process runs and worker processes report it alike.
 
 use curio_proto::{
     ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec, Lease, LeasePolicy,
@@ -184,13 +188,32 @@ impl EpisodeRunner {
             Err(e) => return result(Vec::new(), Err(EpisodeFailure::Sampling(e.to_string()))),
         };
         match self.env.rollout(&spec.context, &action) {
-            Ok(outcome) => {
-                let diagnostics = outcome.values().to_vec();
-                result(action, Ok(EpisodeOutcome { reward: outcome.reward, diagnostics }))
-            }
+            Ok(outcome) => match non_finite(&outcome) {
+                Some(what) => result(action, Err(EpisodeFailure::NonFinite(what))),
+                None => {
+                    let diagnostics = outcome.values().to_vec();
+                    result(action, Ok(EpisodeOutcome { reward: outcome.reward, diagnostics }))
+                }
+            },
             Err(e) => result(action, Err(EpisodeFailure::Environment(e.to_string()))),
         }
     }
+}
+
+/// Which number of `outcome` is NaN or infinite, if any: the reward first,
+/// then the diagnostics in order, e.g. `"reward is NaN"` or `"diagnostic
+/// distance is inf"`.
+///
+/// A task that returns one has given the episode's outcome (the same inputs
+/// give it again), so every transport reports it as
+/// [`EpisodeFailure::NonFinite`] from here and the learner keeps the episode
+/// out of the update; a result carrying the number itself would be a
+/// malformed message.
+fn non_finite(outcome: &crate::env::Outcome) -> Option<String> {
+    if !outcome.reward.is_finite() {
+        return Some(format!("reward is {}", outcome.reward));
+    }
+    outcome.diagnostics().find(|(_, v)| !v.is_finite()).map(|(name, v)| format!("diagnostic {name} is {v}"))
 }
 
 #[cfg(test)]
@@ -286,6 +309,22 @@ mod tests {
         assert_eq!(split_evenly(7, 1), [0..7]);
         assert_eq!(split_evenly(7, 0), [0..7]);
         assert!(split_evenly(0, 4).is_empty());
+    }
+
+    #[test]
+    fn a_non_finite_reward_or_diagnostic_is_a_failed_episode_with_its_action() {
+        let mut b = batch();
+        b.episodes.truncate(4);
+        b.episodes[1].context = vec![0.7, 0.0]; // NaN reward
+        b.episodes[2].context = vec![0.0, -0.9]; // infinite distance
+        let mut runner = EpisodeRunner::new(make_env("toy-non-finite").unwrap());
+        let got = runner.run(&b, &b.episodes);
+        let plain = EpisodeRunner::new(make_env("toy").unwrap()).run(&b, &b.episodes);
+        assert_eq!(got[0], plain[0]);
+        assert_eq!(got[3], plain[3]);
+        assert_eq!(got[1].outcome, Err(EpisodeFailure::NonFinite("reward is NaN".into())));
+        assert_eq!(got[2].outcome, Err(EpisodeFailure::NonFinite("diagnostic distance is inf".into())));
+        assert_eq!((&got[1].action, &got[2].action), (&plain[1].action, &plain[2].action));
     }
 
     #[test]

@@ -43,12 +43,16 @@
 //! - it claims [`EpisodeFailure::UnknownPolicy`]: every lease carries the
 //!   policies its episodes name, so only a broken worker says that.
 //!
-//! **Which failures are results.** [`EpisodeFailure::Sampling`] and
-//! [`EpisodeFailure::Environment`] with a well-formed action are accepted as
-//! the episode's result: both are deterministic functions of the spec (the
-//! sampler and the simulators are pure), in-process dispatch reports the
-//! same failure, and the loop excludes such episodes from the update.
-//! Re-queueing them would fail again on every worker, forever. A worker on
+//! **Which failures are results.** [`EpisodeFailure::Sampling`],
+//! [`EpisodeFailure::Environment`] and [`EpisodeFailure::NonFinite`] (the
+//! task returned a NaN or infinite reward or diagnostic) with a well-formed
+//! action are accepted as the episode's result: all are deterministic
+//! functions of the spec (the sampler and the simulators are pure),
+//! in-process dispatch reports the same failure (the worker's
+//! `EpisodeRunner` makes it, whatever the transport), and the loop excludes
+//! such episodes from the update. Re-queueing them would fail again on every
+//! worker, forever. A non-finite number inside a successful outcome is a
+//! malformed result instead: no honest worker sends one. A worker on
 //! hardware that sees a transient fault retries on its side before reporting.
 //!
 //! **Bad workers.** Every rejected result counts against its worker; a
@@ -972,7 +976,9 @@ fn shape(r: &EpisodeResult, action_dim: usize) -> Result<(), RejectReason> {
             }
             Ok(())
         }
-        Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s)) if s.len() > MAX_TEXT_LEN => {
+        Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s) | EpisodeFailure::NonFinite(s))
+            if s.len() > MAX_TEXT_LEN =>
+        {
             Err(RejectReason::FailureText { len: s.len(), max: MAX_TEXT_LEN })
         }
         Err(EpisodeFailure::UnknownPolicy(p)) => Err(RejectReason::UnknownPolicy(*p)),

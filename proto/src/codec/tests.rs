@@ -106,6 +106,13 @@ fn results() -> Results {
             failed(302, EpisodeFailure::UnknownPolicy(9)),
             failed(303, EpisodeFailure::Sampling("singular".into())),
             failed(304, EpisodeFailure::Environment("timeout".into())),
+            EpisodeResult {
+                trial: 1,
+                iteration: 17,
+                episode: 305,
+                action: vec![0.5, 1.5],
+                outcome: Err(EpisodeFailure::NonFinite("reward is NaN".into())),
+            },
         ],
     }
 }
@@ -301,14 +308,15 @@ fn header_claiming_2_pow_31_bytes_is_too_large() {
 
 #[test]
 fn forged_string_length_prefix_is_caught_by_the_limit() {
-    // Check the layout the forgery relies on: variant 0 (Hello), version 1,
-    // then the worker name's length prefix and bytes.
+    // Check the layout the forgery relies on: variant 0 (Hello), the
+    // protocol version, then the worker name's length prefix and bytes.
     let mut h = hello();
     h.worker_name = "w".into();
     let honest = encode(&Message::Hello(h));
-    assert_eq!(payload_of(&honest)[..4], [0, 1, 1, b'w']);
+    let v = version::PROTOCOL_VERSION as u8;
+    assert_eq!(payload_of(&honest)[..4], [0, v, 1, b'w']);
     // A name of 2^40 bytes: varint marker 253 then a little-endian u64.
-    let mut payload = vec![0, 1, 253];
+    let mut payload = vec![0, v, 253];
     payload.extend_from_slice(&(1u64 << 40).to_le_bytes());
     payload.extend_from_slice(b"www");
     match decode(&frame_with_payload(&payload)) {
@@ -321,7 +329,7 @@ fn forged_string_length_prefix_is_caught_by_the_limit() {
 fn forged_vector_length_prefix_is_an_error() {
     // Variant 6 (Results), worker 3, lease 42, then the results' length.
     let honest = encode(&Message::Results(results()));
-    assert_eq!(payload_of(&honest)[..4], [6, 3, 42, 5]);
+    assert_eq!(payload_of(&honest)[..4], [6, 3, 42, 6]);
     let mut payload = vec![6, 3, 42, 253];
     payload.extend_from_slice(&(1u64 << 40).to_le_bytes());
     payload.extend_from_slice(&payload_of(&honest)[4..]);
@@ -509,6 +517,21 @@ fn validate_rejects_unknown_policies_and_bad_counts() {
     let mut r = results();
     r.results.clear();
     assert!(matches!(validate(&Message::Results(r)), Err(ValidationError::Count { field: "results", .. })));
+    let mut r = results();
+    r.results[5].outcome = Err(EpisodeFailure::NonFinite("x".repeat(limits::MAX_TEXT_LEN + 1)));
+    assert!(matches!(validate(&Message::Results(r)), Err(ValidationError::TooLong { .. })));
+}
+
+#[test]
+fn a_busy_worker_may_ask_for_no_episodes() {
+    // A worker whose threads hold its whole capacity says so with 0.
+    let msg = Message::WorkRequest(WorkRequest { worker_id: WorkerId(3), max_episodes: 0 });
+    assert_eq!(validate(&msg), Ok(()));
+    let too_many = WorkRequest { worker_id: WorkerId(3), max_episodes: limits::MAX_EPISODES as u32 + 1 };
+    assert!(matches!(
+        validate(&Message::WorkRequest(too_many)),
+        Err(ValidationError::OutOfRange { field: "max episodes", .. })
+    ));
 }
 
 // ---------------------------------------------------------------- properties
@@ -629,6 +652,7 @@ fn result_s(da: usize) -> impl Strategy<Value = EpisodeResult> {
         any::<u32>().prop_map(EpisodeFailure::UnknownPolicy),
         text_s().prop_map(EpisodeFailure::Sampling),
         text_s().prop_map(EpisodeFailure::Environment),
+        text_s().prop_map(EpisodeFailure::NonFinite),
     ];
     let failed = (prop_oneof![nums(da), Just(vec![])], failure).prop_map(|(a, f)| (a, Err(f)));
     (any::<(u32, u32, u64)>(), prop_oneof![ok, failed]).prop_map(

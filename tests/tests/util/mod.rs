@@ -203,6 +203,14 @@ pub fn learner(preset_name: &str, out: &Path, args: &[&str]) -> Proc {
     Proc::start(CURIO, &all)
 }
 
+/// `curio run EXPERIMENT --out DIR --quiet ARGS…` for an experiment file
+/// the test wrote.
+pub fn learner_of(experiment: &Path, out: &Path, args: &[&str]) -> Proc {
+    let mut all = vec!["run", experiment.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"];
+    all.extend_from_slice(args);
+    Proc::start(CURIO, &all)
+}
+
 /// `curio-worker --shm --run RUN --task TASK ARGS…`.
 pub fn worker(run_id: &str, task: &str, args: &[&str]) -> Proc {
     let mut all = vec!["--shm", "--run", run_id, "--task", task, "--join-timeout", "120"];

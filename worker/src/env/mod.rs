@@ -25,7 +25,7 @@ use std::fmt;
 
 pub use reaching::Reaching;
 pub use table_tennis::{TableTennis, TableTennisConfig};
-pub use toy::Toy;
+pub use toy::{Toy, ToyNonFinite};
 
 /// The ids [`make_env`] knows, in the order they are listed to users.
 pub const KNOWN_TASKS: [&str; 4] = ["toy", "reaching", "reaching-1d", "table-tennis"];
@@ -73,13 +73,15 @@ pub trait Env: Send + Sync + fmt::Debug {
 /// Builds the task with the given id.
 ///
 /// # Errors
-/// [`EnvError::UnknownTask`] (listing [`KNOWN_TASKS`]) for any other id.
+/// [`EnvError::UnknownTask`] (listing [`KNOWN_TASKS`]) for any other id
+/// than those and `toy-non-finite`, a task for tests ([`ToyNonFinite`]).
 pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
     match task_id {
         "toy" => Ok(Box::new(Toy::new())),
         "reaching" => Ok(Box::new(Reaching::planar())),
         "reaching-1d" => Ok(Box::new(Reaching::fixed_x())),
         "table-tennis" => Ok(Box::new(TableTennis::new())),
+        "toy-non-finite" => Ok(Box::new(ToyNonFinite::new())),
         other => Err(EnvError::UnknownTask { given: other.to_owned() }),
     }
 }

@@ -79,9 +79,66 @@ impl Env for Toy {
     }
 }
 
+/// `toy-non-finite`, for tests of how a run copes with a task that returns
+/// NaN or infinite numbers: [`Toy`], except that the reward is NaN where
+/// `s₁ > 0.6` and the `distance` diagnostic is infinite where `s₂ < −0.8`
+/// (a fifth and a tenth of the context box). Not listed in
+/// [`KNOWN_TASKS`](super::KNOWN_TASKS); [`make_env`](super::make_env) knows
+/// it so that the learner and its workers run the same task.
+#[derive(Clone, Debug, Default)]
+pub struct ToyNonFinite {
+    toy: Toy,
+}
+
+impl ToyNonFinite {
+    /// The task.
+    #[must_use]
+    pub fn new() -> Self {
+        Self { toy: Toy::new() }
+    }
+}
+
+impl Env for ToyNonFinite {
+    fn task_id(&self) -> &str {
+        "toy-non-finite"
+    }
+
+    fn context_bounds(&self) -> &BoxBounds {
+        self.toy.context_bounds()
+    }
+
+    fn action_dim(&self) -> usize {
+        3
+    }
+
+    fn diagnostic_names(&self) -> &'static [&'static str] {
+        NAMES
+    }
+
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        let o = self.toy.rollout(context, action)?;
+        let reward = if context[0] > 0.6 { f64::NAN } else { o.reward };
+        let distance = if context[1] < -0.8 { f64::INFINITY } else { o.values()[0] };
+        Ok(Outcome::new(reward, NAMES, &[distance, o.values()[1]]))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_non_finite_toy_is_the_toy_but_where_it_says() {
+        let (toy, odd) = (Toy::new(), ToyNonFinite::new());
+        let a = [0.1, 0.2, 0.3];
+        let bits =
+            |o: Outcome| (o.reward.to_bits(), o.values().iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(bits(odd.rollout(&[0.0, 0.0], &a).unwrap()), bits(toy.rollout(&[0.0, 0.0], &a).unwrap()));
+        assert!(odd.rollout(&[0.7, 0.0], &a).unwrap().reward.is_nan());
+        let o = odd.rollout(&[0.0, -0.9], &a).unwrap();
+        assert!(o.reward.is_finite() && o.get("distance") == Some(f64::INFINITY));
+        assert!(odd.rollout(&[0.0, 1.5], &a).is_err(), "inputs are checked as the toy's");
+    }
 
     #[test]
     fn optimum_scores_zero_and_reward_follows_the_formula() {

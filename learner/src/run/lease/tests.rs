@@ -302,10 +302,10 @@ fn bad_results_are_rejected_with_a_reason_and_their_episode_re_queued() {
 
 #[test]
 fn failures_that_depend_only_on_the_spec_are_results() {
-    let b = batch(1, 2);
+    let b = batch(1, 3);
     let mut pool = pool(&b, LeaseSettings { bad_results_before_quarantine: 0, ..LeaseSettings::default() });
-    let w = join(&mut pool, 2);
-    let lease = pool.request(w, 2, 0).remove(0);
+    let w = join(&mut pool, 3);
+    let lease = pool.request(w, 3, 0).remove(0);
     let failed = |episode: u64, action: Vec<f64>, failure: EpisodeFailure| EpisodeResult {
         trial: 0,
         iteration: 3,
@@ -316,9 +316,10 @@ fn failures_that_depend_only_on_the_spec_are_results() {
     let results = vec![
         failed(0, vec![0.0, 5.0, 0.0], EpisodeFailure::Environment("action outside the box".to_owned())),
         failed(1, Vec::new(), EpisodeFailure::Sampling("singular covariance".to_owned())),
+        failed(2, vec![0.0, 0.5, 0.0], EpisodeFailure::NonFinite("reward is NaN".to_owned())),
     ];
     let out = pool.results(w, &msg(w, &lease, results.clone()));
-    assert_eq!(out, ResultsOutcome { accepted: 2, ..ResultsOutcome::default() });
+    assert_eq!(out, ResultsOutcome { accepted: 3, ..ResultsOutcome::default() });
     assert_eq!(pool.into_results().unwrap(), results);
 }
 
