@@ -128,8 +128,9 @@ struct TransportArgs {
     /// `--worker-arg=--sleep-us=500`; repeat for several.
     #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
     worker_arg: Vec<OsString>,
-    /// Milliseconds a worker has to report a lease before its episodes go
-    /// to another worker; raise it for slow simulators or hardware.
+    /// The longest a worker has to report a lease, in milliseconds, before
+    /// its episodes go to another worker (deadlines adapt to observed lease
+    /// times below this); raise it for slow simulators or hardware.
     #[arg(long, default_value_t = 30_000)]
     lease_deadline_ms: u64,
 }

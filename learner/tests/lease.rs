@@ -171,7 +171,7 @@ proptest! {
                     if half {
                         r.truncate(r.len().div_ceil(2));
                     }
-                    let out = pool.results(sender, &results(sender, &lease, r));
+                    let out = pool.results(sender, &results(sender, &lease, r), now);
                     prop_assert!(out.rejected.is_empty(), "{:?}", out.rejected);
                     if !keep {
                         s.held.remove(i);
@@ -191,7 +191,7 @@ proptest! {
                         4 => (s.id, results(WorkerId(u64::MAX), &lease, good)),
                         k => (owner, results(owner, &lease, corrupt(good, k))),
                     };
-                    let out = pool.results(sender, &msg);
+                    let out = pool.results(sender, &msg, now);
                     prop_assert_eq!(out.accepted + out.duplicates, 0);
                     let n = bad.entry(sender).or_default();
                     let before = *n;
@@ -228,7 +228,7 @@ proptest! {
             now += 1000;
             pool.expire(now);
             for lease in pool.request(finisher, 4, now) {
-                let out = pool.results(finisher, &results(finisher, &lease, run_lease(&mut runner, &lease)));
+                let out = pool.results(finisher, &results(finisher, &lease, run_lease(&mut runner, &lease)), now);
                 prop_assert!(out.rejected.is_empty());
             }
         }
@@ -320,11 +320,11 @@ impl Cluster {
             for (_, lease) in ready {
                 let good = run_lease(&mut w.runner, &lease);
                 if w.habit == Habit::Garbles {
-                    pool.results(id, &results(id, &lease, corrupt(good.clone(), 0)));
+                    pool.results(id, &results(id, &lease, corrupt(good.clone(), 0)), now);
                 }
-                pool.results(id, &results(id, &lease, good.clone()));
+                pool.results(id, &results(id, &lease, good.clone()), now);
                 if w.habit == Habit::Echoes {
-                    pool.results(id, &results(id, &lease, good));
+                    pool.results(id, &results(id, &lease, good), now);
                 }
             }
         }

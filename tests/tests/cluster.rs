@@ -316,3 +316,59 @@ fn a_task_returning_nan_finishes_over_shm_with_the_in_process_result() {
         assert!(!text.contains("passed their deadline"), "{text}");
     }
 }
+
+/// Starts `curio run toy` over shared memory with two workers of its own,
+/// `steady` and `other`, and returns the three processes.
+fn toy_with_two_workers(
+    scratch: &Scratch,
+    what: &str,
+    args: &[&str],
+) -> (std::path::PathBuf, Proc, Proc, Proc) {
+    let out = scratch.path(what);
+    let run_id = scratch.run_id(what);
+    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+    all.extend_from_slice(args);
+    let learner = learner("toy", &out, &all);
+    let steady = worker(&run_id, "toy", &[SLOW, "--name", "steady"]);
+    let other = worker(&run_id, "toy", &[SLOW, "--name", "other"]);
+    (out, learner, steady, other)
+}
+
+#[test]
+fn a_stopped_worker_costs_the_run_about_one_lease_deadline() {
+    let scratch = Scratch::new("sigstop");
+    let args = ["--iterations", "10", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+
+    // The run's normal time, with both workers well.
+    let started = Instant::now();
+    let (out, mut learner, mut steady, mut other) = toy_with_two_workers(&scratch, "normal", &args);
+    learner.success();
+    let normal = started.elapsed();
+    assert_same_run(&expected, &out);
+    steady.wait();
+    other.wait();
+
+    // The same run with one worker stopped once both joined and the first
+    // iteration is done (so lease durations have been observed).
+    let started = Instant::now();
+    let (out, mut learner, mut steady, mut other) = toy_with_two_workers(&scratch, "stopped", &args);
+    learner.log.wait_for_or(&["joined with capacity"], 2, &[&steady, &other]);
+    wait_rows(&out, 2, &mut learner);
+    other.signal("STOP");
+    let status = learner.wait();
+    let took = started.elapsed();
+    other.signal("CONT");
+    other.wait();
+    steady.wait();
+    assert!(status.success(), "{status}; log:\n{}", learner.text());
+    assert_same_run(&expected, &out);
+    // The stopped worker costs one adaptive lease deadline (1 s at least,
+    // LeaseSettings::min_lease_deadline_ms) at most once: it gets no more
+    // leases once it let one pass. Three times the normal time plus two
+    // floors is far below one 30-s default deadline.
+    let bound = normal * 3 + Duration::from_secs(2);
+    assert!(took <= bound, "took {took:?}, normally {normal:?}; log:\n{}", learner.text());
+    let suspected = learner.log.matching(&["(other) let lease", "suspected of hanging"]);
+    assert_eq!(suspected.len(), 1, "{}", learner.text());
+}

@@ -64,6 +64,24 @@
 //! Results it sent before are kept: each was checked on its own. Expiry is
 //! not a fault: a slow worker is only relieved of its episodes.
 //!
+//! **Stalled workers.** A worker that lets a lease pass its deadline is
+//! a *suspect*: its unfinished episodes go back to the queue
+//! ([`LeasePool::expire`] says which worker, once per suspicion, for the
+//! log) and it is granted nothing until something arrives from it (results,
+//! a work request, a heartbeat: the transport calls
+//! [`LeasePool::heard_from`] for every message). A worker that hangs (a
+//! stopped process, a wedged simulator) so costs one lease deadline per
+//! hang, not one per lease it would otherwise keep being granted. Deadlines
+//! adapt to what leases take: a lease granted now is due after
+//! `deadline_multiple` × the 95th percentile of the last 128 fully reported
+//! leases' durations (grant to last result), at least
+//! `min_lease_deadline_ms` and at most `lease_deadline_ms`, the configured
+//! maximum, which also applies until a first lease has been reported. A
+//! lease granted earlier with a longer deadline is due at the shorter one.
+//! With the defaults a built-in task's hung worker costs about a second.
+//! A slow but live worker loses nothing but time: it is heard from with its
+//! late results or its next heartbeat, and those results still count.
+//!
 //! **Policies travel inline.** A lease carries the snapshots its episodes
 //! name, each once ([`LeasePolicy::Inline`]). Leases cover one trial's
 //! iteration, so a REPS lease carries one snapshot whatever its size, and a
@@ -86,7 +104,7 @@
 //! [`EpisodeFailure::UnknownPolicy`] for it at once, exactly what a worker
 //! running the batch in process reports.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
@@ -105,12 +123,21 @@ pub struct LeaseSettings {
     /// The run's id, written into welcomes, refusals and leases. Default
     /// `"curio"`; a transport sets the id it publishes the run under.
     pub run_id: String,
-    /// Milliseconds a worker has to report a lease before its unfinished
-    /// episodes go to another worker, at least 1. Default 30 000: a built-in
-    /// episode takes microseconds (BENCHMARKS.md), so even a full lease on
-    /// a loaded host finishes far sooner and is not mistaken for a lost one;
-    /// raise it for hardware, where one episode takes seconds.
+    /// The longest a worker has to report a lease before its unfinished
+    /// episodes go to another worker, in milliseconds, at least 1. Default
+    /// 30 000: a built-in episode takes microseconds (BENCHMARKS.md), so
+    /// even a full lease on a loaded host finishes far sooner and is not
+    /// mistaken for a lost one; raise it for hardware, where one episode
+    /// takes seconds. Once leases have been reported, the deadline adapts
+    /// to them and is usually far shorter (module docs, "Stalled workers").
     pub lease_deadline_ms: u64,
+    /// The shortest adaptive deadline, in milliseconds, at least 1.
+    /// Default 1000: far above a built-in task's lease on a busy host, and
+    /// what a hung worker costs a round.
+    pub min_lease_deadline_ms: u64,
+    /// The adaptive deadline is this multiple of the 95th percentile of
+    /// recently observed lease durations, from 1 to 1000. Default 4.
+    pub deadline_multiple: u32,
     /// Most episodes one worker holds at once, and so in one request or
     /// lease, from 1 to [`MAX_EPISODES`]: the capacity a worker is accepted
     /// with is capped at this. Default 64: large enough that a worker's
@@ -129,6 +156,8 @@ impl Default for LeaseSettings {
         Self {
             run_id: "curio".to_owned(),
             lease_deadline_ms: 30_000,
+            min_lease_deadline_ms: 1000,
+            deadline_multiple: 4,
             max_episodes_per_lease: 64,
             bad_results_before_quarantine: 3,
         }
@@ -150,6 +179,8 @@ impl LeaseSettings {
         };
         within("run_id length", self.run_id.len() as u64, 1, MAX_NAME_LEN as u64)?;
         within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
+        within("min_lease_deadline_ms", self.min_lease_deadline_ms, 1, u64::MAX)?;
+        within("deadline_multiple", self.deadline_multiple.into(), 1, 1000)?;
         within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
     }
 }
@@ -316,6 +347,9 @@ pub struct PoolProgress {
     pub workers: usize,
     /// Quarantined workers.
     pub quarantined: usize,
+    /// Workers suspected of hanging: they let a lease pass its deadline
+    /// and have not been heard from since.
+    pub suspected: usize,
     /// Leases granted.
     pub leases_granted: u64,
     /// Leases that passed their deadline with unfinished episodes.
@@ -349,6 +383,9 @@ struct Worker {
     capacity: u32,
     bad: u32,
     state: WorkerState,
+    /// Let a lease pass its deadline and sent nothing since: granted
+    /// nothing until it does.
+    suspect: bool,
 }
 
 #[derive(Debug)]
@@ -361,9 +398,32 @@ struct LeaseRecord {
     /// Of those, the ones this lease still holds (no result yet, not
     /// re-queued). Empty once the lease is closed.
     pending: BTreeSet<usize>,
-    /// `Some(deadline)` while the lease is active.
+    /// `Some(deadline)` while the lease is active: the one the lease was
+    /// granted with (an adaptive deadline that shrinks later applies too).
     deadline_at: Option<u64>,
+    /// When it was granted.
+    granted_at: u64,
+    /// Positions its worker has reported (accepted or duplicate).
+    reported: BTreeSet<usize>,
+    /// Whether its duration has been recorded.
+    observed: bool,
 }
+
+/// A lease that passed its deadline, as [`LeasePool::expire`] reports it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Expired {
+    /// The lease.
+    pub lease: LeaseId,
+    /// Its worker.
+    pub worker: WorkerId,
+    /// The deadline it passed, in milliseconds after its grant.
+    pub deadline_ms: u64,
+    /// Whether this expiry made the worker a suspect (it was not one).
+    pub newly_suspected: bool,
+}
+
+/// How many lease durations the adaptive deadline looks at.
+const DURATION_WINDOW: usize = 128;
 
 #[derive(Debug)]
 struct Round {
@@ -448,6 +508,8 @@ pub struct LeasePool {
     next_lease: u64,
     round: Round,
     counters: PoolProgress,
+    /// Durations of the most recent fully reported leases, oldest first.
+    durations: VecDeque<u64>,
 }
 
 impl LeasePool {
@@ -467,6 +529,7 @@ impl LeasePool {
             next_lease: 1,
             round,
             counters: PoolProgress::default(),
+            durations: VecDeque::new(),
         };
         pool.debug_check();
         Ok(pool)
@@ -540,6 +603,7 @@ impl LeasePool {
                 capacity,
                 bad: 0,
                 state: WorkerState::Active,
+                suspect: false,
             },
         );
         Ok(Welcome { run_id: self.settings.run_id.clone(), worker_id, accepted_capacity: capacity })
@@ -589,7 +653,8 @@ impl LeasePool {
     /// and iteration, each due `lease_deadline_ms` after `now_ms`. Empty
     /// when the queue is, or the worker is unknown, gone or quarantined.
     pub fn request(&mut self, worker: WorkerId, max_episodes: u32, now_ms: u64) -> Vec<Lease> {
-        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active) else {
+        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active && !w.suspect)
+        else {
             return Vec::new();
         };
         let held = self.held(worker);
@@ -614,6 +679,7 @@ impl LeasePool {
     fn grant(&mut self, worker: WorkerId, trial: u32, iteration: u32, keys: &[Key], now_ms: u64) -> Lease {
         let lease_id = LeaseId(self.next_lease);
         self.next_lease += 1;
+        let deadline_ms = self.lease_deadline_ms();
         self.counters.leases_granted += 1;
         let round = &mut self.round;
         let mut policy_of: Vec<(u32, u32)> = Vec::new();
@@ -642,7 +708,6 @@ impl LeasePool {
                 mode: spec.mode,
             });
         }
-        let deadline_ms = self.settings.lease_deadline_ms;
         let pending = members.iter().copied().collect();
         members.sort_unstable();
         round.leases.insert(
@@ -654,6 +719,9 @@ impl LeasePool {
                 members,
                 pending,
                 deadline_at: Some(now_ms.saturating_add(deadline_ms)),
+                granted_at: now_ms,
+                reported: BTreeSet::new(),
+                observed: false,
             },
         );
         Lease {
@@ -668,31 +736,90 @@ impl LeasePool {
         }
     }
 
-    /// Takes back every active lease whose deadline is at or before `now_ms`:
-    /// its unfinished episodes go back to the queue. The worker is not
-    /// penalised, and its late results are still accepted (module docs).
-    /// Returns the expired leases, in id order.
-    pub fn expire(&mut self, now_ms: u64) -> Vec<LeaseId> {
-        let ids: Vec<LeaseId> = self
+    /// The deadline a lease granted now gets, in milliseconds:
+    /// `deadline_multiple` × the 95th percentile of the recent lease
+    /// durations, at least `min_lease_deadline_ms`, at most
+    /// `lease_deadline_ms`; `lease_deadline_ms` until a lease has been
+    /// reported in full.
+    #[must_use]
+    pub fn lease_deadline_ms(&self) -> u64 {
+        let max = self.settings.lease_deadline_ms;
+        if self.durations.is_empty() {
+            return max;
+        }
+        let mut sorted: Vec<u64> = self.durations.iter().copied().collect();
+        sorted.sort_unstable();
+        let p95 = sorted[(sorted.len() * 95).div_ceil(100).saturating_sub(1)];
+        p95.saturating_mul(self.settings.deadline_multiple.into())
+            .max(self.settings.min_lease_deadline_ms)
+            .min(max)
+    }
+
+    /// Takes back every active lease whose deadline is at or before `now_ms`
+    /// (the deadline it was granted with, or the current adaptive one if
+    /// that is earlier): its unfinished episodes go back to the queue. The
+    /// worker is not penalised and its late results are still accepted, but
+    /// it becomes a suspect: it is granted nothing until it is heard from
+    /// (module docs). Returns the expired leases, in id order.
+    pub fn expire(&mut self, now_ms: u64) -> Vec<Expired> {
+        let current = self.lease_deadline_ms();
+        let due: Vec<(LeaseId, WorkerId, u64)> = self
             .round
             .leases
             .iter()
-            .filter(|(_, l)| l.deadline_at.is_some_and(|d| d <= now_ms))
-            .map(|(id, _)| *id)
+            .filter_map(|(id, l)| {
+                let granted = l.deadline_at?.saturating_sub(l.granted_at);
+                let deadline = granted.min(current);
+                (l.granted_at.saturating_add(deadline) <= now_ms).then_some((*id, l.worker, deadline))
+            })
             .collect();
-        for id in &ids {
-            self.round.close(*id, &mut self.counters.requeued);
+        let mut expired = Vec::with_capacity(due.len());
+        for (lease, worker, deadline_ms) in due {
+            self.round.close(lease, &mut self.counters.requeued);
             self.counters.leases_expired += 1;
+            let newly_suspected = match self.workers.get_mut(&worker) {
+                Some(w) if w.state == WorkerState::Active && !w.suspect => {
+                    w.suspect = true;
+                    true
+                }
+                _ => false,
+            };
+            expired.push(Expired { lease, worker, deadline_ms, newly_suspected });
         }
         self.debug_check();
-        ids
+        expired
+    }
+
+    /// Something arrived from `worker` (any message): if it was a suspect,
+    /// it is no longer one and may be granted work again. Returns whether it
+    /// was a suspect.
+    pub fn heard_from(&mut self, worker: WorkerId) -> bool {
+        match self.workers.get_mut(&worker) {
+            Some(w) if w.suspect => {
+                w.suspect = false;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Whether `worker` let a lease pass its deadline and has not been heard
+    /// from since.
+    #[must_use]
+    pub fn is_suspect(&self, worker: WorkerId) -> bool {
+        self.workers.get(&worker).is_some_and(|w| w.suspect)
     }
 
     /// Handles a [`Results`] message that arrived from `worker` (the
-    /// transport's idea of the sender, not the message's claim).
-    pub fn results(&mut self, worker: WorkerId, msg: &Results) -> ResultsOutcome {
+    /// transport's idea of the sender, not the message's claim) at `now_ms`.
+    /// A lease whose worker has reported all of its episodes adds its
+    /// duration to those the adaptive deadline is computed from. Clears a
+    /// suspicion as [`heard_from`](Self::heard_from) does.
+    pub fn results(&mut self, worker: WorkerId, msg: &Results, now_ms: u64) -> ResultsOutcome {
         let mut out = ResultsOutcome::default();
+        self.heard_from(worker);
         self.handle_results(worker, msg, &mut out);
+        self.observe(worker, msg.lease_id, now_ms);
         self.counters.accepted += out.accepted as u64;
         self.counters.duplicates += out.duplicates as u64;
         self.counters.stale += out.stale as u64;
@@ -734,6 +861,11 @@ impl LeasePool {
                 Some(reason) => Err((None, reason.clone())),
                 None => self.check(msg.lease_id, r, action_dim),
             };
+            if let Ok(pos) = verdict
+                && let Some(l) = self.round.leases.get_mut(&msg.lease_id)
+            {
+                l.reported.insert(pos);
+            }
             match verdict {
                 Ok(pos) if self.round.results[pos].is_some() => out.duplicates += 1,
                 Ok(pos) => {
@@ -765,6 +897,20 @@ impl LeasePool {
                 }
             }
         }
+    }
+
+    /// Records the duration of `lease` once `worker`, its holder, has
+    /// reported every one of its episodes.
+    fn observe(&mut self, worker: WorkerId, lease: LeaseId, now_ms: u64) {
+        let Some(l) = self.round.leases.get_mut(&lease) else { return };
+        if l.worker != worker || l.observed || l.reported.len() < l.members.len() {
+            return;
+        }
+        l.observed = true;
+        if self.durations.len() == DURATION_WINDOW {
+            self.durations.pop_front();
+        }
+        self.durations.push_back(now_ms.saturating_sub(l.granted_at));
     }
 
     /// The result's position in the batch if it is acceptable for `lease`;
@@ -833,11 +979,11 @@ impl LeasePool {
             .sum()
     }
 
-    /// Whether `worker` may be granted work: welcomed, and neither gone nor
-    /// quarantined.
+    /// Whether `worker` may be granted work: welcomed, neither gone nor
+    /// quarantined, and not a suspect.
     #[must_use]
     pub fn is_active(&self, worker: WorkerId) -> bool {
-        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active)
+        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active && !w.suspect)
     }
 
     /// Whether every episode of the round has its result.
@@ -865,7 +1011,8 @@ impl LeasePool {
             queued: round.queue.len(),
             leased: active.clone().map(|l| l.pending.len()).sum(),
             active_leases: active.count(),
-            workers: self.workers.values().filter(|w| w.state == WorkerState::Active).count(),
+            workers: self.workers.values().filter(|w| w.state == WorkerState::Active && !w.suspect).count(),
+            suspected: self.workers.values().filter(|w| w.state == WorkerState::Active && w.suspect).count(),
             quarantined: self
                 .workers
                 .values()

@@ -30,7 +30,10 @@
 //! dead, and its leases go back to the queue at once. (So a worker must
 //! name its node `worker_node_name(run, mailbox)`, as `curio-worker` does.) Dead nodes are then
 //! cleaned up, so their stale ports neither count as connected nor hold
-//! memory. A worker that lives but stalls is caught by its lease deadline.
+//! memory. A worker that lives but stalls is caught by its lease deadline,
+//! which adapts to how long leases take, and is then a suspect that gets
+//! no work until it sends something again (see `LeasePool`'s "Stalled
+//! workers"); the log names it.
 //!
 //! **Never blocked by a worker.** Frames to a worker are dropped when its
 //! buffer is full (see `curio_proto::shm`): the learner never waits for a
@@ -277,6 +280,11 @@ impl ShmDispatch {
             return;
         }
         let known = self.by_mailbox.get(&from).copied();
+        if let Some(w) = known
+            && self.pool.heard_from(w)
+        {
+            tracing::info!("worker {} ({}) answered again; it gets work again", w.0, self.name(w));
+        }
         match (msg, known) {
             (Message::Hello(h), None) => self.hello(from, &h),
             (Message::Hello(_), Some(w)) => {
@@ -343,7 +351,8 @@ impl ShmDispatch {
     }
 
     fn results(&mut self, worker: WorkerId, msg: &Results) {
-        let outcome = self.pool.results(worker, msg);
+        let now = self.now_ms();
+        let outcome = self.pool.results(worker, msg, now);
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
         }
@@ -500,12 +509,25 @@ impl Dispatch for ShmDispatch {
             for (from, msg) in frames {
                 self.handle(from, msg);
             }
-            let expired = self.pool.expire(self.now_ms());
-            if !expired.is_empty() {
-                tracing::warn!(
-                    "{} lease(s) passed their deadline; their episodes go to other workers",
-                    expired.len()
-                );
+            for e in self.pool.expire(self.now_ms()) {
+                let name = self.name(e.worker);
+                if e.newly_suspected {
+                    tracing::warn!(
+                        "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of \
+                         hanging and gets no work until it answers; its episodes go to other workers",
+                        e.worker.0,
+                        e.lease.0,
+                        e.deadline_ms
+                    );
+                } else {
+                    tracing::warn!(
+                        "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to \
+                         other workers",
+                        e.lease.0,
+                        e.worker.0,
+                        e.deadline_ms
+                    );
+                }
             }
             if self.last_liveness.elapsed() >= LIVENESS_EVERY {
                 self.check_liveness()?;

@@ -152,7 +152,7 @@ fn requests_grant_the_lowest_episodes_one_lease_per_trial_up_to_free_capacity() 
     let p = pool.progress();
     assert_eq!((p.queued, p.leased, p.active_leases, p.complete), (2, 8, 2, 0));
 
-    let out = pool.results(w, &msg(w, &leases[1], correct(&reference, &leases[1])));
+    let out = pool.results(w, &msg(w, &leases[1], correct(&reference, &leases[1])), 0);
     assert_eq!(out, ResultsOutcome { accepted: 3, ..ResultsOutcome::default() });
     let more = pool.request(w, 8, 12);
     assert_eq!(more.len(), 1);
@@ -160,7 +160,7 @@ fn requests_grant_the_lowest_episodes_one_lease_per_trial_up_to_free_capacity() 
     assert!(!pool.is_complete());
     assert!(matches!(pool.take_results(), Err(LeaseError::Incomplete { complete: 3, total: 10 })));
     for l in [&leases[0], &more[0]] {
-        assert_eq!(pool.results(w, &msg(w, l, correct(&reference, l))).accepted, l.episodes.len());
+        assert_eq!(pool.results(w, &msg(w, l, correct(&reference, l)), 0).accepted, l.episodes.len());
     }
     assert!(pool.is_complete());
     assert_eq!(pool.into_results().unwrap(), reference);
@@ -175,17 +175,21 @@ fn an_expired_lease_is_re_leased_and_its_late_result_still_counts_once() {
     let fast = join(&mut pool, 4);
     let first = pool.request(slow, 4, 0).remove(0);
     assert!(pool.expire(99).is_empty(), "not yet due");
-    assert_eq!(pool.expire(100), [first.lease_id]);
+    let expired = pool.expire(100);
+    assert_eq!(
+        expired,
+        [Expired { lease: first.lease_id, worker: slow, deadline_ms: 100, newly_suspected: true }]
+    );
     assert!(pool.expire(1000).is_empty(), "expires once");
     let second = pool.request(fast, 2, 100).remove(0);
     assert_eq!(second.episodes, first.episodes[..2]);
 
     // The slow worker's late results: all four count, the fast worker's
     // copies of episodes 0 and 1 are duplicates.
-    let late = pool.results(slow, &msg(slow, &first, correct(&reference, &first)));
+    let late = pool.results(slow, &msg(slow, &first, correct(&reference, &first)), 0);
     assert_eq!(late, ResultsOutcome { accepted: 4, ..ResultsOutcome::default() });
     assert!(pool.is_complete(), "the late results took episodes 2 and 3 off the queue");
-    let dup = pool.results(fast, &msg(fast, &second, correct(&reference, &second)));
+    let dup = pool.results(fast, &msg(fast, &second, correct(&reference, &second)), 0);
     assert_eq!(dup.stale, 2, "every episode of the lease is finished");
     let p = pool.progress();
     assert_eq!((p.leases_expired, p.requeued, p.accepted, p.rejected), (1, 4, 4, 0));
@@ -205,10 +209,10 @@ fn duplicates_within_a_live_lease_are_dropped_and_the_first_wins() {
     pool.expire(10);
     let lc = pool.request(c, 3, 10).remove(0);
     let part = correct(&reference, &lc)[..1].to_vec();
-    assert_eq!(pool.results(c, &msg(c, &lc, part.clone())).accepted, 1);
-    let twice = pool.results(c, &msg(c, &lc, [part.clone(), part].concat()));
+    assert_eq!(pool.results(c, &msg(c, &lc, part.clone()), 0).accepted, 1);
+    let twice = pool.results(c, &msg(c, &lc, [part.clone(), part].concat()), 0);
     assert_eq!(twice, ResultsOutcome { duplicates: 2, ..ResultsOutcome::default() });
-    let late = pool.results(a, &msg(a, &la, correct(&reference, &la)));
+    let late = pool.results(a, &msg(a, &la, correct(&reference, &la)), 0);
     assert_eq!(late, ResultsOutcome { accepted: 2, duplicates: 1, ..ResultsOutcome::default() });
     assert_eq!(pool.into_results().unwrap(), reference);
 }
@@ -225,7 +229,7 @@ fn a_dead_or_departed_worker_s_leases_go_back_at_once() {
     let gone = pool.request(leaver, 2, 0);
     // The dead worker reported one episode before it died.
     let first = correct(&reference, &lost[0])[..1].to_vec();
-    assert_eq!(pool.results(doomed, &msg(doomed, &lost[0], first)).accepted, 1);
+    assert_eq!(pool.results(doomed, &msg(doomed, &lost[0], first), 0).accepted, 1);
     assert_eq!(pool.dead(doomed), lost.iter().map(|l| l.lease_id).collect::<Vec<_>>());
     assert_eq!(pool.leave(leaver), [gone[0].lease_id]);
     assert!(pool.dead(doomed).is_empty(), "already gone");
@@ -237,7 +241,7 @@ fn a_dead_or_departed_worker_s_leases_go_back_at_once() {
         again.iter().flat_map(|l| l.episodes.iter().map(move |e| (l.trial, e.episode))).collect();
     assert_eq!(episodes, [(0, 1), (0, 2), (1, 0), (1, 1), (1, 2)], "all but the reported one");
     for l in &again {
-        assert_eq!(pool.results(other, &msg(other, l, correct(&reference, l))).accepted, l.episodes.len());
+        assert_eq!(pool.results(other, &msg(other, l, correct(&reference, l)), 0).accepted, l.episodes.len());
     }
     assert_eq!(pool.into_results().unwrap(), reference);
 }
@@ -263,7 +267,7 @@ fn bad_results_are_rejected_with_a_reason_and_their_episode_re_queued() {
     if let Ok(o) = &mut bad[6].outcome {
         o.diagnostics[0] = f64::NAN;
     }
-    let out = pool.results(w, &msg(w, &lease, bad[..7].to_vec()));
+    let out = pool.results(w, &msg(w, &lease, bad[..7].to_vec()), 0);
     let reasons: Vec<RejectReason> = out.rejected.iter().map(|r| r.reason.clone()).collect();
     assert_eq!(
         reasons,
@@ -287,14 +291,14 @@ fn bad_results_are_rejected_with_a_reason_and_their_episode_re_queued() {
     assert_eq!(re.episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 1, 2, 3, 6]);
 
     // Someone else's lease, or a forged sender id: rejected, nothing moves.
-    let foreign = pool.results(other, &msg(other, &lease, good[4..6].to_vec()));
+    let foreign = pool.results(other, &msg(other, &lease, good[4..6].to_vec()), 0);
     assert_eq!(foreign.rejected[0].reason, RejectReason::NotHolder { holder: w.0 });
-    let forged = pool.results(other, &msg(w, &lease, good[4..6].to_vec()));
+    let forged = pool.results(other, &msg(w, &lease, good[4..6].to_vec()), 0);
     assert_eq!(forged.rejected[1].reason, RejectReason::WrongSender { claimed: w.0 });
     assert_eq!(pool.progress().leased, 8);
 
-    assert_eq!(pool.results(w, &msg(w, &lease, good[4..].to_vec())).accepted, 4);
-    let rest = pool.results(other, &msg(other, &re, correct(&reference, &re)));
+    assert_eq!(pool.results(w, &msg(w, &lease, good[4..].to_vec()), 0).accepted, 4);
+    let rest = pool.results(other, &msg(other, &re, correct(&reference, &re)), 0);
     assert_eq!(rest.accepted, 4, "episode 6 already came back from the first worker");
     assert_eq!(rest.duplicates, 1);
     assert_eq!(pool.into_results().unwrap(), reference);
@@ -318,7 +322,7 @@ fn failures_that_depend_only_on_the_spec_are_results() {
         failed(1, Vec::new(), EpisodeFailure::Sampling("singular covariance".to_owned())),
         failed(2, vec![0.0, 0.5, 0.0], EpisodeFailure::NonFinite("reward is NaN".to_owned())),
     ];
-    let out = pool.results(w, &msg(w, &lease, results.clone()));
+    let out = pool.results(w, &msg(w, &lease, results.clone()), 0);
     assert_eq!(out, ResultsOutcome { accepted: 3, ..ResultsOutcome::default() });
     assert_eq!(pool.into_results().unwrap(), results);
 }
@@ -335,9 +339,9 @@ fn more_than_n_bad_results_quarantine_the_worker_and_re_lease_its_episodes() {
     for r in &mut garbage {
         r.action.push(0.0);
     }
-    let out = pool.results(bad, &msg(bad, &leases[0], garbage[..2].to_vec()));
+    let out = pool.results(bad, &msg(bad, &leases[0], garbage[..2].to_vec()), 0);
     assert_eq!((out.rejected.len(), out.quarantined.clone()), (2, None), "two are tolerated");
-    let out = pool.results(bad, &msg(bad, &leases[0], garbage[2..].to_vec()));
+    let out = pool.results(bad, &msg(bad, &leases[0], garbage[2..].to_vec()), 0);
     assert_eq!(out.rejected.len(), 1);
     assert_eq!(out.stale, 1, "the rest of the message is dropped");
     let why = out.quarantined.expect("the third bad result quarantines");
@@ -347,12 +351,12 @@ fn more_than_n_bad_results_quarantine_the_worker_and_re_lease_its_episodes() {
     let p = pool.progress();
     assert_eq!((p.quarantined, p.workers, p.queued, p.leased, p.leases_revoked), (1, 1, 8, 0, 2));
     // Its later results, good or not, are dropped without effect.
-    let late = pool.results(bad, &msg(bad, &leases[1], correct(&reference, &leases[1])));
+    let late = pool.results(bad, &msg(bad, &leases[1], correct(&reference, &leases[1])), 0);
     assert_eq!(late, ResultsOutcome { stale: 4, ..ResultsOutcome::default() });
     let again = pool.request(good, 8, 2);
     assert_eq!(again.iter().map(|l| l.episodes.len()).sum::<usize>(), 8);
     for l in &again {
-        assert_eq!(pool.results(good, &msg(good, l, correct(&reference, l))).accepted, l.episodes.len());
+        assert_eq!(pool.results(good, &msg(good, l, correct(&reference, l)), 0).accepted, l.episodes.len());
     }
     assert_eq!(pool.into_results().unwrap(), reference);
 }
@@ -366,10 +370,10 @@ fn stale_results_are_dropped_without_penalty() {
     let lease = pool.request(w, 2, 0).remove(0);
     let good = correct(&reference, &lease);
     let unknown_lease = Results { worker_id: w, lease_id: LeaseId(999), results: good.clone() };
-    assert_eq!(pool.results(w, &unknown_lease).stale, 2);
-    assert_eq!(pool.results(WorkerId(999), &msg(WorkerId(999), &lease, good.clone())).stale, 2);
-    assert_eq!(pool.results(w, &msg(w, &lease, good.clone())).accepted, 2);
-    assert_eq!(pool.results(w, &msg(w, &lease, good.clone())).stale, 2, "the lease is finished");
+    assert_eq!(pool.results(w, &unknown_lease, 0).stale, 2);
+    assert_eq!(pool.results(WorkerId(999), &msg(WorkerId(999), &lease, good.clone()), 0).stale, 2);
+    assert_eq!(pool.results(w, &msg(w, &lease, good.clone()), 0).accepted, 2);
+    assert_eq!(pool.results(w, &msg(w, &lease, good.clone()), 0).stale, 2, "the lease is finished");
     assert!(pool.quarantine_reason(w).is_none());
     assert_eq!(pool.progress().stale, 6);
     assert_eq!(pool.into_results().unwrap(), reference);
@@ -383,18 +387,18 @@ fn rounds_keep_workers_and_never_reuse_lease_ids() {
     let w = join(&mut pool, 4);
     let old = pool.request(w, 4, 0).remove(0);
     assert!(matches!(pool.start_round(batch(1, 3)), Err(LeaseError::Incomplete { .. })));
-    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old))).accepted, 2);
+    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old)), 0).accepted, 2);
     assert_eq!(pool.take_results().unwrap(), reference);
     assert!(pool.is_complete() && pool.take_results().unwrap().is_empty());
 
     let next = batch(1, 3);
     pool.start_round(next.clone()).unwrap();
-    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old))).stale, 2);
+    assert_eq!(pool.results(w, &msg(w, &old, correct(&reference, &old)), 0).stale, 2);
     let lease = pool.request(w, 4, 5).remove(0);
     assert!(lease.lease_id > old.lease_id);
     assert_eq!(lease.episodes.len(), 3);
     let next_reference = self::reference(&next);
-    assert_eq!(pool.results(w, &msg(w, &lease, correct(&next_reference, &lease))).accepted, 3);
+    assert_eq!(pool.results(w, &msg(w, &lease, correct(&next_reference, &lease)), 0).accepted, 3);
     assert_eq!(pool.into_results().unwrap(), next_reference);
 }
 
@@ -409,7 +413,7 @@ fn an_episode_naming_a_missing_policy_gets_the_in_process_failure() {
     let w = join(&mut pool, 4);
     let lease = pool.request(w, 4, 0).remove(0);
     assert_eq!(lease.episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 2]);
-    pool.results(w, &msg(w, &lease, correct(&reference, &lease)));
+    pool.results(w, &msg(w, &lease, correct(&reference, &lease)), 0);
     assert_eq!(pool.into_results().unwrap(), reference);
 }
 
@@ -438,11 +442,163 @@ fn queued_held_and_active_follow_grants_results_and_departures() {
     assert!(p.request(a, 4, 0).is_empty());
     let first = &leases[0];
     let part = correct(&expected, first)[..2].to_vec();
-    p.results(a, &msg(a, first, part));
+    p.results(a, &msg(a, first, part), 0);
     assert_eq!(p.held(a), 2, "two results came back");
     p.leave(a);
     assert!(!p.is_active(a));
     assert_eq!((p.queued(), p.held(a)), (8, 0), "the unfinished two go back");
     p.request(c, 8, 0);
     assert_eq!((p.queued(), p.held(c)), (0, 8));
+}
+
+#[test]
+fn a_worker_that_lets_a_lease_expire_gets_nothing_until_it_answers() {
+    let b = batch(1, 8);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 100, ..LeaseSettings::default() });
+    let hung = join(&mut pool, 2);
+    let fine = join(&mut pool, 2);
+    let first = pool.request(hung, 2, 0).remove(0);
+    let expired = pool.expire(100);
+    assert_eq!(
+        expired,
+        [Expired { lease: first.lease_id, worker: hung, deadline_ms: 100, newly_suspected: true }]
+    );
+    assert!(pool.is_suspect(hung) && !pool.is_active(hung));
+    assert_eq!(pool.progress().suspected, 1);
+    assert_eq!(pool.progress().workers, 1);
+    // Asking again without having answered: nothing, however often.
+    assert!(pool.request(hung, 2, 101).is_empty());
+    assert!(pool.request(hung, 2, 5000).is_empty());
+    // Meanwhile the other worker runs its episodes.
+    let taken = pool.request(fine, 2, 101).remove(0);
+    assert_eq!(taken.episodes, first.episodes);
+    assert_eq!(pool.results(fine, &msg(fine, &taken, correct(&reference, &taken)), 110).accepted, 2);
+    // A heartbeat (any message) ends the suspicion.
+    assert!(pool.heard_from(hung));
+    assert!(!pool.heard_from(hung), "once");
+    assert!(pool.is_active(hung));
+    let next = pool.request(hung, 2, 120).remove(0);
+    assert_eq!(next.episodes.iter().map(|e| e.episode).collect::<Vec<_>>(), [2, 3]);
+    // A second expiry of a worker that is already a suspect says so once.
+    let late = pool.request(fine, 2, 120).remove(0);
+    let both = pool.expire(10_000);
+    assert_eq!(both.iter().filter(|e| e.newly_suspected).count(), 2);
+    // Results clear a suspicion too, and late results still count.
+    assert_eq!(pool.results(hung, &msg(hung, &next, correct(&reference, &next)), 10_001).accepted, 2);
+    assert!(!pool.is_suspect(hung) && pool.is_suspect(fine));
+    assert_eq!(pool.results(fine, &msg(fine, &late, correct(&reference, &late)), 10_002).accepted, 2);
+    for _ in 0..4 {
+        let Some(l) = pool.request(hung, 2, 10_003).pop() else { break };
+        pool.results(hung, &msg(hung, &l, correct(&reference, &l)), 10_004);
+    }
+    assert_eq!(pool.into_results().unwrap(), reference);
+}
+
+#[test]
+fn deadlines_adapt_to_observed_lease_durations_within_their_bounds() {
+    let b = batch(4, 10);
+    let reference = reference(&b);
+    let settings = LeaseSettings {
+        lease_deadline_ms: 30_000,
+        min_lease_deadline_ms: 1000,
+        deadline_multiple: 4,
+        ..LeaseSettings::default()
+    };
+    let mut pool = pool(&b, settings);
+    let w = join(&mut pool, 10);
+    let stuck = join(&mut pool, 10);
+    assert_eq!(pool.lease_deadline_ms(), 30_000, "nothing observed yet");
+    // Granted before anything was observed: 30 s on paper.
+    let early = pool.request(stuck, 10, 0).remove(0);
+    assert_eq!(early.deadline_ms, 30_000);
+    // Leases of 500 ms: the deadline becomes 4 × 500 ms.
+    let mut now = 0;
+    for _ in 0..2 {
+        let l = pool.request(w, 10, now).remove(0);
+        now += 500;
+        pool.results(w, &msg(w, &l, correct(&reference, &l)), now);
+    }
+    assert_eq!(pool.lease_deadline_ms(), 2000);
+    // A lease reported in parts counts once, when its last part arrives.
+    let l = pool.request(w, 10, now).remove(0);
+    let parts = correct(&reference, &l);
+    pool.results(w, &msg(w, &l, parts[..5].to_vec()), now + 10_000);
+    assert_eq!(pool.lease_deadline_ms(), 2000);
+    pool.results(w, &msg(w, &l, parts[5..].to_vec()), now + 100);
+    assert_eq!(pool.lease_deadline_ms(), 2000, "p95 of [100, 500, 500] × 4");
+    // The early lease is due at the shorter adaptive deadline.
+    let expired = pool.expire(1999);
+    assert!(expired.is_empty());
+    let expired = pool.expire(2000);
+    assert_eq!(expired.len(), 1);
+    assert_eq!((expired[0].worker, expired[0].deadline_ms), (stuck, 2000));
+    // Fast leases: the floor holds; slow ones: the maximum holds.
+    let mut fast = pool_with(&b, &settings_with(1000, 30_000), &reference, 10);
+    assert_eq!(fast.lease_deadline_ms(), 1000);
+    let slow = pool_with(&b, &settings_with(1000, 30_000), &reference, 20_000);
+    assert_eq!(slow.lease_deadline_ms(), 30_000);
+    let _ = fast.expire(u64::MAX);
+}
+
+fn settings_with(min: u64, max: u64) -> LeaseSettings {
+    LeaseSettings { lease_deadline_ms: max, min_lease_deadline_ms: min, ..LeaseSettings::default() }
+}
+
+/// A pool in which one worker has reported three leases of `took` ms each.
+fn pool_with(
+    b: &EpisodeBatch,
+    settings: &LeaseSettings,
+    reference: &[EpisodeResult],
+    took: u64,
+) -> LeasePool {
+    let mut pool = pool(b, settings.clone());
+    let w = join(&mut pool, 10);
+    for _ in 0..3 {
+        let l = pool.request(w, 10, 0).remove(0);
+        pool.results(w, &msg(w, &l, correct(reference, &l)), took);
+    }
+    pool
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::test_runner::Config { cases: 64, ..Default::default() })]
+
+    /// Whatever the observed durations, the deadline stays within its
+    /// bounds, and a worker that let a lease expire is granted nothing
+    /// until it is heard from.
+    #[test]
+    fn the_adaptive_deadline_is_bounded_and_suspects_get_no_work(
+        took in proptest::collection::vec(0u64..100_000, 1..30),
+        min in 1u64..5000,
+        max in 1u64..60_000,
+        multiple in 1u32..10,
+    ) {
+        let b = batch(1, 40);
+        let reference = reference(&b);
+        let settings = LeaseSettings {
+            lease_deadline_ms: max,
+            min_lease_deadline_ms: min,
+            deadline_multiple: multiple,
+            ..LeaseSettings::default()
+        };
+        let mut pool = pool(&b, settings);
+        let w = join(&mut pool, 1);
+        let hung = join(&mut pool, 1);
+        let mut now = 0u64;
+        for t in &took {
+            let Some(l) = pool.request(w, 1, now).pop() else { break };
+            now += t;
+            pool.results(w, &msg(w, &l, correct(&reference, &l)), now);
+            let d = pool.lease_deadline_ms();
+            proptest::prop_assert!(d <= max && (d >= min || d == max), "{d} outside [{min}, {max}]");
+        }
+        if let Some(l) = pool.request(hung, 1, now).pop() {
+            let expired = pool.expire(now + max);
+            proptest::prop_assert!(expired.iter().any(|e| e.lease == l.lease_id && e.newly_suspected));
+            proptest::prop_assert!(pool.request(hung, 1, now + max + 1).is_empty());
+            pool.heard_from(hung);
+            proptest::prop_assert!(pool.is_active(hung));
+        }
+    }
 }
