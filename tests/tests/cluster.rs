@@ -36,6 +36,9 @@ fn shm_runs_equal_the_in_process_run_with_one_and_three_workers() {
             let ran = learner.log.matching(&["ran", "episodes"]);
             assert_eq!(ran.len(), joined.len(), "{}", learner.text());
             assert!(ran.iter().all(|l| !l.contains(" ran 0 episodes")), "{ran:?}");
+            // Honest workers send no frame the learner drops (a busy
+            // worker's request for 0 episodes included).
+            assert!(learner.log.matching(&["bad frame"]).is_empty(), "{}", learner.text());
         }
     }
 }
@@ -371,4 +374,60 @@ fn a_stopped_worker_costs_the_run_about_one_lease_deadline() {
     assert!(took <= bound, "took {took:?}, normally {normal:?}; log:\n{}", learner.text());
     let suspected = learner.log.matching(&["(other) let lease", "suspected of hanging"]);
     assert_eq!(suspected.len(), 1, "{}", learner.text());
+}
+
+/// The mailbox of the one live worker node of `run`.
+fn worker_mailbox(node: &ShmNode, run: &RunId) -> Mailbox {
+    let prefix = format!("curio-worker-{}-", run.as_str());
+    let names = node.alive_node_names().unwrap();
+    let found: Vec<&String> = names.iter().filter(|n| n.starts_with(&prefix)).collect();
+    assert_eq!(found.len(), 1, "{names:?}");
+    Mailbox(u64::from_str_radix(&found[0][prefix.len()..], 16).unwrap())
+}
+
+#[test]
+fn a_forged_shutdown_ends_the_run_with_what_became_of_its_workers() {
+    let scratch = Scratch::new("forged-stop");
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("forged");
+    let mut learner = learner(
+        "toy",
+        &out,
+        &[
+            "--iterations",
+            "200",
+            "--transport",
+            "shm",
+            "--workers",
+            "1",
+            "--run-id",
+            &run_id,
+            "--worker-arg",
+            SLOW,
+        ],
+    );
+    learner.log.wait_for(&["(local-0) joined"], 1);
+    // Someone tells the worker, as if it were the learner, that the run is
+    // over; the worker ends quietly with status 0.
+    let run = RunId::new(&run_id).unwrap();
+    let node = ShmNode::open(&run, "curio-test-forger").unwrap();
+    let mailbox = worker_mailbox(&node, &run);
+    let tx = node.sender(Route::ToWorker(mailbox), Mailbox::LEARNER).unwrap();
+    let stop = codec::encode(&Message::Shutdown(curio_proto::Shutdown {
+        reason: curio_proto::ShutdownReason::RunFinished,
+    }));
+    let deadline = Instant::now() + PATIENCE;
+    while learner.child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the learner went on; log:\n{}", learner.text());
+        tx.send(&stop).unwrap();
+        thread::sleep(Duration::from_millis(20));
+    }
+    let status = learner.wait();
+    assert!(!status.success());
+    let text = learner.text();
+    assert!(!text.contains("their messages are above"), "{text}");
+    let said = learner.log.matching(&["every worker process this run started has exited"]);
+    assert_eq!(said.len(), 1, "{text}");
+    assert!(said[0].contains("local-0 (pid") && said[0].contains("exit status: 0"), "{said:?}");
+    assert!(said[0].contains("another learner with the same run id"), "{said:?}");
 }

@@ -136,7 +136,12 @@ pub struct ShmDispatch {
     links: BTreeMap<WorkerId, Link>,
     by_mailbox: HashMap<Mailbox, WorkerId>,
     refused: HashMap<Mailbox, (Sender, Instant)>,
-    children: Vec<Child>,
+    /// Worker processes this dispatch started and that have not been reaped,
+    /// with their names.
+    children: Vec<(Child, String)>,
+    /// How each reaped worker process ended, for the error when none is
+    /// left.
+    exits: Vec<String>,
     /// Workers were started and none may be left.
     started_workers: bool,
     clock: Instant,
@@ -207,6 +212,7 @@ impl ShmDispatch {
             by_mailbox: HashMap::new(),
             refused: HashMap::new(),
             children: Vec::new(),
+            exits: Vec::new(),
             started_workers: settings.workers > 0,
             clock: now,
             last_liveness: now,
@@ -224,13 +230,14 @@ impl ShmDispatch {
                 },
             };
             for i in 0..settings.workers {
+                let name = format!("local-{i}");
                 let child = Command::new(&command.program)
                     .args(&command.args)
                     .args(["--shm", "--quiet", "--run", &settings.run_id, "--task", &settings.task_id])
                     .arg("--threads")
                     .arg(settings.worker_threads.to_string())
                     .arg("--name")
-                    .arg(format!("local-{i}"))
+                    .arg(&name)
                     .args(["--join-timeout", "60"])
                     .args(&settings.worker_args)
                     .stdin(Stdio::null())
@@ -239,7 +246,7 @@ impl ShmDispatch {
                     .map_err(|e| {
                         DispatchError::Start(format!("cannot start {}: {e}", command.program.display()))
                     })?;
-                dispatch.children.push(child);
+                dispatch.children.push((child, name));
             }
         }
         Ok(dispatch)
@@ -446,11 +453,13 @@ impl ShmDispatch {
             since.elapsed() < REFUSAL_LINGER && alive.contains(&worker_node_name(&self.run, *mailbox))
         });
         self.node.cleanup_dead_nodes();
-        self.children.retain_mut(|child| match child.try_wait() {
+        let exits = &mut self.exits;
+        self.children.retain_mut(|(child, name)| match child.try_wait() {
             Ok(Some(status)) => {
                 if !status.success() {
-                    tracing::warn!("worker process {} exited: {status}", child.id());
+                    tracing::warn!("worker process {} ({name}) exited: {status}", child.id());
                 }
+                exits.push(format!("{name} (pid {}) {}", child.id(), exit_meaning(status)));
                 false
             }
             _ => true,
@@ -467,7 +476,7 @@ impl ShmDispatch {
         }
         let deadline = Instant::now() + EXIT_GRACE;
         while !self.children.is_empty() && Instant::now() < deadline {
-            self.children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            self.children.retain_mut(|(c, _)| !matches!(c.try_wait(), Ok(Some(_))));
             // Answer what arrives meanwhile (a late hello gets the same news).
             let mut frames = Vec::new();
             let _ = self.inbox.recv_with(Duration::from_millis(20), |from, frame| {
@@ -482,12 +491,32 @@ impl ShmDispatch {
                 }
             }
         }
-        for mut child in self.children.drain(..) {
+        for (mut child, _) in self.children.drain(..) {
             let _ = child.kill();
             let _ = child.wait();
         }
         self.links.clear();
     }
+}
+
+/// What a worker process's exit status says (the codes of
+/// `curio_worker::serve::Exit::code`).
+fn exit_meaning(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    let meaning = match (status.code(), status.signal()) {
+        (Some(0), _) => {
+            "ended normally, so something on this host told it that the run is over or its learner \
+             is stopping (another learner with the same run id, or a forged message)"
+        }
+        (Some(1), _) => "lost its learner, never reached one, or failed (its message is above)",
+        (Some(2), _) => "was started with bad arguments (its message is above)",
+        (Some(3), _) => "was refused (its message is above)",
+        (Some(4), _) => "was quarantined (its message is above)",
+        (Some(_), _) => "failed (its message is above)",
+        (None, Some(_)) => "was killed by a signal",
+        (None, None) => "ended for an unknown reason",
+    };
+    format!("exited ({status}): it {meaning}")
 }
 
 fn send(outbox: &Sender, msg: &Message) -> Result<usize, DispatchError> {
@@ -535,11 +564,11 @@ impl Dispatch for ShmDispatch {
             if self.active_workers() > 0 {
                 waiting_since = Instant::now();
             } else if self.started_workers && self.children.is_empty() {
-                return Err(DispatchError::Transport(
-                    "every worker process this run started has exited (their messages are above); \
-                     fix the cause and continue with `curio resume`"
-                        .to_owned(),
-                ));
+                return Err(DispatchError::Transport(format!(
+                    "every worker process this run started has exited: {}; fix the cause and continue \
+                     with `curio resume`",
+                    self.exits.join("; ")
+                )));
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
                 tracing::warn!(
