@@ -22,10 +22,16 @@
 //!
 //! # Delivery
 //!
-//! Frames are delivered in order. Towards the learner they are never dropped
-//! while the learner is alive: the data service disables safe overflow and
+//! Frames are delivered in order. Towards the learner they are not dropped
+//! while the learner reads: the data service disables safe overflow and
 //! the writer retries until the frame fits the reader's buffer, so a learner
-//! that stops reading eventually blocks [`Sender::send`]. Towards a worker a
+//! that stops reading blocks [`Sender::send`], but only for
+//! [`limits::SEND_PATIENCE`]; then the frame is dropped and `send` returns 0
+//! (a lost result comes back at its lease's deadline). Every route has one
+//! reader only, its owner: a process that subscribes to a run's inbox
+//! before the learner makes the learner fail at start with
+//! [`ShmError::ReaderTaken`], one that tries later fails itself, so no
+//! stranger can hold back the workers by never reading. Towards a worker a
 //! frame that does not fit the worker's buffer is dropped instead
 //! ([`Sender::send`] then returns 0): a worker whose buffer is full is stuck
 //! or dead, and the learner must never wait for it; the lease deadline takes
@@ -67,7 +73,7 @@ use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError}
 use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
 use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
-use iceoryx2::port::{LoanError, ReceiveError, SendError};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo, LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
@@ -94,12 +100,21 @@ pub mod limits {
     pub const READER_BUFFER: usize = 64;
     /// Writers per route (workers on one host, plus slack for restarts).
     pub const MAX_WRITERS: usize = 256;
-    /// Readers per route (one, plus slack while a replacement starts).
-    pub const MAX_READERS: usize = 2;
+    /// Readers per route: one, its owner (the learner for the run's inbox,
+    /// the worker for its mailbox), so that no other process can subscribe
+    /// and, by never reading, hold back every writer.
+    pub const MAX_READERS: usize = 1;
     /// Nodes per service.
     pub const MAX_NODES: usize = MAX_WRITERS + MAX_READERS;
     /// Bytes a writer reserves up front; larger frames grow its segment.
     pub const INITIAL_FRAME_BYTES: usize = 64 * 1024;
+    /// How long a frame towards the learner waits for room in the learner's
+    /// buffer before it is dropped.
+    pub const SEND_PATIENCE: core::time::Duration = core::time::Duration::from_secs(10);
+    /// How long opening a service or a reader retries what a dead process
+    /// left behind (a service it was creating, its reader port) before
+    /// giving up.
+    pub const OPEN_PATIENCE: core::time::Duration = core::time::Duration::from_secs(5);
 }
 
 /// Errors of the shared-memory channels.
@@ -119,16 +134,25 @@ pub enum ShmError {
     /// The iceoryx2 node could not be created.
     #[error("cannot create the iceoryx2 node: {0:?}; check that /tmp/iceoryx2 and /dev/shm are writable")]
     Node(NodeCreationFailure),
-    /// The data service could not be opened or created.
-    #[error("cannot open the data service {service:?}: {source:?}")]
+    /// The data service could not be opened or created (transient states
+    /// such as `HangsInCreation` are retried for [`limits::OPEN_PATIENCE`]
+    /// first).
+    #[error(
+        "cannot open the data service {service:?}: {source:?}; if a process of this run died just now, \
+         retry in a few seconds"
+    )]
     DataService {
         /// The service name.
         service: String,
         /// What iceoryx2 reported.
         source: PublishSubscribeOpenOrCreateError,
     },
-    /// The wake-up service could not be opened or created.
-    #[error("cannot open the wake-up service {service:?}: {source:?}")]
+    /// The wake-up service could not be opened or created (transient states
+    /// are retried first, as for the data service).
+    #[error(
+        "cannot open the wake-up service {service:?}: {source:?}; if a process of this run died just \
+         now, retry in a few seconds"
+    )]
     WakeService {
         /// The service name.
         service: String,
@@ -138,9 +162,18 @@ pub enum ShmError {
     /// A writer port could not be created (too many writers on the route?).
     #[error("cannot create a writer port: {0:?}")]
     Publisher(PublisherCreateError),
-    /// A reader port could not be created (is another reader open?).
+    /// A reader port could not be created.
     #[error("cannot create a reader port: {0:?}")]
     Subscriber(SubscriberCreateError),
+    /// Another process reads the route, which allows only one reader.
+    #[error(
+        "another process reads {service:?} (a learner with the same run id, or a stranger): stop it or \
+         choose another run id"
+    )]
+    ReaderTaken {
+        /// The data service.
+        service: String,
+    },
     /// The wake-up notifier could not be created.
     #[error("cannot create a wake-up notifier: {0:?}")]
     Notifier(NotifierCreateError),
@@ -290,6 +323,17 @@ impl ShmNode {
 
     /// Opens a writer on `route` whose frames carry `from` as their sender.
     pub fn sender(&self, route: Route, from: Mailbox) -> Result<Sender, ShmError> {
+        self.sender_with_patience(route, from, limits::SEND_PATIENCE)
+    }
+
+    /// [`sender`](Self::sender) whose frames towards the learner wait at most
+    /// `patience` for room.
+    fn sender_with_patience(
+        &self,
+        route: Route,
+        from: Mailbox,
+        patience: Duration,
+    ) -> Result<Sender, ShmError> {
         let (data, wake) = self.services(route)?;
         let backpressure = match route {
             Route::ToLearner => BackpressureStrategy::RetryUntilDelivered,
@@ -299,22 +343,49 @@ impl ShmNode {
             .publisher_builder()
             .initial_max_slice_len(limits::INITIAL_FRAME_BYTES)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(backpressure)
-            .create()
-            .map_err(ShmError::Publisher)?;
+            .backpressure_strategy(backpressure);
+        let publisher = match route {
+            Route::ToLearner => publisher.set_backpressure_handler(give_up_after(patience)),
+            Route::ToWorker(_) => publisher,
+        }
+        .create()
+        .map_err(ShmError::Publisher)?;
         let notifier = wake.notifier_builder().create().map_err(ShmError::Notifier)?;
         Ok(Sender { publisher, notifier, data, from })
     }
 
-    /// Opens the reader of `route`.
+    /// Opens the reader of `route`, its only one: if another process holds
+    /// it, dead nodes are cleaned up (a killed reader's port counts until
+    /// then) and the reader retried for [`limits::OPEN_PATIENCE`], then
+    /// [`ShmError::ReaderTaken`].
     pub fn receiver(&self, route: Route) -> Result<Receiver, ShmError> {
         let (data, wake) = self.services(route)?;
-        let subscriber = data
-            .subscriber_builder()
-            .buffer_size(limits::READER_BUFFER)
-            .create()
-            .map_err(ShmError::Subscriber)?;
-        let listener = wake.listener_builder().create().map_err(ShmError::Listener)?;
+        let taken = |e: &ShmError| {
+            matches!(
+                e,
+                ShmError::Subscriber(SubscriberCreateError::ExceedsMaxSupportedSubscribers)
+                    | ShmError::Listener(ListenerCreateError::ExceedsMaxSupportedListeners)
+            )
+        };
+        let open = || {
+            let subscriber = data
+                .subscriber_builder()
+                .buffer_size(limits::READER_BUFFER)
+                .create()
+                .map_err(ShmError::Subscriber)?;
+            let listener = wake.listener_builder().create().map_err(ShmError::Listener)?;
+            Ok((subscriber, listener))
+        };
+        let (subscriber, listener) = retry(limits::OPEN_PATIENCE, taken, || {
+            let attempt = open();
+            if attempt.as_ref().is_err_and(taken) {
+                self.cleanup_dead_nodes();
+            }
+            attempt
+        })
+        .map_err(|e| {
+            if taken(&e) { ShmError::ReaderTaken { service: route.service_name(&self.run) } } else { e }
+        })?;
         Ok(Receiver { subscriber, listener, data })
     }
 
@@ -343,32 +414,96 @@ impl ShmNode {
         Ok(names)
     }
 
+    /// Opens or creates the route's two services, retrying for
+    /// [`limits::OPEN_PATIENCE`] while one is in a state a dead or busy
+    /// process leaves for a moment (iceoryx2 cleaning up a killed learner's
+    /// service reports `HangsInCreation`).
     fn services(&self, route: Route) -> Result<(DataFactory, WakeFactory), ShmError> {
         let name = route.service_name(&self.run);
-        let data = self
-            .node
-            .service_builder(&service_name(&name)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<u64>()
-            .max_publishers(limits::MAX_WRITERS)
-            .max_subscribers(limits::MAX_READERS)
-            .max_nodes(limits::MAX_NODES)
-            .subscriber_max_buffer_size(limits::READER_BUFFER)
-            .history_size(0)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|source| ShmError::DataService { service: name, source })?;
+        let data_name = service_name(&name)?;
+        let data = retry(limits::OPEN_PATIENCE, transient_data, || {
+            self.node
+                .service_builder(&data_name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<u64>()
+                .max_publishers(limits::MAX_WRITERS)
+                .max_subscribers(limits::MAX_READERS)
+                .max_nodes(limits::MAX_NODES)
+                .subscriber_max_buffer_size(limits::READER_BUFFER)
+                .history_size(0)
+                .enable_safe_overflow(false)
+                .open_or_create()
+        })
+        .map_err(|source| ShmError::DataService { service: name, source })?;
         let name = route.wake_service_name(&self.run);
-        let wake = self
-            .node
-            .service_builder(&service_name(&name)?)
-            .event()
-            .max_notifiers(limits::MAX_WRITERS)
-            .max_listeners(limits::MAX_READERS)
-            .max_nodes(limits::MAX_NODES)
-            .open_or_create()
-            .map_err(|source| ShmError::WakeService { service: name, source })?;
+        let wake_name = service_name(&name)?;
+        let wake = retry(limits::OPEN_PATIENCE, transient_wake, || {
+            self.node
+                .service_builder(&wake_name)
+                .event()
+                .max_notifiers(limits::MAX_WRITERS)
+                .max_listeners(limits::MAX_READERS)
+                .max_nodes(limits::MAX_NODES)
+                .open_or_create()
+        })
+        .map_err(|source| ShmError::WakeService { service: name, source })?;
         Ok((data, wake))
+    }
+}
+
+/// Errors of opening a data service that pass by themselves.
+fn transient_data(e: &PublishSubscribeOpenOrCreateError) -> bool {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as Open;
+    matches!(
+        e,
+        PublishSubscribeOpenOrCreateError::SystemInFlux
+            | PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                Open::HangsInCreation | Open::IsMarkedForDestruction | Open::ServiceInCorruptedState
+            )
+    )
+}
+
+/// Errors of opening a wake-up service that pass by themselves.
+fn transient_wake(e: &EventOpenOrCreateError) -> bool {
+    use iceoryx2::service::builder::event::EventOpenError as Open;
+    matches!(
+        e,
+        EventOpenOrCreateError::SystemInFlux
+            | EventOpenOrCreateError::EventOpenError(
+                Open::HangsInCreation | Open::IsMarkedForDestruction | Open::ServiceInCorruptedState
+            )
+    )
+}
+
+/// Calls `attempt` until it succeeds, fails with an error `transient` does
+/// not accept, or `patience` has passed since the first call; returns the
+/// last outcome. Waits 20 ms between attempts: what it waits for is another
+/// process's cleanup, which nothing here can be woken up by.
+fn retry<T, E>(
+    patience: Duration,
+    transient: impl Fn(&E) -> bool,
+    mut attempt: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let give_up = Instant::now() + patience;
+    loop {
+        match attempt() {
+            Err(e) if transient(&e) && Instant::now() < give_up => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            outcome => return outcome,
+        }
+    }
+}
+
+/// A backpressure handler that waits for room in a reader's buffer for
+/// `patience`, then drops the frame for that reader.
+fn give_up_after(patience: Duration) -> impl Fn(&BackpressureInfo) -> BackpressureAction + Send + 'static {
+    move |info: &BackpressureInfo| {
+        if info.elapsed_time >= patience {
+            BackpressureAction::DiscardData
+        } else {
+            BackpressureAction::Retry
+        }
     }
 }
 
@@ -391,8 +526,9 @@ impl Sender {
     /// wakes the reader up. Returns how many readers received it (0 when none
     /// is connected, or when a worker's buffer is full).
     ///
-    /// Towards the learner, blocks while its buffer is full (see the module
-    /// docs).
+    /// Towards the learner, waits while its buffer is full, at most
+    /// [`limits::SEND_PATIENCE`], and then drops the frame and returns 0
+    /// (see the module docs).
     pub fn send(&self, frame: &[u8]) -> Result<usize, ShmError> {
         let mut slot = self
             .publisher
@@ -705,6 +841,76 @@ mod tests {
         let cleaned = node.cleanup_dead_nodes();
         assert!(cleaned >= 1, "cleaned up {cleaned} dead nodes");
         assert_eq!(rx.senders(), 0);
+    }
+
+    #[test]
+    fn a_route_has_one_reader_and_a_stranger_cannot_take_the_inbox() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("one-reader");
+        let learner = ShmNode::open(&run, "learner").unwrap();
+        let rx = learner.receiver(Route::ToLearner).unwrap();
+        let stranger = ShmNode::open(&run, "stranger").unwrap();
+        let start = Instant::now();
+        let e = stranger.receiver(Route::ToLearner).unwrap_err();
+        assert!(matches!(&e, ShmError::ReaderTaken { service } if service.ends_with("to-learner")), "{e}");
+        assert!(start.elapsed() >= limits::OPEN_PATIENCE, "retried for the patience");
+        assert!(e.to_string().contains("choose another run id"), "{e}");
+        // The learner's reader still works.
+        let tx = stranger.sender(Route::ToLearner, Mailbox(4)).unwrap();
+        let (msg, bytes) = frame(100, 4);
+        assert_eq!(tx.send(&bytes).unwrap(), 1);
+        assert_eq!(decode_all(&recv_n(&rx, 1)), [msg]);
+    }
+
+    #[test]
+    fn a_send_to_a_learner_that_does_not_read_gives_up_after_its_patience() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("patience");
+        let learner = ShmNode::open(&run, "learner").unwrap();
+        let rx = learner.receiver(Route::ToLearner).unwrap();
+        let worker = ShmNode::open(&run, "worker").unwrap();
+        let patience = Duration::from_millis(200);
+        let tx = worker.sender_with_patience(Route::ToLearner, Mailbox(6), patience).unwrap();
+        // The reader connects to the new writer on its next receive.
+        assert!(rx.recv_timeout(Duration::from_millis(1)).unwrap().is_empty());
+        let (_, bytes) = frame(100, 6);
+        for _ in 0..limits::READER_BUFFER {
+            assert_eq!(tx.send(&bytes).unwrap(), 1);
+        }
+        let start = Instant::now();
+        assert_eq!(tx.send(&bytes).unwrap(), 0, "dropped once the patience ran out");
+        let waited = start.elapsed();
+        assert!(waited >= patience && waited < WAIT, "waited {waited:?}");
+        assert_eq!(recv_n(&rx, limits::READER_BUFFER).len(), limits::READER_BUFFER);
+        assert_eq!(tx.send(&bytes).unwrap(), 1, "room again once read");
+    }
+
+    #[test]
+    fn retry_retries_transient_errors_until_its_patience_runs_out() {
+        let mut calls = 0;
+        let got: Result<u32, &str> = retry(
+            WAIT,
+            |e| *e == "busy",
+            || {
+                calls += 1;
+                if calls < 4 { Err("busy") } else { Ok(7) }
+            },
+        );
+        assert_eq!((got, calls), (Ok(7), 4));
+        let mut calls = 0;
+        let got: Result<u32, &str> = retry(
+            WAIT,
+            |e| *e == "busy",
+            || {
+                calls += 1;
+                Err("broken")
+            },
+        );
+        assert_eq!((got, calls), (Err("broken"), 1), "a lasting error at once");
+        let start = Instant::now();
+        let got: Result<u32, &str> = retry(Duration::from_millis(100), |_| true, || Err("busy"));
+        assert_eq!(got, Err("busy"));
+        assert!(start.elapsed() >= Duration::from_millis(100));
     }
 
     #[test]

@@ -431,3 +431,31 @@ fn a_forged_shutdown_ends_the_run_with_what_became_of_its_workers() {
     assert!(said[0].contains("local-0 (pid") && said[0].contains("exit status: 0"), "{said:?}");
     assert!(said[0].contains("another learner with the same run id"), "{said:?}");
 }
+
+#[test]
+fn a_stranger_cannot_subscribe_to_the_learner_s_inbox_and_the_run_goes_on() {
+    let scratch = Scratch::new("stranger");
+    // Long enough (about 20 × 400 ms) to outlast the stranger's 5-s attempt.
+    let ShmRun { expected, out, run_id, mut learner } = shm_run(
+        &scratch,
+        "toy",
+        "1",
+        &["--iterations", "20", "--trials", "2"],
+        &["--worker-arg", "--sleep-us=5000"],
+    );
+    learner.log.wait_for(&["(local-0) joined"], 1);
+    // A local process subscribes to the run's inbox and never reads: were
+    // it let in, every worker's send would wait for it.
+    let run = RunId::new(&run_id).unwrap();
+    let node = ShmNode::open(&run, "curio-test-stranger").unwrap();
+    let stranger = node.receiver(Route::ToLearner);
+    let still_running = learner.child.try_wait().unwrap().is_none();
+    let status = learner.wait();
+    assert!(status.success(), "{status}; log:\n{}", learner.text());
+    assert_same_run(&expected, &out);
+    match stranger {
+        Err(e) => assert!(e.to_string().contains("another process reads"), "{e}"),
+        Ok(_) => panic!("a second reader subscribed to the learner's inbox"),
+    }
+    assert!(still_running, "the learner ended before the stranger's attempt did");
+}

@@ -24,7 +24,10 @@
 //!
 //! Frames that do not decode, that fail validation or that claim to come
 //! from anyone but the learner are dropped: one bad frame must not end a
-//! worker.
+//! worker. A frame towards a learner that does not read waits at most
+//! `curio_proto::shm::limits::SEND_PATIENCE` and is then dropped (a
+//! dropped work request is sent again with the next heartbeat), so a
+//! stalled learner never wedges its workers.
 
 #![allow(clippy::disallowed_methods)] // the clock, for deadlines only (module docs)
 
@@ -229,6 +232,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
 
     let published: Published = Arc::default();
     let outstanding = Arc::new(AtomicU32::new(0));
+    let unheard_request = Arc::new(AtomicBool::new(false));
     let (jobs, job_rx) = mpsc::channel::<Job>();
     let job_rx = Arc::new(Mutex::new(job_rx));
     let (failed_tx, failed) = mpsc::channel::<ShmError>();
@@ -239,6 +243,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
             outbox: Arc::clone(&outbox),
             published: Arc::clone(&published),
             outstanding: Arc::clone(&outstanding),
+            unheard_request: Arc::clone(&unheard_request),
             capacity,
             failed: failed_tx.clone(),
         };
@@ -294,6 +299,14 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                     last_heartbeat = now;
                     heartbeats += 1;
                     send(&outbox, &Message::Heartbeat(Heartbeat { worker_id: id, sequence: heartbeats }))?;
+                    // A work request the learner's full buffer dropped: ask
+                    // again, or the learner never learns of the free room.
+                    if unheard_request.swap(false, Ordering::Relaxed) {
+                        let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                        if send(&outbox, &work_request(id, free))? == 0 {
+                            unheard_request.store(true, Ordering::Relaxed);
+                        }
+                    }
                 }
             }
         }
@@ -397,6 +410,8 @@ struct Runner {
     outbox: Arc<Sender>,
     published: Published,
     outstanding: Arc<AtomicU32>,
+    /// Set when a work request was not delivered.
+    unheard_request: Arc<AtomicBool>,
     capacity: u32,
     failed: mpsc::Sender<ShmError>,
 }
@@ -418,12 +433,18 @@ impl Runner {
             let msg =
                 Message::Results(Results { worker_id: job.worker, lease_id: job.lease.lease_id, results });
             let left = self.outstanding.fetch_sub(n, Ordering::Relaxed).saturating_sub(n);
+            // Results the learner does not take within the send patience are
+            // lost; their lease comes back to its queue at the deadline.
             let sent = send(&self.outbox, &msg).and_then(|_| {
                 send(&self.outbox, &work_request(job.worker, self.capacity.saturating_sub(left)))
             });
-            if let Err(e) = sent {
-                let _ = self.failed.send(e);
-                return;
+            match sent {
+                Ok(0) => self.unheard_request.store(true, Ordering::Relaxed),
+                Ok(_) => {}
+                Err(e) => {
+                    let _ = self.failed.send(e);
+                    return;
+                }
             }
         }
     }
