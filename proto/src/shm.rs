@@ -235,6 +235,35 @@ impl std::fmt::Display for Mailbox {
     }
 }
 
+/// This process's user id (the owner of `/proc/self`), without unsafe code
+/// or a C library call.
+pub fn user_id() -> std::io::Result<u32> {
+    use std::os::unix::fs::MetadataExt;
+    Ok(std::fs::metadata("/proc/self")?.uid())
+}
+
+/// A directory of this user's own for curio's host-local state (run-id
+/// locks): `<temp dir>/curio-<uid>`, created with mode 0700 if missing, and
+/// refused if another user owns it or others may write it.
+pub fn user_state_dir() -> std::io::Result<std::path::PathBuf> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let uid = user_id()?;
+    let dir = std::env::temp_dir().join(format!("curio-{uid}"));
+    match std::fs::DirBuilder::new().mode(0o700).create(&dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(e),
+    }
+    let meta = std::fs::symlink_metadata(&dir)?;
+    if !meta.is_dir() || meta.uid() != uid || meta.permissions().mode() & 0o022 != 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::PermissionDenied,
+            format!("{} is not a directory of user {uid} that only it may write; remove it", dir.display()),
+        ));
+    }
+    Ok(dir)
+}
+
 /// The node name of the learner of `run`.
 pub fn learner_node_name(run: &RunId) -> String {
     format!("curio-learner-{}", run.as_str())

@@ -459,3 +459,30 @@ fn a_stranger_cannot_subscribe_to_the_learner_s_inbox_and_the_run_goes_on() {
     }
     assert!(still_running, "the learner ended before the stranger's attempt did");
 }
+
+#[test]
+fn of_two_learners_started_at_once_with_one_run_id_exactly_one_runs() {
+    let scratch = Scratch::new("race");
+    for round in 0..8 {
+        let run_id = scratch.run_id(&format!("race-{round}"));
+        // No workers: a learner that wins waits for them until killed.
+        let args = ["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+        let (a, b) = (scratch.path(&format!("a-{round}")), scratch.path(&format!("b-{round}")));
+        let mut pair = [learner("toy", &a, &args), learner("toy", &b, &args)];
+        let deadline = Instant::now() + PATIENCE;
+        let loser = loop {
+            if let Some(i) = (0..2).find(|&i| pair[i].child.try_wait().unwrap().is_some()) {
+                break i;
+            }
+            assert!(Instant::now() < deadline, "round {round}: both learners run with one run id");
+            thread::sleep(Duration::from_millis(10));
+        };
+        let status = pair[loser].wait();
+        assert!(!status.success(), "round {round}");
+        let said = pair[loser].text();
+        let expected = format!("another learner (pid {}) is running with run id", pair[1 - loser].pid());
+        assert!(said.contains(&expected), "round {round}: {said}");
+        assert!(pair[1 - loser].child.try_wait().unwrap().is_none(), "round {round}: the winner runs on");
+        // Dropping the pair kills the winner.
+    }
+}

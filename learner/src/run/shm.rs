@@ -35,6 +35,13 @@
 //! no work until it sends something again (see `LeasePool`'s "Stalled
 //! workers"); the log names it.
 //!
+//! **One learner per run id.** A learner claims its run id with an
+//! exclusive lock on `learner-<run>.lock` in the user's state directory
+//! (`curio_proto::shm::user_state_dir`) before it opens anything, and holds
+//! it for its life; a second learner with the same run id, started at the
+//! same moment or later, refuses with the holder's pid. (Looking for a live
+//! learner node first was a race both could pass.)
+//!
 //! **Never blocked by a worker.** Frames to a worker are dropped when its
 //! buffer is full (see `curio_proto::shm`): the learner never waits for a
 //! worker, and a lost lease comes back at its deadline.
@@ -128,6 +135,8 @@ struct Link {
 
 /// The learner's end of the shared-memory transport (module docs).
 pub struct ShmDispatch {
+    /// The locked claim on the run id, held for the dispatch's life.
+    _claim: std::fs::File,
     run: RunId,
     node: ShmNode,
     inbox: Receiver,
@@ -171,6 +180,53 @@ fn shm(e: ShmError) -> DispatchError {
     DispatchError::Transport(e.to_string())
 }
 
+/// Claims `run` for this process: an exclusive advisory lock on
+/// `learner-<run>.lock` in the user's state directory, with this process's
+/// id inside, held as long as the returned file is open (the kernel drops
+/// it when the process dies, however it dies). Two learners started at the
+/// same moment cannot both get it.
+///
+/// # Errors
+/// [`DispatchError::Start`] naming the holder's pid if another learner
+/// holds the run id, or the file if it cannot be locked.
+fn claim_run_id(run: &RunId) -> Result<std::fs::File, DispatchError> {
+    use std::fs::{OpenOptions, TryLockError};
+    use std::io::{Read, Seek, Write};
+    let dir = curio_proto::shm::user_state_dir()
+        .map_err(|e| DispatchError::Start(format!("cannot use the directory for run-id locks: {e}")))?;
+    let path = dir.join(format!("learner-{}.lock", run.as_str()));
+    let failed = |e: std::io::Error| DispatchError::Start(format!("cannot lock {}: {e}", path.display()));
+    let mut file =
+        OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(failed)?;
+    match file.try_lock() {
+        Ok(()) => {
+            file.set_len(0).map_err(failed)?;
+            file.write_all(format!("{}\n", std::process::id()).as_bytes()).map_err(failed)?;
+            Ok(file)
+        }
+        Err(TryLockError::WouldBlock) => {
+            // The holder writes its pid right after it got the lock.
+            let give_up = Instant::now() + Duration::from_secs(1);
+            let holder = loop {
+                let mut text = String::new();
+                let _ = file.rewind();
+                let _ = file.read_to_string(&mut text);
+                match text.trim().parse::<u32>() {
+                    Ok(pid) => break pid.to_string(),
+                    Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
+                    Err(_) => break "unknown".to_owned(),
+                }
+            };
+            Err(DispatchError::Start(format!(
+                "another learner (pid {holder}) is running with run id {:?}; choose another run id or \
+                 stop it",
+                run.as_str()
+            )))
+        }
+        Err(TryLockError::Error(e)) => Err(failed(e)),
+    }
+}
+
 impl ShmDispatch {
     /// Opens the run's services and starts `settings.workers` worker
     /// processes.
@@ -188,21 +244,15 @@ impl ShmDispatch {
             LeasePool::new(EpisodeBatch { seed: 0, policies: Vec::new(), episodes: Vec::new() }, lease)
                 .map_err(|e| DispatchError::Start(e.to_string()))?;
         let name = learner_node_name(&run);
-        // Node names are not unique in iceoryx2: look for a live learner of
-        // the run before becoming one.
-        let probe = ShmNode::open(&run, "curio-learner-probe").map_err(shm)?;
-        if probe.alive_node_names().map_err(shm)?.contains(&name) {
-            return Err(DispatchError::Start(format!(
-                "another learner is running with run id {:?}; choose another run id",
-                settings.run_id
-            )));
-        }
-        drop(probe);
+        // Node names are not unique in iceoryx2, and looking for a live
+        // learner first is a race: claim the run id with a lock instead.
+        let claim = claim_run_id(&run)?;
         let node = ShmNode::open(&run, &name).map_err(shm)?;
         node.cleanup_dead_nodes();
         let inbox = node.receiver(Route::ToLearner).map_err(shm)?;
         let now = Instant::now();
         let mut dispatch = Self {
+            _claim: claim,
             run,
             node,
             inbox,
