@@ -62,8 +62,12 @@
 //! as a dead one: any process that creates a node may clean up dead nodes
 //! before anyone else sees them.
 //!
-//! State lives in `/tmp/iceoryx2` and `/dev/shm/iox2_*`; containers must
-//! share both.
+//! # Users
+//!
+//! Each user's iceoryx2 state lives apart: `/tmp/iceoryx2-<uid>/` and
+//! `/dev/shm/iox2_<uid>_*` (the uid appended to iceoryx2's configured root
+//! and prefix), so several users can run on one host, and a learner and its
+//! workers must run as the same user. Containers must share both.
 
 use core::time::Duration;
 use std::time::Instant;
@@ -200,6 +204,9 @@ pub enum ShmError {
     /// Waiting for a wake-up failed.
     #[error("cannot wait for a wake-up: {0:?}")]
     Wait(ListenerWaitError),
+    /// This user's iceoryx2 directories could not be worked out.
+    #[error("cannot set up this user's iceoryx2 state: {0}")]
+    UserState(String),
     /// The host's nodes could not be listed.
     #[error("cannot list the iceoryx2 nodes: {0:?}")]
     List(NodeListFailure),
@@ -262,6 +269,26 @@ pub fn user_state_dir() -> std::io::Result<std::path::PathBuf> {
         ));
     }
     Ok(dir)
+}
+
+/// The iceoryx2 configuration of this user: iceoryx2's (its defaults, or
+/// an `iceoryx2.toml` it finds) with the user id appended to the root
+/// directory (`/tmp/iceoryx2-<uid>/`) and to the shared-memory file prefix
+/// (`/dev/shm/iox2_<uid>_*`), so that each user's nodes and services live
+/// apart. iceoryx2 creates its root directory for its first user only
+/// (mode 0750), so a shared root would lock every other user out.
+fn user_config() -> Result<Config, ShmError> {
+    let uid = user_id().map_err(|e| ShmError::UserState(e.to_string()))?;
+    let mut config = Config::global_config().clone();
+    let root = config.global.root_path().to_string();
+    let root = format!("{}-{uid}/", root.trim_end_matches('/'));
+    let root =
+        Path::new(root.as_bytes()).map_err(|e| ShmError::UserState(format!("root {root:?}: {e:?}")))?;
+    config.global.set_root_path(&root);
+    let prefix = format!("{}{uid}_", config.global.prefix);
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| ShmError::UserState(format!("prefix {prefix:?}: {e:?}")))?;
+    Ok(config)
 }
 
 /// The node name of the learner of `run`.
@@ -337,7 +364,9 @@ impl ShmNode {
         static QUIET: std::sync::Once = std::sync::Once::new();
         QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
         let node_name = NodeName::new(name).map_err(|_| ShmError::InvalidName { name: name.to_owned() })?;
+        let config = user_config()?;
         let node = NodeBuilder::new()
+            .config(&config)
             .name(&node_name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Flavour>()

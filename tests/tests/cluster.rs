@@ -486,3 +486,90 @@ fn of_two_learners_started_at_once_with_one_run_id_exactly_one_runs() {
         // Dropping the pair kills the winner.
     }
 }
+
+/// The throwaway system user the multi-user test runs as.
+const OTHER_USER: &str = "curio-test-user";
+
+/// The uid and gid of [`OTHER_USER`], created first if it does not exist.
+fn other_user() -> (u32, u32) {
+    let id = |flag: &str| {
+        let out = std::process::Command::new("id").args([flag, OTHER_USER]).output().expect("run id");
+        out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().parse::<u32>().unwrap())
+    };
+    if id("-u").is_none() {
+        let created = std::process::Command::new("useradd")
+            .args(["-r", "-M", "-s", "/usr/sbin/nologin", OTHER_USER])
+            .status();
+        assert!(
+            matches!(created, Ok(s) if s.success()),
+            "this test needs a second user: cannot create {OTHER_USER} with useradd ({created:?}); \
+             run the tests as root on a host with useradd, or create the user by hand"
+        );
+    }
+    (id("-u").unwrap(), id("-g").unwrap())
+}
+
+/// Removes a user's iceoryx2 state and run-id locks (see curio_proto::shm).
+fn remove_user_state(uid: u32) {
+    let _ = std::fs::remove_dir_all(format!("/tmp/iceoryx2-{uid}"));
+    let _ = std::fs::remove_dir_all(std::env::temp_dir().join(format!("curio-{uid}")));
+    let prefix = format!("iox2_{uid}_");
+    for entry in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+#[test]
+fn a_second_user_runs_over_shm_on_a_host_where_another_user_did() {
+    let me = curio_proto::shm::user_id().unwrap();
+    assert_eq!(me, 0, "this test runs as root (CI does) so that it can act as a second user");
+    let scratch = Scratch::new("users");
+    let args = ["--iterations", "3", "--trials", "1"];
+    // Root's run creates root's shared-memory state first.
+    let ShmRun { expected, out, mut learner, .. } = shm_run(&scratch, "toy", "2", &args, &[]);
+    learner.success();
+    assert_same_run(&expected, &out);
+
+    let (uid, gid) = other_user();
+    remove_user_state(uid);
+    // The other user gets its own copies of the program and the experiment
+    // in a directory it owns.
+    let home = scratch.path("other-user");
+    std::fs::create_dir_all(&home).unwrap();
+    let program = home.join("curio");
+    std::fs::copy(CURIO, &program).unwrap();
+    let experiment = home.join("toy.toml");
+    std::fs::copy(preset("toy"), &experiment).unwrap();
+    for path in [&home, &program, &experiment] {
+        std::os::unix::fs::chown(path, Some(uid), Some(gid)).unwrap();
+    }
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&scratch.dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let theirs = home.join("out");
+    let run_id = scratch.run_id("other-user");
+    let mut run = vec![
+        "-u",
+        OTHER_USER,
+        "--",
+        program.to_str().unwrap(),
+        "run",
+        experiment.to_str().unwrap(),
+        "--out",
+        theirs.to_str().unwrap(),
+        "--quiet",
+        "--transport",
+        "shm",
+        "--workers",
+        "2",
+        "--run-id",
+        &run_id,
+    ];
+    run.extend_from_slice(&args);
+    let mut other = Proc::start("runuser", &run);
+    let status = other.wait();
+    remove_user_state(uid);
+    assert!(status.success(), "{status}; log:\n{}", other.text());
+    assert_same_run(&expected, &theirs);
+}
