@@ -34,7 +34,7 @@ fn run_lease(runner: &mut EpisodeRunner, lease: &Lease) -> Vec<EpisodeResult> {
 }
 
 fn results(worker: WorkerId, lease: &Lease, results: Vec<EpisodeResult>) -> Results {
-    Results { worker_id: worker, lease_id: lease.lease_id, results }
+    Results { worker_id: worker, lease_id: lease.lease_id, learner_token: 0, results }
 }
 
 /// Two trials of toy episodes, two policies each, the last one of a trial

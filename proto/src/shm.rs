@@ -862,8 +862,12 @@ mod tests {
             let run = RunId::new(&run).unwrap();
             let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(9))).unwrap();
             let tx = node.sender(Route::ToLearner, Mailbox(9)).unwrap();
-            tx.send(&codec::encode(&Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })))
-                .unwrap();
+            tx.send(&codec::encode(&Message::Heartbeat(Heartbeat {
+                worker_id: WorkerId(9),
+                sequence: 1,
+                learner_token: 2,
+            })))
+            .unwrap();
             // Should the test process die first, do not linger.
             let parent = std::os::unix::process::parent_id();
             let give_up = Instant::now() + 2 * WAIT;
@@ -884,7 +888,10 @@ mod tests {
             .spawn()
             .unwrap();
         let got = recv_n(&rx, 1);
-        assert_eq!(decode_all(&got), [Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1 })]);
+        assert_eq!(
+            decode_all(&got),
+            [Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1, learner_token: 2 })]
+        );
         assert_eq!(rx.senders(), 1);
         let doomed = worker_node_name(&run, Mailbox(9));
         assert!(node.alive_node_names().unwrap().contains(&doomed), "the child's node is alive");

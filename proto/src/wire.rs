@@ -33,7 +33,9 @@ pub mod version {
     /// announced in [`Hello`](super::Hello).
     ///
     /// Version 2 added [`EpisodeFailure::NonFinite`](crate::EpisodeFailure)
-    /// and allows a [`WorkRequest`](super::WorkRequest) for 0 episodes.
+    /// and the learner token of [`Welcome`](super::Welcome), which later
+    /// messages echo, and allows a [`WorkRequest`](super::WorkRequest) for
+    /// 0 episodes.
     pub const PROTOCOL_VERSION: u32 = 2;
     /// The oldest protocol version whose frames this build still decodes.
     /// Version 1 workers report a task's NaN reward as a result with a NaN
@@ -133,6 +135,11 @@ pub struct Welcome {
     /// How many episodes the learner will lease to the worker at once: at
     /// most the [`Hello::capacity`] it announced.
     pub accepted_capacity: u32,
+    /// A random number of this learner instance, which the worker puts
+    /// into every later message; a learner drops messages that carry
+    /// another, so a worker's results count only for the learner that
+    /// welcomed it.
+    pub learner_token: u64,
 }
 
 /// The learner turns a worker away.
@@ -195,6 +202,8 @@ pub struct WorkRequest {
     /// may answer with several leases that add up to no more. 0 says the
     /// worker is busy: the learner grants it nothing until it asks again.
     pub max_episodes: u32,
+    /// [`Welcome::learner_token`] of the learner that welcomed the worker.
+    pub learner_token: u64,
 }
 
 /// Where a lease's policy comes from.
@@ -263,6 +272,8 @@ pub struct Results {
     pub worker_id: WorkerId,
     /// The lease they belong to.
     pub lease_id: LeaseId,
+    /// [`Welcome::learner_token`] of the learner that welcomed the worker.
+    pub learner_token: u64,
     /// The results, at least one; a worker may report a lease in parts.
     pub results: Vec<EpisodeResult>,
 }
@@ -274,6 +285,8 @@ pub struct Heartbeat {
     pub worker_id: WorkerId,
     /// Increases by one per heartbeat, so that the learner sees lost ones.
     pub sequence: u64,
+    /// [`Welcome::learner_token`] of the learner that welcomed the worker.
+    pub learner_token: u64,
 }
 
 /// The session ends.

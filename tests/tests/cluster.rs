@@ -227,6 +227,7 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     let nan = Message::Results(Results {
         worker_id: WorkerId(1),
         lease_id: LeaseId(0),
+        learner_token: 0,
         results: vec![EpisodeResult {
             trial: 0,
             iteration: 0,
@@ -240,12 +241,13 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     }
     // Impersonating the learner, and claiming another worker's id.
     forged_learner.send(&codec::encode(&Message::Hello(hello.clone()))).unwrap();
-    tx.send(&codec::encode(&Message::WorkRequest(WorkRequest { worker_id: WorkerId(1), max_episodes: 9 })))
-        .unwrap();
+    let claim = WorkRequest { worker_id: WorkerId(1), max_episodes: 9, learner_token: 0 };
+    tx.send(&codec::encode(&Message::WorkRequest(claim))).unwrap();
     // Join for real, then answer every lease with results of the wrong
     // shape until quarantined; the episodes go to the honest worker.
     tx.send(&codec::encode(&Message::Hello(hello))).unwrap();
     let mut me_id = None;
+    let mut token = 0;
     let mut quarantined = false;
     let deadline = Instant::now() + PATIENCE;
     while !quarantined && Instant::now() < deadline {
@@ -254,7 +256,9 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
             match codec::decode_datagram(&frame).unwrap() {
                 Message::Welcome(w) => {
                     me_id = Some(w.worker_id);
-                    let request = WorkRequest { worker_id: w.worker_id, max_episodes: 8 };
+                    token = w.learner_token;
+                    let request =
+                        WorkRequest { worker_id: w.worker_id, max_episodes: 8, learner_token: token };
                     tx.send(&codec::encode(&Message::WorkRequest(request))).unwrap();
                 }
                 Message::Lease(lease) => {
@@ -269,7 +273,13 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
                             outcome: Err(EpisodeFailure::Environment("lies".into())),
                         })
                         .collect();
-                    let msg = Results { worker_id: me_id.unwrap(), lease_id: lease.lease_id, results };
+                    // As if for another learner first: dropped, not held
+                    // against mallory.
+                    let worker_id = me_id.unwrap();
+                    let mut msg =
+                        Results { worker_id, lease_id: lease.lease_id, learner_token: !token, results };
+                    tx.send(&codec::encode(&Message::Results(msg.clone()))).unwrap();
+                    msg.learner_token = token;
                     tx.send(&codec::encode(&Message::Results(msg))).unwrap();
                 }
                 Message::Shutdown(s) => {
@@ -287,6 +297,8 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     assert_eq!(learner.log.matching(&["dropped a bad frame"]).len(), 5, "{}", learner.text());
     assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
     assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
+    // Results carrying another learner instance's token were dropped.
+    assert!(!learner.log.matching(&["with another learner's token"]).is_empty(), "{}", learner.text());
 }
 
 #[test]

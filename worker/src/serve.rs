@@ -203,6 +203,8 @@ type Published = Arc<RwLock<HashMap<PolicyId, PolicySnapshot>>>;
 
 struct Job {
     worker: WorkerId,
+    /// The welcoming learner's token.
+    token: u64,
     lease: Arc<Lease>,
     range: Range<usize>,
 }
@@ -255,6 +257,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
 
     let started = Instant::now();
     let mut worker: Option<WorkerId> = None;
+    let mut token = 0u64;
     let mut last_hello: Option<Instant> = None;
     let mut hello_delivered = false;
     let mut last_liveness = Instant::now();
@@ -298,12 +301,13 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                 if now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
                     last_heartbeat = now;
                     heartbeats += 1;
-                    send(&outbox, &Message::Heartbeat(Heartbeat { worker_id: id, sequence: heartbeats }))?;
+                    let beat = Heartbeat { worker_id: id, sequence: heartbeats, learner_token: token };
+                    send(&outbox, &Message::Heartbeat(beat))?;
                     // A work request the learner's full buffer dropped: ask
                     // again, or the learner never learns of the free room.
                     if unheard_request.swap(false, Ordering::Relaxed) {
                         let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
-                        if send(&outbox, &work_request(id, free))? == 0 {
+                        if send(&outbox, &work_request(id, token, free))? == 0 {
                             unheard_request.store(true, Ordering::Relaxed);
                         }
                     }
@@ -324,6 +328,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
             match msg {
                 Message::Welcome(w) if worker.is_none() && w.run_id == options.run_id => {
                     worker = Some(w.worker_id);
+                    token = w.learner_token;
                     last_liveness = Instant::now();
                     log_line(
                         options,
@@ -333,7 +338,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                         ),
                     );
                     let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
-                    send(&outbox, &work_request(w.worker_id, free))?;
+                    send(&outbox, &work_request(w.worker_id, token, free))?;
                 }
                 Message::Refusal(r) if worker.is_none() => return Ok(Exit::Refused(r)),
                 Message::Lease(lease) => {
@@ -342,7 +347,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
                     let n = lease.episodes.len();
                     outstanding.fetch_add(n as u32, Ordering::Relaxed);
                     for range in split_evenly(n, options.threads) {
-                        let job = Job { worker: id, lease: Arc::clone(&lease), range };
+                        let job = Job { worker: id, token, lease: Arc::clone(&lease), range };
                         if jobs.send(job).is_err() {
                             return Err(ServeError::Options("the episode threads stopped".into()));
                         }
@@ -383,8 +388,8 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
     }
 }
 
-fn work_request(worker: WorkerId, free: u32) -> Message {
-    Message::WorkRequest(WorkRequest { worker_id: worker, max_episodes: free })
+fn work_request(worker: WorkerId, learner_token: u64, free: u32) -> Message {
+    Message::WorkRequest(WorkRequest { worker_id: worker, max_episodes: free, learner_token })
 }
 
 /// Sends `msg`; returns how many readers got it.
@@ -430,13 +435,17 @@ impl Runner {
             };
             let results = self.runner.run_lease_part(&job.lease, job.range, &lookup);
             let n = results.len() as u32;
-            let msg =
-                Message::Results(Results { worker_id: job.worker, lease_id: job.lease.lease_id, results });
+            let msg = Message::Results(Results {
+                worker_id: job.worker,
+                lease_id: job.lease.lease_id,
+                learner_token: job.token,
+                results,
+            });
             let left = self.outstanding.fetch_sub(n, Ordering::Relaxed).saturating_sub(n);
             // Results the learner does not take within the send patience are
             // lost; their lease comes back to its queue at the deadline.
             let sent = send(&self.outbox, &msg).and_then(|_| {
-                send(&self.outbox, &work_request(job.worker, self.capacity.saturating_sub(left)))
+                send(&self.outbox, &work_request(job.worker, job.token, self.capacity.saturating_sub(left)))
             });
             match sent {
                 Ok(0) => self.unheard_request.store(true, Ordering::Relaxed),

@@ -26,7 +26,8 @@
 //!   episode is then taken off the queue (or the newer lease's copy becomes a
 //!   duplicate). Throwing a correct result away would only cost time.
 //! - *Stale results*: results for a lease of an earlier round, for a lease
-//!   the pool never granted, for a lease whose episodes all have results, or
+//!   the pool never granted, for a lease whose episodes all have results,
+//!   with another learner's token ([`LeaseSettings::learner_token`]), or
 //!   from an unknown or quarantined worker are dropped without penalty.
 //!
 //! **Which results are rejected (and their episode re-queued).** A result is
@@ -145,6 +146,10 @@ pub struct LeaseSettings {
     /// the work lost when a worker dies and to keep a LocalREPS lease (a
     /// snapshot per episode) to a few hundred kilobytes.
     pub max_episodes_per_lease: u32,
+    /// This learner instance's token, written into every welcome; results
+    /// that carry another are stale (they are another learner's). Default
+    /// 0; a transport draws a random one.
+    pub learner_token: u64,
     /// How many bad results a worker may send; one more quarantines it.
     /// Default 3: a glitch or two is tolerated, a broken worker is cut off
     /// after a handful of wasted episodes. 0 quarantines at the first.
@@ -155,6 +160,7 @@ impl Default for LeaseSettings {
     fn default() -> Self {
         Self {
             run_id: "curio".to_owned(),
+            learner_token: 0,
             lease_deadline_ms: 30_000,
             min_lease_deadline_ms: 1000,
             deadline_multiple: 4,
@@ -606,7 +612,12 @@ impl LeasePool {
                 suspect: false,
             },
         );
-        Ok(Welcome { run_id: self.settings.run_id.clone(), worker_id, accepted_capacity: capacity })
+        Ok(Welcome {
+            run_id: self.settings.run_id.clone(),
+            worker_id,
+            accepted_capacity: capacity,
+            learner_token: self.settings.learner_token,
+        })
     }
 
     /// The worker left (it said so); its active leases go back to the queue
@@ -817,7 +828,9 @@ impl LeasePool {
     /// suspicion as [`heard_from`](Self::heard_from) does.
     pub fn results(&mut self, worker: WorkerId, msg: &Results, now_ms: u64) -> ResultsOutcome {
         let mut out = ResultsOutcome::default();
-        self.heard_from(worker);
+        if msg.learner_token == self.settings.learner_token {
+            self.heard_from(worker);
+        }
         self.handle_results(worker, msg, &mut out);
         self.observe(worker, msg.lease_id, now_ms);
         self.counters.accepted += out.accepted as u64;
@@ -834,6 +847,10 @@ impl LeasePool {
             out.stale = n;
             return;
         };
+        if msg.learner_token != self.settings.learner_token {
+            out.stale = n;
+            return;
+        }
         if matches!(w.state, WorkerState::Quarantined(_)) {
             out.stale = n;
             return;

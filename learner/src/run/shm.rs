@@ -41,6 +41,10 @@
 //! it for its life; a second learner with the same run id, started at the
 //! same moment or later, refuses with the holder's pid. (Looking for a live
 //! learner node first was a race both could pass.)
+//! And the learner's random token (`Welcome::learner_token`), echoed in
+//! every later message of a worker, makes a worker's messages count only
+//! for the learner instance that welcomed it: others are dropped and
+//! counted.
 //!
 //! **Never blocked by a worker.** Frames to a worker are dropped when its
 //! buffer is full (see `curio_proto::shm`): the learner never waits for a
@@ -157,6 +161,8 @@ pub struct ShmDispatch {
     last_liveness: Instant,
     /// Frames dropped because they were not valid messages.
     bad_frames: u64,
+    /// Messages dropped because they carried another learner's token.
+    foreign_frames: u64,
     /// Where to grant first next time, so no worker is always first.
     rotate: usize,
     /// Every welcomed worker's name and how many of its results were
@@ -240,6 +246,8 @@ impl ShmDispatch {
         let env = make_env(&settings.task_id).map_err(|e| DispatchError::Start(e.to_string()))?;
         let mut lease = settings.lease.clone();
         lease.run_id = settings.run_id.clone();
+        // Any number this learner instance is unlikely to share with another.
+        lease.learner_token = Mailbox::random().0;
         let pool =
             LeasePool::new(EpisodeBatch { seed: 0, policies: Vec::new(), episodes: Vec::new() }, lease)
                 .map_err(|e| DispatchError::Start(e.to_string()))?;
@@ -267,6 +275,7 @@ impl ShmDispatch {
             clock: now,
             last_liveness: now,
             bad_frames: 0,
+            foreign_frames: 0,
             rotate: 0,
             ran: BTreeMap::new(),
             finished: false,
@@ -313,6 +322,11 @@ impl ShmDispatch {
         self.ran.get(&w).map_or("?", |(name, _)| name.as_str())
     }
 
+    /// This learner instance's token (see `Welcome::learner_token`).
+    fn token(&self) -> u64 {
+        self.pool.settings().learner_token
+    }
+
     fn now_ms(&self) -> u64 {
         self.clock.elapsed().as_millis() as u64
     }
@@ -337,6 +351,24 @@ impl ShmDispatch {
             return;
         }
         let known = self.by_mailbox.get(&from).copied();
+        let token = match &msg {
+            Message::WorkRequest(r) => Some(r.learner_token),
+            Message::Results(r) => Some(r.learner_token),
+            Message::Heartbeat(h) => Some(h.learner_token),
+            _ => None,
+        };
+        if token.is_some_and(|t| t != self.token()) {
+            // Meant for another learner instance: not a sign of life.
+            self.foreign_frames += 1;
+            if self.foreign_frames <= 10 || self.foreign_frames.is_power_of_two() {
+                tracing::warn!(
+                    "dropped a {} from mailbox {from} with another learner's token ({} so far)",
+                    msg.kind(),
+                    self.foreign_frames
+                );
+            }
+            return;
+        }
         if let Some(w) = known
             && self.pool.heard_from(w)
         {
@@ -350,13 +382,15 @@ impl ShmDispatch {
                     let _ = send(&link.outbox, &link.welcome);
                 }
             }
-            (Message::WorkRequest(WorkRequest { worker_id, max_episodes }), Some(w)) if worker_id == w => {
+            (Message::WorkRequest(WorkRequest { worker_id, max_episodes, learner_token }), Some(w))
+                if worker_id == w && learner_token == self.token() =>
+            {
                 if let Some(link) = self.links.get_mut(&w) {
                     link.free = max_episodes;
                 }
             }
             (Message::Results(r), Some(w)) => self.results(w, &r),
-            (Message::Heartbeat(h), Some(w)) if h.worker_id == w => {}
+            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {}
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }

@@ -100,6 +100,7 @@ fn results() -> Results {
     Results {
         worker_id: WorkerId(3),
         lease_id: LeaseId(42),
+        learner_token: 0x005e_ed0f_1ea7,
         results: vec![
             ok(300, -2.5),
             ok(301, -0.125),
@@ -121,7 +122,12 @@ fn results() -> Results {
 fn examples() -> Vec<Message> {
     vec![
         Message::Hello(hello()),
-        Message::Welcome(Welcome { run_id: "run-3".into(), worker_id: WorkerId(3), accepted_capacity: 4 }),
+        Message::Welcome(Welcome {
+            run_id: "run-3".into(),
+            worker_id: WorkerId(3),
+            accepted_capacity: 4,
+            learner_token: 0x005e_ed0f_1ea7,
+        }),
         Message::Refusal(Refusal {
             run_id: "run-3".into(),
             reasons: vec![
@@ -132,7 +138,11 @@ fn examples() -> Vec<Message> {
                 RefusalReason::Other("hardware workers are not allowed in this run".into()),
             ],
         }),
-        Message::WorkRequest(WorkRequest { worker_id: WorkerId(3), max_episodes: 6 }),
+        Message::WorkRequest(WorkRequest {
+            worker_id: WorkerId(3),
+            max_episodes: 6,
+            learner_token: 0x005e_ed0f_1ea7,
+        }),
         Message::Lease(lease()),
         Message::PolicyUpdate(PolicyUpdate {
             run_id: "run-3".into(),
@@ -141,7 +151,11 @@ fn examples() -> Vec<Message> {
             snapshots: vec![linear_gaussian(), rbf_gaussian(), mixture(), gaussian()],
         }),
         Message::Results(results()),
-        Message::Heartbeat(Heartbeat { worker_id: WorkerId(3), sequence: 1234 }),
+        Message::Heartbeat(Heartbeat {
+            worker_id: WorkerId(3),
+            sequence: 1234,
+            learner_token: 0x005e_ed0f_1ea7,
+        }),
         Message::Shutdown(Shutdown { reason: ShutdownReason::Quarantined("3 malformed results".into()) }),
     ]
 }
@@ -327,12 +341,16 @@ fn forged_string_length_prefix_is_caught_by_the_limit() {
 
 #[test]
 fn forged_vector_length_prefix_is_an_error() {
-    // Variant 6 (Results), worker 3, lease 42, then the results' length.
+    // Variant 6 (Results), worker 3, lease 42, the learner token (marker
+    // 253 and a little-endian u64), then the results' length.
     let honest = encode(&Message::Results(results()));
-    assert_eq!(payload_of(&honest)[..4], [6, 3, 42, 6]);
-    let mut payload = vec![6, 3, 42, 253];
+    let mut head = vec![6, 3, 42, 253];
+    head.extend_from_slice(&0x005e_ed0f_1ea7u64.to_le_bytes());
+    assert_eq!(payload_of(&honest)[..head.len() + 1], [&head[..], &[6]].concat()[..]);
+    let mut payload = head.clone();
+    payload.push(253);
     payload.extend_from_slice(&(1u64 << 40).to_le_bytes());
-    payload.extend_from_slice(&payload_of(&honest)[4..]);
+    payload.extend_from_slice(&payload_of(&honest)[head.len() + 1..]);
     assert!(matches!(decode(&frame_with_payload(&payload)), Err(DecodeError::Malformed(_))));
 }
 
@@ -525,9 +543,13 @@ fn validate_rejects_unknown_policies_and_bad_counts() {
 #[test]
 fn a_busy_worker_may_ask_for_no_episodes() {
     // A worker whose threads hold its whole capacity says so with 0.
-    let msg = Message::WorkRequest(WorkRequest { worker_id: WorkerId(3), max_episodes: 0 });
+    let msg = Message::WorkRequest(WorkRequest { worker_id: WorkerId(3), max_episodes: 0, learner_token: 1 });
     assert_eq!(validate(&msg), Ok(()));
-    let too_many = WorkRequest { worker_id: WorkerId(3), max_episodes: limits::MAX_EPISODES as u32 + 1 };
+    let too_many = WorkRequest {
+        worker_id: WorkerId(3),
+        max_episodes: limits::MAX_EPISODES as u32 + 1,
+        learner_token: 1,
+    };
     assert!(matches!(
         validate(&Message::WorkRequest(too_many)),
         Err(ValidationError::OutOfRange { field: "max episodes", .. })
@@ -706,13 +728,19 @@ fn message() -> impl Strategy<Value = Message> {
                 }
             ),
             (name_s(), any::<u64>(), cap.clone()).prop_map(|(run_id, w, accepted_capacity)| {
-                Message::Welcome(Welcome { run_id, worker_id: WorkerId(w), accepted_capacity })
+                Message::Welcome(Welcome {
+                    run_id,
+                    worker_id: WorkerId(w),
+                    accepted_capacity,
+                    learner_token: w ^ 7,
+                })
             }),
             (name_s(), prop::collection::vec(reason(), 1..4))
                 .prop_map(|(run_id, reasons)| Message::Refusal(Refusal { run_id, reasons })),
             (any::<u64>(), cap).prop_map(|(w, max_episodes)| Message::WorkRequest(WorkRequest {
                 worker_id: WorkerId(w),
-                max_episodes
+                max_episodes,
+                learner_token: w ^ 7,
             })),
             lease_s(ds, da).prop_map(Message::Lease),
             (name_s(), any::<u32>(), any::<u32>(), prop::collection::vec(snapshot(ds, da), 1..4)).prop_map(
@@ -725,11 +753,17 @@ fn message() -> impl Strategy<Value = Message> {
             ),
             (any::<u64>(), any::<u64>(), prop::collection::vec(result_s(da), 1..8)).prop_map(
                 |(w, l, results)| {
-                    Message::Results(Results { worker_id: WorkerId(w), lease_id: LeaseId(l), results })
+                    Message::Results(Results {
+                        worker_id: WorkerId(w),
+                        lease_id: LeaseId(l),
+                        learner_token: l ^ 7,
+                        results,
+                    })
                 }
             ),
-            any::<(u64, u64)>()
-                .prop_map(|(w, sequence)| Message::Heartbeat(Heartbeat { worker_id: WorkerId(w), sequence })),
+            any::<(u64, u64)>().prop_map(|(w, sequence)| {
+                Message::Heartbeat(Heartbeat { worker_id: WorkerId(w), sequence, learner_token: w ^ 7 })
+            }),
             shutdown_reason().prop_map(|reason| Message::Shutdown(Shutdown { reason })),
         ]
     })

@@ -63,11 +63,14 @@ fn correct(reference: &[EpisodeResult], lease: &Lease) -> Vec<EpisodeResult> {
 }
 
 fn msg(worker: WorkerId, lease: &Lease, results: Vec<EpisodeResult>) -> Results {
-    Results { worker_id: worker, lease_id: lease.lease_id, results }
+    Results { worker_id: worker, lease_id: lease.lease_id, learner_token: TOKEN, results }
 }
 
+/// The learner token of every pool built by [`pool`].
+const TOKEN: u64 = 0x70c3;
+
 fn pool(b: &EpisodeBatch, settings: LeaseSettings) -> LeasePool {
-    LeasePool::new(b.clone(), settings).unwrap()
+    LeasePool::new(b.clone(), LeaseSettings { learner_token: TOKEN, ..settings }).unwrap()
 }
 
 #[test]
@@ -369,7 +372,8 @@ fn stale_results_are_dropped_without_penalty() {
     let w = join(&mut pool, 2);
     let lease = pool.request(w, 2, 0).remove(0);
     let good = correct(&reference, &lease);
-    let unknown_lease = Results { worker_id: w, lease_id: LeaseId(999), results: good.clone() };
+    let unknown_lease =
+        Results { worker_id: w, lease_id: LeaseId(999), learner_token: TOKEN, results: good.clone() };
     assert_eq!(pool.results(w, &unknown_lease, 0).stale, 2);
     assert_eq!(pool.results(WorkerId(999), &msg(WorkerId(999), &lease, good.clone()), 0).stale, 2);
     assert_eq!(pool.results(w, &msg(w, &lease, good.clone()), 0).accepted, 2);
@@ -601,4 +605,22 @@ proptest::proptest! {
             proptest::prop_assert!(pool.is_active(hung));
         }
     }
+}
+
+#[test]
+fn results_with_another_learner_s_token_are_stale_and_change_nothing() {
+    let b = batch(1, 2);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 10, ..LeaseSettings::default() });
+    let w = join(&mut pool, 2);
+    let lease = pool.request(w, 2, 0).remove(0);
+    pool.expire(10);
+    assert!(pool.is_suspect(w));
+    let mut foreign = msg(w, &lease, correct(&reference, &lease));
+    foreign.learner_token = TOKEN + 1;
+    assert_eq!(pool.results(w, &foreign, 11), ResultsOutcome { stale: 2, ..ResultsOutcome::default() });
+    assert!(pool.is_suspect(w), "another learner's message is no sign of life for this one");
+    assert_eq!(pool.progress().complete, 0);
+    assert_eq!(pool.results(w, &msg(w, &lease, correct(&reference, &lease)), 12).accepted, 2);
+    assert_eq!(pool.into_results().unwrap(), reference);
 }
