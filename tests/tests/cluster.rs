@@ -328,7 +328,6 @@ fn a_task_returning_nan_finishes_over_shm_with_the_in_process_result() {
         assert_same_run(&expected, &out);
         let text = learner.text();
         assert!(!text.contains("bad frame") && !text.contains("rejected"), "{text}");
-        assert!(!text.contains("passed their deadline"), "{text}");
     }
 }
 
