@@ -36,6 +36,9 @@ fn shm_runs_equal_the_in_process_run_with_one_and_three_workers() {
             let ran = learner.log.matching(&["ran", "episodes"]);
             assert_eq!(ran.len(), joined.len(), "{}", learner.text());
             assert!(ran.iter().all(|l| !l.contains(" ran 0 episodes")), "{ran:?}");
+            // Honest workers send no frame the learner drops (a busy
+            // worker's request for 0 episodes included).
+            assert!(learner.log.matching(&["bad frame"]).is_empty(), "{}", learner.text());
         }
     }
 }
@@ -224,6 +227,7 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     let nan = Message::Results(Results {
         worker_id: WorkerId(1),
         lease_id: LeaseId(0),
+        learner_token: 0,
         results: vec![EpisodeResult {
             trial: 0,
             iteration: 0,
@@ -237,12 +241,13 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     }
     // Impersonating the learner, and claiming another worker's id.
     forged_learner.send(&codec::encode(&Message::Hello(hello.clone()))).unwrap();
-    tx.send(&codec::encode(&Message::WorkRequest(WorkRequest { worker_id: WorkerId(1), max_episodes: 9 })))
-        .unwrap();
+    let claim = WorkRequest { worker_id: WorkerId(1), max_episodes: 9, learner_token: 0 };
+    tx.send(&codec::encode(&Message::WorkRequest(claim))).unwrap();
     // Join for real, then answer every lease with results of the wrong
     // shape until quarantined; the episodes go to the honest worker.
     tx.send(&codec::encode(&Message::Hello(hello))).unwrap();
     let mut me_id = None;
+    let mut token = 0;
     let mut quarantined = false;
     let deadline = Instant::now() + PATIENCE;
     while !quarantined && Instant::now() < deadline {
@@ -251,7 +256,9 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
             match codec::decode_datagram(&frame).unwrap() {
                 Message::Welcome(w) => {
                     me_id = Some(w.worker_id);
-                    let request = WorkRequest { worker_id: w.worker_id, max_episodes: 8 };
+                    token = w.learner_token;
+                    let request =
+                        WorkRequest { worker_id: w.worker_id, max_episodes: 8, learner_token: token };
                     tx.send(&codec::encode(&Message::WorkRequest(request))).unwrap();
                 }
                 Message::Lease(lease) => {
@@ -266,7 +273,13 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
                             outcome: Err(EpisodeFailure::Environment("lies".into())),
                         })
                         .collect();
-                    let msg = Results { worker_id: me_id.unwrap(), lease_id: lease.lease_id, results };
+                    // As if for another learner first: dropped, not held
+                    // against mallory.
+                    let worker_id = me_id.unwrap();
+                    let mut msg =
+                        Results { worker_id, lease_id: lease.lease_id, learner_token: !token, results };
+                    tx.send(&codec::encode(&Message::Results(msg.clone()))).unwrap();
+                    msg.learner_token = token;
                     tx.send(&codec::encode(&Message::Results(msg))).unwrap();
                 }
                 Message::Shutdown(s) => {
@@ -284,6 +297,292 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     assert_eq!(learner.log.matching(&["dropped a bad frame"]).len(), 5, "{}", learner.text());
     assert_eq!(learner.log.matching(&["byte payload, at most"]).len(), 2, "{}", learner.text());
     assert_eq!(learner.log.matching(&["quarantined worker", "(mallory)"]).len(), 1, "{}", learner.text());
+    // Results carrying another learner instance's token were dropped.
+    assert!(!learner.log.matching(&["with another learner's token"]).is_empty(), "{}", learner.text());
+}
+
+#[test]
+fn a_task_returning_nan_finishes_over_shm_with_the_in_process_result() {
+    let scratch = Scratch::new("nan");
+    // The toy task, with NaN rewards and infinite diagnostics in parts of
+    // the context box (worker/src/env/toy.rs).
+    let experiment = scratch.path("toy-non-finite.toml");
+    let toy = std::fs::read_to_string(preset("toy")).unwrap();
+    assert!(toy.contains("id = \"toy\""));
+    std::fs::write(&experiment, toy.replace("id = \"toy\"", "id = \"toy-non-finite\"")).unwrap();
+    let args = ["--iterations", "4", "--trials", "2"];
+    let expected = scratch.path("inproc");
+    let mut reference = vec!["--transport", "inproc", "--threads", "1"];
+    reference.extend_from_slice(&args);
+    learner_of(&experiment, &expected, &reference).success();
+    assert!(contexts(&expected).contains("NaN"), "the task returned NaN rewards:\n{}", contexts(&expected));
+    for workers in ["1", "2"] {
+        let out = scratch.path(&format!("shm-{workers}"));
+        let run_id = scratch.run_id(&format!("nan-{workers}"));
+        let mut all = vec!["--transport", "shm", "--workers", workers, "--run-id", &run_id];
+        all.extend_from_slice(&args);
+        let mut learner = learner_of(&experiment, &out, &all);
+        // Proc::wait gives up after PATIENCE: a run that re-leases its NaN
+        // episodes forever fails here.
+        learner.success();
+        assert_same_run(&expected, &out);
+        let text = learner.text();
+        assert!(!text.contains("bad frame") && !text.contains("rejected"), "{text}");
+    }
+}
+
+/// Starts `curio run toy` over shared memory with two workers of its own,
+/// `steady` and `other`, and returns the three processes.
+fn toy_with_two_workers(
+    scratch: &Scratch,
+    what: &str,
+    args: &[&str],
+) -> (std::path::PathBuf, Proc, Proc, Proc) {
+    let out = scratch.path(what);
+    let run_id = scratch.run_id(what);
+    let mut all = vec!["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+    all.extend_from_slice(args);
+    let learner = learner("toy", &out, &all);
+    let steady = worker(&run_id, "toy", &[SLOW, "--name", "steady"]);
+    let other = worker(&run_id, "toy", &[SLOW, "--name", "other"]);
+    (out, learner, steady, other)
+}
+
+#[test]
+fn a_stopped_worker_costs_the_run_about_one_lease_deadline() {
+    let scratch = Scratch::new("sigstop");
+    let args = ["--iterations", "10", "--trials", "2"];
+    let expected = reference(&scratch, "toy", &args);
+
+    // The run's normal time, with both workers well.
+    let started = Instant::now();
+    let (out, mut learner, mut steady, mut other) = toy_with_two_workers(&scratch, "normal", &args);
+    learner.success();
+    let normal = started.elapsed();
+    assert_same_run(&expected, &out);
+    steady.wait();
+    other.wait();
+
+    // The same run with one worker stopped once both joined and the first
+    // iteration is done (so lease durations have been observed).
+    let started = Instant::now();
+    let (out, mut learner, mut steady, mut other) = toy_with_two_workers(&scratch, "stopped", &args);
+    learner.log.wait_for_or(&["joined with capacity"], 2, &[&steady, &other]);
+    wait_rows(&out, 2, &mut learner);
+    other.signal("STOP");
+    let status = learner.wait();
+    let took = started.elapsed();
+    other.signal("CONT");
+    other.wait();
+    steady.wait();
+    assert!(status.success(), "{status}; log:\n{}", learner.text());
+    assert_same_run(&expected, &out);
+    // The stopped worker costs one adaptive lease deadline (1 s at least,
+    // LeaseSettings::min_lease_deadline_ms) at most once: it gets no more
+    // leases once it let one pass. Three times the normal time plus two
+    // floors is far below one 30-s default deadline.
+    let bound = normal * 3 + Duration::from_secs(2);
+    assert!(took <= bound, "took {took:?}, normally {normal:?}; log:\n{}", learner.text());
+    let suspected = learner.log.matching(&["(other) let lease", "suspected of hanging"]);
+    assert_eq!(suspected.len(), 1, "{}", learner.text());
+}
+
+/// The mailbox of the one live worker node of `run`.
+fn worker_mailbox(node: &ShmNode, run: &RunId) -> Mailbox {
+    let prefix = format!("curio-worker-{}-", run.as_str());
+    let names = node.alive_node_names().unwrap();
+    let found: Vec<&String> = names.iter().filter(|n| n.starts_with(&prefix)).collect();
+    assert_eq!(found.len(), 1, "{names:?}");
+    Mailbox(u64::from_str_radix(&found[0][prefix.len()..], 16).unwrap())
+}
+
+#[test]
+fn a_forged_shutdown_ends_the_run_with_what_became_of_its_workers() {
+    let scratch = Scratch::new("forged-stop");
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("forged");
+    let mut learner = learner(
+        "toy",
+        &out,
+        &[
+            "--iterations",
+            "200",
+            "--transport",
+            "shm",
+            "--workers",
+            "1",
+            "--run-id",
+            &run_id,
+            "--worker-arg",
+            SLOW,
+        ],
+    );
+    learner.log.wait_for(&["(local-0) joined"], 1);
+    // Someone tells the worker, as if it were the learner, that the run is
+    // over; the worker ends quietly with status 0.
+    let run = RunId::new(&run_id).unwrap();
+    let node = ShmNode::open(&run, "curio-test-forger").unwrap();
+    let mailbox = worker_mailbox(&node, &run);
+    let tx = node.sender(Route::ToWorker(mailbox), Mailbox::LEARNER).unwrap();
+    let stop = codec::encode(&Message::Shutdown(curio_proto::Shutdown {
+        reason: curio_proto::ShutdownReason::RunFinished,
+    }));
+    let deadline = Instant::now() + PATIENCE;
+    while learner.child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the learner went on; log:\n{}", learner.text());
+        tx.send(&stop).unwrap();
+        thread::sleep(Duration::from_millis(20));
+    }
+    let status = learner.wait();
+    assert!(!status.success());
+    let text = learner.text();
+    assert!(!text.contains("their messages are above"), "{text}");
+    let said = learner.log.matching(&["every worker process this run started has exited"]);
+    assert_eq!(said.len(), 1, "{text}");
+    assert!(said[0].contains("local-0 (pid") && said[0].contains("exit status: 0"), "{said:?}");
+    assert!(said[0].contains("another learner with the same run id"), "{said:?}");
+}
+
+#[test]
+fn a_stranger_cannot_subscribe_to_the_learner_s_inbox_and_the_run_goes_on() {
+    let scratch = Scratch::new("stranger");
+    // Long enough (about 20 × 400 ms) to outlast the stranger's 5-s attempt.
+    let ShmRun { expected, out, run_id, mut learner } = shm_run(
+        &scratch,
+        "toy",
+        "1",
+        &["--iterations", "20", "--trials", "2"],
+        &["--worker-arg", "--sleep-us=5000"],
+    );
+    learner.log.wait_for(&["(local-0) joined"], 1);
+    // A local process subscribes to the run's inbox and never reads: were
+    // it let in, every worker's send would wait for it.
+    let run = RunId::new(&run_id).unwrap();
+    let node = ShmNode::open(&run, "curio-test-stranger").unwrap();
+    let stranger = node.receiver(Route::ToLearner);
+    let still_running = learner.child.try_wait().unwrap().is_none();
+    let status = learner.wait();
+    assert!(status.success(), "{status}; log:\n{}", learner.text());
+    assert_same_run(&expected, &out);
+    match stranger {
+        Err(e) => assert!(e.to_string().contains("another process reads"), "{e}"),
+        Ok(_) => panic!("a second reader subscribed to the learner's inbox"),
+    }
+    assert!(still_running, "the learner ended before the stranger's attempt did");
+}
+
+#[test]
+fn of_two_learners_started_at_once_with_one_run_id_exactly_one_runs() {
+    let scratch = Scratch::new("race");
+    for round in 0..8 {
+        let run_id = scratch.run_id(&format!("race-{round}"));
+        // No workers: a learner that wins waits for them until killed.
+        let args = ["--transport", "shm", "--workers", "0", "--run-id", &run_id];
+        let (a, b) = (scratch.path(&format!("a-{round}")), scratch.path(&format!("b-{round}")));
+        let mut pair = [learner("toy", &a, &args), learner("toy", &b, &args)];
+        let deadline = Instant::now() + PATIENCE;
+        let loser = loop {
+            if let Some(i) = (0..2).find(|&i| pair[i].child.try_wait().unwrap().is_some()) {
+                break i;
+            }
+            assert!(Instant::now() < deadline, "round {round}: both learners run with one run id");
+            thread::sleep(Duration::from_millis(10));
+        };
+        let status = pair[loser].wait();
+        assert!(!status.success(), "round {round}");
+        let said = pair[loser].text();
+        let expected = format!("another learner (pid {}) is running with run id", pair[1 - loser].pid());
+        assert!(said.contains(&expected), "round {round}: {said}");
+        assert!(pair[1 - loser].child.try_wait().unwrap().is_none(), "round {round}: the winner runs on");
+        // Dropping the pair kills the winner.
+    }
+}
+
+/// The throwaway system user the multi-user test runs as.
+const OTHER_USER: &str = "curio-test-user";
+
+/// The uid and gid of [`OTHER_USER`], created first if it does not exist.
+fn other_user() -> (u32, u32) {
+    let id = |flag: &str| {
+        let out = std::process::Command::new("id").args([flag, OTHER_USER]).output().expect("run id");
+        out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().parse::<u32>().unwrap())
+    };
+    if id("-u").is_none() {
+        let created = std::process::Command::new("useradd")
+            .args(["-r", "-M", "-s", "/usr/sbin/nologin", OTHER_USER])
+            .status();
+        assert!(
+            matches!(created, Ok(s) if s.success()),
+            "this test needs a second user: cannot create {OTHER_USER} with useradd ({created:?}); \
+             run the tests as root on a host with useradd, or create the user by hand"
+        );
+    }
+    (id("-u").unwrap(), id("-g").unwrap())
+}
+
+/// Removes a user's iceoryx2 state and run-id locks (see curio_proto::shm).
+fn remove_user_state(uid: u32) {
+    let _ = std::fs::remove_dir_all(format!("/tmp/iceoryx2-{uid}"));
+    let _ = std::fs::remove_dir_all(std::env::temp_dir().join(format!("curio-{uid}")));
+    let prefix = format!("iox2_{uid}_");
+    for entry in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+#[test]
+fn a_second_user_runs_over_shm_on_a_host_where_another_user_did() {
+    let me = curio_proto::shm::user_id().unwrap();
+    assert_eq!(me, 0, "this test runs as root (CI does) so that it can act as a second user");
+    let scratch = Scratch::new("users");
+    let args = ["--iterations", "3", "--trials", "1"];
+    // Root's run creates root's shared-memory state first.
+    let ShmRun { expected, out, mut learner, .. } = shm_run(&scratch, "toy", "2", &args, &[]);
+    learner.success();
+    assert_same_run(&expected, &out);
+
+    let (uid, gid) = other_user();
+    remove_user_state(uid);
+    // The other user gets its own copies of the program and the experiment
+    // in a directory it owns.
+    let home = scratch.path("other-user");
+    std::fs::create_dir_all(&home).unwrap();
+    let program = home.join("curio");
+    std::fs::copy(CURIO, &program).unwrap();
+    let experiment = home.join("toy.toml");
+    std::fs::copy(preset("toy"), &experiment).unwrap();
+    for path in [&home, &program, &experiment] {
+        std::os::unix::fs::chown(path, Some(uid), Some(gid)).unwrap();
+    }
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&scratch.dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let theirs = home.join("out");
+    let run_id = scratch.run_id("other-user");
+    let mut run = vec![
+        "-u",
+        OTHER_USER,
+        "--",
+        program.to_str().unwrap(),
+        "run",
+        experiment.to_str().unwrap(),
+        "--out",
+        theirs.to_str().unwrap(),
+        "--quiet",
+        "--transport",
+        "shm",
+        "--workers",
+        "2",
+        "--run-id",
+        &run_id,
+    ];
+    run.extend_from_slice(&args);
+    let mut other = Proc::start("runuser", &run);
+    let status = other.wait();
+    remove_user_state(uid);
+    assert!(status.success(), "{status}; log:\n{}", other.text());
+    assert_same_run(&expected, &theirs);
 }
 
 #[test]

@@ -26,7 +26,8 @@
 //!   episode is then taken off the queue (or the newer lease's copy becomes a
 //!   duplicate). Throwing a correct result away would only cost time.
 //! - *Stale results*: results for a lease of an earlier round, for a lease
-//!   the pool never granted, for a lease whose episodes all have results, or
+//!   the pool never granted, for a lease whose episodes all have results,
+//!   with another learner's token ([`LeaseSettings::learner_token`]), or
 //!   from an unknown or quarantined worker are dropped without penalty.
 //!
 //! **Which results are rejected (and their episode re-queued).** A result is
@@ -43,12 +44,16 @@
 //! - it claims [`EpisodeFailure::UnknownPolicy`]: every lease carries the
 //!   policies its episodes name, so only a broken worker says that.
 //!
-//! **Which failures are results.** [`EpisodeFailure::Sampling`] and
-//! [`EpisodeFailure::Environment`] with a well-formed action are accepted as
-//! the episode's result: both are deterministic functions of the spec (the
-//! sampler and the simulators are pure), in-process dispatch reports the
-//! same failure, and the loop excludes such episodes from the update.
-//! Re-queueing them would fail again on every worker, forever. A worker on
+//! **Which failures are results.** [`EpisodeFailure::Sampling`],
+//! [`EpisodeFailure::Environment`] and [`EpisodeFailure::NonFinite`] (the
+//! task returned a NaN or infinite reward or diagnostic) with a well-formed
+//! action are accepted as the episode's result: all are deterministic
+//! functions of the spec (the sampler and the simulators are pure),
+//! in-process dispatch reports the same failure (the worker's
+//! `EpisodeRunner` makes it, whatever the transport), and the loop excludes
+//! such episodes from the update. Re-queueing them would fail again on every
+//! worker, forever. A non-finite number inside a successful outcome is a
+//! malformed result instead: no honest worker sends one. A worker on
 //! hardware that sees a transient fault retries on its side before reporting.
 //!
 //! **Bad workers.** Every rejected result counts against its worker; a
@@ -59,6 +64,24 @@
 //! [`ShutdownReason::Quarantined`](curio_proto::ShutdownReason) message).
 //! Results it sent before are kept: each was checked on its own. Expiry is
 //! not a fault: a slow worker is only relieved of its episodes.
+//!
+//! **Stalled workers.** A worker that lets a lease pass its deadline is
+//! a *suspect*: its unfinished episodes go back to the queue
+//! ([`LeasePool::expire`] says which worker, once per suspicion, for the
+//! log) and it is granted nothing until something arrives from it (results,
+//! a work request, a heartbeat: the transport calls
+//! [`LeasePool::heard_from`] for every message). A worker that hangs (a
+//! stopped process, a wedged simulator) so costs one lease deadline per
+//! hang, not one per lease it would otherwise keep being granted. Deadlines
+//! adapt to what leases take: a lease granted now is due after
+//! `deadline_multiple` × the 95th percentile of the last 128 fully reported
+//! leases' durations (grant to last result), at least
+//! `min_lease_deadline_ms` and at most `lease_deadline_ms`, the configured
+//! maximum, which also applies until a first lease has been reported. A
+//! lease granted earlier with a longer deadline is due at the shorter one.
+//! With the defaults a built-in task's hung worker costs about a second.
+//! A slow but live worker loses nothing but time: it is heard from with its
+//! late results or its next heartbeat, and those results still count.
 //!
 //! **Policies travel inline.** A lease carries the snapshots its episodes
 //! name, each once ([`LeasePolicy::Inline`]). Leases cover one trial's
@@ -82,7 +105,7 @@
 //! [`EpisodeFailure::UnknownPolicy`] for it at once, exactly what a worker
 //! running the batch in process reports.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
@@ -101,12 +124,21 @@ pub struct LeaseSettings {
     /// The run's id, written into welcomes, refusals and leases. Default
     /// `"curio"`; a transport sets the id it publishes the run under.
     pub run_id: String,
-    /// Milliseconds a worker has to report a lease before its unfinished
-    /// episodes go to another worker, at least 1. Default 30 000: a built-in
-    /// episode takes microseconds (BENCHMARKS.md), so even a full lease on
-    /// a loaded host finishes far sooner and is not mistaken for a lost one;
-    /// raise it for hardware, where one episode takes seconds.
+    /// The longest a worker has to report a lease before its unfinished
+    /// episodes go to another worker, in milliseconds, at least 1. Default
+    /// 30 000: a built-in episode takes microseconds (BENCHMARKS.md), so
+    /// even a full lease on a loaded host finishes far sooner and is not
+    /// mistaken for a lost one; raise it for hardware, where one episode
+    /// takes seconds. Once leases have been reported, the deadline adapts
+    /// to them and is usually far shorter (module docs, "Stalled workers").
     pub lease_deadline_ms: u64,
+    /// The shortest adaptive deadline, in milliseconds, at least 1.
+    /// Default 1000: far above a built-in task's lease on a busy host, and
+    /// what a hung worker costs a round.
+    pub min_lease_deadline_ms: u64,
+    /// The adaptive deadline is this multiple of the 95th percentile of
+    /// recently observed lease durations, from 1 to 1000. Default 4.
+    pub deadline_multiple: u32,
     /// Most episodes one worker holds at once, and so in one request or
     /// lease, from 1 to [`MAX_EPISODES`]: the capacity a worker is accepted
     /// with is capped at this. Default 64: large enough that a worker's
@@ -114,6 +146,10 @@ pub struct LeaseSettings {
     /// the work lost when a worker dies and to keep a LocalREPS lease (a
     /// snapshot per episode) to a few hundred kilobytes.
     pub max_episodes_per_lease: u32,
+    /// This learner instance's token, written into every welcome; results
+    /// that carry another are stale (they are another learner's). Default
+    /// 0; a transport draws a random one.
+    pub learner_token: u64,
     /// How many bad results a worker may send; one more quarantines it.
     /// Default 3: a glitch or two is tolerated, a broken worker is cut off
     /// after a handful of wasted episodes. 0 quarantines at the first.
@@ -124,7 +160,10 @@ impl Default for LeaseSettings {
     fn default() -> Self {
         Self {
             run_id: "curio".to_owned(),
+            learner_token: 0,
             lease_deadline_ms: 30_000,
+            min_lease_deadline_ms: 1000,
+            deadline_multiple: 4,
             max_episodes_per_lease: 64,
             bad_results_before_quarantine: 3,
         }
@@ -146,6 +185,8 @@ impl LeaseSettings {
         };
         within("run_id length", self.run_id.len() as u64, 1, MAX_NAME_LEN as u64)?;
         within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
+        within("min_lease_deadline_ms", self.min_lease_deadline_ms, 1, u64::MAX)?;
+        within("deadline_multiple", self.deadline_multiple.into(), 1, 1000)?;
         within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
     }
 }
@@ -312,6 +353,9 @@ pub struct PoolProgress {
     pub workers: usize,
     /// Quarantined workers.
     pub quarantined: usize,
+    /// Workers suspected of hanging: they let a lease pass its deadline
+    /// and have not been heard from since.
+    pub suspected: usize,
     /// Leases granted.
     pub leases_granted: u64,
     /// Leases that passed their deadline with unfinished episodes.
@@ -345,6 +389,9 @@ struct Worker {
     capacity: u32,
     bad: u32,
     state: WorkerState,
+    /// Let a lease pass its deadline and sent nothing since: granted
+    /// nothing until it does.
+    suspect: bool,
 }
 
 #[derive(Debug)]
@@ -357,9 +404,32 @@ struct LeaseRecord {
     /// Of those, the ones this lease still holds (no result yet, not
     /// re-queued). Empty once the lease is closed.
     pending: BTreeSet<usize>,
-    /// `Some(deadline)` while the lease is active.
+    /// `Some(deadline)` while the lease is active: the one the lease was
+    /// granted with (an adaptive deadline that shrinks later applies too).
     deadline_at: Option<u64>,
+    /// When it was granted.
+    granted_at: u64,
+    /// Positions its worker has reported (accepted or duplicate).
+    reported: BTreeSet<usize>,
+    /// Whether its duration has been recorded.
+    observed: bool,
 }
+
+/// A lease that passed its deadline, as [`LeasePool::expire`] reports it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Expired {
+    /// The lease.
+    pub lease: LeaseId,
+    /// Its worker.
+    pub worker: WorkerId,
+    /// The deadline it passed, in milliseconds after its grant.
+    pub deadline_ms: u64,
+    /// Whether this expiry made the worker a suspect (it was not one).
+    pub newly_suspected: bool,
+}
+
+/// How many lease durations the adaptive deadline looks at.
+const DURATION_WINDOW: usize = 128;
 
 #[derive(Debug)]
 struct Round {
@@ -444,6 +514,8 @@ pub struct LeasePool {
     next_lease: u64,
     round: Round,
     counters: PoolProgress,
+    /// Durations of the most recent fully reported leases, oldest first.
+    durations: VecDeque<u64>,
 }
 
 impl LeasePool {
@@ -463,6 +535,7 @@ impl LeasePool {
             next_lease: 1,
             round,
             counters: PoolProgress::default(),
+            durations: VecDeque::new(),
         };
         pool.debug_check();
         Ok(pool)
@@ -536,9 +609,15 @@ impl LeasePool {
                 capacity,
                 bad: 0,
                 state: WorkerState::Active,
+                suspect: false,
             },
         );
-        Ok(Welcome { run_id: self.settings.run_id.clone(), worker_id, accepted_capacity: capacity })
+        Ok(Welcome {
+            run_id: self.settings.run_id.clone(),
+            worker_id,
+            accepted_capacity: capacity,
+            learner_token: self.settings.learner_token,
+        })
     }
 
     /// The worker left (it said so); its active leases go back to the queue
@@ -585,7 +664,8 @@ impl LeasePool {
     /// and iteration, each due `lease_deadline_ms` after `now_ms`. Empty
     /// when the queue is, or the worker is unknown, gone or quarantined.
     pub fn request(&mut self, worker: WorkerId, max_episodes: u32, now_ms: u64) -> Vec<Lease> {
-        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active) else {
+        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active && !w.suspect)
+        else {
             return Vec::new();
         };
         let held = self.held(worker);
@@ -610,6 +690,7 @@ impl LeasePool {
     fn grant(&mut self, worker: WorkerId, trial: u32, iteration: u32, keys: &[Key], now_ms: u64) -> Lease {
         let lease_id = LeaseId(self.next_lease);
         self.next_lease += 1;
+        let deadline_ms = self.lease_deadline_ms();
         self.counters.leases_granted += 1;
         let round = &mut self.round;
         let mut policy_of: Vec<(u32, u32)> = Vec::new();
@@ -638,7 +719,6 @@ impl LeasePool {
                 mode: spec.mode,
             });
         }
-        let deadline_ms = self.settings.lease_deadline_ms;
         let pending = members.iter().copied().collect();
         members.sort_unstable();
         round.leases.insert(
@@ -650,6 +730,9 @@ impl LeasePool {
                 members,
                 pending,
                 deadline_at: Some(now_ms.saturating_add(deadline_ms)),
+                granted_at: now_ms,
+                reported: BTreeSet::new(),
+                observed: false,
             },
         );
         Lease {
@@ -664,31 +747,92 @@ impl LeasePool {
         }
     }
 
-    /// Takes back every active lease whose deadline is at or before `now_ms`:
-    /// its unfinished episodes go back to the queue. The worker is not
-    /// penalised, and its late results are still accepted (module docs).
-    /// Returns the expired leases, in id order.
-    pub fn expire(&mut self, now_ms: u64) -> Vec<LeaseId> {
-        let ids: Vec<LeaseId> = self
+    /// The deadline a lease granted now gets, in milliseconds:
+    /// `deadline_multiple` × the 95th percentile of the recent lease
+    /// durations, at least `min_lease_deadline_ms`, at most
+    /// `lease_deadline_ms`; `lease_deadline_ms` until a lease has been
+    /// reported in full.
+    #[must_use]
+    pub fn lease_deadline_ms(&self) -> u64 {
+        let max = self.settings.lease_deadline_ms;
+        if self.durations.is_empty() {
+            return max;
+        }
+        let mut sorted: Vec<u64> = self.durations.iter().copied().collect();
+        sorted.sort_unstable();
+        let p95 = sorted[(sorted.len() * 95).div_ceil(100).saturating_sub(1)];
+        p95.saturating_mul(self.settings.deadline_multiple.into())
+            .max(self.settings.min_lease_deadline_ms)
+            .min(max)
+    }
+
+    /// Takes back every active lease whose deadline is at or before `now_ms`
+    /// (the deadline it was granted with, or the current adaptive one if
+    /// that is earlier): its unfinished episodes go back to the queue. The
+    /// worker is not penalised and its late results are still accepted, but
+    /// it becomes a suspect: it is granted nothing until it is heard from
+    /// (module docs). Returns the expired leases, in id order.
+    pub fn expire(&mut self, now_ms: u64) -> Vec<Expired> {
+        let current = self.lease_deadline_ms();
+        let due: Vec<(LeaseId, WorkerId, u64)> = self
             .round
             .leases
             .iter()
-            .filter(|(_, l)| l.deadline_at.is_some_and(|d| d <= now_ms))
-            .map(|(id, _)| *id)
+            .filter_map(|(id, l)| {
+                let granted = l.deadline_at?.saturating_sub(l.granted_at);
+                let deadline = granted.min(current);
+                (l.granted_at.saturating_add(deadline) <= now_ms).then_some((*id, l.worker, deadline))
+            })
             .collect();
-        for id in &ids {
-            self.round.close(*id, &mut self.counters.requeued);
+        let mut expired = Vec::with_capacity(due.len());
+        for (lease, worker, deadline_ms) in due {
+            self.round.close(lease, &mut self.counters.requeued);
             self.counters.leases_expired += 1;
+            let newly_suspected = match self.workers.get_mut(&worker) {
+                Some(w) if w.state == WorkerState::Active && !w.suspect => {
+                    w.suspect = true;
+                    true
+                }
+                _ => false,
+            };
+            expired.push(Expired { lease, worker, deadline_ms, newly_suspected });
         }
         self.debug_check();
-        ids
+        expired
+    }
+
+    /// Something arrived from `worker` (any message): if it was a suspect,
+    /// it is no longer one and may be granted work again. Returns whether it
+    /// was a suspect.
+    pub fn heard_from(&mut self, worker: WorkerId) -> bool {
+        match self.workers.get_mut(&worker) {
+            Some(w) if w.suspect => {
+                w.suspect = false;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Whether `worker` let a lease pass its deadline and has not been heard
+    /// from since.
+    #[must_use]
+    pub fn is_suspect(&self, worker: WorkerId) -> bool {
+        self.workers.get(&worker).is_some_and(|w| w.suspect)
     }
 
     /// Handles a [`Results`] message that arrived from `worker` (the
-    /// transport's idea of the sender, not the message's claim).
-    pub fn results(&mut self, worker: WorkerId, msg: &Results) -> ResultsOutcome {
+    /// transport's idea of the sender, not the message's claim) at `now_ms`.
+    /// A lease whose worker has reported all of its episodes adds its
+    /// duration to those the adaptive deadline is computed from. Clears a
+    /// suspicion as [`heard_from`](Self::heard_from) does.
+    pub fn results(&mut self, worker: WorkerId, msg: &Results, now_ms: u64) -> ResultsOutcome {
         let mut out = ResultsOutcome::default();
+        if msg.learner_token == self.settings.learner_token {
+            self.heard_from(worker);
+        }
         self.handle_results(worker, msg, &mut out);
+        self.observe(worker, msg.lease_id, now_ms);
         self.counters.accepted += out.accepted as u64;
         self.counters.duplicates += out.duplicates as u64;
         self.counters.stale += out.stale as u64;
@@ -703,6 +847,10 @@ impl LeasePool {
             out.stale = n;
             return;
         };
+        if msg.learner_token != self.settings.learner_token {
+            out.stale = n;
+            return;
+        }
         if matches!(w.state, WorkerState::Quarantined(_)) {
             out.stale = n;
             return;
@@ -730,6 +878,11 @@ impl LeasePool {
                 Some(reason) => Err((None, reason.clone())),
                 None => self.check(msg.lease_id, r, action_dim),
             };
+            if let Ok(pos) = verdict
+                && let Some(l) = self.round.leases.get_mut(&msg.lease_id)
+            {
+                l.reported.insert(pos);
+            }
             match verdict {
                 Ok(pos) if self.round.results[pos].is_some() => out.duplicates += 1,
                 Ok(pos) => {
@@ -761,6 +914,20 @@ impl LeasePool {
                 }
             }
         }
+    }
+
+    /// Records the duration of `lease` once `worker`, its holder, has
+    /// reported every one of its episodes.
+    fn observe(&mut self, worker: WorkerId, lease: LeaseId, now_ms: u64) {
+        let Some(l) = self.round.leases.get_mut(&lease) else { return };
+        if l.worker != worker || l.observed || l.reported.len() < l.members.len() {
+            return;
+        }
+        l.observed = true;
+        if self.durations.len() == DURATION_WINDOW {
+            self.durations.pop_front();
+        }
+        self.durations.push_back(now_ms.saturating_sub(l.granted_at));
     }
 
     /// The result's position in the batch if it is acceptable for `lease`;
@@ -829,11 +996,11 @@ impl LeasePool {
             .sum()
     }
 
-    /// Whether `worker` may be granted work: welcomed, and neither gone nor
-    /// quarantined.
+    /// Whether `worker` may be granted work: welcomed, neither gone nor
+    /// quarantined, and not a suspect.
     #[must_use]
     pub fn is_active(&self, worker: WorkerId) -> bool {
-        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active)
+        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active && !w.suspect)
     }
 
     /// Whether every episode of the round has its result.
@@ -861,7 +1028,8 @@ impl LeasePool {
             queued: round.queue.len(),
             leased: active.clone().map(|l| l.pending.len()).sum(),
             active_leases: active.count(),
-            workers: self.workers.values().filter(|w| w.state == WorkerState::Active).count(),
+            workers: self.workers.values().filter(|w| w.state == WorkerState::Active && !w.suspect).count(),
+            suspected: self.workers.values().filter(|w| w.state == WorkerState::Active && w.suspect).count(),
             quarantined: self
                 .workers
                 .values()
@@ -972,7 +1140,9 @@ fn shape(r: &EpisodeResult, action_dim: usize) -> Result<(), RejectReason> {
             }
             Ok(())
         }
-        Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s)) if s.len() > MAX_TEXT_LEN => {
+        Err(EpisodeFailure::Sampling(s) | EpisodeFailure::Environment(s) | EpisodeFailure::NonFinite(s))
+            if s.len() > MAX_TEXT_LEN =>
+        {
             Err(RejectReason::FailureText { len: s.len(), max: MAX_TEXT_LEN })
         }
         Err(EpisodeFailure::UnknownPolicy(p)) => Err(RejectReason::UnknownPolicy(*p)),

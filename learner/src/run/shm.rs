@@ -30,7 +30,21 @@
 //! dead, and its leases go back to the queue at once. (So a worker must
 //! name its node `worker_node_name(run, mailbox)`, as `curio-worker` does.) Dead nodes are then
 //! cleaned up, so their stale ports neither count as connected nor hold
-//! memory. A worker that lives but stalls is caught by its lease deadline.
+//! memory. A worker that lives but stalls is caught by its lease deadline,
+//! which adapts to how long leases take, and is then a suspect that gets
+//! no work until it sends something again (see `LeasePool`'s "Stalled
+//! workers"); the log names it.
+//!
+//! **One learner per run id.** A learner claims its run id with an
+//! exclusive lock on `learner-<run>.lock` in the user's state directory
+//! (`curio_proto::shm::user_state_dir`) before it opens anything, and holds
+//! it for its life; a second learner with the same run id, started at the
+//! same moment or later, refuses with the holder's pid. (Looking for a live
+//! learner node first was a race both could pass.)
+//! And the learner's random token (`Welcome::learner_token`), echoed in
+//! every later message of a worker, makes a worker's messages count only
+//! for the learner instance that welcomed it: others are dropped and
+//! counted.
 //!
 //! **Never blocked by a worker.** Frames to a worker are dropped when its
 //! buffer is full (see `curio_proto::shm`): the learner never waits for a
@@ -126,6 +140,8 @@ struct Link {
 
 /// The learner's end of the shared-memory transport (module docs).
 pub struct ShmDispatch {
+    /// The locked claim on the run id, held for the dispatch's life.
+    _claim: std::fs::File,
     run: RunId,
     node: ShmNode,
     inbox: Receiver,
@@ -134,13 +150,20 @@ pub struct ShmDispatch {
     links: BTreeMap<WorkerId, Link>,
     by_mailbox: HashMap<Mailbox, WorkerId>,
     refused: HashMap<Mailbox, (Sender, Instant)>,
-    children: Vec<Child>,
+    /// Worker processes this dispatch started and that have not been reaped,
+    /// with their names.
+    children: Vec<(Child, String)>,
+    /// How each reaped worker process ended, for the error when none is
+    /// left.
+    exits: Vec<String>,
     /// Workers were started and none may be left.
     started_workers: bool,
     clock: Instant,
     last_liveness: Instant,
     /// Frames dropped because they were not valid messages.
     bad_frames: u64,
+    /// Messages dropped because they carried another learner's token.
+    foreign_frames: u64,
     /// Where to grant first next time, so no worker is always first.
     rotate: usize,
     /// Every welcomed worker's name and how many of its results were
@@ -164,6 +187,53 @@ fn shm(e: ShmError) -> DispatchError {
     DispatchError::Transport(e.to_string())
 }
 
+/// Claims `run` for this process: an exclusive advisory lock on
+/// `learner-<run>.lock` in the user's state directory, with this process's
+/// id inside, held as long as the returned file is open (the kernel drops
+/// it when the process dies, however it dies). Two learners started at the
+/// same moment cannot both get it.
+///
+/// # Errors
+/// [`DispatchError::Start`] naming the holder's pid if another learner
+/// holds the run id, or the file if it cannot be locked.
+fn claim_run_id(run: &RunId) -> Result<std::fs::File, DispatchError> {
+    use std::fs::{OpenOptions, TryLockError};
+    use std::io::{Read, Seek, Write};
+    let dir = curio_proto::shm::user_state_dir()
+        .map_err(|e| DispatchError::Start(format!("cannot use the directory for run-id locks: {e}")))?;
+    let path = dir.join(format!("learner-{}.lock", run.as_str()));
+    let failed = |e: std::io::Error| DispatchError::Start(format!("cannot lock {}: {e}", path.display()));
+    let mut file =
+        OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(failed)?;
+    match file.try_lock() {
+        Ok(()) => {
+            file.set_len(0).map_err(failed)?;
+            file.write_all(format!("{}\n", std::process::id()).as_bytes()).map_err(failed)?;
+            Ok(file)
+        }
+        Err(TryLockError::WouldBlock) => {
+            // The holder writes its pid right after it got the lock.
+            let give_up = Instant::now() + Duration::from_secs(1);
+            let holder = loop {
+                let mut text = String::new();
+                let _ = file.rewind();
+                let _ = file.read_to_string(&mut text);
+                match text.trim().parse::<u32>() {
+                    Ok(pid) => break pid.to_string(),
+                    Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
+                    Err(_) => break "unknown".to_owned(),
+                }
+            };
+            Err(DispatchError::Start(format!(
+                "another learner (pid {holder}) is running with run id {:?}; choose another run id or \
+                 stop it",
+                run.as_str()
+            )))
+        }
+        Err(TryLockError::Error(e)) => Err(failed(e)),
+    }
+}
+
 impl ShmDispatch {
     /// Opens the run's services and starts `settings.workers` worker
     /// processes.
@@ -177,25 +247,21 @@ impl ShmDispatch {
         let env = make_env(&settings.task_id).map_err(|e| DispatchError::Start(e.to_string()))?;
         let mut lease = settings.lease.clone();
         lease.run_id = settings.run_id.clone();
+        // Any number this learner instance is unlikely to share with another.
+        lease.learner_token = Mailbox::random().0;
         let pool =
             LeasePool::new(EpisodeBatch { seed: 0, policies: Vec::new(), episodes: Vec::new() }, lease)
                 .map_err(|e| DispatchError::Start(e.to_string()))?;
         let name = learner_node_name(&run);
-        // Node names are not unique in iceoryx2: look for a live learner of
-        // the run before becoming one.
-        let probe = ShmNode::open(&run, "curio-learner-probe").map_err(shm)?;
-        if probe.alive_node_names().map_err(shm)?.contains(&name) {
-            return Err(DispatchError::Start(format!(
-                "another learner is running with run id {:?}; choose another run id",
-                settings.run_id
-            )));
-        }
-        drop(probe);
+        // Node names are not unique in iceoryx2, and looking for a live
+        // learner first is a race: claim the run id with a lock instead.
+        let claim = claim_run_id(&run)?;
         let node = ShmNode::open(&run, &name).map_err(shm)?;
         node.cleanup_dead_nodes();
         let inbox = node.receiver(Route::ToLearner).map_err(shm)?;
         let now = Instant::now();
         let mut dispatch = Self {
+            _claim: claim,
             run,
             node,
             inbox,
@@ -205,10 +271,12 @@ impl ShmDispatch {
             by_mailbox: HashMap::new(),
             refused: HashMap::new(),
             children: Vec::new(),
+            exits: Vec::new(),
             started_workers: settings.workers > 0,
             clock: now,
             last_liveness: now,
             bad_frames: 0,
+            foreign_frames: 0,
             rotate: 0,
             ran: BTreeMap::new(),
             finished: false,
@@ -222,13 +290,14 @@ impl ShmDispatch {
                 },
             };
             for i in 0..settings.workers {
+                let name = format!("local-{i}");
                 let child = Command::new(&command.program)
                     .args(&command.args)
                     .args(["--shm", "--quiet", "--run", &settings.run_id, "--task", &settings.task_id])
                     .arg("--threads")
                     .arg(settings.worker_threads.to_string())
                     .arg("--name")
-                    .arg(format!("local-{i}"))
+                    .arg(&name)
                     .args(["--join-timeout", "60"])
                     .args(&settings.worker_args)
                     .stdin(Stdio::null())
@@ -241,7 +310,7 @@ impl ShmDispatch {
                     .map_err(|e| {
                         DispatchError::Start(format!("cannot start {}: {e}", command.program.display()))
                     })?;
-                dispatch.children.push(child);
+                dispatch.children.push((child, name));
             }
         }
         Ok(dispatch)
@@ -256,6 +325,11 @@ impl ShmDispatch {
     /// The name a welcomed worker announced.
     fn name(&self, w: WorkerId) -> &str {
         self.ran.get(&w).map_or("?", |(name, _)| name.as_str())
+    }
+
+    /// This learner instance's token (see `Welcome::learner_token`).
+    fn token(&self) -> u64 {
+        self.pool.settings().learner_token
     }
 
     fn now_ms(&self) -> u64 {
@@ -282,6 +356,29 @@ impl ShmDispatch {
             return;
         }
         let known = self.by_mailbox.get(&from).copied();
+        let token = match &msg {
+            Message::WorkRequest(r) => Some(r.learner_token),
+            Message::Results(r) => Some(r.learner_token),
+            Message::Heartbeat(h) => Some(h.learner_token),
+            _ => None,
+        };
+        if token.is_some_and(|t| t != self.token()) {
+            // Meant for another learner instance: not a sign of life.
+            self.foreign_frames += 1;
+            if self.foreign_frames <= 10 || self.foreign_frames.is_power_of_two() {
+                tracing::warn!(
+                    "dropped a {} from mailbox {from} with another learner's token ({} so far)",
+                    msg.kind(),
+                    self.foreign_frames
+                );
+            }
+            return;
+        }
+        if let Some(w) = known
+            && self.pool.heard_from(w)
+        {
+            tracing::info!("worker {} ({}) answered again; it gets work again", w.0, self.name(w));
+        }
         match (msg, known) {
             (Message::Hello(h), None) => self.hello(from, &h),
             (Message::Hello(_), Some(w)) => {
@@ -290,13 +387,15 @@ impl ShmDispatch {
                     let _ = send(&link.outbox, &link.welcome);
                 }
             }
-            (Message::WorkRequest(WorkRequest { worker_id, max_episodes }), Some(w)) if worker_id == w => {
+            (Message::WorkRequest(WorkRequest { worker_id, max_episodes, learner_token }), Some(w))
+                if worker_id == w && learner_token == self.token() =>
+            {
                 if let Some(link) = self.links.get_mut(&w) {
                     link.free = max_episodes;
                 }
             }
             (Message::Results(r), Some(w)) => self.results(w, &r),
-            (Message::Heartbeat(h), Some(w)) if h.worker_id == w => {}
+            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {}
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }
@@ -348,7 +447,8 @@ impl ShmDispatch {
     }
 
     fn results(&mut self, worker: WorkerId, msg: &Results) {
-        let outcome = self.pool.results(worker, msg);
+        let now = self.now_ms();
+        let outcome = self.pool.results(worker, msg, now);
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
         }
@@ -442,11 +542,13 @@ impl ShmDispatch {
             since.elapsed() < REFUSAL_LINGER && alive.contains(&worker_node_name(&self.run, *mailbox))
         });
         self.node.cleanup_dead_nodes();
-        self.children.retain_mut(|child| match child.try_wait() {
+        let exits = &mut self.exits;
+        self.children.retain_mut(|(child, name)| match child.try_wait() {
             Ok(Some(status)) => {
                 if !status.success() {
-                    tracing::warn!("worker process {} exited: {status}", child.id());
+                    tracing::warn!("worker process {} ({name}) exited: {status}", child.id());
                 }
+                exits.push(format!("{name} (pid {}) {}", child.id(), exit_meaning(status)));
                 false
             }
             _ => true,
@@ -463,7 +565,7 @@ impl ShmDispatch {
         }
         let deadline = Instant::now() + EXIT_GRACE;
         while !self.children.is_empty() && Instant::now() < deadline {
-            self.children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            self.children.retain_mut(|(c, _)| !matches!(c.try_wait(), Ok(Some(_))));
             // Answer what arrives meanwhile (a late hello gets the same news).
             let mut frames = Vec::new();
             let _ = self.inbox.recv_with(Duration::from_millis(20), |from, frame| {
@@ -478,12 +580,32 @@ impl ShmDispatch {
                 }
             }
         }
-        for mut child in self.children.drain(..) {
+        for (mut child, _) in self.children.drain(..) {
             let _ = child.kill();
             let _ = child.wait();
         }
         self.links.clear();
     }
+}
+
+/// What a worker process's exit status says (the codes of
+/// `curio_worker::serve::Exit::code`).
+fn exit_meaning(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    let meaning = match (status.code(), status.signal()) {
+        (Some(0), _) => {
+            "ended normally, so something on this host told it that the run is over or its learner \
+             is stopping (another learner with the same run id, or a forged message)"
+        }
+        (Some(1), _) => "lost its learner, never reached one, or failed (its message is above)",
+        (Some(2), _) => "was started with bad arguments (its message is above)",
+        (Some(3), _) => "was refused (its message is above)",
+        (Some(4), _) => "was quarantined (its message is above)",
+        (Some(_), _) => "failed (its message is above)",
+        (None, Some(_)) => "was killed by a signal",
+        (None, None) => "ended for an unknown reason",
+    };
+    format!("exited ({status}): it {meaning}")
 }
 
 fn send(outbox: &Sender, msg: &Message) -> Result<usize, DispatchError> {
@@ -505,12 +627,25 @@ impl Dispatch for ShmDispatch {
             for (from, msg) in frames {
                 self.handle(from, msg);
             }
-            let expired = self.pool.expire(self.now_ms());
-            if !expired.is_empty() {
-                tracing::warn!(
-                    "{} lease(s) passed their deadline; their episodes go to other workers",
-                    expired.len()
-                );
+            for e in self.pool.expire(self.now_ms()) {
+                let name = self.name(e.worker);
+                if e.newly_suspected {
+                    tracing::warn!(
+                        "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of \
+                         hanging and gets no work until it answers; its episodes go to other workers",
+                        e.worker.0,
+                        e.lease.0,
+                        e.deadline_ms
+                    );
+                } else {
+                    tracing::warn!(
+                        "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to \
+                         other workers",
+                        e.lease.0,
+                        e.worker.0,
+                        e.deadline_ms
+                    );
+                }
             }
             if self.last_liveness.elapsed() >= LIVENESS_EVERY {
                 self.check_liveness()?;
@@ -518,11 +653,11 @@ impl Dispatch for ShmDispatch {
             if self.active_workers() > 0 {
                 waiting_since = Instant::now();
             } else if self.started_workers && self.children.is_empty() {
-                return Err(DispatchError::Transport(
-                    "every worker process this run started has exited (their messages are above); \
-                     fix the cause and continue with `curio resume`"
-                        .to_owned(),
-                ));
+                return Err(DispatchError::Transport(format!(
+                    "every worker process this run started has exited: {}; fix the cause and continue \
+                     with `curio resume`",
+                    self.exits.join("; ")
+                )));
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
                 tracing::warn!(
