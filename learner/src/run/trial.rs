@@ -727,17 +727,24 @@ mod tests {
         features = { kind = "quadratic" }
     "#;
 
-    #[test]
-    fn non_finite_and_failed_episodes_are_reported_and_kept_out_of_the_dual() {
-        let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
-        let mut t = TrialState::new(&exp, 0).unwrap();
-        let prepared = t.prepare_training(&exp).unwrap();
+    /// A new trial of `exp` (a toy experiment), its first training episodes
+    /// and their results.
+    fn first_training_batch(exp: &Experiment) -> (TrialState, Prepared, Vec<EpisodeResult>) {
+        let t = TrialState::new(exp, 0).unwrap();
+        let prepared = t.prepare_training(exp).unwrap();
         let batch = EpisodeBatch {
             seed: 1,
             policies: prepared.policies.clone(),
             episodes: prepared.episodes.clone(),
         };
-        let mut results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        let results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        (t, prepared, results)
+    }
+
+    #[test]
+    fn non_finite_and_failed_episodes_are_reported_and_kept_out_of_the_dual() {
+        let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
+        let (mut t, prepared, mut results) = first_training_batch(&exp);
         results[3].outcome = Ok(EpisodeOutcome { reward: f64::NAN, diagnostics: Vec::new() });
         results[7].outcome = Ok(EpisodeOutcome { reward: f64::INFINITY, diagnostics: Vec::new() });
         results[9].outcome = Err(EpisodeFailure::Environment("arm stalled".into()));
@@ -756,14 +763,7 @@ mod tests {
     #[test]
     fn huge_finite_rewards_give_a_finite_mean_and_std() {
         let exp = ExperimentFile::from_toml(TOY).unwrap().resolve().unwrap();
-        let mut t = TrialState::new(&exp, 0).unwrap();
-        let prepared = t.prepare_training(&exp).unwrap();
-        let batch = EpisodeBatch {
-            seed: 1,
-            policies: prepared.policies.clone(),
-            episodes: prepared.episodes.clone(),
-        };
-        let mut results = EpisodeRunner::new(make_env("toy").unwrap()).run(&batch, &batch.episodes);
+        let (mut t, prepared, mut results) = first_training_batch(&exp);
         for (k, r) in results.iter_mut().enumerate() {
             let reward = if k % 2 == 0 { 1e300 } else { -1e300 };
             r.outcome = Ok(EpisodeOutcome { reward, diagnostics: Vec::new() });
