@@ -29,24 +29,30 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
     f
 }
 
-/// Golden digests recorded with `curio run` on these settings before the
-/// warm-started fit was added (commit 3240725). A changed bit anywhere in the
-/// independent fits, the duals or the episodes changes them.
+/// Golden digests of the independent fit on these settings. The first
+/// ones were recorded with `curio run` before the warm-started fit was added
+/// (commit 3240725) and still held at edbb6fe; the digest then moved to the
+/// canonical encoding of the policies, and these are the same runs' new
+/// digests, recorded on top of edbb6fe with
+/// `curio run FILE --out DIR --threads 2`, FILE being the preset with
+/// `trials = 2`, `iterations = 4` and `local_fit = "independent"`. A changed
+/// bit anywhere in the independent fits, the duals or the episodes changes
+/// them.
 #[test]
 fn the_independent_fit_gives_the_digests_recorded_before_the_warm_start() {
     let cases = [
         (
             "reaching-localreps-active",
             [
-                "0d4930f9e8b9e52d2a8206d2171959bd114fa1682ffc382fae15fdd3e6440853",
-                "416cbdf6117a197942f0496ca4bb99446b50bdd4154f292f5e85f2312ee0b337",
+                "52e43f78b07d33c59811051341025fcf50260015addfd7b77b239c91266b6664",
+                "05ab69257da6aa84cb8ae7a4d42f5374977d0693f83540e5f2db38edaf70ca14",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "968e40c26167868bcb9b34490e3de2607f8c22181fb80f0eae4aa1c1f6adfb73",
-                "f66a2a81ecbb59daec4eaa772eebaeb40ab943a7b74ca18c64377cdcae2d7621",
+                "91042d47139e85a785a94f7cad7237da9146c75679a75f521acf075187640d2e",
+                "02d9a342f91f6920794c32873b98f7c5ba01c518477d4f8eb3f6022152cd8169",
             ],
         ),
     ];

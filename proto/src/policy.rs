@@ -5,6 +5,37 @@
 //! them with the episode's own random stream. Matrices are row-major `Vec<f64>`
 //! and covariances travel as their lower Cholesky factor, so that sampling is
 //! a matrix–vector product and needs no factorisation on the worker.
+//!
+//! # Canonical encoding
+//!
+//! [`PolicySnapshot::canonical_bytes`] gives every snapshot one byte string
+//! that depends on its parameters alone, not on any codec (the wire codec
+//! may change its layout; this encoding does not). The run's
+//! `policy_digest` hashes it. Its parts, in this order:
+//!
+//! - a *count* or *dimension* (`usize`) is its value as a `u64`, 8 bytes
+//!   little-endian;
+//! - a *float* is its IEEE-754 bits (`f64::to_bits`) as a `u64`, 8 bytes
+//!   little-endian, so `0.0` and `-0.0` differ and every bit counts;
+//! - a *vector* of floats is its length (a count) followed by its entries
+//!   in order (matrices are their row-major vectors);
+//! - a *tag* is one byte.
+//!
+//! | snapshot | bytes, in order |
+//! | --- | --- |
+//! | `LinearGaussian` | tag `0x01`, `context_dim`, `action_dim`, feature map, `gain`, `chol` |
+//! | `ConditionalGmm` | tag `0x02`, `context_dim`, `action_dim`, number of components, then per component: `log_norm` (a float), `context_mean`, `context_whitener`, `regression`, `offset`, `chol` |
+//! | `Gaussian` | tag `0x03`, `mean`, `chol` |
+//!
+//! | feature map | bytes, in order |
+//! | --- | --- |
+//! | `Linear` | tag `0x01` |
+//! | `Quadratic` | tag `0x02` |
+//! | `Rbf` | tag `0x03`, `dim`, `centres`, `widths` |
+//!
+//! Every vector carries its length, so the encoding is injective even for
+//! snapshots that do not validate. Changing it changes every recorded
+//! digest: it is versioned only by this table.
 
 use serde::{Deserialize, Serialize};
 
@@ -158,7 +189,80 @@ impl GaussianSnapshot {
     }
 }
 
+/// Appends the parts of the canonical encoding (see the module docs).
+struct Canonical(Vec<u8>);
+
+impl Canonical {
+    fn tag(&mut self, t: u8) {
+        self.0.push(t);
+    }
+
+    fn count(&mut self, n: usize) {
+        self.0.extend_from_slice(&(n as u64).to_le_bytes());
+    }
+
+    fn float(&mut self, x: f64) {
+        self.0.extend_from_slice(&x.to_bits().to_le_bytes());
+    }
+
+    fn floats(&mut self, v: &[f64]) {
+        self.count(v.len());
+        v.iter().for_each(|&x| self.float(x));
+    }
+
+    fn features(&mut self, f: &FeatureMap) {
+        match f {
+            FeatureMap::Linear => self.tag(0x01),
+            FeatureMap::Quadratic => self.tag(0x02),
+            FeatureMap::Rbf { dim, centres, widths } => {
+                self.tag(0x03);
+                self.count(*dim);
+                self.floats(centres);
+                self.floats(widths);
+            }
+        }
+    }
+}
+
 impl PolicySnapshot {
+    /// The snapshot's canonical encoding: a fixed-order little-endian byte
+    /// string of its tag, dimensions and the IEEE bits of every parameter,
+    /// independent of any codec (the layout is in the module docs).
+    #[must_use]
+    pub fn canonical_bytes(&self) -> Vec<u8> {
+        let mut out = Canonical(Vec::new());
+        match self {
+            Self::LinearGaussian(p) => {
+                out.tag(0x01);
+                out.count(p.context_dim);
+                out.count(p.action_dim);
+                out.features(&p.features);
+                out.floats(&p.gain);
+                out.floats(&p.chol);
+            }
+            Self::ConditionalGmm(p) => {
+                out.tag(0x02);
+                out.count(p.context_dim);
+                out.count(p.action_dim);
+                out.count(p.components.len());
+                for c in &p.components {
+                    out.float(c.log_norm);
+                    out.floats(&c.context_mean);
+                    out.floats(&c.context_whitener);
+                    out.floats(&c.regression);
+                    out.floats(&c.offset);
+                    out.floats(&c.chol);
+                }
+            }
+            Self::Gaussian(g) => {
+                out.tag(0x03);
+                out.floats(&g.mean);
+                out.floats(&g.chol);
+            }
+        }
+        out.0
+    }
+
     /// `(context_dim, action_dim)`; a [`Gaussian`](Self::Gaussian) has no
     /// context and reports `None` for it.
     #[must_use]
@@ -224,6 +328,103 @@ mod tests {
             gain: vec![0.0; 6],
             chol: vec![1.0, 0.0, 0.5, 2.0],
         })
+    }
+
+    fn hex(bytes: &[u8]) -> String {
+        bytes.iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// The canonical encoding of one snapshot of each kind, written out by
+    /// hand from the table in the module docs (`u64` and `f64` bits little
+    /// endian); `0x3ff0000000000000` is 1.0, `0xbff0…` −1.0, `0x4000…` 2.0,
+    /// `0x3fe0…` 0.5, `0x3fd0…` 0.25 and `0x8000…` −0.0.
+    #[test]
+    fn the_canonical_encoding_is_the_documented_byte_string() {
+        const ONE: &str = "0100000000000000";
+        const TWO: &str = "0200000000000000";
+        let gaussian = PolicySnapshot::Gaussian(GaussianSnapshot { mean: vec![1.0], chol: vec![2.0] });
+        let expected = ["03", ONE, "000000000000f03f", ONE, "0000000000000040"].concat();
+        assert_eq!(hex(&gaussian.canonical_bytes()), expected);
+
+        let linear = PolicySnapshot::LinearGaussian(LinearGaussianSnapshot {
+            context_dim: 1,
+            action_dim: 1,
+            features: FeatureMap::Rbf { dim: 1, centres: vec![0.5], widths: vec![0.25] },
+            gain: vec![-1.0, 0.0],
+            chol: vec![1.0],
+        });
+        let expected = [
+            "01",
+            ONE,
+            ONE,
+            "03",
+            ONE,
+            ONE,
+            "000000000000e03f",
+            ONE,
+            "000000000000d03f",
+            TWO,
+            "000000000000f0bf",
+            "0000000000000000",
+            ONE,
+            "000000000000f03f",
+        ]
+        .concat();
+        assert_eq!(hex(&linear.canonical_bytes()), expected);
+
+        let gmm = PolicySnapshot::ConditionalGmm(ConditionalGmmSnapshot {
+            context_dim: 1,
+            action_dim: 1,
+            components: vec![GmrComponent {
+                log_norm: -0.0,
+                context_mean: vec![0.5],
+                context_whitener: vec![2.0],
+                regression: vec![0.25],
+                offset: vec![1.0],
+                chol: vec![0.5],
+            }],
+        });
+        let expected = [
+            "02",
+            ONE,
+            ONE,
+            ONE,
+            "0000000000000080",
+            ONE,
+            "000000000000e03f",
+            ONE,
+            "0000000000000040",
+            ONE,
+            "000000000000d03f",
+            ONE,
+            "000000000000f03f",
+            ONE,
+            "000000000000e03f",
+        ]
+        .concat();
+        assert_eq!(hex(&gmm.canonical_bytes()), expected);
+    }
+
+    #[test]
+    fn the_canonical_encoding_tells_apart_what_differs() {
+        let PolicySnapshot::LinearGaussian(p) = lg() else { unreachable!() };
+        let quadratic = LinearGaussianSnapshot { features: FeatureMap::Quadratic, ..p.clone() };
+        let mut negative_zero = p.clone();
+        negative_zero.gain[0] = -0.0;
+        let encodings: Vec<Vec<u8>> = [p, quadratic, negative_zero]
+            .into_iter()
+            .map(|p| PolicySnapshot::LinearGaussian(p).canonical_bytes())
+            .collect();
+        assert_ne!(encodings[0], encodings[1]);
+        assert_ne!(encodings[0], encodings[2]);
+        // A vector's length is part of it: moving an entry from one vector
+        // to the next changes the bytes.
+        let a = GaussianSnapshot { mean: vec![1.0, 2.0], chol: vec![3.0] };
+        let b = GaussianSnapshot { mean: vec![1.0], chol: vec![2.0, 3.0] };
+        assert_ne!(
+            PolicySnapshot::Gaussian(a).canonical_bytes(),
+            PolicySnapshot::Gaussian(b).canonical_bytes()
+        );
     }
 
     #[test]

@@ -4,6 +4,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
+use curio_proto::PolicySnapshot;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
@@ -179,8 +180,8 @@ pub struct Summary {
     pub final_eval_reward_mean: f64,
     /// Their standard deviation.
     pub final_eval_reward_std: f64,
-    /// Per trial: SHA-256 of the final policies' exact parameters and of
-    /// every training reward, in order.
+    /// Per trial: SHA-256 of the canonical encoding of the final policies
+    /// and of every training reward, in order (see `digest`).
     pub policy_digest: Vec<String>,
     /// Training episodes run.
     pub episodes: u64,
@@ -200,17 +201,28 @@ pub struct Summary {
     pub plots: Vec<String>,
 }
 
-/// The digest of a trial: its final policies (their serialised bytes) and
-/// the bits of every reward it trained on.
+/// The digest of a trial: SHA-256 of
+///
+/// - the number of final policies (`u64` little-endian), then per policy
+///   the length of its canonical encoding (`u64` little-endian) and the
+///   encoding itself ([`PolicySnapshot::canonical_bytes`], a fixed layout
+///   documented in `curio_proto::policy`, independent of any codec);
+/// - the number of training rewards (`u64` little-endian), then the IEEE
+///   bits of each (`u64` little-endian), in iteration and episode order.
 pub(crate) fn digest(t: &TrialState) -> String {
+    digest_of(&t.last_eval_policies, &t.rewards)
+}
+
+fn digest_of(policies: &[PolicySnapshot], rewards: &[f64]) -> String {
     let mut h = Sha256::new();
-    for p in &t.last_eval_policies {
-        let bytes =
-            bincode::serde::encode_to_vec(p, bincode::config::standard()).expect("snapshots serialise");
+    h.update((policies.len() as u64).to_le_bytes());
+    for p in policies {
+        let bytes = p.canonical_bytes();
         h.update((bytes.len() as u64).to_le_bytes());
         h.update(&bytes);
     }
-    for r in &t.rewards {
+    h.update((rewards.len() as u64).to_le_bytes());
+    for r in rewards {
         h.update(r.to_bits().to_le_bytes());
     }
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
@@ -244,7 +256,26 @@ impl Summary {
 
 #[cfg(test)]
 mod tests {
+    use curio_proto::GaussianSnapshot;
+
     use super::*;
+
+    /// The digest is SHA-256 of the documented byte string: here one
+    /// Gaussian `N(1, 2²)` and the rewards 0.5 and −1.0, whose bytes
+    /// (counts, the 33-byte canonical encoding, reward bits) are
+    /// `01000000000000002100000000000000030100000000000000000000000000f03f`
+    /// `010000000000000000000000000000400200000000000000000000000000e03f`
+    /// `000000000000f0bf`, hashed with `xxd -r -p | sha256sum`.
+    #[test]
+    fn the_digest_hashes_the_canonical_encoding_and_the_rewards() {
+        let policies = [PolicySnapshot::Gaussian(GaussianSnapshot { mean: vec![1.0], chol: vec![2.0] })];
+        assert_eq!(
+            digest_of(&policies, &[0.5, -1.0]),
+            "9f65a6ec1742444fdaa1da8f5c35146fb0a20a324c3a855f34273416637b8d86"
+        );
+        assert_ne!(digest_of(&policies, &[0.5]), digest_of(&policies, &[0.5, -1.0]));
+        assert_ne!(digest_of(&[], &[0.5]), digest_of(&policies, &[0.5]));
+    }
 
     fn scratch(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("curio-output-{name}-{}", std::process::id()));
