@@ -33,7 +33,7 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// ones were recorded with `curio run` before the warm-started fit was added
 /// (commit 3240725) and still held at edbb6fe; the digest then moved to the
 /// canonical encoding of the policies, and these are the same runs' new
-/// digests, recorded on top of edbb6fe with
+/// digests, recorded at 4b7b1e5 with
 /// `curio run FILE --out DIR --threads 2`, FILE being the preset with
 /// `trials = 2`, `iterations = 4` and `local_fit = "independent"`. A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
