@@ -1065,4 +1065,262 @@ mod tests {
         assert!(c.at(&[f64::NAN]).is_err());
         assert!(g.conditional(2).is_err());
     }
+
+    /// A random rotation of `R^d` (Gram–Schmidt on Gaussian columns).
+    fn rotation(d: usize, s: &mut Stream) -> Mat<f64> {
+        let mut q = Mat::from_fn(d, d, |_, _| s.standard_normal());
+        for j in 0..d {
+            for k in 0..j {
+                let dot: f64 = (0..d).map(|i| q[(i, j)] * q[(i, k)]).sum();
+                for i in 0..d {
+                    q[(i, j)] -= dot * q[(i, k)];
+                }
+            }
+            let norm = (0..d).map(|i| q[(i, j)] * q[(i, j)]).sum::<f64>().sqrt();
+            for i in 0..d {
+                q[(i, j)] /= norm;
+            }
+        }
+        q
+    }
+
+    /// `Q diag(λ) Qᵀ` with eigenvalues log-spaced from `scale` down to
+    /// `scale / kappa`: condition number `kappa`.
+    fn conditioned(d: usize, kappa: f64, scale: f64, s: &mut Stream) -> Mat<f64> {
+        let q = rotation(d, s);
+        let eig: Vec<f64> =
+            (0..d).map(|j| scale * libm::pow(kappa, -(j as f64) / (d - 1).max(1) as f64)).collect();
+        Mat::from_fn(d, d, |a, b| (0..d).map(|j| q[(a, j)] * eig[j] * q[(b, j)]).sum())
+    }
+
+    /// `κ₂` of a symmetric positive definite matrix, and its largest
+    /// eigenvalue.
+    fn condition(a: &Mat<f64>) -> (f64, f64) {
+        let evd = a.self_adjoint_eigen(faer::Side::Lower).unwrap();
+        let values: Vec<f64> = (0..a.nrows()).map(|k| evd.S()[k]).collect();
+        let max = values.iter().copied().fold(0.0, f64::max);
+        let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+        (max / min, max)
+    }
+
+    /// One differential case: a mixture whose covariances have condition
+    /// number `kappa`, data drawn from it with a tenth of the samples thirty
+    /// standard deviations out (so that the batched E-step skips terms), and
+    /// weights of which some are zero and some 1e-14 of the rest (so that the
+    /// batched M-step drops pairs).
+    fn differential_case(case: u64) -> (Gmm, Mat<f64>, Vec<f64>) {
+        let mut s = stream(300 + case);
+        let d = 2 + (case % 5) as usize;
+        let k = 1 + (case % 4) as usize;
+        let kappa = [1.0, 1e2, 1e4, 1e6][(case / 4 % 4) as usize];
+        let n = 30 + 13 * case as usize;
+        let weights: Vec<f64> = (0..k).map(|_| 0.1 + s.uniform()).collect();
+        let means: Vec<Vec<f64>> =
+            (0..k).map(|_| (0..d).map(|_| 3.0 * s.standard_normal()).collect()).collect();
+        let covs: Vec<Mat<f64>> =
+            (0..k).map(|_| conditioned(d, kappa, libm::exp(s.standard_normal()), &mut s)).collect();
+        let model = Gmm::new(weights, means, covs).unwrap();
+        let mut xt = Mat::<f64>::zeros(d, n);
+        for i in 0..n {
+            let c = (s.uniform() * k as f64) as usize % k;
+            let spread = if i % 10 == 9 { 30.0 } else { 1.0 };
+            let z: Vec<f64> = (0..d).map(|_| s.standard_normal()).collect();
+            for a in 0..d {
+                let lz: f64 = (0..=a).map(|b| model.chols[c][(a, b)] * z[b]).sum();
+                xt[(a, i)] = model.means[c][a] + spread * lz;
+            }
+        }
+        let raw: Vec<f64> = (0..n)
+            .map(|i| match i % 7 {
+                0 => 0.0,
+                3 => 1e-14 * s.uniform(),
+                _ => s.uniform(),
+            })
+            .collect();
+        (model, xt, normalised_weights(&raw, n).unwrap())
+    }
+
+    /// Unit roundoff, and `γ_n = n u / (1 − n u)`, the relative error bound
+    /// of a sum or dot product of `n` terms (Higham, Accuracy and Stability
+    /// of Numerical Algorithms, §3.1).
+    const U: f64 = f64::EPSILON / 2.0;
+    fn gamma(n: usize) -> f64 {
+        n as f64 * U / (1.0 - n as f64 * U)
+    }
+
+    /// The batched E-step agrees with the plain one (and with the per-sample
+    /// [`Gmm::log_density`]) within bounds derived from its two differences
+    /// and the conditioning of the covariances:
+    ///
+    /// - responsibilities: the batched step leaves out terms below `e⁻⁴⁰`
+    ///   of a sample's largest, which moves its log-sum-exp by at most
+    ///   `K e⁻⁴⁰`, and rounds `log p(x_i)` once more (`2u |log p(x_i)|`);
+    ///   a responsibility it sets to zero is below `e⁻⁴⁰`. The Mahalanobis
+    ///   terms are the same triangular solve in both.
+    /// - the penalty `Σ_k tr(Σ_k⁻¹) = Σ_k ‖L_k⁻¹‖²_F`: the batched step
+    ///   solves against the identity, the plain one inverts by columns; the
+    ///   forward error of either is `≤ d u κ(L_k) ‖L_k⁻¹‖` (Higham §8.1,
+    ///   §14.2), `κ(L_k) = √κ(Σ_k)`, so the squared norms differ relatively
+    ///   by at most `4 d u √κ(Σ_k)` (two methods, squared).
+    /// - `log p(x_i)` against [`Gmm::log_density`], whose triangular solve
+    ///   is another loop: each solve's `z = L⁻¹(x − μ)` has relative error
+    ///   `≤ γ_d κ(L)`, so `½‖z‖²` differs by at most `2 γ_d κ(L) ‖z‖²`, and
+    ///   the log-sum-exp by the responsibility-weighted sum of those.
+    ///
+    /// Every bound carries a factor 4 of headroom for the second-order
+    /// terms the first-order bounds leave out.
+    #[test]
+    fn the_batched_e_step_agrees_with_the_plain_one_within_its_rounding_bounds() {
+        let lambda = 1e-6;
+        let negligible = libm::exp(NEGLIGIBLE_LOG);
+        for case in 0..24 {
+            let (model, xt, w) = differential_case(case);
+            let (d, n, k) = (xt.nrows(), xt.ncols(), model.n_components());
+            let (plain_objective, plain_resp) = e_step(&model, xt.as_ref(), &w, lambda);
+            let batched = batched_e_step(&model, &xt);
+            let sqrt_kappa: Vec<f64> = model.covs.iter().map(|c| condition(c).0.sqrt()).collect();
+            let mut loglik_bound = 0.0;
+            for i in 0..n {
+                let x = xt.col_as_slice(i);
+                let lse = batched.log_density[i];
+                let lse_bound = k as f64 * negligible + 2.0 * U * (lse.abs() + 1.0);
+                for c in 0..k {
+                    let (p, b) = (plain_resp[(c, i)], batched.resp[(c, i)]);
+                    let tol = 4.0 * (negligible + p * lse_bound);
+                    assert!((p - b).abs() <= tol, "case {case}: r[{c},{i}] {p} vs {b}, tolerance {tol}");
+                }
+                let mut solve_bound = 0.0;
+                for c in 0..k {
+                    let li = lower_inverse(model.chols[c].as_ref());
+                    let q: f64 = (0..d)
+                        .map(|a| (0..=a).map(|b| li[(a, b)] * (x[b] - model.means[c][b])).sum::<f64>())
+                        .map(|z| z * z)
+                        .sum();
+                    solve_bound += plain_resp[(c, i)] * 2.0 * gamma(d) * sqrt_kappa[c] * q;
+                }
+                let reference = model.log_density(x);
+                let tol = 4.0 * (solve_bound + lse_bound + gamma(k) * reference.abs());
+                assert!(
+                    (reference - lse).abs() <= tol,
+                    "case {case}: log p(x_{i}) {reference} vs {lse}, tolerance {tol}"
+                );
+                if w[i] > 0.0 {
+                    loglik_bound += w[i] * (lse_bound + gamma(n) * lse.abs());
+                }
+            }
+            let traces: Vec<f64> = model
+                .chols
+                .iter()
+                .map(|l| {
+                    lower_inverse(l.as_ref()).col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
+                })
+                .collect();
+            let trace_bound: f64 = traces
+                .iter()
+                .zip(&sqrt_kappa)
+                .map(|(t, sk)| (4.0 * d as f64 * U * sk + gamma(d * d)) * t)
+                .sum::<f64>()
+                + gamma(k) * traces.iter().sum::<f64>();
+            let tol = 4.0 * (loglik_bound + 0.5 * lambda * trace_bound);
+            let objective = batched.objective(&w, lambda);
+            assert!(
+                (objective - plain_objective).abs() <= tol,
+                "case {case}: objective {plain_objective} vs {objective}, tolerance {tol}"
+            );
+        }
+    }
+
+    /// The batched M-step agrees with the plain one within bounds derived
+    /// from its differences and the conditioning of the result:
+    ///
+    /// - it leaves out the pairs with `w_i r_ik < 10⁻¹² N_k`, of total
+    ///   weight `δ N_k` (under `n·10⁻¹²`; the test sums them by that rule):
+    ///   this moves the weight by `2δ` relative, a mean by at most `δ R`
+    ///   and a covariance entry by at most `2δ (R_a R_b + |Σ_ab|)` (`R_a`
+    ///   the largest `|x_ia − μ_a|` of the pairs left out);
+    /// - its sums round in another order: `2 γ_n` of the sum of absolute
+    ///   terms, which for the scatter is at most `√(S_aa S_bb)`
+    ///   (Cauchy–Schwarz);
+    /// - the Cholesky factors (unblocked against faer's blocked one) of
+    ///   matrices that differ by `ΔΣ` differ by at most
+    ///   `κ₂(Σ) ‖L‖₂ (‖ΔΣ‖_F + 2 d γ_{d+1} ‖Σ‖₂) / (√2 ‖Σ‖₂)`: the
+    ///   first-order perturbation bound of the factor (Sun 1991), with each
+    ///   factorisation's backward error `γ_{d+1} |L||Lᵀ|` (Higham Thm 10.3)
+    ///   counted as a perturbation.
+    ///
+    /// Every bound carries a factor 4 of headroom.
+    #[test]
+    fn the_batched_m_step_agrees_with_the_plain_one_within_its_rounding_bounds() {
+        let lambda = 1e-6;
+        for case in 0..24 {
+            let (model, xt, w) = differential_case(case);
+            let (d, n) = (xt.nrows(), xt.ncols());
+            let (_, resp) = e_step(&model, xt.as_ref(), &w, lambda);
+            let plain = m_step(xt.as_ref(), &w, &resp, lambda).unwrap();
+            let batched = batched_m_step(&xt, &w, &resp, lambda).unwrap();
+            assert_eq!(plain.n_components(), batched.n_components(), "case {case}");
+            // Per component: the samples with weight, N_k, the pairs the
+            // batched step leaves out by its rule, and their share δ.
+            let parts: Vec<(Vec<usize>, f64, Vec<usize>, f64)> = (0..resp.nrows())
+                .map(|c| {
+                    let members: Vec<usize> = (0..n).filter(|&i| w[i] * resp[(c, i)] > 0.0).collect();
+                    let nk: f64 = members.iter().map(|&i| w[i] * resp[(c, i)]).sum();
+                    let dropped: Vec<usize> =
+                        members.iter().copied().filter(|&i| w[i] * resp[(c, i)] < PAIR_CUTOFF * nk).collect();
+                    let mass: f64 = dropped.iter().map(|&i| w[i] * resp[(c, i)]).sum();
+                    (members, nk, dropped, mass / (nk - mass))
+                })
+                .collect();
+            assert_eq!(parts.len(), plain.n_components(), "case {case}: a component has no weight");
+            let max_drop = parts.iter().map(|p| p.3).fold(0.0, f64::max);
+            for (c, (members, nk, dropped, drop)) in parts.into_iter().enumerate() {
+                let (mu_p, mu_b) = (&plain.means[c], &batched.means[c]);
+                let (pi_p, pi_b) = (plain.weights[c], batched.weights[c]);
+                let tol = 4.0 * (2.0 * max_drop + 2.0 * gamma(n)) * pi_p;
+                assert!((pi_p - pi_b).abs() <= tol, "case {case}: π_{c} {pi_p} vs {pi_b}");
+                let reach: Vec<f64> = (0..d)
+                    .map(|a| dropped.iter().map(|&i| (xt[(a, i)] - mu_p[a]).abs()).fold(0.0, f64::max))
+                    .collect();
+                for a in 0..d {
+                    let abs_sum: f64 =
+                        members.iter().map(|&i| w[i] * resp[(c, i)] * xt[(a, i)].abs()).sum::<f64>() / nk;
+                    let tol = 4.0 * (drop * reach[a] + 2.0 * gamma(n) * abs_sum + U * mu_p[a].abs());
+                    assert!(
+                        (mu_p[a] - mu_b[a]).abs() <= tol,
+                        "case {case}: μ_{c}[{a}] {} vs {}, tolerance {tol}",
+                        mu_p[a],
+                        mu_b[a]
+                    );
+                }
+                let (cov_p, cov_b) = (&plain.covs[c], &batched.covs[c]);
+                let mut delta_f = 0.0;
+                for a in 0..d {
+                    for b in 0..d {
+                        let scatter = (cov_p[(a, a)] * cov_p[(b, b)]).sqrt();
+                        let tol = 4.0
+                            * (2.0 * drop * (reach[a] * reach[b] + cov_p[(a, b)].abs())
+                                + (2.0 * gamma(n) + 2.0 * U) * (scatter + cov_p[(a, b)].abs()));
+                        let diff = (cov_p[(a, b)] - cov_b[(a, b)]).abs();
+                        assert!(
+                            diff <= tol,
+                            "case {case}: Σ_{c}[{a},{b}] {} vs {}, tolerance {tol}",
+                            cov_p[(a, b)],
+                            cov_b[(a, b)]
+                        );
+                        delta_f += (tol / 4.0) * (tol / 4.0);
+                    }
+                }
+                let (kappa, norm) = condition(cov_p);
+                let tol = 4.0 * kappa * norm.sqrt() * (delta_f.sqrt() + 2.0 * d as f64 * gamma(d + 1) * norm)
+                    / (std::f64::consts::SQRT_2 * norm);
+                let (l_p, l_b) = (&plain.chols[c], &batched.chols[c]);
+                let diff_f = (0..d)
+                    .flat_map(|a| (0..d).map(move |b| (a, b)))
+                    .map(|(a, b)| (l_p[(a, b)] - l_b[(a, b)]) * (l_p[(a, b)] - l_b[(a, b)]))
+                    .sum::<f64>()
+                    .sqrt();
+                assert!(diff_f <= tol, "case {case}: ‖ΔL_{c}‖_F {diff_f}, tolerance {tol} (κ {kappa:.1e})");
+            }
+        }
+    }
 }
