@@ -296,6 +296,7 @@ mod tests {
         assert!(err.contains("checkpoint.tmp") && err.contains("No space left"), "{err}");
         assert!(dir.join("checkpoint.tmp").symlink_metadata().is_err(), "checkpoint.tmp was left behind");
         assert_eq!(std::fs::read(&path).unwrap(), b"old");
+        let _ = std::fs::remove_dir_all(&dir);
         // A failed rename: the target is a directory that is not empty.
         let dir = scratch("rename");
         let path = dir.join("summary.json");
