@@ -14,6 +14,9 @@
 //! - [`codec`]: the only module that knows the byte encoding: framing,
 //!   size-limited [`decode`](codec::decode) of untrusted bytes, and
 //!   [`validate`](codec::validate) of what they mean.
+//! - [`link`]: the link interface every transport implements
+//!   ([`LearnerLink`], [`WorkerLink`]); the protocol above it lives once.
+//! - [`run_id`]: the validated [`RunId`], the namespace of a run.
 //! - `shm` (feature `shm`): same-host channels for codec frames over
 //!   iceoryx2 shared memory.
 //!
@@ -23,8 +26,10 @@ pub mod bounds;
 pub mod codec;
 pub mod episode;
 pub mod features;
+pub mod link;
 pub mod policy;
 pub mod rng;
+pub mod run_id;
 #[cfg(feature = "shm")]
 pub mod shm;
 pub mod task;
@@ -34,11 +39,13 @@ pub use bounds::{BoundsError, BoxBounds};
 pub use codec::{DatagramError, DecodeError, EncodeError, ValidationError};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
+pub use link::{Delivery, FrameSender, LearnerLink, LinkError, WorkerLink};
 pub use policy::{
     ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot, PolicySnapshot,
     SnapshotError,
 };
 pub use rng::{Purpose, Stream, StreamKey};
+pub use run_id::{InvalidRunId, MAX_RUN_ID_LEN, RunId};
 pub use task::{TaskSpec, TaskSpecError};
 pub use wire::{
     Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyUpdate, Refusal,

@@ -88,14 +88,15 @@ use std::collections::BTreeSet;
 
 use iceoryx2::node::{NodeListFailure, NodeState, NodeView};
 
+use crate::link::{Delivery, FrameSender, LearnerLink, LinkError, WorkerLink};
+
 /// The iceoryx2 service flavour of every port here: inter-process and
 /// `Send + Sync`.
 type Flavour = ipc_threadsafe::Service;
 type DataFactory = PubSubFactory<Flavour, [u8], u64>;
 type WakeFactory = EventFactory<Flavour>;
 
-/// Longest accepted run id; keeps service names well inside iceoryx2's limit.
-pub const MAX_RUN_ID_LEN: usize = 64;
+pub use crate::run_id::{MAX_RUN_ID_LEN, RunId};
 
 /// Tuning shared by both ends of a route. Both ends must use the same values:
 /// iceoryx2 refuses to open a service whose settings differ from its creator's.
@@ -212,6 +213,18 @@ pub enum ShmError {
     List(NodeListFailure),
 }
 
+impl From<crate::run_id::InvalidRunId> for ShmError {
+    fn from(e: crate::run_id::InvalidRunId) -> Self {
+        ShmError::InvalidRunId(e.0)
+    }
+}
+
+impl From<ShmError> for LinkError {
+    fn from(e: ShmError) -> Self {
+        LinkError::transport(e)
+    }
+}
+
 /// Where a worker receives its frames, and the sender tag of every frame
 /// (see the module docs). Workers draw theirs at random
 /// ([`Mailbox::random`]); the learner's is [`Mailbox::LEARNER`].
@@ -299,26 +312,6 @@ pub fn learner_node_name(run: &RunId) -> String {
 /// The node name of the worker with `mailbox` in `run`.
 pub fn worker_node_name(run: &RunId, mailbox: Mailbox) -> String {
     format!("curio-worker-{}-{mailbox}", run.as_str())
-}
-
-/// A validated run id: the namespace of all of a run's services.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct RunId(String);
-
-impl RunId {
-    /// Checks that `id` is 1 to [`MAX_RUN_ID_LEN`] ASCII letters, digits,
-    /// `-` or `_`.
-    pub fn new(id: &str) -> Result<Self, ShmError> {
-        let ok = !id.is_empty()
-            && id.len() <= MAX_RUN_ID_LEN
-            && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
-        if ok { Ok(Self(id.to_owned())) } else { Err(ShmError::InvalidRunId(id.to_owned())) }
-    }
-
-    /// The id as given.
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
 }
 
 /// One direction of a run's traffic.
@@ -670,6 +663,146 @@ impl Receiver {
     }
 }
 
+/// The learner's end of a run as a [`LearnerLink`]: the run's inbox, and one
+/// outbox per worker, opened on the first frame to it.
+///
+/// A peer is a worker's [`Mailbox`]; frames tagged with
+/// [`Mailbox::LEARNER`] are dropped (only a forger sends them). A peer has
+/// departed when its node (`worker_node_name(run, mailbox)`) is missing
+/// from the host's live nodes; every check then cleans up dead nodes, so
+/// their stale ports neither count as connected nor hold memory.
+#[derive(Debug)]
+pub struct ShmLearnerLink {
+    node: ShmNode,
+    inbox: Receiver,
+    outboxes: std::collections::HashMap<Mailbox, Sender>,
+}
+
+impl ShmLearnerLink {
+    /// Opens the learner's node `learner_node_name(run)`, cleans up dead
+    /// nodes and opens the run's inbox.
+    ///
+    /// # Errors
+    /// [`ShmError`] if shared memory fails or another process reads the
+    /// inbox ([`ShmError::ReaderTaken`]).
+    pub fn open(run: &RunId) -> Result<Self, ShmError> {
+        let node = ShmNode::open(run, &learner_node_name(run))?;
+        node.cleanup_dead_nodes();
+        let inbox = node.receiver(Route::ToLearner)?;
+        Ok(Self { node, inbox, outboxes: std::collections::HashMap::new() })
+    }
+
+    /// The run.
+    pub fn run(&self) -> &RunId {
+        self.node.run()
+    }
+}
+
+impl LearnerLink for ShmLearnerLink {
+    type Peer = Mailbox;
+    const PEER_KIND: &'static str = "mailbox";
+
+    fn recv(
+        &mut self,
+        timeout: Duration,
+        on_frame: &mut dyn FnMut(Mailbox, &[u8]),
+    ) -> Result<usize, LinkError> {
+        let mut n = 0;
+        self.inbox.recv_with(timeout, |from, frame| {
+            // Nobody but the learner sends as the learner.
+            if from != Mailbox::LEARNER {
+                n += 1;
+                on_frame(from, frame);
+            }
+        })?;
+        Ok(n)
+    }
+
+    fn send(&mut self, peer: Mailbox, frame: &[u8]) -> Result<Delivery, LinkError> {
+        let outbox = match self.outboxes.entry(peer) {
+            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+            std::collections::hash_map::Entry::Vacant(v) => {
+                v.insert(self.node.sender(Route::ToWorker(peer), Mailbox::LEARNER)?)
+            }
+        };
+        Ok(if outbox.send(frame)? > 0 { Delivery::Delivered } else { Delivery::Dropped })
+    }
+
+    fn departed(&mut self, peers: &[Mailbox]) -> Result<Vec<Mailbox>, LinkError> {
+        let alive = self.node.alive_node_names()?;
+        let run = self.node.run();
+        let gone = peers.iter().copied().filter(|p| !alive.contains(&worker_node_name(run, *p))).collect();
+        self.node.cleanup_dead_nodes();
+        Ok(gone)
+    }
+
+    fn release(&mut self, peer: Mailbox) {
+        self.outboxes.remove(&peer);
+    }
+}
+
+/// A worker's end of a run as a [`WorkerLink`]: its node
+/// `worker_node_name(run, mailbox)` for a fresh random mailbox, its inbox
+/// `Route::ToWorker(mailbox)` and its outbox to the learner.
+///
+/// Only frames tagged [`Mailbox::LEARNER`] are handed over; the learner
+/// lives while its node `learner_node_name(run)` does.
+#[derive(Debug)]
+pub struct ShmWorkerLink {
+    node: ShmNode,
+    inbox: Receiver,
+    outbox: ShmFrameSender,
+    learner: String,
+}
+
+/// A cloneable sender to the learner (see [`WorkerLink::sender`]); the
+/// ports are `Send + Sync`, so episode threads share one.
+#[derive(Clone, Debug)]
+pub struct ShmFrameSender(std::sync::Arc<Sender>);
+
+impl FrameSender for ShmFrameSender {
+    fn send(&self, frame: &[u8]) -> Result<Delivery, LinkError> {
+        Ok(if self.0.send(frame)? > 0 { Delivery::Delivered } else { Delivery::Dropped })
+    }
+}
+
+impl ShmWorkerLink {
+    /// Draws a random mailbox and opens the worker's node, inbox and outbox.
+    ///
+    /// # Errors
+    /// [`ShmError`] if shared memory fails.
+    pub fn open(run: &RunId) -> Result<Self, ShmError> {
+        let mailbox = Mailbox::random();
+        let node = ShmNode::open(run, &worker_node_name(run, mailbox))?;
+        let inbox = node.receiver(Route::ToWorker(mailbox))?;
+        let outbox = ShmFrameSender(std::sync::Arc::new(node.sender(Route::ToLearner, mailbox)?));
+        Ok(Self { node, inbox, outbox, learner: learner_node_name(run) })
+    }
+}
+
+impl WorkerLink for ShmWorkerLink {
+    type Sender = ShmFrameSender;
+
+    fn recv(&mut self, timeout: Duration, on_frame: &mut dyn FnMut(&[u8])) -> Result<usize, LinkError> {
+        let mut n = 0;
+        self.inbox.recv_with(timeout, |from, frame| {
+            if from == Mailbox::LEARNER {
+                n += 1;
+                on_frame(frame);
+            }
+        })?;
+        Ok(n)
+    }
+
+    fn sender(&self) -> ShmFrameSender {
+        self.outbox.clone()
+    }
+
+    fn learner_alive(&mut self) -> Result<bool, LinkError> {
+        Ok(self.node.alive_node_names()?.contains(&self.learner))
+    }
+}
+
 #[cfg(all(test, feature = "shm"))]
 mod tests {
     use super::*;
@@ -979,10 +1112,54 @@ mod tests {
     }
 
     #[test]
+    fn the_shm_links_carry_frames_both_ways_and_tell_who_departed() {
+        let _shared = NODES.read().unwrap();
+        let run = unique_run("links");
+        let mut learner = ShmLearnerLink::open(&run).unwrap();
+        let mut worker = ShmWorkerLink::open(&run).unwrap();
+        let (msg, bytes) = frame(200, 7);
+        // A hello sent before the learner connected to the writer may be
+        // lost: repeat it until one arrives, as workers do.
+        let deadline = Instant::now() + WAIT;
+        let mut got = Vec::new();
+        while got.is_empty() {
+            assert!(Instant::now() < deadline, "the learner never heard the worker");
+            worker.sender().send(&bytes).unwrap();
+            learner.recv(Duration::from_millis(50), &mut |peer, f| got.push((peer, f.to_vec()))).unwrap();
+        }
+        let peer = got[0].0;
+        assert_eq!(decode_all(&got)[0], msg);
+        // A forged learner frame never reaches the learner's driver.
+        let node = ShmNode::open(&run, "forger").unwrap();
+        let forged = node.sender(Route::ToLearner, Mailbox::LEARNER).unwrap();
+        forged.send(&bytes).unwrap();
+        assert_eq!(learner.recv(Duration::from_millis(50), &mut |_, _| panic!("a forged frame")).unwrap(), 0);
+        // The learner answers; the worker gets only the learner's frames.
+        assert_eq!(learner.send(peer, &bytes).unwrap(), Delivery::Delivered);
+        let stranger = node.sender(Route::ToWorker(peer), Mailbox(77)).unwrap();
+        stranger.send(&bytes).unwrap();
+        let mut at_worker = Vec::new();
+        let deadline = Instant::now() + WAIT;
+        while at_worker.is_empty() {
+            assert!(Instant::now() < deadline, "the worker never heard the learner");
+            worker.recv(Duration::from_millis(50), &mut |f| at_worker.push(f.to_vec())).unwrap();
+        }
+        assert_eq!(at_worker, [bytes]);
+        assert!(worker.learner_alive().unwrap());
+        assert_eq!(learner.departed(&[peer]).unwrap(), Vec::<Mailbox>::new());
+        drop(worker);
+        assert_eq!(learner.departed(&[peer]).unwrap(), [peer], "a closed worker has departed");
+        learner.release(peer);
+        drop(learner);
+        let mut other = ShmWorkerLink::open(&run).unwrap();
+        assert!(!other.learner_alive().unwrap(), "the learner's node is gone");
+    }
+
+    #[test]
     fn run_ids_are_validated() {
         assert!(RunId::new("r-1_a").is_ok());
         for bad in ["", "a/b", "a b", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
-            assert!(matches!(RunId::new(bad), Err(ShmError::InvalidRunId(_))), "{bad:?}");
+            assert!(RunId::new(bad).is_err(), "{bad:?}");
         }
         let run = RunId::new("r").unwrap();
         assert_eq!(Route::ToLearner.service_name(&run), "curio/r/to-learner");

@@ -220,7 +220,7 @@ pub fn serve_shm(options: &Options, stop: &AtomicBool) -> Result<Exit, ServeErro
     if options.threads == 0 || options.episodes_per_thread == 0 {
         return Err(ServeError::Options("threads and episodes per thread must be at least 1".into()));
     }
-    let run = RunId::new(&options.run_id)?;
+    let run = RunId::new(&options.run_id).map_err(ShmError::from)?;
     let envs = (0..options.threads)
         .map(|_| make_env(&options.task_id).map(|env| with_cost(env, options.cost)))
         .collect::<Result<Vec<_>, _>>()?;
