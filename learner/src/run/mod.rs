@@ -17,6 +17,7 @@ mod checkpoint;
 pub mod dispatch;
 pub mod lease;
 mod output;
+pub mod pool;
 mod progress;
 mod rundir;
 #[cfg(feature = "shm")]
