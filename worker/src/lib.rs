@@ -16,10 +16,13 @@
 //! - [`sampling`]: actions and policy means from a
 //!   [`PolicySnapshot`](curio_proto::PolicySnapshot), with a documented
 //!   stream order.
+//! - [`session`]: a worker's session with its learner over any
+//!   [`WorkerLink`](curio_proto::WorkerLink): hello, leases over threads,
+//!   results, heartbeats, shutdown.
 //! - `serve` and `cli` (feature `shm`, on by default): the worker process,
-//!   which joins a learner over shared memory, and the `curio-worker`
-//!   command line. They are the crate's edge: the only code here that reads
-//!   the clock or touches a transport.
+//!   which runs the session over the shared-memory link, and the
+//!   `curio-worker` command line. With `session` they are the crate's edge:
+//!   the only code here that reads the clock or touches a transport.
 //!
 //! **Same bits on every host.** Transcendental functions in simulators and
 //! sampling come from the pure-Rust `libm` crate, never from `f64::exp`,
@@ -37,6 +40,7 @@ pub mod runtime;
 pub mod sampling;
 #[cfg(feature = "shm")]
 pub mod serve;
+pub mod session;
 
 pub use env::{Env, EnvError, Outcome, make_env, task_spec};
 pub use runtime::EpisodeRunner;

@@ -1,0 +1,703 @@
+//! A worker's session with its learner, over any [`WorkerLink`].
+//!
+//! The protocol of a worker lives here once; a transport opens a link and
+//! hands it to [`Session::run`] (shared memory: `serve::serve_shm`). Unlike
+//! the rest of the crate, this reads the clock, for deadlines and liveness
+//! only; results depend on the leases alone, never on when or where they
+//! ran.
+//!
+//! # Session
+//!
+//! 1. Send [`Hello`] once a second until the learner answers (often, while
+//!    the link drops it: no learner reads yet): a learner that starts after
+//!    its workers is fine.
+//! 2. On [`Welcome`](curio_proto::Welcome), ask for as many episodes as the
+//!    worker's capacity ([`WorkRequest`]). A [`Refusal`] ends the worker
+//!    with the learner's reasons.
+//! 3. Each [`Lease`] is split over the worker's threads; every thread sends
+//!    the [`Results`] of its part and then asks for as many episodes as are
+//!    free again. Threads send with a clone of the link's
+//!    [`WorkerLink::Sender`], so a result leaves the moment it is ready.
+//! 4. A heartbeat every two seconds; a work request the link dropped is
+//!    sent again with it.
+//! 5. [`Shutdown`] from the learner ends the worker; so do the stop flag (the
+//!    binary sets it on SIGINT and SIGTERM: the worker says it is leaving, and
+//!    its unfinished leases go back to the learner's queue) and the death of
+//!    the learner ([`WorkerLink::learner_alive`]).
+//!
+//! Frames that do not decode, that fail validation or that claim to come
+//! from anyone but the learner are dropped: one bad frame must not end a
+//! worker. A frame towards a learner that does not read waits a bounded
+//! time and is then dropped (a dropped work request is sent again with the
+//! next heartbeat), so a stalled learner never wedges its workers.
+
+#![allow(clippy::disallowed_methods)] // the clock, for deadlines only (module docs)
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::{Arc, Mutex, RwLock, mpsc};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use curio_proto::codec::{self, limits::MAX_EPISODES};
+#[cfg(feature = "shm")]
+use curio_proto::shm::ShmError;
+use curio_proto::{
+    Delivery, FrameSender, Heartbeat, Hello, Lease, LinkError, Message, PolicyId, PolicySnapshot, Refusal,
+    Results, Shutdown, ShutdownReason, WorkRequest, WorkerId, WorkerLink,
+};
+
+use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
+use crate::runtime::{EpisodeRunner, hello, split_evenly};
+
+/// What an episode costs on top of its simulation: for benchmarks, and for
+/// tests that need episodes to take time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EpisodeCost {
+    /// Nothing extra.
+    #[default]
+    None,
+    /// Keep a core busy this long, like a heavier simulator.
+    Spin(Duration),
+    /// Sleep this long, like a robot or a remote simulator.
+    Sleep(Duration),
+}
+
+/// How a worker runs.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// The run to join.
+    pub run_id: String,
+    /// The task to run, e.g. `"reaching"`.
+    pub task_id: String,
+    /// Threads running episodes, at least 1.
+    pub threads: usize,
+    /// Episodes each thread is given at once; the worker's capacity is
+    /// `threads × episodes_per_thread`.
+    pub episodes_per_thread: u32,
+    /// The name the learner logs.
+    pub name: String,
+    /// Give up if no learner welcomes the worker this soon; `None` waits for
+    /// ever.
+    pub join_timeout: Option<Duration>,
+    /// Extra cost of every episode.
+    pub cost: EpisodeCost,
+    /// Print a line on stderr when the worker joins and leaves.
+    pub log: bool,
+}
+
+impl Options {
+    /// Options for `task_id` in `run_id` with one thread and defaults for the
+    /// rest.
+    #[must_use]
+    pub fn new(run_id: &str, task_id: &str) -> Self {
+        Self {
+            run_id: run_id.to_owned(),
+            task_id: task_id.to_owned(),
+            threads: 1,
+            episodes_per_thread: 32,
+            name: format!("curio-worker-{}", std::process::id()),
+            join_timeout: None,
+            cost: EpisodeCost::None,
+            log: true,
+        }
+    }
+
+    fn capacity(&self) -> u32 {
+        let c = (self.threads as u64).saturating_mul(u64::from(self.episodes_per_thread));
+        c.clamp(1, MAX_EPISODES as u64) as u32
+    }
+}
+
+/// How a worker's session ended.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum Exit {
+    /// The learner finished its run.
+    RunFinished,
+    /// The learner stopped (the run may be resumed later).
+    LearnerStopping,
+    /// The stop flag was set.
+    Interrupted,
+    /// The learner refused the worker.
+    Refused(Refusal),
+    /// The learner stopped leasing to the worker.
+    Quarantined(String),
+    /// The learner's process died.
+    LearnerGone,
+    /// No learner welcomed the worker within the join timeout.
+    NoLearner(Duration),
+}
+
+impl Exit {
+    /// The process exit code: 0 for a normal end, 1 when the learner was
+    /// lost or never came, 3 for a refusal and 4 for a quarantine (2 is a
+    /// usage error of the command line).
+    #[must_use]
+    pub fn code(&self) -> u8 {
+        match self {
+            Exit::RunFinished | Exit::LearnerStopping | Exit::Interrupted => 0,
+            Exit::LearnerGone | Exit::NoLearner(_) => 1,
+            Exit::Refused(_) => 3,
+            Exit::Quarantined(_) => 4,
+        }
+    }
+}
+
+impl std::fmt::Display for Exit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Exit::RunFinished => write!(f, "the run has finished"),
+            Exit::LearnerStopping => write!(f, "the learner stopped; the run can be resumed"),
+            Exit::Interrupted => write!(f, "stopped by a signal; unfinished episodes go back to the learner"),
+            Exit::Refused(r) => {
+                write!(f, "the learner of run {:?} refused this worker: ", r.run_id)?;
+                for (i, reason) in r.reasons.iter().enumerate() {
+                    if i > 0 {
+                        write!(f, "; ")?;
+                    }
+                    write!(f, "{reason}")?;
+                }
+                Ok(())
+            }
+            Exit::Quarantined(why) => write!(f, "the learner stopped leasing to this worker: {why}"),
+            Exit::LearnerGone => write!(f, "the learner's process is gone"),
+            Exit::NoLearner(t) => {
+                write!(f, "no learner welcomed this worker within {} s; is the run id right?", t.as_secs())
+            }
+        }
+    }
+}
+
+/// Why a worker could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServeError {
+    /// The task is unknown.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// Shared memory failed.
+    #[cfg(feature = "shm")]
+    #[error(transparent)]
+    Shm(#[from] ShmError),
+    /// The link to the learner failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// A setting is unusable.
+    #[error("{0}")]
+    Options(String),
+    /// A thread could not be started.
+    #[error("cannot start a thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// How often the worker looks at the stop flag and the learner's health.
+const TICK: Duration = Duration::from_millis(100);
+/// How often a worker that has not been welcomed repeats its hello.
+const HELLO_EVERY: Duration = Duration::from_secs(1);
+/// The same while no learner reads the run's inbox.
+const HELLO_UNHEARD_EVERY: Duration = Duration::from_millis(50);
+/// How often a welcomed worker checks that the learner's node lives.
+const LIVENESS_EVERY: Duration = Duration::from_millis(250);
+/// How often a welcomed worker sends a heartbeat.
+const HEARTBEAT_EVERY: Duration = Duration::from_secs(2);
+
+/// Snapshots the learner published, by id, for leases that name them.
+type Published = Arc<RwLock<HashMap<PolicyId, PolicySnapshot>>>;
+
+struct Job {
+    worker: WorkerId,
+    /// The welcoming learner's token.
+    token: u64,
+    lease: Arc<Lease>,
+    range: Range<usize>,
+}
+
+/// A worker session before it has a link: checked options, one
+/// environment per thread and the hello it introduces itself with.
+pub struct Session {
+    options: Options,
+    envs: Vec<Box<dyn Env>>,
+    hello: Hello,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session").field("options", &self.options).field("hello", &self.hello).finish()
+    }
+}
+
+impl Session {
+    /// Checks `options` and builds the task's environments.
+    ///
+    /// # Errors
+    /// [`ServeError::Options`] for zero threads or episodes per thread,
+    /// [`ServeError::Env`] for an unknown task.
+    pub fn new(options: &Options) -> Result<Self, ServeError> {
+        if options.threads == 0 || options.episodes_per_thread == 0 {
+            return Err(ServeError::Options("threads and episodes per thread must be at least 1".into()));
+        }
+        let envs = (0..options.threads)
+            .map(|_| make_env(&options.task_id).map(|env| with_cost(env, options.cost)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let hello = hello(envs[0].as_ref(), &options.name, options.capacity(), false);
+        Ok(Self { options: options.clone(), envs, hello })
+    }
+
+    /// Runs the session over `link` until it ends (see the module docs);
+    /// `stop` ends it from outside.
+    ///
+    /// # Errors
+    /// [`ServeError`] if the link fails or a thread cannot be started.
+    pub fn run<L: WorkerLink>(self, link: L, stop: &AtomicBool) -> Result<Exit, ServeError> {
+        let Session { options, envs, hello } = self;
+        let options = &options;
+        let mut link = link;
+        let outbox = link.sender();
+        let capacity = options.capacity();
+        let published: Published = Arc::default();
+        let outstanding = Arc::new(AtomicU32::new(0));
+        let unheard_request = Arc::new(AtomicBool::new(false));
+        let (jobs, job_rx) = mpsc::channel::<Job>();
+        let job_rx = Arc::new(Mutex::new(job_rx));
+        let (failed_tx, failed) = mpsc::channel::<LinkError>();
+        for (i, env) in envs.into_iter().enumerate() {
+            let ctx = Runner {
+                runner: EpisodeRunner::new(env),
+                jobs: Arc::clone(&job_rx),
+                outbox: outbox.clone(),
+                published: Arc::clone(&published),
+                outstanding: Arc::clone(&outstanding),
+                unheard_request: Arc::clone(&unheard_request),
+                capacity,
+                failed: failed_tx.clone(),
+            };
+            thread::Builder::new()
+                .name(format!("episodes-{i}"))
+                .spawn(move || ctx.serve())
+                .map_err(ServeError::Thread)?;
+        }
+
+        let started = Instant::now();
+        let mut worker: Option<WorkerId> = None;
+        let mut token = 0u64;
+        let mut last_hello: Option<Instant> = None;
+        let mut hello_delivered = false;
+        let mut last_liveness = Instant::now();
+        let mut last_heartbeat = Instant::now();
+        let mut heartbeats = 0u64;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                if let Some(id) = worker {
+                    let _ =
+                        send(&outbox, &Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }));
+                    log_line(options, &format!("worker {} leaves", id.0));
+                }
+                return Ok(Exit::Interrupted);
+            }
+            if let Ok(e) = failed.try_recv() {
+                return Err(e.into());
+            }
+            let now = Instant::now();
+            match worker {
+                None => {
+                    if let Some(limit) = options.join_timeout
+                        && now.duration_since(started) >= limit
+                    {
+                        return Ok(Exit::NoLearner(limit));
+                    }
+                    // A hello sent before the learner reads the run's inbox
+                    // reaches nobody: repeat it often until one is delivered, and
+                    // once a second after that until the learner answers.
+                    let every = if hello_delivered { HELLO_EVERY } else { HELLO_UNHEARD_EVERY };
+                    if last_hello.is_none_or(|t| now.duration_since(t) >= every) {
+                        hello_delivered = send(&outbox, &Message::Hello(hello.clone()))?.delivered();
+                        last_hello = Some(now);
+                    }
+                }
+                Some(id) => {
+                    if now.duration_since(last_liveness) >= LIVENESS_EVERY {
+                        last_liveness = now;
+                        if !link.learner_alive()? {
+                            return Ok(Exit::LearnerGone);
+                        }
+                    }
+                    if now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
+                        last_heartbeat = now;
+                        heartbeats += 1;
+                        let beat = Heartbeat { worker_id: id, sequence: heartbeats, learner_token: token };
+                        send(&outbox, &Message::Heartbeat(beat))?;
+                        // A work request the learner's full buffer dropped: ask
+                        // again, or the learner never learns of the free room.
+                        if unheard_request.swap(false, Ordering::Relaxed) {
+                            let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                            if !send(&outbox, &work_request(id, token, free))?.delivered() {
+                                unheard_request.store(true, Ordering::Relaxed);
+                            }
+                        }
+                    }
+                }
+            }
+
+            let mut inbound = Vec::new();
+            let tick = if worker.is_none() && !hello_delivered { HELLO_UNHEARD_EVERY } else { TICK };
+            link.recv(tick, &mut |frame| {
+                if let Ok(msg) = codec::decode_datagram(frame) {
+                    inbound.push(msg);
+                }
+            })?;
+            for msg in inbound {
+                match msg {
+                    Message::Welcome(w) if worker.is_none() && w.run_id == options.run_id => {
+                        worker = Some(w.worker_id);
+                        token = w.learner_token;
+                        last_liveness = Instant::now();
+                        log_line(
+                            options,
+                            &format!(
+                                "joined run {} as worker {} ({} × {} episodes at once)",
+                                w.run_id, w.worker_id.0, options.threads, options.episodes_per_thread
+                            ),
+                        );
+                        let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                        send(&outbox, &work_request(w.worker_id, token, free))?;
+                    }
+                    Message::Refusal(r) if worker.is_none() => return Ok(Exit::Refused(r)),
+                    Message::Lease(lease) => {
+                        let Some(id) = worker else { continue };
+                        let lease = Arc::new(lease);
+                        let n = lease.episodes.len();
+                        outstanding.fetch_add(n as u32, Ordering::Relaxed);
+                        for range in split_evenly(n, options.threads) {
+                            let job = Job { worker: id, token, lease: Arc::clone(&lease), range };
+                            if jobs.send(job).is_err() {
+                                return Err(ServeError::Options("the episode threads stopped".into()));
+                            }
+                        }
+                    }
+                    Message::PolicyUpdate(update) => {
+                        let mut map = published.write().unwrap_or_else(std::sync::PoisonError::into_inner);
+                        // Keep the newest update of each trial only.
+                        map.retain(|k, _| k.trial != update.trial || k.iteration >= update.iteration);
+                        for (index, snapshot) in update.snapshots.into_iter().enumerate() {
+                            let id = PolicyId {
+                                trial: update.trial,
+                                iteration: update.iteration,
+                                index: index as u32,
+                            };
+                            map.insert(id, snapshot);
+                        }
+                    }
+                    Message::Shutdown(s) => {
+                        return Ok(match s.reason {
+                            ShutdownReason::RunFinished => Exit::RunFinished,
+                            ShutdownReason::Quarantined(why) => Exit::Quarantined(why),
+                            ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {
+                                Exit::LearnerStopping
+                            }
+                        });
+                    }
+                    // Messages a learner does not send, or repeats of the
+                    // session's first answer.
+                    Message::Welcome(_)
+                    | Message::Refusal(_)
+                    | Message::Hello(_)
+                    | Message::WorkRequest(_)
+                    | Message::Results(_)
+                    | Message::Heartbeat(_) => {}
+                }
+            }
+        }
+    }
+}
+
+fn work_request(worker: WorkerId, learner_token: u64, free: u32) -> Message {
+    Message::WorkRequest(WorkRequest { worker_id: worker, max_episodes: free, learner_token })
+}
+
+/// Sends `msg`; says whether the learner got it.
+fn send(outbox: &impl FrameSender, msg: &Message) -> Result<Delivery, LinkError> {
+    match codec::try_encode(msg) {
+        Ok(frame) => outbox.send(&frame),
+        // Only an absurdly large results message could fail; its episodes
+        // come back to the learner's queue when the lease expires.
+        Err(_) => Ok(Delivery::Dropped),
+    }
+}
+
+fn log_line(options: &Options, line: &str) {
+    if options.log {
+        // A closed or full stderr loses the line, nothing else.
+        let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
+    }
+}
+
+/// One episode thread. It sends its results itself, with a clone of the
+/// link's sender: the session thread waits in the link's receive, so results
+/// handed to it would wait up to a tick.
+struct Runner<S> {
+    runner: EpisodeRunner,
+    jobs: Arc<Mutex<mpsc::Receiver<Job>>>,
+    outbox: S,
+    published: Published,
+    outstanding: Arc<AtomicU32>,
+    /// Set when a work request was not delivered.
+    unheard_request: Arc<AtomicBool>,
+    capacity: u32,
+    failed: mpsc::Sender<LinkError>,
+}
+
+impl<S: FrameSender> Runner<S> {
+    fn serve(mut self) {
+        loop {
+            let job = {
+                let rx = self.jobs.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                rx.recv()
+            };
+            let Ok(job) = job else { return };
+            let published = Arc::clone(&self.published);
+            let lookup = move |id: &PolicyId| {
+                published.read().unwrap_or_else(std::sync::PoisonError::into_inner).get(id).cloned()
+            };
+            let results = self.runner.run_lease_part(&job.lease, job.range, &lookup);
+            let n = results.len() as u32;
+            let msg = Message::Results(Results {
+                worker_id: job.worker,
+                lease_id: job.lease.lease_id,
+                learner_token: job.token,
+                results,
+            });
+            let left = self.outstanding.fetch_sub(n, Ordering::Relaxed).saturating_sub(n);
+            // Results the learner does not take within the send patience are
+            // lost; their lease comes back to its queue at the deadline.
+            let sent = send(&self.outbox, &msg).and_then(|_| {
+                send(&self.outbox, &work_request(job.worker, job.token, self.capacity.saturating_sub(left)))
+            });
+            match sent {
+                Ok(Delivery::Dropped) => self.unheard_request.store(true, Ordering::Relaxed),
+                Ok(Delivery::Delivered) => {}
+                Err(e) => {
+                    let _ = self.failed.send(e);
+                    return;
+                }
+            }
+        }
+    }
+}
+
+fn with_cost(env: Box<dyn Env>, cost: EpisodeCost) -> Box<dyn Env> {
+    match cost {
+        EpisodeCost::None => env,
+        cost => Box::new(Costly { inner: env, cost }),
+    }
+}
+
+/// An environment whose episodes cost extra time (see [`EpisodeCost`]).
+#[derive(Debug)]
+struct Costly {
+    inner: Box<dyn Env>,
+    cost: EpisodeCost,
+}
+
+impl Env for Costly {
+    fn task_id(&self) -> &str {
+        self.inner.task_id()
+    }
+
+    fn context_bounds(&self) -> &BoxBounds {
+        self.inner.context_bounds()
+    }
+
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+
+    fn action_bounds(&self) -> Option<&BoxBounds> {
+        self.inner.action_bounds()
+    }
+
+    fn diagnostic_names(&self) -> &'static [&'static str] {
+        self.inner.diagnostic_names()
+    }
+
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        self.inner.initial_exploration()
+    }
+
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        match self.cost {
+            EpisodeCost::None => {}
+            EpisodeCost::Spin(d) => {
+                let start = Instant::now();
+                while start.elapsed() < d {
+                    std::hint::spin_loop();
+                }
+            }
+            EpisodeCost::Sleep(d) => thread::sleep(d),
+        }
+        self.inner.rollout(context, action)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_costly_env_gives_the_same_outcomes_and_takes_its_time() {
+        let plain = make_env("reaching").unwrap();
+        let costly = with_cost(make_env("reaching").unwrap(), EpisodeCost::Spin(Duration::from_millis(2)));
+        let (c, a) = ([1.0, 0.5], [0.01; 25]);
+        let start = Instant::now();
+        let got = costly.rollout(&c, &a).unwrap();
+        assert!(start.elapsed() >= Duration::from_millis(2));
+        let want = plain.rollout(&c, &a).unwrap();
+        assert_eq!(got.reward.to_bits(), want.reward.to_bits());
+        assert_eq!(costly.task_id(), "reaching");
+        assert_eq!(costly.context_dim(), plain.context_dim());
+        assert_eq!(costly.diagnostic_names(), plain.diagnostic_names());
+    }
+
+    #[test]
+    fn exits_say_what_happened_and_map_to_codes() {
+        use curio_proto::RefusalReason;
+        let refusal = Exit::Refused(Refusal {
+            run_id: "r".into(),
+            reasons: vec![RefusalReason::TaskId { expected: "reaching".into(), actual: "toy".into() }],
+        });
+        assert_eq!(refusal.code(), 3);
+        let text = refusal.to_string();
+        assert!(
+            text.contains("refused") && text.contains("\"reaching\"") && text.contains("\"toy\""),
+            "{text}"
+        );
+        assert_eq!(Exit::RunFinished.code(), 0);
+        assert_eq!(Exit::LearnerGone.code(), 1);
+        assert_eq!(Exit::Quarantined("bad".into()).code(), 4);
+    }
+
+    /// A learner simulated inside a link: it welcomes the worker, leases it
+    /// four episodes in two leases, and ends the run once both results came
+    /// back, through the threads' own senders.
+    struct MemoryLink {
+        to_worker: std::collections::VecDeque<Message>,
+        from_worker: Arc<Mutex<Vec<Message>>>,
+        stage: u32,
+    }
+
+    #[derive(Clone)]
+    struct MemorySender(Arc<Mutex<Vec<Message>>>);
+
+    impl FrameSender for MemorySender {
+        fn send(&self, frame: &[u8]) -> Result<Delivery, LinkError> {
+            self.0.lock().unwrap().push(codec::decode_datagram(frame).unwrap());
+            Ok(Delivery::Delivered)
+        }
+    }
+
+    fn lease(id: u64) -> Lease {
+        use curio_proto::{ActionMode, GaussianSnapshot, LeaseId, LeasePolicy, LeasedEpisode};
+        Lease {
+            lease_id: LeaseId(id),
+            run_id: "memory".into(),
+            seed: 3,
+            trial: 0,
+            iteration: 0,
+            policies: vec![LeasePolicy::Inline(PolicySnapshot::Gaussian(GaussianSnapshot {
+                mean: vec![0.1, -0.2, 0.3],
+                chol: vec![0.4, 0.0, 0.0, 0.1, 0.3, 0.0, 0.0, 0.0, 0.2],
+            }))],
+            episodes: (0..2)
+                .map(|k| LeasedEpisode {
+                    episode: 2 * id + k,
+                    context: vec![0.1 * k as f64, 0.2],
+                    policy: 0,
+                    mode: ActionMode::Sample,
+                })
+                .collect(),
+            deadline_ms: 60_000,
+        }
+    }
+
+    impl WorkerLink for MemoryLink {
+        type Sender = MemorySender;
+
+        fn recv(&mut self, _: Duration, on_frame: &mut dyn FnMut(&[u8])) -> Result<usize, LinkError> {
+            let results = {
+                let sent = self.from_worker.lock().unwrap();
+                sent.iter().filter(|m| matches!(m, Message::Results(_))).count()
+            };
+            let hellos = self.from_worker.lock().unwrap().iter().any(|m| matches!(m, Message::Hello(_)));
+            if self.stage == 0 && hellos {
+                self.stage = 1;
+                self.to_worker.push_back(Message::Welcome(curio_proto::Welcome {
+                    run_id: "memory".into(),
+                    worker_id: WorkerId(5),
+                    accepted_capacity: 4,
+                    learner_token: 99,
+                }));
+                self.to_worker.push_back(Message::Lease(lease(0)));
+                self.to_worker.push_back(Message::Lease(lease(1)));
+            } else if self.stage == 1 && results >= 2 {
+                self.stage = 2;
+                self.to_worker.push_back(Message::Shutdown(Shutdown { reason: ShutdownReason::RunFinished }));
+            } else if self.to_worker.is_empty() {
+                thread::sleep(Duration::from_millis(1));
+            }
+            let n = self.to_worker.len();
+            for msg in self.to_worker.drain(..) {
+                on_frame(&codec::encode(&msg));
+            }
+            Ok(n)
+        }
+
+        fn sender(&self) -> MemorySender {
+            MemorySender(Arc::clone(&self.from_worker))
+        }
+
+        fn learner_alive(&mut self) -> Result<bool, LinkError> {
+            Ok(true)
+        }
+    }
+
+    #[test]
+    fn a_session_runs_over_any_link_and_its_threads_send_their_results() {
+        let from_worker = Arc::new(Mutex::new(Vec::new()));
+        let link =
+            MemoryLink { to_worker: Default::default(), from_worker: Arc::clone(&from_worker), stage: 0 };
+        let mut options = Options::new("memory", "toy");
+        options.threads = 2;
+        options.episodes_per_thread = 2;
+        options.join_timeout = Some(Duration::from_secs(30));
+        options.log = false;
+        let stop = AtomicBool::new(false);
+        let exit = Session::new(&options).unwrap().run(link, &stop).unwrap();
+        assert_eq!(exit, Exit::RunFinished);
+        let sent = from_worker.lock().unwrap();
+        let mut episodes: Vec<u64> = sent
+            .iter()
+            .filter_map(|m| match m {
+                Message::Results(r) => {
+                    assert_eq!((r.worker_id, r.learner_token), (WorkerId(5), 99));
+                    Some(r.results.iter().map(|e| e.episode).collect::<Vec<_>>())
+                }
+                _ => None,
+            })
+            .flatten()
+            .collect();
+        episodes.sort_unstable();
+        assert_eq!(episodes, [0, 1, 2, 3], "every leased episode came back once");
+        let mut want = EpisodeRunner::new(make_env("toy").unwrap());
+        let direct: Vec<_> =
+            [lease(0), lease(1)].iter().flat_map(|l| want.run_lease_part(l, 0..2, &|_| None)).collect();
+        let mut got: Vec<_> = sent
+            .iter()
+            .filter_map(|m| if let Message::Results(r) = m { Some(r.results.clone()) } else { None })
+            .flatten()
+            .collect();
+        got.sort_by_key(|r| r.episode);
+        assert_eq!(got, direct, "the same results as one runner gives");
+    }
+}
