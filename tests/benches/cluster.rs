@@ -50,7 +50,8 @@ fn shm(tag: &str, workers: usize, extra: &[&str], lease: u32) -> ShmDispatch {
     settings.command = Some(WorkerCommand { program: WORKER.into(), args: Vec::new() });
     settings.worker_args = extra.iter().map(OsString::from).collect();
     settings.lease.max_episodes_per_lease = lease;
-    let mut dispatch = ShmDispatch::open(settings).expect("shm dispatch");
+    let mut dispatch =
+        ShmDispatch::open(settings, &curio_worker::task_spec("toy").unwrap()).expect("shm dispatch");
     // The first round waits for the workers to join.
     dispatch.run(toy_batch(64)).expect("warm-up round");
     dispatch

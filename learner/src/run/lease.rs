@@ -111,7 +111,7 @@ use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MA
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
 use curio_proto::{
     EpisodeBatch, EpisodeFailure, EpisodeResult, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Refusal,
-    RefusalReason, Results, Welcome, WorkerId,
+    RefusalReason, Results, TaskSpec, Welcome, WorkerId,
 };
 use curio_worker::Env;
 
@@ -200,6 +200,18 @@ pub struct TaskShape {
     pub context_dim: u32,
     /// Action dimension.
     pub action_dim: u32,
+}
+
+impl From<&TaskSpec> for TaskShape {
+    /// The shape of a task described as data: what a transport checks
+    /// workers against without running, or linking, the task.
+    fn from(spec: &TaskSpec) -> Self {
+        Self {
+            task_id: spec.task_id.clone(),
+            context_dim: spec.context_dim() as u32,
+            action_dim: spec.action_dim,
+        }
+    }
 }
 
 impl TaskShape {

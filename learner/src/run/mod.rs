@@ -268,14 +268,14 @@ struct Run<'a> {
 }
 
 /// The dispatcher `options` ask for.
-fn open_dispatch(task_id: &str, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+fn open_dispatch(task: &curio_proto::TaskSpec, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
     Ok(match &options.transport {
-        Transport::InProcess => Box::new(InProcess::new(task_id, options.threads)?),
+        Transport::InProcess => Box::new(InProcess::new(&task.task_id, options.threads)?),
         #[cfg(feature = "shm")]
         Transport::Shm(settings) => {
             let mut settings = settings.clone();
-            settings.task_id = task_id.to_owned();
-            Box::new(shm::ShmDispatch::open(settings)?)
+            settings.task_id.clone_from(&task.task_id);
+            Box::new(shm::ShmDispatch::open(settings, task)?)
         }
     })
 }
@@ -294,7 +294,7 @@ pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<S
     exp.check_resources(options.threads, &Machine::this())?;
     // Before any worker is started for it.
     let lock = rundir::claim_fresh(dir, options.overwrite)?;
-    let mut dispatch = open_dispatch(&file.task.id, &options)?;
+    let mut dispatch = open_dispatch(&exp.task, &options)?;
     start_locked(exp, dir, options, dispatch.as_mut(), lock)
 }
 
@@ -402,7 +402,7 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         ck.config = file.to_toml();
         checkpoint::write(dir, &ck)?;
     }
-    let mut dispatch = open_dispatch(&file.task.id, &options)?;
+    let mut dispatch = open_dispatch(&exp.task, &options)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),

@@ -43,8 +43,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use curio_proto::shm::{RunId, ShmError, ShmLearnerLink};
-use curio_proto::{EpisodeBatch, EpisodeResult};
-use curio_worker::make_env;
+use curio_proto::{EpisodeBatch, EpisodeResult, TaskSpec};
 
 use super::dispatch::{Dispatch, DispatchError};
 use super::lease::{LeaseSettings, TaskShape};
@@ -164,15 +163,22 @@ fn claim_run_id(run: &RunId) -> Result<std::fs::File, DispatchError> {
 
 impl ShmDispatch {
     /// Opens the run's services and starts `settings.workers` worker
-    /// processes.
+    /// processes for `task`, the experiment's task as data: workers are
+    /// checked against its shape, and the learner never runs the task.
     ///
     /// # Errors
-    /// [`DispatchError::Start`] for an unknown task, a bad run id, a run id
+    /// [`DispatchError::Start`] for settings of another task, a bad run id, a run id
     /// another live learner uses, or a worker that cannot be started;
     /// [`DispatchError::Transport`] if shared memory fails.
-    pub fn open(settings: ShmSettings) -> Result<Self, DispatchError> {
+    pub fn open(settings: ShmSettings, task: &TaskSpec) -> Result<Self, DispatchError> {
         let run = RunId::new(&settings.run_id).map_err(|e| DispatchError::Start(e.to_string()))?;
-        let env = make_env(&settings.task_id).map_err(|e| DispatchError::Start(e.to_string()))?;
+        if settings.task_id != task.task_id {
+            return Err(DispatchError::Start(format!(
+                "the shm settings name task {:?} but the experiment describes task {:?}; pass the \
+                 experiment's task",
+                settings.task_id, task.task_id
+            )));
+        }
         let mut lease = settings.lease.clone();
         lease.run_id = settings.run_id.clone();
         // Node names are not unique in iceoryx2, and looking for a live
@@ -181,7 +187,7 @@ impl ShmDispatch {
         let link = ShmLearnerLink::open(&run).map_err(shm)?;
         let hint =
             format!("start one with `curio-worker --shm --run {} --task {}`", run.as_str(), settings.task_id);
-        let mut driver = PoolDispatch::new(link, TaskShape::of(env.as_ref()), lease, hint)?;
+        let mut driver = PoolDispatch::new(link, TaskShape::from(task), lease, hint)?;
         if settings.workers > 0 {
             let command = match &settings.command {
                 Some(c) => c.clone(),
@@ -238,5 +244,25 @@ impl Drop for ShmDispatch {
     fn drop(&mut self) {
         // Stop the workers before the run id is given up.
         self.driver.finish(false);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_task_described_as_data_needs_no_simulator_in_the_learner() {
+        let mut spec = curio_worker::task_spec("toy").unwrap();
+        spec.task_id = "remote-sim".into();
+        assert!(curio_worker::make_env("remote-sim").is_err(), "not a built-in task");
+        let run_id = format!("test-spec-{}", std::process::id());
+        let dispatch = ShmDispatch::open(ShmSettings::new(&run_id, "remote-sim"), &spec).unwrap();
+        assert_eq!(dispatch.driver.shape(), &TaskShape::from(&spec));
+        assert_eq!(dispatch.driver.shape().action_dim, 3);
+        drop(dispatch);
+
+        let e = ShmDispatch::open(ShmSettings::new(&run_id, "toy"), &spec).unwrap_err();
+        assert!(e.to_string().contains("pass the experiment's task"), "{e}");
     }
 }

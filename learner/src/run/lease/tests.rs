@@ -624,3 +624,11 @@ fn results_with_another_learner_s_token_are_stale_and_change_nothing() {
     assert_eq!(pool.results(w, &msg(w, &lease, correct(&reference, &lease)), 12).accepted, 2);
     assert_eq!(pool.into_results().unwrap(), reference);
 }
+
+#[test]
+fn a_task_spec_gives_the_shape_its_simulator_has() {
+    for id in ["toy", "reaching", "reaching-1d", "table-tennis"] {
+        let spec = curio_worker::task_spec(id).unwrap();
+        assert_eq!(TaskShape::from(&spec), TaskShape::of(make_env(id).unwrap().as_ref()), "{id}");
+    }
+}
