@@ -1,7 +1,9 @@
 //! The learner's lease pool: which worker runs which episode of a round.
 //!
-//! A remote transport's [`Dispatch`](super::Dispatch) receives messages from
-//! workers, calls the pool, and sends back what the pool returns. The pool
+//! The pool driver of remote transports
+//! ([`PoolDispatch`](super::pool::PoolDispatch)) receives messages from
+//! workers over a link, calls the pool, and sends back what the pool
+//! returns. The pool
 //! itself is a synchronous state machine: no I/O, no threads and no clock
 //! (the caller passes `now_ms`, any monotonic milliseconds), so that tests
 //! drive every interleaving.
