@@ -1,0 +1,314 @@
+//! The bandwidth by cross-validation
+//! ([`BandwidthRule::CrossValidated`](super::BandwidthRule::CrossValidated)): the
+//! bandwidths are `h_j = c · h_S,j`, a multiple of the weighted Silverman rule
+//! `h_S,j = σ_j (4 / ((d + 2) n_eff))^{1/(d+4)}` with `σ_j` the weighted
+//! standard deviation of dimension `j` (floored at `1e-9 · max(1, |mean_j|)`)
+//! and `n_eff = 1 / Σ w_i²` the effective sample size. The points are dealt
+//! into `k` folds (default 5) by a permutation drawn from the passed stream;
+//! the score of `c` is the weighted held-out log-likelihood
+//!
+//! ```text
+//! Σ_f Σ_{i∈f} w_i log p_{−f}(s_i),
+//! ```
+//!
+//! with `p_{−f}` the KDE of the points outside fold `f` (weights
+//! renormalised), skipping a fold whose complement has zero weight. `c` is
+//! searched on the grid `2^k`, `k = −6..=2` (1/64 to 4; the low end matters because
+//! Silverman's rule over-smooths clustered contexts, which is what ActiveREPS
+//! weights produce), and the best grid point is refined by 8 golden-section
+//! steps on `log c` between its neighbours (a final bracket of 2 % of a
+//! factor 4, 19 evaluations in all).
+
+use curio_proto::Stream;
+use faer::MatRef;
+
+use super::{KdeError, ln};
+use crate::core::linalg::log_sum_exp;
+use crate::core::policy::LOG_TAU;
+
+/// What the cross-validation found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct KdeCv {
+    /// The weighted Silverman bandwidths `h_S`.
+    pub silverman: Vec<f64>,
+    /// The chosen multiplier `c` (`h = c · h_S`).
+    pub multiplier: f64,
+    /// Weighted held-out log-likelihood at `c`.
+    pub score: f64,
+    /// Candidates evaluated.
+    pub candidates: usize,
+}
+
+/// Weighted mean and standard deviation of every column.
+fn weighted_moments(points: MatRef<'_, f64>, w: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    (0..points.ncols())
+        .map(|j| {
+            let m: f64 = (0..points.nrows()).map(|i| w[i] * points[(i, j)]).sum();
+            let v: f64 = (0..points.nrows()).map(|i| w[i] * (points[(i, j)] - m).powi(2)).sum();
+            (m, v.sqrt())
+        })
+        .unzip()
+}
+
+/// The weighted Silverman bandwidths (module docs).
+#[must_use]
+pub fn silverman_bandwidth(points: MatRef<'_, f64>, weights: &[f64]) -> Vec<f64> {
+    let total: f64 = weights.iter().sum();
+    let w: Vec<f64> = weights.iter().map(|x| x / total).collect();
+    let d = points.ncols() as f64;
+    let n_eff = 1.0 / w.iter().map(|x| x * x).sum::<f64>();
+    let factor = libm::pow(4.0 / ((d + 2.0) * n_eff), 1.0 / (d + 4.0));
+    let (mean, sd) = weighted_moments(points, &w);
+    sd.iter().zip(&mean).map(|(s, m)| s.max(1e-9 * m.abs().max(1.0)) * factor).collect()
+}
+
+/// The cross-validation problem with the points reordered so that every
+/// fold is a contiguous block: `fold_start[f]..fold_start[f + 1]`.
+struct CvProblem {
+    n: usize,
+    fold_start: Vec<usize>,
+    /// Weights in the fold order.
+    w: Vec<f64>,
+    /// `log w_k` (−∞ for 0) in the fold order.
+    log_w: Vec<f64>,
+    max_log_w: f64,
+    /// Squared Silverman-scaled distances, `n × n` row-major, fold order.
+    dist: Vec<f64>,
+    /// Per point, the smallest distance to a point outside its fold.
+    nearest: Vec<f64>,
+    /// `log W_{−f}` per fold, `None` when the complement has no weight.
+    log_train: Vec<Option<f64>>,
+    log_norm_silverman: f64,
+    dim: f64,
+}
+
+impl CvProblem {
+    /// `log Σ_{k ∉ f} w_k exp(−½ D_ik / c²)` for point `i` of fold `f`.
+    ///
+    /// One pass with the shift `max log w − ½ min_k D_ik / c²`, an upper
+    /// bound of every term; only if that sum underflows (the nearest points
+    /// have tiny weights) is the exact log-sum-exp taken.
+    fn log_mixture(&self, i: usize, f: usize, inv_c2: f64, scratch: &mut Vec<f64>) -> f64 {
+        let row = &self.dist[i * self.n..(i + 1) * self.n];
+        let (lo, hi) = (self.fold_start[f], self.fold_start[f + 1]);
+        let shift_d = self.nearest[i];
+        let mut sum = 0.0;
+        for k in (0..lo).chain(hi..self.n) {
+            sum += libm::exp(self.log_w[k] - self.max_log_w - 0.5 * (row[k] - shift_d) * inv_c2);
+        }
+        if sum > 1e-280 {
+            return libm::log(sum) + self.max_log_w - 0.5 * shift_d * inv_c2;
+        }
+        scratch.clear();
+        scratch.extend((0..lo).chain(hi..self.n).map(|k| self.log_w[k] - 0.5 * row[k] * inv_c2));
+        log_sum_exp(scratch)
+    }
+
+    fn score(&self, log_c: f64) -> f64 {
+        let inv_c2 = libm::exp(-2.0 * log_c);
+        let mut scratch = Vec::new();
+        let mut total = 0.0;
+        let mut held = 0.0;
+        for f in 0..self.fold_start.len() - 1 {
+            let Some(log_train) = self.log_train[f] else { continue };
+            for i in self.fold_start[f]..self.fold_start[f + 1] {
+                if self.w[i] > 0.0 {
+                    total += self.w[i] * (self.log_mixture(i, f, inv_c2, &mut scratch) - log_train);
+                    held += self.w[i];
+                }
+            }
+        }
+        total - held * (self.dim * log_c + self.log_norm_silverman)
+    }
+}
+
+/// The fold of every point: a Fisher–Yates permutation drawn from the
+/// stream deals position `p` to fold `p mod k`.
+fn fold_assignment(n: usize, folds: usize, stream: &mut Stream) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    for p in (1..n).rev() {
+        let q = stream.below(p as u64 + 1) as usize;
+        order.swap(p, q);
+    }
+    let mut fold = vec![0; n];
+    for (p, &i) in order.iter().enumerate() {
+        fold[i] = p % folds;
+    }
+    fold
+}
+
+pub(super) fn cross_validate(
+    points: MatRef<'_, f64>,
+    w: &[f64],
+    folds: usize,
+    stream: &mut Stream,
+) -> Result<KdeCv, KdeError> {
+    let (n, d) = (points.nrows(), points.ncols());
+    if folds < 2 || n < folds {
+        return Err(KdeError::TooFewForCv { points: n, folds });
+    }
+    let silverman = silverman_bandwidth(points, w);
+    let fold = fold_assignment(n, folds, stream);
+    // The problem stores the points fold by fold.
+    let mut sorted = Vec::with_capacity(n);
+    let mut fold_start = vec![0];
+    for f in 0..folds {
+        sorted.extend((0..n).filter(|&i| fold[i] == f));
+        fold_start.push(sorted.len());
+    }
+    let fold_of = |pos: usize| fold_start.partition_point(|&s| s <= pos) - 1;
+    let mut dist = vec![0.0; n * n];
+    for a in 0..n {
+        for b in 0..a {
+            let (i, k) = (sorted[a], sorted[b]);
+            let q: f64 = (0..d).map(|j| ((points[(i, j)] - points[(k, j)]) / silverman[j]).powi(2)).sum();
+            dist[a * n + b] = q;
+            dist[b * n + a] = q;
+        }
+    }
+    let nearest = (0..n)
+        .map(|a| {
+            let f = fold_of(a);
+            let (lo, hi) = (fold_start[f], fold_start[f + 1]);
+            (0..lo).chain(hi..n).map(|b| dist[a * n + b]).fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    let ws: Vec<f64> = sorted.iter().map(|&i| w[i]).collect();
+    let log_train = (0..folds)
+        .map(|f| {
+            let t: f64 = (0..fold_start[f]).chain(fold_start[f + 1]..n).map(|k| ws[k]).sum();
+            (t > 0.0).then(|| libm::log(t))
+        })
+        .collect();
+    let log_w: Vec<f64> = ws.iter().map(|x| ln(*x)).collect();
+    let problem = CvProblem {
+        n,
+        max_log_w: log_w.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        fold_start,
+        w: ws,
+        log_w,
+        dist,
+        nearest,
+        log_train,
+        log_norm_silverman: silverman.iter().map(|h| libm::log(*h)).sum::<f64>() + 0.5 * d as f64 * LOG_TAU,
+        dim: d as f64,
+    };
+    let ln2 = std::f64::consts::LN_2;
+    let grid: Vec<f64> = (-6..=2).map(|k| f64::from(k) * ln2).collect();
+    let scores: Vec<f64> = grid.iter().map(|&g| problem.score(g)).collect();
+    let mut candidates = grid.len();
+    let mut best = 0;
+    for (k, s) in scores.iter().enumerate() {
+        if *s > scores[best] {
+            best = k;
+        }
+    }
+    // Golden section between the neighbours of the best grid point.
+    let (mut a, mut b) = (grid[best.saturating_sub(1)], grid[(best + 1).min(grid.len() - 1)]);
+    let (mut best_x, mut best_s) = (grid[best], scores[best]);
+    let ratio = 0.5 * (5f64.sqrt() - 1.0);
+    let mut x1 = b - ratio * (b - a);
+    let mut x2 = a + ratio * (b - a);
+    let (mut s1, mut s2) = (problem.score(x1), problem.score(x2));
+    candidates += 2;
+    for _ in 0..GOLDEN_STEPS {
+        if s1 >= s2 {
+            b = x2;
+            x2 = x1;
+            s2 = s1;
+            x1 = b - ratio * (b - a);
+            s1 = problem.score(x1);
+        } else {
+            a = x1;
+            x1 = x2;
+            s1 = s2;
+            x2 = a + ratio * (b - a);
+            s2 = problem.score(x2);
+        }
+        candidates += 1;
+    }
+    for (x, s) in [(x1, s1), (x2, s2)] {
+        if s > best_s {
+            best_x = x;
+            best_s = s;
+        }
+    }
+    Ok(KdeCv { silverman, multiplier: libm::exp(best_x), score: best_s, candidates })
+}
+
+/// Golden-section steps of the bandwidth refinement.
+const GOLDEN_STEPS: usize = 8;
+
+#[cfg(test)]
+mod tests {
+    use faer::Mat;
+
+    use super::super::tests::stream;
+    use super::super::{BandwidthRule, Kde};
+    use super::*;
+
+    /// For N(0, 1) samples Silverman's rule is close to optimal, so the
+    /// cross-validated bandwidth lands within a factor of 2 of it.
+    #[test]
+    fn cv_bandwidth_is_near_silverman_for_normal_data() {
+        let mut s = stream(2);
+        let pts = Mat::from_fn(400, 1, |_, _| s.standard_normal());
+        let w = vec![1.0; 400];
+        let fit = Kde::fit(pts.as_ref(), &w, &BandwidthRule::cross_validated(), &mut stream(3)).unwrap();
+        let cv = fit.cv.unwrap();
+        let h = fit.kde.bandwidth()[0];
+        let silverman =
+            1.06 * pts.col(0).iter().map(|x| x * x).sum::<f64>().sqrt() / 20.0 * 400f64.powf(-0.2);
+        assert!((cv.silverman[0] / silverman - 1.0).abs() < 0.02, "{} vs {silverman}", cv.silverman[0]);
+        assert!(h > 0.5 * silverman && h < 2.0 * silverman, "h = {h}, Silverman {silverman}");
+        assert_eq!(cv.candidates, 9 + 2 + GOLDEN_STEPS);
+        // Same stream → same folds → same bandwidth.
+        let again = Kde::fit(pts.as_ref(), &w, &BandwidthRule::cross_validated(), &mut stream(3)).unwrap();
+        assert_eq!(again.kde.bandwidth(), fit.kde.bandwidth());
+    }
+
+    /// The score the search maximises is the weighted held-out
+    /// log-likelihood, here recomputed fold by fold through `Kde::new` and
+    /// `log_density` on the same folds.
+    #[test]
+    fn cv_score_is_the_held_out_log_likelihood() {
+        let mut s = stream(9);
+        let pts =
+            Mat::from_fn(60, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.standard_normal() });
+        let w: Vec<f64> = (0..60).map(|i| if i % 7 == 0 { 0.0 } else { s.uniform() }).collect();
+        let total: f64 = w.iter().sum();
+        let fit =
+            Kde::fit(pts.as_ref(), &w, &BandwidthRule::CrossValidated { folds: 4 }, &mut stream(10)).unwrap();
+        let cv = fit.cv.unwrap();
+        let fold = fold_assignment(60, 4, &mut stream(10));
+        let mut naive = 0.0;
+        for f in 0..4 {
+            let train: Vec<usize> = (0..60).filter(|&i| fold[i] != f).collect();
+            let tp = Mat::from_fn(train.len(), 2, |r, j| pts[(train[r], j)]);
+            let tw: Vec<f64> = train.iter().map(|&i| w[i]).collect();
+            let kde = Kde::new(tp.as_ref(), &tw, fit.kde.bandwidth()).unwrap();
+            for i in (0..60).filter(|&i| fold[i] == f && w[i] > 0.0) {
+                naive += w[i] / total * kde.log_density(&[pts[(i, 0)], pts[(i, 1)]]).unwrap();
+            }
+        }
+        assert!((naive - cv.score).abs() < 1e-10 * naive.abs(), "{naive} vs {}", cv.score);
+    }
+
+    /// Two well-separated narrow clusters: Silverman's rule over-smooths
+    /// (it sees one wide blob) and CV picks a much smaller bandwidth.
+    #[test]
+    fn cv_bandwidth_shrinks_for_clustered_data() {
+        let mut s = stream(4);
+        let pts =
+            Mat::from_fn(200, 1, |i, _| if i % 2 == 0 { -5.0 } else { 5.0 } + 0.1 * s.standard_normal());
+        let w: Vec<f64> = (0..200).map(|_| 0.5 + s.uniform()).collect();
+        let fit =
+            Kde::fit(pts.as_ref(), &w, &BandwidthRule::CrossValidated { folds: 5 }, &mut stream(5)).unwrap();
+        let cv = fit.cv.unwrap();
+        assert!(cv.multiplier < 0.1, "multiplier {}", cv.multiplier);
+        // Below the within-cluster spread of 0.1 (Silverman's rule within
+        // one cluster of 100 points would give 0.042).
+        let h = fit.kde.bandwidth()[0];
+        assert!(h > 0.02 && h < 0.08, "h = {h}");
+    }
+}
