@@ -298,7 +298,28 @@ impl ExperimentFile {
             .map_err(|e| invalid("task.id", format!("the task's description is unusable: {e}")))?;
         let low = spec.context_box.low().to_vec();
         let high = spec.context_box.high().to_vec();
-        let (ds, da) = (low.len(), spec.action_dim());
+        let da = spec.action_dim();
+        self.check_counts()?;
+        let policy = self.resolve_policy(spec, &low, &high)?;
+        let contexts = self.resolve_contexts(&low, &high)?;
+        let retention = self.resolve_training_set()?;
+        Ok(Experiment {
+            file: self.clone(),
+            task: spec.clone(),
+            context_low: low,
+            context_high: high,
+            action_dim: da,
+            learner: policy.learner,
+            model: policy.model,
+            init_mean: policy.init_mean,
+            init_std: policy.init_std,
+            contexts,
+            retention,
+        })
+    }
+
+    /// The counts (at least 1) and the size limits of every section.
+    fn check_counts(&self) -> Result<(), ConfigError> {
         for (key, value) in
             [("iterations", self.iterations), ("episodes", self.episodes), ("trials", self.trials)]
         {
@@ -318,16 +339,25 @@ impl ExperimentFile {
         at_most("policy.local_em_iterations", self.policy.local_em_iterations, limits::EM_ITERATIONS)?;
         at_most("contexts.region_max_points", self.contexts.region_max_points, limits::REGION_POINTS)?;
         at_most("contexts.window", self.contexts.window, limits::REGION_POINTS)?;
+        Ok(())
+    }
 
-        // [policy]: every key, whichever learner and model read it.
+    /// `[policy]`: every key, whichever learner and model read it.
+    fn resolve_policy(
+        &self,
+        spec: &TaskSpec,
+        low: &[f64],
+        high: &[f64],
+    ) -> Result<ResolvedPolicy, ConfigError> {
+        let da = spec.action_dim();
         let p = &self.policy;
         let epsilon = relative_entropy_bound("policy.epsilon", p.epsilon)?;
-        let features = feature_map("policy.features", &p.features, &low, &high)?;
+        let features = feature_map("policy.features", &p.features, low, high)?;
         let solver = match p.solver {
             SolverKind::Newton => Solver::default(),
             SolverKind::Conic => Solver::Conic(ConicSettings::default()),
         };
-        let mean_features = feature_map("policy.mean_features", &p.mean_features, &low, &high)?;
+        let mean_features = feature_map("policy.mean_features", &p.mean_features, low, high)?;
         let linear = LinearGaussianParams::new(mean_features)
             .ridge(p.ridge)
             .map_err(|e| invalid("policy.ridge", e.to_string()))?
@@ -387,8 +417,14 @@ impl ExperimentFile {
         if init_std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
             return Err(invalid("policy.init_std", "every value must be finite and > 0"));
         }
+        Ok(ResolvedPolicy { learner, model, init_mean, init_std })
+    }
 
-        // [contexts]: every key, whichever sampler reads it.
+    /// `[contexts]`: every key, whichever sampler reads it.
+    fn resolve_contexts(&self, low: &[f64], high: &[f64]) -> Result<ContextSampler, ConfigError> {
+        let ds = low.len();
+        let p = &self.policy;
+        let t = &self.training_set;
         let c = &self.contexts;
         let mut fixed = c.fixed_dims.clone();
         fixed.sort_unstable();
@@ -433,8 +469,7 @@ impl ExperimentFile {
                 "must be at least 2 × contexts.window − 1, so that both halves of a split hold a window",
             ));
         }
-        let t = &self.training_set;
-        let contexts = match c.sampler {
+        Ok(match c.sampler {
             SamplerKind::Uniform => ContextSampler::Uniform,
             SamplerKind::ActiveReps => {
                 if fixed.len() == ds {
@@ -479,9 +514,12 @@ impl ExperimentFile {
             SamplerKind::SaggRiac => {
                 ContextSampler::SaggRiac { region_max_points: c.region_max_points, window: c.window }
             }
-        };
+        })
+    }
 
-        // [training_set]
+    /// `[training_set]`: the bound and the retention rule.
+    fn resolve_training_set(&self) -> Result<Retention, ConfigError> {
+        let t = &self.training_set;
         if t.max_samples < self.episodes as usize {
             return Err(invalid(
                 "training_set.max_samples",
@@ -497,20 +535,16 @@ impl ExperimentFile {
             RetentionKind::Newest => None,
             RetentionKind::LocalActivation => Some((activation_bandwidth, activation_bound)),
         };
-        Ok(Experiment {
-            file: self.clone(),
-            task: spec.clone(),
-            context_low: low,
-            context_high: high,
-            action_dim: da,
-            learner,
-            model,
-            init_mean,
-            init_std,
-            contexts,
-            retention: Retention { max_samples: t.max_samples, local_activation },
-        })
+        Ok(Retention { max_samples: t.max_samples, local_activation })
     }
+}
+
+/// What `[policy]` resolves to.
+struct ResolvedPolicy {
+    learner: PolicyLearner,
+    model: PolicyModel,
+    init_mean: Vec<f64>,
+    init_std: Vec<f64>,
 }
 
 #[cfg(test)]
