@@ -1,12 +1,14 @@
 //! Benchmarks of the REPS dual solvers and the weighted EM fit.
 //!
-//! `cargo bench -p curio-learner --bench reps`
+//! `cargo bench -p curio-learner --bench reps` (add `--features conic` for
+//! the conic solver)
 
 use std::hint::black_box;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use curio_learner::core::features::{FeatureMap, feature_matrix};
 use curio_learner::core::policy::GmmParams;
+#[cfg(feature = "conic")]
 use curio_learner::core::reps::conic::ConicSettings;
 use curio_learner::core::reps::newton::NewtonSettings;
 use curio_learner::core::reps::{DualSolver, RepsProblem};
@@ -46,12 +48,16 @@ fn dual(c: &mut Criterion) {
             b.iter(|| newton.solve(black_box(p)).unwrap())
         });
     }
-    group.sample_size(10);
-    let p = problem(420);
-    let conic = ConicSettings::default();
-    group.bench_with_input(BenchmarkId::new("conic", 420), &p, |b, p| {
-        b.iter(|| conic.solve(black_box(p)).unwrap())
-    });
+    // The conic reference solver, built with `--features conic`.
+    #[cfg(feature = "conic")]
+    {
+        group.sample_size(10);
+        let p = problem(420);
+        let conic = ConicSettings::default();
+        group.bench_with_input(BenchmarkId::new("conic", 420), &p, |b, p| {
+            b.iter(|| conic.solve(black_box(p)).unwrap())
+        });
+    }
     group.finish();
 }
 

@@ -143,7 +143,8 @@ pub struct PolicySection {
     /// dimension (default: the task's).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub init_std: Vec<f64>,
-    /// Dual solver: `newton` (default) or `conic` (clarabel, slower).
+    /// Dual solver: `newton` (default) or `conic` (clarabel, slower; only in
+    /// a build with `--features conic`, refused otherwise).
     #[serde(default = "defaults::solver")]
     pub solver: SolverKind,
 }
@@ -184,7 +185,7 @@ pub enum LocalFitKind {
 pub enum SolverKind {
     /// Damped Newton.
     Newton,
-    /// clarabel exponential-cone program.
+    /// clarabel exponential-cone program (the `conic` feature).
     Conic,
 }
 

@@ -11,6 +11,7 @@ use crate::core::kde::CV_FOLDS;
 use crate::core::local_reps::{LocalFit, LocalModel, LocalReps};
 use crate::core::policy::{GmmParams, LinearGaussianParams};
 use crate::core::reps::Solver;
+#[cfg(feature = "conic")]
 use crate::core::reps::conic::ConicSettings;
 
 /// Why an experiment file cannot be run. Every variant names the key.
@@ -355,7 +356,15 @@ impl ExperimentFile {
         let features = feature_map("policy.features", &p.features, low, high)?;
         let solver = match p.solver {
             SolverKind::Newton => Solver::default(),
+            #[cfg(feature = "conic")]
             SolverKind::Conic => Solver::Conic(ConicSettings::default()),
+            #[cfg(not(feature = "conic"))]
+            SolverKind::Conic => {
+                return Err(invalid(
+                    "policy.solver",
+                    "is \"conic\", but this curio is built without the conic solver; rebuild with `--features conic` or use solver = \"newton\"",
+                ));
+            }
         };
         let mean_features = feature_map("policy.mean_features", &p.mean_features, low, high)?;
         let linear = LinearGaussianParams::new(mean_features)
@@ -703,6 +712,25 @@ mod unused_keys {
     #[test]
     fn the_base_resolves() {
         resolve("", "", "").unwrap();
+    }
+
+    /// Without the `conic` feature the conic solver is refused at resolve
+    /// time, naming the key and the feature.
+    #[cfg(not(feature = "conic"))]
+    #[test]
+    fn the_conic_solver_needs_the_conic_feature() {
+        let e = resolve("solver = \"conic\"", "", "").unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Invalid { key, message } if key == "policy.solver" && message.contains("--features conic")),
+            "{e}"
+        );
+    }
+
+    #[cfg(feature = "conic")]
+    #[test]
+    fn the_conic_solver_resolves_with_the_conic_feature() {
+        let e = resolve("solver = \"conic\"", "", "").unwrap();
+        assert!(matches!(e.learner, PolicyLearner::Reps { solver: Solver::Conic(_), .. }), "{:?}", e.learner);
     }
 
     #[test]

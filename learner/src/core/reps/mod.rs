@@ -13,7 +13,7 @@
 //!
 //! and the solution is `p_i ∝ q_i exp(δ_i / η)` (eq. 3.8). [`RepsDual`]
 //! evaluates `g` with its gradient and Hessian (design §2); [`newton`] solves
-//! it by a damped Newton method and [`conic`] solves the primal as an
+//! it by a damped Newton method and `conic` (the `conic` feature) solves the primal as an
 //! exponential-cone program with clarabel, as an independent reference.
 //!
 //! Both solvers work on a normalised copy of the problem: returns are shifted
@@ -27,6 +27,7 @@
 //! features leave `p = q` as the only feasible distribution, that is the
 //! solution.
 
+#[cfg(feature = "conic")]
 pub mod conic;
 mod dual;
 pub mod newton;
@@ -350,7 +351,9 @@ pub trait DualSolver {
 pub enum Solver {
     /// Damped Newton on the dual (fast; the default).
     Newton(newton::NewtonSettings),
-    /// Clarabel on the primal exponential-cone program (reference).
+    /// Clarabel on the primal exponential-cone program (reference; with
+    /// the `conic` feature).
+    #[cfg(feature = "conic")]
     Conic(conic::ConicSettings),
 }
 
@@ -364,6 +367,7 @@ impl DualSolver for Solver {
     fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
         match self {
             Self::Newton(s) => s.solve(problem),
+            #[cfg(feature = "conic")]
             Self::Conic(s) => s.solve(problem),
         }
     }

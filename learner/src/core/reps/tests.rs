@@ -2,6 +2,7 @@ use curio_proto::{FeatureMap, Purpose, Stream, StreamKey};
 use faer::Mat;
 use proptest::prelude::*;
 
+#[cfg(feature = "conic")]
 use super::conic::{ConicFormulation, ConicSettings};
 use super::newton::NewtonSettings;
 use super::*;
@@ -74,6 +75,7 @@ fn solution_is_invariant_to_reward_shift_and_scale() {
 }
 
 /// Newton and clarabel solve the same problem independently.
+#[cfg(feature = "conic")]
 #[test]
 fn newton_agrees_with_the_conic_reference() {
     let conic = ConicSettings::default();
@@ -105,7 +107,11 @@ fn newton_agrees_with_the_conic_reference() {
 #[test]
 fn all_returns_equal_gives_the_base_distribution() {
     let phi = Mat::from_fn(5, 2, |i, j| if j == 0 { 1.0 } else { i as f64 });
-    for solver in [Solver::default(), Solver::Conic(ConicSettings::default())] {
+    #[allow(unused_mut)]
+    let mut solvers = vec![Solver::default()];
+    #[cfg(feature = "conic")]
+    solvers.push(Solver::Conic(ConicSettings::default()));
+    for solver in solvers {
         let problem = RepsProblem::builder(&[3.0; 5], phi.as_ref()).epsilon(0.5).build().unwrap();
         let sol = solver.solve(&problem).unwrap();
         assert_eq!(sol.weights, vec![0.2; 5]);
@@ -190,8 +196,14 @@ fn an_unreachable_bound_is_reported_inactive() {
     // No features, 4 samples, ε = 10 > log 4: all mass goes to the best one.
     let phi = Mat::<f64>::zeros(4, 0);
     let problem = RepsProblem::builder(&[0.0, 1.0, 3.0, 2.0], phi.as_ref()).epsilon(10.0).build().unwrap();
-    let primal = ConicSettings { formulation: ConicFormulation::Primal, ..ConicSettings::default() };
-    for solver in [Solver::default(), Solver::Conic(ConicSettings::default()), Solver::Conic(primal)] {
+    #[allow(unused_mut)]
+    let mut solvers = vec![Solver::default()];
+    #[cfg(feature = "conic")]
+    {
+        let primal = ConicSettings { formulation: ConicFormulation::Primal, ..ConicSettings::default() };
+        solvers.extend([Solver::Conic(ConicSettings::default()), Solver::Conic(primal)]);
+    }
+    for solver in solvers {
         let sol = solver.solve(&problem).unwrap();
         assert!(!sol.kl_bound_active);
         assert_eq!(sol.eta, 0.0);
@@ -279,6 +291,7 @@ proptest! {
 
 /// With too few samples for the bound to bind, both solvers solve the
 /// problem with η at its floor and agree on the weights.
+#[cfg(feature = "conic")]
 #[test]
 fn newton_agrees_with_the_conic_reference_when_the_bound_is_inactive() {
     for index in 0..6u64 {
