@@ -6,24 +6,6 @@ use faer::Mat;
 
 use crate::core::linalg::gram;
 
-/// A scalar objective of a parameter vector.
-pub trait CostFunction {
-    /// The objective at `x`.
-    fn cost(&self, x: &[f64]) -> f64;
-}
-
-/// The gradient of a [`CostFunction`].
-pub trait Gradient {
-    /// Writes `∇f(x)` into `out`.
-    fn gradient(&self, x: &[f64], out: &mut [f64]);
-}
-
-/// The Hessian of a [`CostFunction`].
-pub trait Hessian {
-    /// `∇²f(x)`.
-    fn hessian(&self, x: &[f64]) -> Mat<f64>;
-}
-
 /// The REPS dual over `x = (η, θ_1, …, θ_d)`:
 ///
 /// ```text
@@ -252,23 +234,5 @@ impl RepsDual {
             };
             s * c[(i, j)]
         });
-    }
-}
-
-impl CostFunction for RepsDual {
-    fn cost(&self, x: &[f64]) -> f64 {
-        self.evaluate(x, 0).value
-    }
-}
-
-impl Gradient for RepsDual {
-    fn gradient(&self, x: &[f64], out: &mut [f64]) {
-        out.copy_from_slice(&self.evaluate(x, 1).gradient);
-    }
-}
-
-impl Hessian for RepsDual {
-    fn hessian(&self, x: &[f64]) -> Mat<f64> {
-        self.evaluate(x, 2).hessian
     }
 }

@@ -32,7 +32,7 @@ pub mod conic;
 mod dual;
 pub mod newton;
 
-pub use dual::{CostFunction, DualEvaluation, Gradient, Hessian, RepsDual};
+pub use dual::{DualEvaluation, RepsDual};
 
 use faer::prelude::*;
 

@@ -248,13 +248,11 @@ proptest! {
             let mut xm = x.clone();
             xp[k] += h;
             xm[k] -= h;
-            let fd = (dual.cost(&xp) - dual.cost(&xm)) / (2.0 * h);
+            let fd = (dual.evaluate(&xp, 0).value - dual.evaluate(&xm, 0).value) / (2.0 * h);
             let g = eval.gradient[k];
             prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
-            let mut gp = vec![0.0; 6];
-            let mut gm = vec![0.0; 6];
-            dual.gradient(&xp, &mut gp);
-            dual.gradient(&xm, &mut gm);
+            let gp = dual.evaluate(&xp, 1).gradient;
+            let gm = dual.evaluate(&xm, 1).gradient;
             for l in 0..6 {
                 let fd = (gp[l] - gm[l]) / (2.0 * h);
                 let hv = eval.hessian[(l, k)];
