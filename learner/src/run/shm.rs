@@ -28,8 +28,9 @@
 //! **One learner per run id.** A learner claims its run id with an
 //! exclusive lock on `learner-<run>.lock` in the user's state directory
 //! (`curio_proto::shm::user_state_dir`) before it opens anything, and holds
-//! it for its life; a second learner with the same run id, started at the
-//! same moment or later, refuses with the holder's pid. (Looking for a live
+//! it for its life (and removes the file when it ends in order); a second
+//! learner with the same run id, started at the same moment or later,
+//! refuses with the holder's pid. (Looking for a live
 //! learner node first was a race both could pass.)
 //!
 //! **Never blocked by a worker.** Frames to a worker are dropped when its
@@ -100,7 +101,7 @@ impl ShmSettings {
 /// The learner's end of the shared-memory transport (module docs).
 pub struct ShmDispatch {
     /// The locked claim on the run id, held for the dispatch's life.
-    _claim: std::fs::File,
+    _claim: RunIdClaim,
     driver: PoolDispatch<ShmLearnerLink>,
 }
 
@@ -114,51 +115,95 @@ fn shm(e: ShmError) -> DispatchError {
     DispatchError::Transport(e.to_string())
 }
 
+/// A claimed run id: the locked `learner-<run>.lock`, removed again when
+/// the claim is dropped (see [`claim_run_id`]).
+#[derive(Debug)]
+struct RunIdClaim {
+    path: PathBuf,
+    _file: std::fs::File,
+}
+
+impl Drop for RunIdClaim {
+    fn drop(&mut self) {
+        // Removed while still locked: a learner that opened the old file
+        // and gets its lock after this sees that the path no longer names
+        // it, and claims the path anew.
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Whether `path` still names the open `file` (a departing holder may have
+/// removed it after this process opened it).
+fn names(path: &std::path::Path, file: &std::fs::File) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (std::fs::metadata(path), file.metadata()) {
+        (Ok(a), Ok(b)) => (a.dev(), a.ino()) == (b.dev(), b.ino()),
+        _ => false,
+    }
+}
+
 /// Claims `run` for this process: an exclusive advisory lock on
 /// `learner-<run>.lock` in the user's state directory, with this process's
-/// id inside, held as long as the returned file is open (the kernel drops
-/// it when the process dies, however it dies). Two learners started at the
-/// same moment cannot both get it.
+/// id inside, held as long as the returned claim lives (the kernel drops
+/// the lock when the process dies, however it dies; a claim dropped in
+/// order also removes the file). Two learners started at the same moment
+/// cannot both get it.
 ///
 /// # Errors
 /// [`DispatchError::Start`] naming the holder's pid if another learner
 /// holds the run id, or the file if it cannot be locked.
-fn claim_run_id(run: &RunId) -> Result<std::fs::File, DispatchError> {
+fn claim_run_id(run: &RunId) -> Result<RunIdClaim, DispatchError> {
     use std::fs::{OpenOptions, TryLockError};
     use std::io::{Read, Seek, Write};
     let dir = curio_proto::shm::user_state_dir()
         .map_err(|e| DispatchError::Start(format!("cannot use the directory for run-id locks: {e}")))?;
     let path = dir.join(format!("learner-{}.lock", run.as_str()));
     let failed = |e: std::io::Error| DispatchError::Start(format!("cannot lock {}: {e}", path.display()));
-    let mut file =
-        OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(failed)?;
-    match file.try_lock() {
-        Ok(()) => {
-            file.set_len(0).map_err(failed)?;
-            file.write_all(format!("{}\n", std::process::id()).as_bytes()).map_err(failed)?;
-            Ok(file)
+    // A holder that leaves removes the file it locked; a lock won on such a
+    // removed file claims nothing, so open the path again. Each round is a
+    // holder that left in between, so a few rounds are plenty.
+    for _ in 0..16 {
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(failed)?;
+        match file.try_lock() {
+            Ok(()) if !names(&path, &file) => continue,
+            Ok(()) => {
+                file.set_len(0).map_err(failed)?;
+                file.write_all(format!("{}\n", std::process::id()).as_bytes()).map_err(failed)?;
+                return Ok(RunIdClaim { path, _file: file });
+            }
+            Err(TryLockError::WouldBlock) => {
+                // The holder writes its pid right after it got the lock.
+                let give_up = Instant::now() + Duration::from_secs(1);
+                let holder = loop {
+                    let mut text = String::new();
+                    let _ = file.rewind();
+                    let _ = file.read_to_string(&mut text);
+                    match text.trim().parse::<u32>() {
+                        Ok(pid) => break pid.to_string(),
+                        Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
+                        Err(_) => break "unknown".to_owned(),
+                    }
+                };
+                return Err(DispatchError::Start(format!(
+                    "another learner (pid {holder}) is running with run id {:?}; choose another run id or \
+                     stop it",
+                    run.as_str()
+                )));
+            }
+            Err(TryLockError::Error(e)) => return Err(failed(e)),
         }
-        Err(TryLockError::WouldBlock) => {
-            // The holder writes its pid right after it got the lock.
-            let give_up = Instant::now() + Duration::from_secs(1);
-            let holder = loop {
-                let mut text = String::new();
-                let _ = file.rewind();
-                let _ = file.read_to_string(&mut text);
-                match text.trim().parse::<u32>() {
-                    Ok(pid) => break pid.to_string(),
-                    Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
-                    Err(_) => break "unknown".to_owned(),
-                }
-            };
-            Err(DispatchError::Start(format!(
-                "another learner (pid {holder}) is running with run id {:?}; choose another run id or \
-                 stop it",
-                run.as_str()
-            )))
-        }
-        Err(TryLockError::Error(e)) => Err(failed(e)),
     }
+    Err(DispatchError::Start(format!(
+        "{} keeps being removed while this learner claims it; another program is changing {}",
+        path.display(),
+        dir.display()
+    )))
 }
 
 impl ShmDispatch {
@@ -250,6 +295,26 @@ impl Drop for ShmDispatch {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_run_id_is_claimed_once_and_its_lock_file_goes_with_the_claim() {
+        let run = RunId::new(&format!("test-claim-{}", std::process::id())).unwrap();
+        let first = claim_run_id(&run).unwrap();
+        let path = first.path.clone();
+        assert_eq!(std::fs::read_to_string(&path).unwrap().trim(), std::process::id().to_string());
+        let e = claim_run_id(&run).unwrap_err().to_string();
+        assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+        drop(first);
+        assert!(!path.exists(), "the lock file is removed with the claim");
+        // A file that lost its name while this process held it open (what a
+        // departing holder does) claims nothing: the path is claimed anew.
+        let stale = std::fs::File::create(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        let again = claim_run_id(&run).unwrap();
+        assert!(names(&again.path, &again._file) && !names(&path, &stale));
+        drop(again);
+        assert!(!path.exists());
+    }
 
     #[test]
     fn a_task_described_as_data_needs_no_simulator_in_the_learner() {
