@@ -10,6 +10,7 @@
 use std::fs::{File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use super::{RunError, io_error};
 
@@ -37,6 +38,56 @@ pub(crate) struct RunLock {
     _file: File,
 }
 
+/// Why [`lock_with_pid`] did not take its lock.
+#[derive(Debug)]
+pub(crate) enum PidLockError {
+    /// Another process holds it; its pid, if it wrote one in time.
+    Held(Option<u32>),
+    /// The file could not be opened, locked or written.
+    Io(std::io::Error),
+}
+
+/// Opens `path` (creating it), takes an exclusive advisory lock on it
+/// without waiting (`flock` through [`File::try_lock`]; the kernel drops it
+/// when the process ends, however it ends) and writes this process's id
+/// into it. The run directory's `lock` and the shared-memory transport's
+/// run-id claim are both this.
+///
+/// # Errors
+/// [`PidLockError::Held`] with the holder's pid (a holder writes it right
+/// after it got the lock, so it is waited for up to a second), or
+/// [`PidLockError::Io`].
+pub(crate) fn lock_with_pid(path: &Path) -> Result<File, PidLockError> {
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(PidLockError::Io)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(TryLockError::WouldBlock) => {
+            let give_up = Instant::now() + Duration::from_secs(1);
+            let pid = loop {
+                let mut text = String::new();
+                let _ = file.rewind();
+                let _ = file.read_to_string(&mut text);
+                match text.trim().parse::<u32>() {
+                    Ok(pid) => break Some(pid),
+                    Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
+                    Err(_) => break None,
+                }
+            };
+            return Err(PidLockError::Held(pid));
+        }
+        Err(TryLockError::Error(e)) => return Err(PidLockError::Io(e)),
+    }
+    file.set_len(0).map_err(PidLockError::Io)?;
+    writeln!(file, "{}", std::process::id()).map_err(PidLockError::Io)?;
+    Ok(file)
+}
+
 /// Locks `dir` (which must exist) for this process.
 ///
 /// # Errors
@@ -44,26 +95,11 @@ pub(crate) struct RunLock {
 /// the lock file cannot be opened.
 pub(crate) fn lock(dir: &Path) -> Result<RunLock, RunError> {
     let path = dir.join(LOCK);
-    let mut file = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .open(&path)
-        .map_err(io_error(&path))?;
-    match file.try_lock() {
-        Ok(()) => {}
-        Err(TryLockError::WouldBlock) => {
-            let mut text = String::new();
-            let _ = file.read_to_string(&mut text);
-            return Err(RunError::Locked { dir: dir.display().to_string(), pid: text.trim().parse().ok() });
-        }
-        Err(TryLockError::Error(e)) => return Err(RunError::Io { path, error: e }),
+    match lock_with_pid(&path) {
+        Ok(file) => Ok(RunLock { _file: file }),
+        Err(PidLockError::Held(pid)) => Err(RunError::Locked { dir: dir.display().to_string(), pid }),
+        Err(PidLockError::Io(error)) => Err(RunError::Io { path, error }),
     }
-    file.set_len(0).map_err(io_error(&path))?;
-    file.rewind().map_err(io_error(&path))?;
-    writeln!(file, "{}", std::process::id()).map_err(io_error(&path))?;
-    Ok(RunLock { _file: file })
 }
 
 /// The run outputs present in `dir`.

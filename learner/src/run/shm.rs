@@ -41,7 +41,6 @@ use std::ffi::OsString;
 use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 use curio_proto::shm::{RunId, ShmError, ShmLearnerLink};
 use curio_proto::{EpisodeBatch, EpisodeResult, TaskSpec};
@@ -153,50 +152,28 @@ fn names(path: &std::path::Path, file: &std::fs::File) -> bool {
 /// [`DispatchError::Start`] naming the holder's pid if another learner
 /// holds the run id, or the file if it cannot be locked.
 fn claim_run_id(run: &RunId) -> Result<RunIdClaim, DispatchError> {
-    use std::fs::{OpenOptions, TryLockError};
-    use std::io::{Read, Seek, Write};
+    use super::rundir::{PidLockError, lock_with_pid};
     let dir = curio_proto::shm::user_state_dir()
         .map_err(|e| DispatchError::Start(format!("cannot use the directory for run-id locks: {e}")))?;
     let path = dir.join(format!("learner-{}.lock", run.as_str()));
-    let failed = |e: std::io::Error| DispatchError::Start(format!("cannot lock {}: {e}", path.display()));
     // A holder that leaves removes the file it locked; a lock won on such a
     // removed file claims nothing, so open the path again. Each round is a
     // holder that left in between, so a few rounds are plenty.
     for _ in 0..16 {
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(failed)?;
-        match file.try_lock() {
-            Ok(()) if !names(&path, &file) => continue,
-            Ok(()) => {
-                file.set_len(0).map_err(failed)?;
-                file.write_all(format!("{}\n", std::process::id()).as_bytes()).map_err(failed)?;
-                return Ok(RunIdClaim { path, _file: file });
-            }
-            Err(TryLockError::WouldBlock) => {
-                // The holder writes its pid right after it got the lock.
-                let give_up = Instant::now() + Duration::from_secs(1);
-                let holder = loop {
-                    let mut text = String::new();
-                    let _ = file.rewind();
-                    let _ = file.read_to_string(&mut text);
-                    match text.trim().parse::<u32>() {
-                        Ok(pid) => break pid.to_string(),
-                        Err(_) if Instant::now() < give_up => std::thread::sleep(Duration::from_millis(10)),
-                        Err(_) => break "unknown".to_owned(),
-                    }
-                };
+        match lock_with_pid(&path) {
+            Ok(file) if !names(&path, &file) => {}
+            Ok(file) => return Ok(RunIdClaim { path, _file: file }),
+            Err(PidLockError::Held(pid)) => {
+                let holder = pid.map_or_else(|| "unknown".to_owned(), |p| p.to_string());
                 return Err(DispatchError::Start(format!(
                     "another learner (pid {holder}) is running with run id {:?}; choose another run id or \
                      stop it",
                     run.as_str()
                 )));
             }
-            Err(TryLockError::Error(e)) => return Err(failed(e)),
+            Err(PidLockError::Io(e)) => {
+                return Err(DispatchError::Start(format!("cannot lock {}: {e}", path.display())));
+            }
         }
     }
     Err(DispatchError::Start(format!(
