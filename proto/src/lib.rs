@@ -17,6 +17,7 @@
 //! - [`link`]: the link interface every transport implements
 //!   ([`LearnerLink`], [`WorkerLink`]); the protocol above it lives once.
 //! - [`run_id`]: the validated [`RunId`], the namespace of a run.
+//! - `net` (feature `zenoh`): links to workers on other hosts over zenoh.
 //! - `shm` (feature `shm`): same-host channels for codec frames over
 //!   iceoryx2 shared memory.
 //!
@@ -27,6 +28,8 @@ pub mod codec;
 pub mod episode;
 pub mod features;
 pub mod link;
+#[cfg(feature = "zenoh")]
+pub mod net;
 pub mod policy;
 pub mod rng;
 pub mod run_id;

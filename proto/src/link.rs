@@ -92,6 +92,26 @@ pub trait LearnerLink {
     /// Forgets what the link keeps for `peer` (its outbox): it is retired,
     /// or its refusal has been delivered or lingered long enough.
     fn release(&mut self, peer: Self::Peer);
+
+    /// Whether [`LearnerLink::publish`] reaches every worker at once.
+    fn fans_out(&self) -> bool {
+        false
+    }
+
+    /// Sends `frame` to every worker of the run at once.
+    ///
+    /// # Errors
+    /// [`LinkError`] if the transport fails.
+    fn publish(&mut self, frame: &[u8]) -> Result<Delivery, LinkError> {
+        let _ = frame;
+        Ok(Delivery::Dropped)
+    }
+
+    /// The learner's status (JSON), about once a second, for a link that
+    /// serves it to `curio status`.
+    fn publish_status(&mut self, status: &[u8]) {
+        let _ = status;
+    }
 }
 
 /// A cloneable handle that sends frames to the learner (module docs).
@@ -132,4 +152,10 @@ pub trait WorkerLink {
     /// # Errors
     /// [`LinkError`] if the transport cannot tell.
     fn learner_alive(&mut self) -> Result<bool, LinkError>;
+
+    /// Increases whenever the link (re)gained its learner or opened its
+    /// session anew: the learner may have forgotten the worker.
+    fn epoch(&self) -> u64 {
+        0
+    }
 }
