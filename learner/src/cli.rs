@@ -93,6 +93,24 @@ enum Command {
     /// Run episodes for a learner: the same program as `curio-worker`.
     #[cfg(feature = "shm")]
     Worker(curio_worker::cli::WorkerArgs),
+    /// Show a running cluster: its workers (host, transport, capacity,
+    /// episodes done, rejected results, last seen), open leases, the
+    /// iteration of each trial and episodes/s over the last 10 s.
+    #[cfg(feature = "zenoh")]
+    Status {
+        /// The learner's endpoint, e.g. tcp/learner-host:7447.
+        #[arg(long, value_name = "ENDPOINT", required = true)]
+        connect: Vec<String>,
+        /// Only this run [default: every run of the learner].
+        #[arg(long = "run", value_name = "RUN_ID")]
+        run_id: Option<String>,
+        /// A zenoh configuration file (JSON5), as the workers use.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+        /// Print a JSON array with one status per run instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Overlay the eval learning curves of several runs in one PNG.
     Plot {
         /// Run directories.
@@ -148,7 +166,8 @@ struct TransportArgs {
     #[arg(long, default_value_t = 1)]
     worker_threads: u32,
     /// The run id workers join with [default: the run directory's name and
-    /// this process's id].
+    /// this process's id; with --listen the run directory's name, so that a
+    /// resumed run keeps it].
     #[arg(long)]
     run_id: Option<String>,
     /// The worker program to start [default: this program's `worker`
@@ -159,6 +178,19 @@ struct TransportArgs {
     /// `--worker-arg=--sleep-us=500`; repeat for several.
     #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
     worker_arg: Vec<OsString>,
+    /// Serve workers on other hosts too: listen on this zenoh endpoint, e.g.
+    /// tcp/0.0.0.0:7447 (repeat for several). Local worker processes
+    /// (--workers) join the same pool; --workers 0 runs remote workers only.
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// Workers that must have joined before the first iteration
+    /// [default: 1 with --listen, none otherwise].
+    #[arg(long, value_name = "K")]
+    min_workers: Option<u32>,
+    /// A zenoh configuration file (JSON5) for --listen: TLS, user and
+    /// password, access control; see deploy/zenoh/learner.json5.
+    #[arg(long, value_name = "FILE", requires = "listen")]
+    zenoh_config: Option<PathBuf>,
     /// The longest a worker has to report a lease, in milliseconds, before
     /// its episodes go to another worker (deadlines adapt to observed lease
     /// times below this); raise it for slow simulators or hardware.
@@ -182,13 +214,83 @@ fn default_run_id(dir: &Path) -> String {
     format!("{id}-{}", std::process::id())
 }
 
+/// `dir`'s name reduced to the characters a run id may hold: the same for
+/// every invocation on the directory, so a resumed network run keeps its id.
+#[cfg(feature = "zenoh")]
+fn stable_run_id(dir: &Path) -> String {
+    let name = std::fs::canonicalize(dir)
+        .ok()
+        .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "run".into());
+    let mut id: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .collect();
+    id.truncate(64);
+    id
+}
+
+/// What a worker on another host connects to, for a learner listening on
+/// `listen`: an unspecified address becomes this host's name.
+#[cfg(feature = "zenoh")]
+fn join_endpoint(listen: &str) -> String {
+    let host = curio_worker::runtime::host_name();
+    listen.replacen("0.0.0.0", &host, 1).replacen("[::]", &host, 1)
+}
+
 impl TransportArgs {
     /// The transport, printing how to add workers for shm.
     fn resolve(self, dir: &Path, task_id: &str, quiet: bool) -> Result<Transport> {
+        if !self.listen.is_empty() {
+            return self.net(dir, task_id, quiet);
+        }
         match self.transport {
             TransportKind::Inproc => Ok(Transport::InProcess),
             TransportKind::Shm => self.shm(dir, task_id, quiet),
         }
+    }
+
+    #[cfg(feature = "zenoh")]
+    fn net(self, dir: &Path, task_id: &str, quiet: bool) -> Result<Transport> {
+        use crate::run::net::NetTransportSettings;
+        let min_workers = self.min_workers.unwrap_or(1);
+        let listen = self.listen.clone();
+        let config = self.zenoh_config.clone();
+        let run_id = match &self.run_id {
+            Some(id) => id.clone(),
+            None => stable_run_id(dir),
+        };
+        curio_proto::RunId::new(&run_id).context("--run-id")?;
+        let endpoints: Vec<&str> = listen.iter().map(String::as_str).collect();
+        let mut settings = NetTransportSettings::new(&run_id, task_id, &endpoints);
+        settings.net.config_file = config;
+        settings.min_workers = min_workers;
+        settings.lease.lease_deadline_ms = self.lease_deadline_ms;
+        #[cfg(feature = "shm")]
+        {
+            let workers = self.workers;
+            let mut me = self;
+            me.run_id = Some(run_id.clone());
+            me.min_workers = None;
+            if let Transport::Shm(local) = me.shm(dir, task_id, true)? {
+                settings.local = local;
+            }
+            settings.local.workers = workers;
+        }
+        if !quiet {
+            let join = join_endpoint(&listen[0]);
+            tell!(
+                "run id {run_id}: listening on {}; waiting for {min_workers} worker(s); join with `curio-worker --connect {join} --task {task_id}`",
+                listen.join(", ")
+            );
+        }
+        Ok(Transport::Net(settings))
+    }
+
+    #[cfg(not(feature = "zenoh"))]
+    fn net(self, _: &Path, _: &str, _: bool) -> Result<Transport> {
+        bail!("this curio was built without the `zenoh` feature; rebuild with default features")
     }
 
     #[cfg(feature = "shm")]
@@ -360,12 +462,54 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         #[cfg(feature = "shm")]
         Command::Worker(_) => unreachable!("handled in main"),
+        #[cfg(feature = "zenoh")]
+        Command::Status { connect, run_id, zenoh_config, json } => {
+            status(connect, run_id, zenoh_config, json)
+        }
         Command::Plot { dirs, out } => {
             plot::overlay(&dirs, &out)?;
             say!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `curio status`.
+#[cfg(feature = "zenoh")]
+fn status(
+    connect: Vec<String>,
+    run_id: Option<String>,
+    config: Option<PathBuf>,
+    json: bool,
+) -> Result<ExitCode> {
+    use crate::run::status::PoolStatus;
+    let run = run_id.as_deref().map(curio_proto::RunId::new).transpose().context("--run")?;
+    let endpoints = connect.join(", ");
+    let net = curio_proto::net::NetSettings { endpoints: connect, config_file: config, ..Default::default() };
+    let answers = curio_proto::net::query_status(&net, run.as_ref(), std::time::Duration::from_secs(3))
+        .with_context(|| format!("asking {endpoints}"))?;
+    if answers.is_empty() {
+        let which = run_id.map_or_else(|| "no run".to_owned(), |r| format!("run {r:?} does not"));
+        bail!("{which} answers at {endpoints}; is the learner running with --listen there?");
+    }
+    let mut statuses = Vec::new();
+    for (run, bytes) in answers {
+        let status: PoolStatus = serde_json::from_slice(&bytes).with_context(|| {
+            format!("the status of run {run} is not what this curio reads; are both the same version?")
+        })?;
+        statuses.push(status);
+    }
+    if json {
+        say!("{}", serde_json::to_string_pretty(&statuses).context("encoding the status")?);
+    } else {
+        for (i, s) in statuses.iter().enumerate() {
+            if i > 0 {
+                say!("");
+            }
+            say!("{}", s.render_text());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Parses the process arguments and runs `curio`.

@@ -16,20 +16,33 @@ use crate::serve::{EpisodeCost, Options, serve_shm};
 /// it; which worker runs an episode never changes its result. With --shm it
 /// attaches to a learner on the same host (started with
 /// `curio run EXP.toml --transport shm`, which prints the run id and the
-/// command to start more workers). SIGINT or SIGTERM end the worker cleanly:
-/// its unfinished episodes go back to the learner.
+/// command to start more workers). With --connect it joins a learner on
+/// another host (started with `curio run EXP.toml --listen tcp/0.0.0.0:7447`)
+/// and stays with it through network cuts and learner restarts. SIGINT or
+/// SIGTERM end the worker cleanly: its unfinished episodes go back to the
+/// learner.
 ///
 /// Exit codes: 0 when the run finished, the learner stopped or a signal
 /// arrived; 1 when the learner was lost or never came (see --join-timeout);
-/// 2 for a usage error; 3 when the learner refused the worker (wrong task or
-/// dimensions); 4 when the learner quarantined it.
+/// 2 for a usage error (also: several runs and no --run); 3 when the
+/// learner refused the worker (wrong task, dimensions or protocol version);
+/// 4 when the learner quarantined it.
 #[derive(Debug, Clone, Parser)]
 #[command(name = "curio-worker", version)]
 pub struct WorkerArgs {
     /// Attach to a learner on this host over shared memory (iceoryx2).
-    #[arg(long, requires = "run_id")]
+    #[arg(long, requires = "run_id", conflicts_with = "connect")]
     pub shm: bool,
-    /// The run to join, as the learner prints it.
+    /// Join a learner on another host over zenoh, e.g. tcp/learner-host:7447
+    /// (repeat to list fallbacks, tried in order).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// A zenoh configuration file (JSON5) for --connect: TLS, user and
+    /// password, queue sizes; see deploy/zenoh/worker.json5.
+    #[arg(long, value_name = "FILE", requires = "connect")]
+    pub zenoh_config: Option<std::path::PathBuf>,
+    /// The run to join, as the learner prints it; with --connect it may be
+    /// left out when the learner serves one run.
     #[arg(long = "run", value_name = "RUN_ID")]
     pub run_id: Option<String>,
     /// The task this worker simulates: toy, reaching, reaching-1d or table-tennis.
@@ -42,7 +55,8 @@ pub struct WorkerArgs {
     /// threads × this many).
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=65536))]
     pub episodes_per_thread: u32,
-    /// The name the learner logs for this worker [default: curio-worker-PID].
+    /// The name the learner logs for this worker [default: curio-worker-PID,
+    /// with --connect HOST-PID].
     #[arg(long)]
     pub name: Option<String>,
     /// Give up when no learner has welcomed the worker after this many
@@ -79,9 +93,17 @@ pub fn main() -> ExitCode {
 /// SIGTERM end it cleanly.
 #[must_use]
 pub fn run(args: WorkerArgs) -> ExitCode {
-    let (Some(run_id), true) = (args.run_id.as_deref(), args.shm) else {
-        tell!("curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this host");
-        return ExitCode::from(2);
+    let network = !args.connect.is_empty();
+    let run_id = match (args.run_id.as_deref(), args.shm, network) {
+        (Some(run), true, false) => run.to_owned(),
+        (run, false, true) => run.unwrap_or_default().to_owned(),
+        _ => {
+            tell!(
+                "curio-worker: choose how to reach the learner: --shm --run RUN_ID for a learner on this \
+                 host, or --connect tcp/HOST:7447 for one on another host"
+            );
+            return ExitCode::from(2);
+        }
     };
     let stop = Arc::new(AtomicBool::new(false));
     for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -90,7 +112,10 @@ pub fn run(args: WorkerArgs) -> ExitCode {
             return ExitCode::FAILURE;
         }
     }
-    let mut options = Options::new(run_id, &args.task);
+    let mut options = Options::new(&run_id, &args.task);
+    if network {
+        options.name = format!("{}-{}", crate::runtime::host_name(), std::process::id());
+    }
     options.threads = args.threads as usize;
     options.episodes_per_thread = args.episodes_per_thread;
     if let Some(name) = args.name {
@@ -103,7 +128,27 @@ pub fn run(args: WorkerArgs) -> ExitCode {
         (None, None) => EpisodeCost::None,
     };
     options.log = !args.quiet;
-    match serve_shm(&options, &stop) {
+    let serve_network = |options: &Options, args: &WorkerArgs| -> Result<_, crate::serve::ServeError> {
+        #[cfg(feature = "zenoh")]
+        {
+            let net = curio_proto::net::NetSettings {
+                endpoints: args.connect.clone(),
+                config_file: args.zenoh_config.clone(),
+                ..curio_proto::net::NetSettings::default()
+            };
+            crate::connect::serve_net(options, &net, &stop)
+        }
+        #[cfg(not(feature = "zenoh"))]
+        {
+            let _ = (options, args);
+            Err(crate::serve::ServeError::Options(
+                "this curio-worker was built without the `zenoh` feature; rebuild with default features"
+                    .into(),
+            ))
+        }
+    };
+    let served = if network { serve_network(&options, &args) } else { serve_shm(&options, &stop) };
+    match served {
         Ok(exit) => {
             if exit.code() != 0 || !args.quiet {
                 tell!("curio-worker: {exit}");

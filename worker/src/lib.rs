@@ -21,7 +21,8 @@
 //!   results, heartbeats, shutdown.
 //! - `serve` and `cli` (feature `shm`, on by default): the worker process,
 //!   which runs the session over the shared-memory link, and the
-//!   `curio-worker` command line. With `session` they are the crate's edge:
+//!   `curio-worker` command line; `connect` (feature `zenoh`, on by
+//!   default) runs it over the network link to a learner on another host. With `session` they are the crate's edge:
 //!   the only code here that reads the clock or touches a transport.
 //!
 //! **Same bits on every host.** Transcendental functions in simulators and
@@ -34,6 +35,8 @@
 
 #[cfg(feature = "shm")]
 pub mod cli;
+#[cfg(feature = "zenoh")]
+pub mod connect;
 pub mod dmp;
 pub mod env;
 pub mod runtime;

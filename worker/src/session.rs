@@ -129,17 +129,21 @@ pub enum Exit {
     LearnerGone,
     /// No learner welcomed the worker within the join timeout.
     NoLearner(Duration),
+    /// The learner serves several runs and the worker was not told which
+    /// to join.
+    ChooseRun(Vec<String>),
 }
 
 impl Exit {
     /// The process exit code: 0 for a normal end, 1 when the learner was
-    /// lost or never came, 3 for a refusal and 4 for a quarantine (2 is a
-    /// usage error of the command line).
+    /// lost or never came, 2 for a usage error (of the command line, or no
+    /// run chosen among several), 3 for a refusal and 4 for a quarantine.
     #[must_use]
     pub fn code(&self) -> u8 {
         match self {
             Exit::RunFinished | Exit::LearnerStopping | Exit::Interrupted => 0,
             Exit::LearnerGone | Exit::NoLearner(_) => 1,
+            Exit::ChooseRun(_) => 2,
             Exit::Refused(_) => 3,
             Exit::Quarantined(_) => 4,
         }
@@ -164,6 +168,9 @@ impl std::fmt::Display for Exit {
             }
             Exit::Quarantined(why) => write!(f, "the learner stopped leasing to this worker: {why}"),
             Exit::LearnerGone => write!(f, "the learner's process is gone"),
+            Exit::ChooseRun(runs) => {
+                write!(f, "the learner serves several runs ({}); choose one with --run", runs.join(", "))
+            }
             Exit::NoLearner(t) => {
                 write!(f, "no learner welcomed this worker within {} s; is the run id right?", t.as_secs())
             }
@@ -182,6 +189,10 @@ pub enum ServeError {
     #[cfg(feature = "shm")]
     #[error(transparent)]
     Shm(#[from] ShmError),
+    /// The network link failed.
+    #[cfg(feature = "zenoh")]
+    #[error(transparent)]
+    Net(#[from] curio_proto::net::NetError),
     /// The link to the learner failed.
     #[error(transparent)]
     Link(#[from] LinkError),
@@ -427,7 +438,7 @@ fn send(outbox: &impl FrameSender, msg: &Message) -> Result<Delivery, LinkError>
     }
 }
 
-fn log_line(options: &Options, line: &str) {
+pub(crate) fn log_line(options: &Options, line: &str) {
     if options.log {
         // A closed or full stderr loses the line, nothing else.
         let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");

@@ -16,6 +16,8 @@
 mod checkpoint;
 pub mod dispatch;
 pub mod lease;
+#[cfg(feature = "zenoh")]
+pub mod net;
 mod output;
 pub mod pool;
 mod progress;
@@ -140,6 +142,10 @@ pub enum Transport {
     /// Worker processes on this host over shared memory.
     #[cfg(feature = "shm")]
     Shm(shm::ShmSettings),
+    /// Workers on other hosts over zenoh, with optional worker processes
+    /// on this host in the same pool.
+    #[cfg(feature = "zenoh")]
+    Net(net::NetTransportSettings),
 }
 
 /// How to run.
@@ -276,6 +282,12 @@ fn open_dispatch(task: &curio_proto::TaskSpec, options: &RunOptions) -> Result<B
             let mut settings = settings.clone();
             settings.task_id.clone_from(&task.task_id);
             Box::new(shm::ShmDispatch::open(settings, task)?)
+        }
+        #[cfg(feature = "zenoh")]
+        Transport::Net(settings) => {
+            let mut settings = settings.clone();
+            settings.task_id.clone_from(&task.task_id);
+            Box::new(net::NetDispatch::open(settings, task)?)
         }
     })
 }

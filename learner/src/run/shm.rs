@@ -48,7 +48,7 @@ use curio_proto::{EpisodeBatch, EpisodeResult, TaskSpec};
 use super::dispatch::{Dispatch, DispatchError};
 use super::lease::{LeaseSettings, TaskShape};
 pub use super::pool::LIVENESS_EVERY;
-use super::pool::PoolDispatch;
+use super::pool::{LocalWorkers, PoolDispatch};
 
 /// How to start a worker process: a program and the arguments before the
 /// worker's own (`curio` itself with `worker`, or a `curio-worker` binary
@@ -117,7 +117,7 @@ fn shm(e: ShmError) -> DispatchError {
 /// A claimed run id: the locked `learner-<run>.lock`, removed again when
 /// the claim is dropped (see [`claim_run_id`]).
 #[derive(Debug)]
-struct RunIdClaim {
+pub(crate) struct RunIdClaim {
     path: PathBuf,
     _file: std::fs::File,
 }
@@ -151,7 +151,7 @@ fn names(path: &std::path::Path, file: &std::fs::File) -> bool {
 /// # Errors
 /// [`DispatchError::Start`] naming the holder's pid if another learner
 /// holds the run id, or the file if it cannot be locked.
-fn claim_run_id(run: &RunId) -> Result<RunIdClaim, DispatchError> {
+pub(crate) fn claim_run_id(run: &RunId) -> Result<RunIdClaim, DispatchError> {
     use super::rundir::{PidLockError, lock_with_pid};
     let dir = curio_proto::shm::user_state_dir()
         .map_err(|e| DispatchError::Start(format!("cannot use the directory for run-id locks: {e}")))?;
@@ -183,6 +183,45 @@ fn claim_run_id(run: &RunId) -> Result<RunIdClaim, DispatchError> {
     )))
 }
 
+/// Starts `settings.workers` worker processes of the run into `local`.
+///
+/// # Errors
+/// [`DispatchError::Start`] if a worker cannot be started.
+pub(crate) fn start_workers(settings: &ShmSettings, local: &mut LocalWorkers) -> Result<(), DispatchError> {
+    if settings.workers == 0 {
+        return Ok(());
+    }
+    let command = match &settings.command {
+        Some(c) => c.clone(),
+        None => WorkerCommand {
+            program: std::env::current_exe().map_err(|e| DispatchError::Start(e.to_string()))?,
+            args: vec!["worker".into()],
+        },
+    };
+    for i in 0..settings.workers {
+        let name = format!("local-{i}");
+        let child = Command::new(&command.program)
+            .args(&command.args)
+            .args(["--shm", "--quiet", "--run", &settings.run_id, "--task", &settings.task_id])
+            .arg("--threads")
+            .arg(settings.worker_threads.to_string())
+            .arg("--name")
+            .arg(&name)
+            .args(["--join-timeout", "60"])
+            .args(&settings.worker_args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            // Its own process group: a Ctrl-C meant for the learner does
+            // not reach the workers, which the learner stops after the
+            // iteration.
+            .process_group(0)
+            .spawn()
+            .map_err(|e| DispatchError::Start(format!("cannot start {}: {e}", command.program.display())))?;
+        local.push(child, name);
+    }
+    Ok(())
+}
+
 impl ShmDispatch {
     /// Opens the run's services and starts `settings.workers` worker
     /// processes for `task`, the experiment's task as data: workers are
@@ -210,38 +249,7 @@ impl ShmDispatch {
         let hint =
             format!("start one with `curio-worker --shm --run {} --task {}`", run.as_str(), settings.task_id);
         let mut driver = PoolDispatch::new(link, TaskShape::from(task), lease, hint)?;
-        if settings.workers > 0 {
-            let command = match &settings.command {
-                Some(c) => c.clone(),
-                None => WorkerCommand {
-                    program: std::env::current_exe().map_err(|e| DispatchError::Start(e.to_string()))?,
-                    args: vec!["worker".into()],
-                },
-            };
-            for i in 0..settings.workers {
-                let name = format!("local-{i}");
-                let child = Command::new(&command.program)
-                    .args(&command.args)
-                    .args(["--shm", "--quiet", "--run", &settings.run_id, "--task", &settings.task_id])
-                    .arg("--threads")
-                    .arg(settings.worker_threads.to_string())
-                    .arg("--name")
-                    .arg(&name)
-                    .args(["--join-timeout", "60"])
-                    .args(&settings.worker_args)
-                    .stdin(Stdio::null())
-                    .stdout(Stdio::null())
-                    // Its own process group: a Ctrl-C meant for the learner
-                    // does not reach the workers, which the learner stops
-                    // after the iteration.
-                    .process_group(0)
-                    .spawn()
-                    .map_err(|e| {
-                        DispatchError::Start(format!("cannot start {}: {e}", command.program.display()))
-                    })?;
-                driver.local_workers().push(child, name);
-            }
-        }
+        start_workers(&settings, driver.local_workers())?;
         Ok(Self { _claim: claim, driver })
     }
 
