@@ -382,6 +382,10 @@ pub struct NetLearnerLink {
     events: mpsc::Receiver<Event>,
     queued: Arc<AtomicUsize>,
     dropped: Arc<AtomicU64>,
+    /// Bytes of frames received and handed over, and sent (puts and
+    /// publications).
+    bytes_in: u64,
+    bytes_out: u64,
     nodes: HashMap<String, Node>,
     names: BTreeMap<NetPeer, String>,
     /// Nodes whose token lives, and nodes whose token was seen to end.
@@ -490,6 +494,8 @@ impl NetLearnerLink {
             events,
             queued,
             dropped,
+            bytes_in: 0,
+            bytes_out: 0,
             nodes: HashMap::new(),
             names: BTreeMap::new(),
             tokens: HashMap::new(),
@@ -523,6 +529,19 @@ impl NetLearnerLink {
         self.dropped.load(Ordering::Relaxed)
     }
 
+    /// Bytes of frames received from workers so far.
+    #[must_use]
+    pub fn bytes_received(&self) -> u64 {
+        self.bytes_in
+    }
+
+    /// Bytes of frames sent so far (to single workers and published);
+    /// a publication counts once, however many workers zenoh fans it out to.
+    #[must_use]
+    pub fn bytes_sent(&self) -> u64 {
+        self.bytes_out
+    }
+
     /// The node of `peer`, as its keys spell it.
     #[must_use]
     pub fn node(&self, peer: NetPeer) -> Option<&str> {
@@ -549,6 +568,7 @@ impl NetLearnerLink {
                 self.queued.fetch_sub(frame.len(), Ordering::AcqRel);
                 match self.peer_of(&node) {
                     Some(peer) => {
+                        self.bytes_in += frame.len() as u64;
                         on_frame(peer, &frame);
                         1
                     }
@@ -605,6 +625,7 @@ impl LearnerLink for NetLearnerLink {
             return Ok(Delivery::Dropped);
         }
         let key = keys::down(&self.run, node);
+        self.bytes_out += frame.len() as u64;
         match self.session.put(key, frame.to_vec()).congestion_control(CongestionControl::Drop).wait() {
             Ok(()) => Ok(Delivery::Delivered),
             Err(_) => Ok(Delivery::Dropped),
@@ -640,6 +661,7 @@ impl LearnerLink for NetLearnerLink {
 
     fn publish(&mut self, frame: &[u8]) -> Result<Delivery, LinkError> {
         let key = keys::policy(&self.run);
+        self.bytes_out += frame.len() as u64;
         match self.session.put(key, frame.to_vec()).congestion_control(CongestionControl::Drop).wait() {
             Ok(()) => Ok(Delivery::Delivered),
             Err(_) => Ok(Delivery::Dropped),
