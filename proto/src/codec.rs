@@ -420,6 +420,7 @@ pub fn validate(msg: &Message) -> VResult {
     match msg {
         Message::Hello(h) => {
             name("worker name", &h.worker_name)?;
+            name("host", &h.host)?;
             name("task id", &h.task_id)?;
             range("context dimension", h.context_dim.into(), 1, MAX_DIM as u64)?;
             range("action dimension", h.action_dim.into(), 1, MAX_DIM as u64)?;
@@ -512,7 +513,7 @@ pub fn validate(msg: &Message) -> VResult {
             }
             Ok(())
         }
-        Message::Heartbeat(_) => Ok(()),
+        Message::Heartbeat(_) | Message::PolicyRequest(_) => Ok(()),
         Message::Shutdown(s) => match &s.reason {
             ShutdownReason::Quarantined(detail) => text("quarantine detail", detail, MAX_TEXT_LEN),
             ShutdownReason::RunFinished | ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {

@@ -48,6 +48,6 @@ pub use rng::{Purpose, Stream, StreamKey};
 pub use run_id::{InvalidRunId, MAX_RUN_ID_LEN, RunId};
 pub use task::{TaskSpec, TaskSpecError};
 pub use wire::{
-    Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyUpdate, Refusal,
-    RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,
+    Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyRequest,
+    PolicyUpdate, Refusal, RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,
 };

@@ -832,6 +832,7 @@ mod tests {
         let msg = Message::Hello(Hello {
             protocol_version: 1,
             worker_name: char::from(b'a' + tag % 26).to_string().repeat(len.saturating_sub(32)),
+            host: "h".into(),
             task_id: "reaching".into(),
             context_dim: 2,
             action_dim: 3,

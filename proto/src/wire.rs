@@ -9,9 +9,14 @@
 //! 3. worker → learner [`WorkRequest`] whenever it has free capacity, and
 //!    [`Heartbeat`]s while it lives;
 //! 4. learner → worker [`PolicyUpdate`] once per iteration and [`Lease`]s of
-//!    many episodes each;
+//!    many episodes each; a worker that misses an update a lease names asks
+//!    for it with a [`PolicyRequest`];
 //! 5. worker → learner [`Results`] of many episodes at a time;
 //! 6. either side [`Shutdown`].
+//!
+//! A worker that lost its learner (a network cut, a learner restart) says
+//! [`Hello`] again; the learner answers a worker it still knows with the
+//! same [`Welcome`] and one it forgot with a new one.
 //!
 //! A lease carries its own seed, trial and iteration, so that a worker needs
 //! no other state to run it and a re-leased episode gives the same result
@@ -36,11 +41,17 @@ pub mod version {
     /// and the learner token of [`Welcome`](super::Welcome), which later
     /// messages echo, and allows a [`WorkRequest`](super::WorkRequest) for
     /// 0 episodes.
-    pub const PROTOCOL_VERSION: u32 = 2;
+    ///
+    /// Version 3 added [`PolicyRequest`](super::PolicyRequest) (a worker
+    /// asks for a [`PolicyUpdate`](super::PolicyUpdate) it missed) and the
+    /// worker's [`Hello::host`](super::Hello::host).
+    pub const PROTOCOL_VERSION: u32 = 3;
     /// The oldest protocol version whose frames this build still decodes.
     /// Version 1 workers report a task's NaN reward as a result with a NaN
-    /// in it, which no learner can accept, so they are not supported.
-    pub const MIN_SUPPORTED: u32 = 2;
+    /// in it, which no learner can accept; a version 2 hello has no host
+    /// and a version 2 worker cannot ask for a missed policy update, so
+    /// neither is supported.
+    pub const MIN_SUPPORTED: u32 = 3;
 }
 
 /// A worker's id, assigned by the learner in [`Welcome`].
@@ -85,6 +96,8 @@ pub enum Message {
     Heartbeat(Heartbeat),
     /// Either direction: the session ends.
     Shutdown(Shutdown),
+    /// Worker → learner: send me the policies of an iteration.
+    PolicyRequest(PolicyRequest),
 }
 
 impl Message {
@@ -101,6 +114,7 @@ impl Message {
             Self::Results(_) => "results",
             Self::Heartbeat(_) => "heartbeat",
             Self::Shutdown(_) => "shutdown",
+            Self::PolicyRequest(_) => "policy_request",
         }
     }
 }
@@ -113,6 +127,9 @@ pub struct Hello {
     pub protocol_version: u32,
     /// Human-readable worker name (host, robot), for logs; not unique.
     pub worker_name: String,
+    /// The host the worker runs on (its system host name), for logs and
+    /// the run's status; not unique.
+    pub host: String,
     /// The task the worker runs, e.g. `"reaching"`.
     pub task_id: String,
     /// Context dimension of the worker's task.
@@ -263,6 +280,23 @@ pub struct PolicyUpdate {
     /// The snapshots, at least one; snapshot `i` is
     /// `PolicyId { trial, iteration, index: i }`.
     pub snapshots: Vec<PolicySnapshot>,
+}
+
+/// A worker asks for the [`PolicyUpdate`] of `(trial, iteration)`: a lease
+/// names its snapshots and the worker does not have them (it joined after
+/// the update was published, or the update was lost). A learner that no
+/// longer has that update ignores the request; the lease then expires and
+/// its episodes are leased again.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PolicyRequest {
+    /// Who asks.
+    pub worker_id: WorkerId,
+    /// [`Welcome::learner_token`] of the learner that welcomed the worker.
+    pub learner_token: u64,
+    /// Trial of the update.
+    pub trial: u32,
+    /// Iteration of the update.
+    pub iteration: u32,
 }
 
 /// Finished episodes of one lease.

@@ -205,6 +205,7 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
     let hello = Hello {
         protocol_version: curio_proto::wire::version::PROTOCOL_VERSION,
         worker_name: "mallory".into(),
+        host: "mallory-host".into(),
         task_id: "toy".into(),
         context_dim: 2,
         action_dim: 3,

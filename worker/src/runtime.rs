@@ -18,12 +18,14 @@ use curio_proto::{
 use crate::env::Env;
 
 /// The hello a worker sends for `env`: its task id and dimensions, the
-/// protocol version, and how many episodes it runs at once.
+/// protocol version, how many episodes it runs at once, and the host it
+/// runs on ([`host_name`]).
 #[must_use]
 pub fn hello(env: &dyn Env, worker_name: &str, capacity: u32, hardware: bool) -> curio_proto::Hello {
     curio_proto::Hello {
         protocol_version: curio_proto::wire::version::PROTOCOL_VERSION,
         worker_name: worker_name.to_owned(),
+        host: host_name(),
         task_id: env.task_id().to_owned(),
         context_dim: env.context_dim() as u32,
         action_dim: env.action_dim() as u32,
@@ -31,6 +33,26 @@ pub fn hello(env: &dyn Env, worker_name: &str, capacity: u32, hardware: bool) ->
         hardware,
     }
 }
+/// This machine's host name, for the hello: the kernel's
+/// (`/proc/sys/kernel/hostname`), else `/etc/hostname`, else `"unknown"`;
+/// cut to the protocol's name limit at a character boundary.
+#[must_use]
+pub fn host_name() -> String {
+    use curio_proto::codec::limits::MAX_NAME_LEN;
+    let read = |path: &str| {
+        std::fs::read_to_string(path).ok().map(|s| s.trim().to_owned()).filter(|s| !s.is_empty())
+    };
+    let mut name = read("/proc/sys/kernel/hostname")
+        .or_else(|| read("/etc/hostname"))
+        .unwrap_or_else(|| "unknown".to_owned());
+    let mut end = name.len().min(MAX_NAME_LEN);
+    while !name.is_char_boundary(end) {
+        end -= 1;
+    }
+    name.truncate(end);
+    name
+}
+
 /// `0..n` cut into at most `parts` contiguous ranges of equal length (the
 /// last one shorter), in order; empty for `n == 0`. How a batch or a lease
 /// is split over threads.

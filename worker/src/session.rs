@@ -406,7 +406,8 @@ impl Session {
                     | Message::Hello(_)
                     | Message::WorkRequest(_)
                     | Message::Results(_)
-                    | Message::Heartbeat(_) => {}
+                    | Message::Heartbeat(_)
+                    | Message::PolicyRequest(_) => {}
                 }
             }
         }

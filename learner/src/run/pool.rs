@@ -301,6 +301,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
             Message::WorkRequest(r) => Some(r.learner_token),
             Message::Results(r) => Some(r.learner_token),
             Message::Heartbeat(h) => Some(h.learner_token),
+            Message::PolicyRequest(r) => Some(r.learner_token),
             _ => None,
         };
         if token.is_some_and(|t| t != self.token()) {

@@ -55,6 +55,7 @@ fn hello() -> Hello {
     Hello {
         protocol_version: version::PROTOCOL_VERSION,
         worker_name: "rig-7".into(),
+        host: "lab-pc-2".into(),
         task_id: "reaching".into(),
         context_dim: 2,
         action_dim: 25,
@@ -157,10 +158,16 @@ fn examples() -> Vec<Message> {
             learner_token: 0x005e_ed0f_1ea7,
         }),
         Message::Shutdown(Shutdown { reason: ShutdownReason::Quarantined("3 malformed results".into()) }),
+        Message::PolicyRequest(PolicyRequest {
+            worker_id: WorkerId(3),
+            learner_token: 0x005e_ed0f_1ea7,
+            trial: 1,
+            iteration: 17,
+        }),
     ]
 }
 
-const KINDS: [&str; 9] = [
+const KINDS: [&str; 10] = [
     "hello",
     "welcome",
     "refusal",
@@ -170,6 +177,7 @@ const KINDS: [&str; 9] = [
     "results",
     "heartbeat",
     "shutdown",
+    "policy_request",
 ];
 
 fn example(kind: &str) -> Message {
@@ -265,6 +273,7 @@ fixture_tests! {
     fixture_work_request => "work_request",
     fixture_lease => "lease",
     fixture_policy_update => "policy_update",
+    fixture_policy_request => "policy_request",
     fixture_results => "results",
     fixture_heartbeat => "heartbeat",
     fixture_shutdown => "shutdown",
@@ -507,6 +516,16 @@ fn validate_rejects_bad_names() {
     h.task_id.clear();
     assert_eq!(validate(&Message::Hello(h)), Err(ValidationError::EmptyName { field: "task id" }));
 
+    let mut h = hello();
+    h.host.clear();
+    assert_eq!(validate(&Message::Hello(h)), Err(ValidationError::EmptyName { field: "host" }));
+    let mut h = hello();
+    h.host = "h".repeat(MAX_NAME_LEN + 1);
+    assert_eq!(
+        validate(&Message::Hello(h)),
+        Err(ValidationError::TooLong { field: "host", len: MAX_NAME_LEN + 1, max: MAX_NAME_LEN })
+    );
+
     let mut l = lease();
     l.run_id = "é".repeat(129); // 258 bytes
     assert!(matches!(validate(&Message::Lease(l)), Err(ValidationError::TooLong { field: "run id", .. })));
@@ -714,19 +733,30 @@ fn message() -> impl Strategy<Value = Message> {
         let dim = 1..=MAX_DIM as u32;
         let cap = 1..=MAX_EPISODES as u32;
         prop_oneof![
-            (any::<u32>(), name_s(), name_s(), dim.clone(), dim, cap.clone(), any::<bool>()).prop_map(
-                |(protocol_version, worker_name, task_id, context_dim, action_dim, capacity, hardware)| {
-                    Message::Hello(Hello {
+            (any::<u32>(), name_s(), name_s(), name_s(), dim.clone(), dim, cap.clone(), any::<bool>())
+                .prop_map(
+                    |(
                         protocol_version,
                         worker_name,
+                        host,
                         task_id,
                         context_dim,
                         action_dim,
                         capacity,
                         hardware,
-                    })
-                }
-            ),
+                    )| {
+                        Message::Hello(Hello {
+                            protocol_version,
+                            worker_name,
+                            host,
+                            task_id,
+                            context_dim,
+                            action_dim,
+                            capacity,
+                            hardware,
+                        })
+                    }
+                ),
             (name_s(), any::<u64>(), cap.clone()).prop_map(|(run_id, w, accepted_capacity)| {
                 Message::Welcome(Welcome {
                     run_id,
@@ -765,6 +795,14 @@ fn message() -> impl Strategy<Value = Message> {
                 Message::Heartbeat(Heartbeat { worker_id: WorkerId(w), sequence, learner_token: w ^ 7 })
             }),
             shutdown_reason().prop_map(|reason| Message::Shutdown(Shutdown { reason })),
+            any::<(u64, u32, u32)>().prop_map(|(w, trial, iteration)| {
+                Message::PolicyRequest(PolicyRequest {
+                    worker_id: WorkerId(w),
+                    learner_token: w ^ 7,
+                    trial,
+                    iteration,
+                })
+            }),
         ]
     })
 }
