@@ -44,7 +44,9 @@
 //!   action, reward or diagnostic, more than [`MAX_DIAGNOSTICS`] diagnostics
 //!   or a failure text over [`MAX_TEXT_LEN`] bytes;
 //! - it claims [`EpisodeFailure::UnknownPolicy`]: every lease carries the
-//!   policies its episodes name, so only a broken worker says that.
+//!   policies its episodes name or names a published update, which a
+//!   worker that lacks it asks for and waits for, so only a broken worker
+//!   says that.
 //!
 //! **Which failures are results.** [`EpisodeFailure::Sampling`],
 //! [`EpisodeFailure::Environment`] and [`EpisodeFailure::NonFinite`] (the
@@ -85,12 +87,21 @@
 //! A slow but live worker loses nothing but time: it is heard from with its
 //! late results or its next heartbeat, and those results still count.
 //!
-//! **Policies travel inline.** A lease carries the snapshots its episodes
-//! name, each once ([`LeasePolicy::Inline`]). Leases cover one trial's
-//! iteration, so a REPS lease carries one snapshot whatever its size, and a
-//! LocalREPS lease one per episode, which is what the episode needs anyway.
-//! Inline leases are self-contained: a re-leased episode needs no earlier
-//! [`PolicyUpdate`](curio_proto::PolicyUpdate) to reach its new worker.
+//! **Where policies travel.** By default a lease carries the snapshots its
+//! episodes name, each once ([`LeasePolicy::Inline`]). Leases cover one
+//! trial's iteration, so a REPS lease carries one snapshot whatever its
+//! size, and a LocalREPS lease one per episode, which is what the episode
+//! needs anyway. Inline leases are self-contained: a re-leased episode
+//! needs no earlier [`PolicyUpdate`] to reach its new worker. With
+//! [`LeaseSettings::publish_policies`] (a link that reaches every worker
+//! with one frame), [`LeasePool::start_round`] builds one [`PolicyUpdate`]
+//! per `(trial, iteration)` of the batch, holding the distinct batch
+//! policies its episodes name in ascending batch index, and leases name
+//! them by [`PolicyId`] ([`LeasePolicy::Published`]): the transport
+//! publishes each update once and answers a worker's
+//! [`PolicyRequest`](curio_proto::PolicyRequest) with it, and leases carry
+//! only episode indices and contexts. What a worker computes is the same
+//! either way.
 //!
 //! **Ordering.** The queue hands out the lowest `(trial, episode)` first,
 //! and [`LeasePool::take_results`] orders results by `(trial, episode)`,
@@ -112,8 +123,8 @@ use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
 use curio_proto::{
-    EpisodeBatch, EpisodeFailure, EpisodeResult, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Refusal,
-    RefusalReason, Results, TaskSpec, Welcome, WorkerId,
+    EpisodeBatch, EpisodeFailure, EpisodeResult, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, PolicyId,
+    PolicyUpdate, Refusal, RefusalReason, Results, TaskSpec, Welcome, WorkerId,
 };
 use curio_worker::Env;
 
@@ -156,6 +167,17 @@ pub struct LeaseSettings {
     /// Default 3: a glitch or two is tolerated, a broken worker is cut off
     /// after a handful of wasted episodes. 0 quarantines at the first.
     pub bad_results_before_quarantine: u32,
+    /// Publish each round's policies once per trial's iteration
+    /// ([`LeasePool::policy_updates`]) and let leases name them
+    /// ([`LeasePolicy::Published`]) instead of carrying them. Default
+    /// false: leases carry their snapshots inline (module docs, "Where
+    /// policies travel"). A transport whose link reaches every worker with
+    /// one frame turns it on.
+    pub publish_policies: bool,
+    /// How many workers must be active before the pool driver starts its
+    /// first round, at most [`MAX_EPISODES`]. Default 0: start at once (a
+    /// round waits for workers anyway). Read by the driver, not the pool.
+    pub min_workers: u32,
 }
 
 impl Default for LeaseSettings {
@@ -168,6 +190,8 @@ impl Default for LeaseSettings {
             deadline_multiple: 4,
             max_episodes_per_lease: 64,
             bad_results_before_quarantine: 3,
+            publish_policies: false,
+            min_workers: 0,
         }
     }
 }
@@ -189,7 +213,8 @@ impl LeaseSettings {
         within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
         within("min_lease_deadline_ms", self.min_lease_deadline_ms, 1, u64::MAX)?;
         within("deadline_multiple", self.deadline_multiple.into(), 1, 1000)?;
-        within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
+        within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)?;
+        within("min_workers", self.min_workers.into(), 0, MAX_EPISODES as u64)
     }
 }
 
@@ -456,10 +481,18 @@ struct Round {
     /// The active lease that holds each episode, if any.
     holder: Vec<Option<LeaseId>>,
     leases: BTreeMap<LeaseId, LeaseRecord>,
+    /// The round's policy updates when policies are published, one per
+    /// `(trial, iteration)` in ascending order; empty otherwise.
+    updates: Vec<PolicyUpdate>,
+    /// For each `(trial, iteration)` of the round (published or not): its
+    /// update's position in `updates` (when published) and each batch
+    /// policy's position in that update, ascending batch index.
+    groups: BTreeMap<(u32, u32), Vec<u32>>,
+    publish: bool,
 }
 
 impl Round {
-    fn new(batch: EpisodeBatch) -> Result<Self, LeaseError> {
+    fn new(batch: EpisodeBatch, run_id: &str, publish: bool) -> Result<Self, LeaseError> {
         let n = batch.episodes.len();
         let mut index = BTreeMap::new();
         let mut results = vec![None; n];
@@ -483,7 +516,62 @@ impl Round {
                 complete += 1;
             }
         }
-        Ok(Self { batch, index, results, complete, queue, holder: vec![None; n], leases: BTreeMap::new() })
+        // The distinct batch policies each (trial, iteration) leases, in
+        // ascending batch index (episodes with an unknown policy are never
+        // leased).
+        let mut groups: BTreeMap<(u32, u32), Vec<u32>> = BTreeMap::new();
+        for spec in &batch.episodes {
+            let used = groups.entry((spec.trial, spec.iteration)).or_default();
+            if (spec.policy as usize) < batch.policies.len() {
+                used.push(spec.policy);
+            }
+        }
+        for used in groups.values_mut() {
+            used.sort_unstable();
+            used.dedup();
+        }
+        let updates = if publish {
+            groups
+                .iter()
+                .filter(|(_, used)| !used.is_empty())
+                .map(|(&(trial, iteration), used)| PolicyUpdate {
+                    run_id: run_id.to_owned(),
+                    trial,
+                    iteration,
+                    snapshots: used.iter().map(|&p| batch.policies[p as usize].clone()).collect(),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Ok(Self {
+            batch,
+            index,
+            results,
+            complete,
+            queue,
+            holder: vec![None; n],
+            leases: BTreeMap::new(),
+            updates,
+            groups,
+            publish,
+        })
+    }
+
+    /// How a lease of `(trial, iteration)` names batch policy `policy`.
+    fn lease_policy(&self, trial: u32, iteration: u32, policy: u32) -> LeasePolicy {
+        let published = if self.publish {
+            self.groups
+                .get(&(trial, iteration))
+                .and_then(|used| used.binary_search(&policy).ok())
+                .map(|index| PolicyId { trial, iteration, index: index as u32 })
+        } else {
+            None
+        };
+        match published {
+            Some(id) => LeasePolicy::Published(id),
+            None => LeasePolicy::Inline(self.batch.policies[policy as usize].clone()),
+        }
     }
 
     fn key(&self, pos: usize) -> Key {
@@ -541,7 +629,7 @@ impl LeasePool {
     /// `(trial, episode)`.
     pub fn new(batch: EpisodeBatch, settings: LeaseSettings) -> Result<Self, LeaseError> {
         settings.validate()?;
-        let round = Round::new(batch)?;
+        let round = Round::new(batch, &settings.run_id, settings.publish_policies)?;
         let pool = Self {
             settings,
             workers: BTreeMap::new(),
@@ -561,17 +649,51 @@ impl LeasePool {
         &self.settings
     }
 
+    /// Turns publishing of policies on or off for the rounds started from
+    /// now on (see [`LeaseSettings::publish_policies`]).
+    pub fn set_publish_policies(&mut self, publish: bool) {
+        self.settings.publish_policies = publish;
+    }
+
     /// Replaces the current round, which must be complete (its results
     /// taken or not), by `batch`. Workers keep their ids and standing.
+    /// With [`LeaseSettings::publish_policies`], builds the round's
+    /// [`policy_updates`](Self::policy_updates).
     ///
     /// # Errors
     /// [`LeaseError::Incomplete`] if the current round is not done (nothing
     /// changes), [`LeaseError::DuplicateEpisode`] as in [`new`](Self::new).
     pub fn start_round(&mut self, batch: EpisodeBatch) -> Result<(), LeaseError> {
         self.incomplete()?;
-        self.round = Round::new(batch)?;
+        self.round = Round::new(batch, &self.settings.run_id, self.settings.publish_policies)?;
         self.debug_check();
         Ok(())
+    }
+
+    /// The current round's policy updates, one per `(trial, iteration)` of
+    /// its episodes in ascending order, each holding the distinct batch
+    /// policies those episodes name in ascending batch index; empty unless
+    /// [`LeaseSettings::publish_policies`] was on when the round started.
+    #[must_use]
+    pub fn policy_updates(&self) -> &[PolicyUpdate] {
+        &self.round.updates
+    }
+
+    /// The current round's policy update of `(trial, iteration)`, if it has
+    /// one.
+    #[must_use]
+    pub fn policy_update(&self, trial: u32, iteration: u32) -> Option<&PolicyUpdate> {
+        self.round
+            .updates
+            .binary_search_by_key(&(trial, iteration), |u| (u.trial, u.iteration))
+            .ok()
+            .map(|i| &self.round.updates[i])
+    }
+
+    /// The `(trial, iteration)`s of the current round's episodes, ascending.
+    #[must_use]
+    pub fn round_iterations(&self) -> Vec<(u32, u32)> {
+        self.round.groups.keys().copied().collect()
     }
 
     /// Admits a worker whose [`Hello`] fits `expected`, or refuses it with
@@ -721,7 +843,7 @@ impl LeasePool {
                 Some(&(_, l)) => l,
                 None => {
                     let l = policies.len() as u32;
-                    policies.push(LeasePolicy::Inline(round.batch.policies[spec.policy as usize].clone()));
+                    policies.push(round.lease_policy(trial, iteration, spec.policy));
                     policy_of.push((spec.policy, l));
                     l
                 }
@@ -1066,7 +1188,7 @@ impl LeasePool {
         let seed = self.round.batch.seed;
         let round = std::mem::replace(
             &mut self.round,
-            Round::new(EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() })
+            Round::new(EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() }, "", false)
                 .expect("an empty batch is valid"),
         );
         let mut results = round.results;

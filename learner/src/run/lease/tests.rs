@@ -632,3 +632,140 @@ fn a_task_spec_gives_the_shape_its_simulator_has() {
         assert_eq!(TaskShape::from(&spec), TaskShape::of(make_env(id).unwrap().as_ref()), "{id}");
     }
 }
+
+// ---------------------------------------------------------------- publishing
+
+/// A LocalREPS-like batch: `trials` trials of `episodes` episodes, each
+/// episode with its own policy; trial t's policies come after trial t-1's,
+/// and trial 1 is one iteration ahead.
+fn per_episode_batch(trials: u32, episodes: u64) -> EpisodeBatch {
+    let mut specs = Vec::new();
+    let mut policies = Vec::new();
+    for trial in 0..trials {
+        for episode in 0..episodes {
+            specs.push(EpisodeSpec {
+                trial,
+                iteration: 2 + trial,
+                episode,
+                context: vec![0.1 * episode as f64 - 0.5, 0.2 * f64::from(trial) - 0.3],
+                policy: policies.len() as u32,
+                mode: ActionMode::Sample,
+            });
+            policies.push(gaussian(0.01 * policies.len() as f64));
+        }
+    }
+    EpisodeBatch { seed: 23, policies, episodes: specs }
+}
+
+/// Leases a whole round to one worker of `capacity`, runs each lease as a
+/// worker does (published snapshots looked up in the round's updates) and
+/// returns the round's results with the leases.
+fn run_round(b: &EpisodeBatch, publish: bool, capacity: u32) -> (Vec<EpisodeResult>, Vec<Lease>, LeasePool) {
+    let mut pool = pool(b, LeaseSettings { publish_policies: publish, ..LeaseSettings::default() });
+    let w = join(&mut pool, capacity);
+    let mut runner = EpisodeRunner::new(make_env("toy").unwrap());
+    let updates = pool.policy_updates().to_vec();
+    let lookup = |id: &PolicyId| {
+        updates
+            .iter()
+            .find(|u| (u.trial, u.iteration) == (id.trial, id.iteration))
+            .and_then(|u| u.snapshots.get(id.index as usize).cloned())
+    };
+    let mut leases = Vec::new();
+    while !pool.is_complete() {
+        let granted = pool.request(w, capacity, 0);
+        assert!(!granted.is_empty(), "the queue is not empty");
+        for lease in granted {
+            let results = runner.run_lease_part(&lease, 0..lease.episodes.len(), &lookup);
+            assert!(results.iter().all(|r| r.outcome.is_ok()), "every policy was found");
+            let out = pool.results(w, &msg(w, &lease, results), 1);
+            assert_eq!(out.accepted, lease.episodes.len());
+            leases.push(lease);
+        }
+    }
+    (pool.take_results().unwrap(), leases, pool)
+}
+
+fn encoded_len(lease: &Lease) -> usize {
+    curio_proto::codec::encode(&curio_proto::Message::Lease(lease.clone())).len()
+}
+
+#[test]
+fn published_policies_give_the_inline_results_with_small_leases() {
+    // How much smaller leases must get: a REPS-like lease loses its one
+    // snapshot, a LocalREPS-like one a snapshot per episode.
+    for (name, b, shrink) in
+        [("one policy per trial", batch(2, 12), 0.8), ("per episode", per_episode_batch(2, 12), 0.4)]
+    {
+        let (inline, inline_leases, inline_pool) = run_round(&b, false, 5);
+        assert!(inline_pool.policy_updates().is_empty(), "{name}: nothing published by default");
+        assert!(
+            inline_leases.iter().all(|l| l.policies.iter().all(|p| matches!(p, LeasePolicy::Inline(_)))),
+            "{name}: inline by default"
+        );
+        let (published, leases, _) = run_round(&b, true, 5);
+        assert_eq!(published, inline, "{name}: the same results");
+        assert_eq!(published, reference(&b), "{name}: the in-process results");
+        assert!(
+            leases.iter().all(|l| l.policies.iter().all(|p| matches!(p, LeasePolicy::Published(_)))),
+            "{name}: every lease names published policies"
+        );
+        let (small, big): (usize, usize) =
+            (leases.iter().map(encoded_len).sum(), inline_leases.iter().map(encoded_len).sum());
+        assert!(
+            (small as f64) < shrink * big as f64,
+            "{name}: leases are smaller: {small} against {big} bytes"
+        );
+    }
+}
+
+#[test]
+fn a_round_publishes_one_update_per_trial_iteration_in_batch_order() {
+    let mut b = per_episode_batch(2, 3);
+    // Trial 0's episodes name policies 2, 0, 2 and one the batch lacks;
+    // trial 1's name 3, 4, 5.
+    b.episodes[0].policy = 2;
+    b.episodes[1].policy = 0;
+    b.episodes[2].policy = 99;
+    b.episodes.push(EpisodeSpec { episode: 7, policy: 2, ..b.episodes[0].clone() });
+    let publish = LeaseSettings { publish_policies: true, run_id: "r9".into(), ..LeaseSettings::default() };
+    let mut pool = pool(&b, publish);
+    let updates = pool.policy_updates();
+    assert_eq!(updates.len(), 2);
+    assert_eq!((updates[0].run_id.as_str(), updates[0].trial, updates[0].iteration), ("r9", 0, 2));
+    assert_eq!(updates[0].snapshots, [b.policies[0].clone(), b.policies[2].clone()], "ascending, distinct");
+    assert_eq!((updates[1].trial, updates[1].iteration), (1, 3));
+    assert_eq!(updates[1].snapshots, b.policies[3..6].to_vec());
+    assert_eq!(pool.policy_update(1, 3), Some(&updates[1]));
+    assert_eq!(pool.policy_update(1, 2), None);
+    assert_eq!(pool.round_iterations(), [(0, 2), (1, 3)]);
+
+    let w = join(&mut pool, 8);
+    let leases = pool.request(w, 8, 0);
+    assert_eq!(leases.len(), 2);
+    assert_eq!(
+        leases[0].policies,
+        [
+            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 1 }),
+            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 0 }),
+        ]
+    );
+    assert_eq!(leases[0].episodes.iter().map(|e| e.policy).collect::<Vec<_>>(), [0, 1, 0]);
+    assert_eq!(
+        leases[1].policies,
+        (0..3)
+            .map(|index| LeasePolicy::Published(PolicyId { trial: 1, iteration: 3, index }))
+            .collect::<Vec<_>>()
+    );
+    let _ = pool.take_results();
+
+    // Publishing applies to the rounds started after it is turned off.
+    pool.set_publish_policies(false);
+    for l in &leases {
+        let results = correct(&reference(&b), l);
+        let _ = pool.results(w, &msg(w, l, results), 1);
+    }
+    pool.take_results().unwrap();
+    pool.start_round(batch(1, 2)).unwrap();
+    assert!(pool.policy_updates().is_empty());
+}
