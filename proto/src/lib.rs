@@ -39,7 +39,7 @@ pub use bounds::{BoundsError, BoxBounds};
 pub use codec::{DatagramError, DecodeError, EncodeError, ValidationError};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
-pub use link::{Delivery, FrameSender, LearnerLink, LinkError, WorkerLink};
+pub use link::{Delivery, FrameSender, LearnerLink, LinkError, Pair, PairPeer, WorkerLink};
 pub use policy::{
     ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot, PolicySnapshot,
     SnapshotError,

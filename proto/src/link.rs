@@ -18,6 +18,16 @@
 //!   [`WorkerLink::Sender`] is a cheap clone that episode threads use to send
 //!   results the moment they are ready, so results never wait for the
 //!   session thread's receive to time out.
+//!
+//! Both traits have capabilities with defaults that a link without them
+//! (shared memory) never overrides: a learner link that reaches every
+//! worker with one frame says so ([`LearnerLink::fans_out`]) and
+//! [`LearnerLink::publish`]es the policies of an iteration once; a link
+//! that can serve the run's status to `curio status` takes it with
+//! [`LearnerLink::publish_status`]; a worker link whose learner can come
+//! and go counts those changes ([`WorkerLink::epoch`]), so that the worker
+//! says hello again. [`Pair`] drives two learner links (shared memory and a
+//! network) as one.
 
 use core::fmt::Debug;
 use core::hash::Hash;
@@ -64,6 +74,12 @@ pub trait LearnerLink {
     /// What a peer is called in log lines, e.g. `"mailbox"`.
     const PEER_KIND: &'static str;
 
+    /// What `peer` is called in log lines; [`PEER_KIND`](Self::PEER_KIND)
+    /// unless the link has peers of several kinds ([`Pair`]).
+    fn peer_kind(&self, _peer: Self::Peer) -> &'static str {
+        Self::PEER_KIND
+    }
+
     /// Waits up to `timeout` for frames and hands each to `on_frame` with
     /// its sender; returns how many were handed over.
     ///
@@ -92,6 +108,27 @@ pub trait LearnerLink {
     /// Forgets what the link keeps for `peer` (its outbox): it is retired,
     /// or its refusal has been delivered or lingered long enough.
     fn release(&mut self, peer: Self::Peer);
+
+    /// Whether [`publish`](Self::publish) reaches every worker of the run
+    /// with one frame. Default false: the learner then sends each worker
+    /// what it needs with [`send`](Self::send).
+    fn fans_out(&self) -> bool {
+        false
+    }
+
+    /// Sends `frame` to every worker of the run at once, without waiting
+    /// for room. Default: [`Delivery::Dropped`] (the link cannot).
+    ///
+    /// # Errors
+    /// [`LinkError`] if the transport fails.
+    fn publish(&mut self, _frame: &[u8]) -> Result<Delivery, LinkError> {
+        Ok(Delivery::Dropped)
+    }
+
+    /// Takes the run's status (a JSON document), which the learner hands
+    /// over about once a second, to serve it to whoever asks (`curio
+    /// status`). Default: dropped.
+    fn publish_status(&mut self, _status: &[u8]) {}
 }
 
 /// A cloneable handle that sends frames to the learner (module docs).
@@ -132,4 +169,142 @@ pub trait WorkerLink {
     /// # Errors
     /// [`LinkError`] if the transport cannot tell.
     fn learner_alive(&mut self) -> Result<bool, LinkError>;
+
+    /// A number that increases whenever the link (re)gained its learner or
+    /// reopened its session (after a network cut, a learner restart): the
+    /// learner may have forgotten the worker, which then says hello again.
+    /// Default 0, for ever: the link's learner never comes back.
+    fn epoch(&self) -> u64 {
+        0
+    }
+}
+
+/// A peer of a [`Pair`]: of its first link or of its second.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum PairPeer<PA, PB> {
+    /// A peer of the first link.
+    First(PA),
+    /// A peer of the second link.
+    Second(PB),
+}
+
+impl<PA: core::fmt::Display, PB: core::fmt::Display> core::fmt::Display for PairPeer<PA, PB> {
+    /// The inner peer's own name; [`LearnerLink::peer_kind`] says which
+    /// link's it is.
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::First(p) => p.fmt(f),
+            Self::Second(p) => p.fmt(f),
+        }
+    }
+}
+
+/// Two learner links driven as one (the workers of one run reached over
+/// shared memory and over a network at once).
+///
+/// [`recv`](LearnerLink::recv) waits on both without starving either: it
+/// waits on the first for at most [`Pair::FIRST_WAIT`] at a time, then
+/// drains the second without waiting, until a frame arrived or the timeout
+/// is spent. Sends, departures and releases go to the peer's own link;
+/// [`publish`](LearnerLink::publish) goes to each link that fans out, the
+/// status to both.
+#[derive(Debug)]
+pub struct Pair<A, B> {
+    /// The first link.
+    pub first: A,
+    /// The second link.
+    pub second: B,
+}
+
+impl<A, B> Pair<A, B> {
+    /// The longest the first link is waited on before the second is
+    /// looked at.
+    pub const FIRST_WAIT: Duration = Duration::from_millis(2);
+
+    /// Both links as one.
+    pub fn new(first: A, second: B) -> Self {
+        Self { first, second }
+    }
+}
+
+impl<A: LearnerLink, B: LearnerLink> LearnerLink for Pair<A, B> {
+    type Peer = PairPeer<A::Peer, B::Peer>;
+
+    const PEER_KIND: &'static str = "peer";
+
+    fn peer_kind(&self, peer: Self::Peer) -> &'static str {
+        match peer {
+            PairPeer::First(p) => self.first.peer_kind(p),
+            PairPeer::Second(p) => self.second.peer_kind(p),
+        }
+    }
+
+    fn recv(
+        &mut self,
+        timeout: Duration,
+        on_frame: &mut dyn FnMut(Self::Peer, &[u8]),
+    ) -> Result<usize, LinkError> {
+        let start = std::time::Instant::now();
+        loop {
+            let left = timeout.saturating_sub(start.elapsed());
+            let mut n =
+                self.first.recv(left.min(Self::FIRST_WAIT), &mut |p, f| on_frame(PairPeer::First(p), f))?;
+            n += self.second.recv(Duration::ZERO, &mut |p, f| on_frame(PairPeer::Second(p), f))?;
+            if n > 0 || start.elapsed() >= timeout {
+                return Ok(n);
+            }
+        }
+    }
+
+    fn send(&mut self, peer: Self::Peer, frame: &[u8]) -> Result<Delivery, LinkError> {
+        match peer {
+            PairPeer::First(p) => self.first.send(p, frame),
+            PairPeer::Second(p) => self.second.send(p, frame),
+        }
+    }
+
+    fn departed(&mut self, peers: &[Self::Peer]) -> Result<Vec<Self::Peer>, LinkError> {
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for peer in peers {
+            match *peer {
+                PairPeer::First(p) => a.push(p),
+                PairPeer::Second(p) => b.push(p),
+            }
+        }
+        let mut gone = Vec::new();
+        if !a.is_empty() {
+            gone.extend(self.first.departed(&a)?.into_iter().map(PairPeer::First));
+        }
+        if !b.is_empty() {
+            gone.extend(self.second.departed(&b)?.into_iter().map(PairPeer::Second));
+        }
+        Ok(gone)
+    }
+
+    fn release(&mut self, peer: Self::Peer) {
+        match peer {
+            PairPeer::First(p) => self.first.release(p),
+            PairPeer::Second(p) => self.second.release(p),
+        }
+    }
+
+    fn fans_out(&self) -> bool {
+        self.first.fans_out() || self.second.fans_out()
+    }
+
+    fn publish(&mut self, frame: &[u8]) -> Result<Delivery, LinkError> {
+        let mut delivery = Delivery::Dropped;
+        if self.first.fans_out() && self.first.publish(frame)?.delivered() {
+            delivery = Delivery::Delivered;
+        }
+        if self.second.fans_out() && self.second.publish(frame)?.delivered() {
+            delivery = Delivery::Delivered;
+        }
+        Ok(delivery)
+    }
+
+    fn publish_status(&mut self, status: &[u8]) {
+        self.first.publish_status(status);
+        self.second.publish_status(status);
+    }
 }
