@@ -39,24 +39,49 @@
 //! take now: the learner never waits for a worker, and a lost lease comes
 //! back at its deadline.
 //!
+//! **Policies published once.** Over a link that reaches every worker with
+//! one frame ([`LearnerLink::fans_out`]), the driver has the pool publish
+//! policies (`LeaseSettings::publish_policies`): at the start of a round it
+//! publishes each of the round's policy updates once, leases only name
+//! them, and a worker that missed one asks with a policy request, which the
+//! driver answers with the update (to that worker alone); a request for an
+//! update the round does not have is ignored, and the lease expires. Over
+//! any other link leases carry their policies, as they always did.
+//!
+//! **Waiting for workers.** With `LeaseSettings::min_workers` K above 0,
+//! the driver waits before its first round until K workers are active,
+//! saying so every [`WAITING_EVERY`], and logs `N worker(s) joined;
+//! starting` when it starts (it still fails when every worker process it
+//! started has exited). K = 0, the default, starts at once: a round waits
+//! for workers anyway.
+//!
+//! **Status.** About once a second ([`STATUS_EVERY`]) the driver hands the
+//! link a [`PoolStatus`] as JSON ([`LearnerLink::publish_status`]), for
+//! `curio status`.
+//!
 //! **Worker processes of this run.** Workers the learner started itself
 //! ([`LocalWorkers`]) are reaped at every liveness check; when every one of
 //! them has exited and no worker is active, the round fails with how each
 //! ended rather than waiting for ever. At the end of the run they get
 //! [`EXIT_GRACE`] to exit and are then killed.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
 use curio_proto::codec::{self, DatagramError};
+use curio_proto::wire::version::PROTOCOL_VERSION;
 use curio_proto::{
-    Delivery, EpisodeBatch, EpisodeResult, Hello, LearnerLink, LinkError, Message, Results, Shutdown,
-    ShutdownReason, WorkRequest, WorkerId,
+    Delivery, EpisodeBatch, EpisodeResult, Hello, LearnerLink, LinkError, Message, PolicyRequest, Results,
+    Shutdown, ShutdownReason, WorkRequest, WorkerId,
 };
 
 use super::dispatch::{Dispatch, DispatchError, ordered};
 use super::lease::{LeasePool, LeaseSettings, TaskShape};
+
+pub mod status;
+
+pub use status::{PoolStatus, TrialStatus, WorkerState, WorkerStatus};
 
 /// How often the learner checks which workers live.
 pub const LIVENESS_EVERY: Duration = Duration::from_millis(100);
@@ -68,8 +93,13 @@ const TICK: Duration = Duration::from_millis(50);
 pub const EXIT_GRACE: Duration = Duration::from_secs(5);
 /// How long a refused worker's outbox stays open for the refusal to arrive.
 const REFUSAL_LINGER: Duration = Duration::from_secs(5);
-/// How often a round without workers says so.
-const WAITING_EVERY: Duration = Duration::from_secs(10);
+/// How often a round without workers, or a first round waiting for
+/// enough of them, says so.
+pub const WAITING_EVERY: Duration = Duration::from_secs(10);
+/// How often the driver hands the link its status.
+pub const STATUS_EVERY: Duration = Duration::from_secs(1);
+/// The window of the status's episode rate.
+const RATE_WINDOW: Duration = Duration::from_secs(10);
 
 /// Worker processes the learner started for this run, with their names.
 #[derive(Debug, Default)]
@@ -150,6 +180,14 @@ struct Joined<P> {
     /// Free capacity the worker last announced, minus what was granted since.
     free: u32,
     welcome: Message,
+    /// The host it announced.
+    host: String,
+    /// The capacity it was accepted with.
+    capacity: u32,
+    /// When anything last arrived from it.
+    last_seen: Instant,
+    /// Its results the pool rejected.
+    rejected: u64,
 }
 
 /// The protocol driver over a link (module docs).
@@ -177,6 +215,12 @@ pub struct PoolDispatch<L: LearnerLink> {
     /// accepted; kept when the worker is gone, for the closing log.
     ran: BTreeMap<WorkerId, (String, u64)>,
     finished: bool,
+    /// Whether a round has started (the wait for `min_workers` is over).
+    started: bool,
+    /// When results were accepted, and how many, over the last
+    /// [`RATE_WINDOW`].
+    accepted: VecDeque<(Instant, u64)>,
+    last_status: Option<Instant>,
 }
 
 impl<L: LearnerLink> std::fmt::Debug for PoolDispatch<L> {
@@ -197,7 +241,8 @@ fn link_error(e: LinkError) -> DispatchError {
 impl<L: LearnerLink> PoolDispatch<L> {
     /// A driver over `link` for workers of `shape`, with a fresh learner
     /// token; `waiting_hint` is what the log says while a round has no
-    /// workers (how to start one).
+    /// workers (how to start one). Over a link that fans out, the pool
+    /// publishes policies (module docs).
     ///
     /// # Errors
     /// [`DispatchError::Start`] for unusable lease settings.
@@ -208,6 +253,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
         waiting_hint: String,
     ) -> Result<Self, DispatchError> {
         lease.learner_token = random_token();
+        lease.publish_policies |= link.fans_out();
         let pool =
             LeasePool::new(EpisodeBatch { seed: 0, policies: Vec::new(), episodes: Vec::new() }, lease)
                 .map_err(|e| DispatchError::Start(e.to_string()))?;
@@ -228,6 +274,9 @@ impl<L: LearnerLink> PoolDispatch<L> {
             rotate: 0,
             ran: BTreeMap::new(),
             finished: false,
+            started: false,
+            accepted: VecDeque::new(),
+            last_status: None,
         })
     }
 
@@ -251,6 +300,166 @@ impl<L: LearnerLink> PoolDispatch<L> {
     #[must_use]
     pub fn active_workers(&self) -> usize {
         self.joined.keys().filter(|w| self.pool.is_active(**w)).count()
+    }
+
+    /// The run's status now (module docs).
+    #[must_use]
+    pub fn status(&self) -> PoolStatus {
+        let now = Instant::now();
+        let workers = self
+            .joined
+            .iter()
+            .map(|(w, j)| WorkerStatus {
+                id: w.0,
+                name: self.name(*w).to_owned(),
+                host: j.host.clone(),
+                peer: format!("{} {}", self.link.peer_kind(j.peer), j.peer),
+                capacity: j.capacity,
+                episodes_done: self.ran.get(w).map_or(0, |(_, n)| *n),
+                results_rejected: j.rejected,
+                last_seen_ms_ago: now.saturating_duration_since(j.last_seen).as_millis() as u64,
+                state: if self.pool.is_suspect(*w) { WorkerState::Suspect } else { WorkerState::Active },
+            })
+            .collect();
+        let recent: u64 = self
+            .accepted
+            .iter()
+            .filter(|(t, _)| now.saturating_duration_since(*t) <= RATE_WINDOW)
+            .map(|(_, n)| n)
+            .sum();
+        let window = self.clock.elapsed().min(RATE_WINDOW).as_secs_f64().max(1e-3);
+        let progress = self.pool.progress();
+        PoolStatus {
+            run_id: self.pool.settings().run_id.clone(),
+            task: self.shape.task_id.clone(),
+            protocol_version: PROTOCOL_VERSION,
+            workers,
+            open_leases: progress.active_leases,
+            queued_episodes: progress.queued,
+            trials: self
+                .pool
+                .round_iterations()
+                .into_iter()
+                .map(|(trial, iteration)| TrialStatus { trial, iteration })
+                .collect(),
+            episodes_per_s_10s: recent as f64 / window,
+        }
+    }
+
+    /// Hands the link the status if [`STATUS_EVERY`] has passed since the
+    /// last time.
+    fn publish_status(&mut self) {
+        if self.last_status.is_some_and(|t| t.elapsed() < STATUS_EVERY) {
+            return;
+        }
+        self.last_status = Some(Instant::now());
+        while self.accepted.front().is_some_and(|(t, _)| t.elapsed() > RATE_WINDOW) {
+            self.accepted.pop_front();
+        }
+        match serde_json::to_vec(&self.status()) {
+            Ok(json) => self.link.publish_status(&json),
+            Err(e) => tracing::warn!("cannot encode the run's status: {e}"),
+        }
+    }
+
+    /// Publishes each of the round's policy updates once (module docs).
+    fn publish_policies(&mut self) -> Result<(), DispatchError> {
+        if !self.link.fans_out() {
+            return Ok(());
+        }
+        for update in self.pool.policy_updates().to_vec() {
+            let (trial, iteration) = (update.trial, update.iteration);
+            let frame = codec::try_encode(&Message::PolicyUpdate(update))
+                .map_err(|e| DispatchError::Transport(e.to_string()))?;
+            if !self.link.publish(&frame).map_err(link_error)?.delivered() {
+                tracing::warn!(
+                    "the policy update of trial {trial} iteration {iteration} reached no worker; workers ask                      for it when a lease names it"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Answers a worker's policy request with the update, if the round has
+    /// it; else the request is ignored and the lease expires.
+    fn policy_request(&mut self, w: WorkerId, r: &PolicyRequest) {
+        let Some(update) = self.pool.policy_update(r.trial, r.iteration).cloned() else { return };
+        let Some(peer) = self.joined.get(&w).map(|j| j.peer) else { return };
+        if let Err(e) = self.send(peer, &Message::PolicyUpdate(update)) {
+            tracing::warn!("cannot send worker {} ({}) its policy update: {e}", w.0, self.name(w));
+        }
+    }
+
+    /// Before the first round: waits until `min_workers` workers are
+    /// active (module docs).
+    fn wait_for_workers(&mut self) -> Result<(), DispatchError> {
+        let k = self.pool.settings().min_workers as usize;
+        if k == 0 {
+            return Ok(());
+        }
+        let mut since = Instant::now();
+        if self.active_workers() < k {
+            tracing::info!("waiting for {k} worker(s) to join ({} so far)", self.active_workers());
+        }
+        while self.active_workers() < k {
+            self.serve_once()?;
+            self.publish_status();
+            if self.active_workers() == 0 && self.local.all_exited() {
+                return Err(self.all_exited());
+            }
+            if since.elapsed() >= WAITING_EVERY {
+                since = Instant::now();
+                tracing::warn!(
+                    "waiting for {k} worker(s) to join ({} so far): {}",
+                    self.active_workers(),
+                    self.waiting_hint
+                );
+            }
+        }
+        tracing::info!("{} worker(s) joined; starting", self.active_workers());
+        Ok(())
+    }
+
+    fn all_exited(&self) -> DispatchError {
+        DispatchError::Transport(format!(
+            "every worker process this run started has exited: {}; fix the cause and continue with              `curio resume`",
+            self.local.exits.join("; ")
+        ))
+    }
+
+    /// One turn of the loop: grant, receive and handle frames, expire
+    /// leases, check liveness.
+    fn serve_once(&mut self) -> Result<(), DispatchError> {
+        self.grant();
+        let mut frames = Vec::new();
+        self.link
+            .recv(TICK, &mut |from, frame| frames.push((from, codec::decode_datagram(frame))))
+            .map_err(link_error)?;
+        for (from, msg) in frames {
+            self.handle(from, msg);
+        }
+        for e in self.pool.expire(self.now_ms()) {
+            let name = self.name(e.worker);
+            if e.newly_suspected {
+                tracing::warn!(
+                    "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of hanging                      and gets no work until it answers; its episodes go to other workers",
+                    e.worker.0,
+                    e.lease.0,
+                    e.deadline_ms
+                );
+            } else {
+                tracing::warn!(
+                    "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to other                      workers",
+                    e.lease.0,
+                    e.worker.0,
+                    e.deadline_ms
+                );
+            }
+        }
+        if self.last_liveness.elapsed() >= LIVENESS_EVERY {
+            self.check_liveness()?;
+        }
+        Ok(())
     }
 
     /// The name a welcomed worker announced.
@@ -289,7 +498,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 if self.bad_frames <= 10 || self.bad_frames.is_power_of_two() {
                     tracing::warn!(
                         "dropped a bad frame from {} {from} ({} so far): {e}",
-                        L::PEER_KIND,
+                        self.link.peer_kind(from),
                         self.bad_frames
                     );
                 }
@@ -311,11 +520,14 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 tracing::warn!(
                     "dropped a {} from {} {from} with another learner's token ({} so far)",
                     msg.kind(),
-                    L::PEER_KIND,
+                    self.link.peer_kind(from),
                     self.foreign_frames
                 );
             }
             return;
+        }
+        if let Some(j) = known.and_then(|w| self.joined.get_mut(&w)) {
+            j.last_seen = Instant::now();
         }
         if let Some(w) = known
             && self.pool.heard_from(w)
@@ -340,6 +552,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
             }
             (Message::Results(r), Some(w)) => self.results(w, &r),
             (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {}
+            (Message::PolicyRequest(r), Some(w)) if r.worker_id == w => self.policy_request(w, &r),
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }
@@ -360,10 +573,27 @@ impl<L: LearnerLink> PoolDispatch<L> {
                     self.forget(from);
                     return;
                 }
-                tracing::info!("worker {} ({}) joined with capacity {capacity}", id.0, hello.worker_name);
+                tracing::info!(
+                    "worker {} ({}) joined with capacity {capacity} from {} on {} {from}",
+                    id.0,
+                    hello.worker_name,
+                    hello.host,
+                    self.link.peer_kind(from)
+                );
                 self.ran.insert(id, (hello.worker_name.clone(), 0));
                 self.by_peer.insert(from, id);
-                self.joined.insert(id, Joined { peer: from, free: 0, welcome });
+                self.joined.insert(
+                    id,
+                    Joined {
+                        peer: from,
+                        free: 0,
+                        welcome,
+                        host: hello.host.clone(),
+                        capacity,
+                        last_seen: Instant::now(),
+                        rejected: 0,
+                    },
+                );
             }
             Err(refusal) => {
                 let first = !self.refused.contains_key(&from);
@@ -393,6 +623,12 @@ impl<L: LearnerLink> PoolDispatch<L> {
         let outcome = self.pool.results(worker, msg, now);
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
+        }
+        if outcome.accepted > 0 {
+            self.accepted.push_back((Instant::now(), outcome.accepted as u64));
+        }
+        if let Some(j) = self.joined.get_mut(&worker) {
+            j.rejected += outcome.rejected.len() as u64;
         }
         let name = self.name(worker).to_owned();
         for r in &outcome.rejected {
@@ -537,48 +773,20 @@ impl<L: LearnerLink> PoolDispatch<L> {
 impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
     fn run(&mut self, batch: EpisodeBatch) -> Result<Vec<EpisodeResult>, DispatchError> {
         let n = batch.episodes.len();
+        if !self.started {
+            self.wait_for_workers()?;
+            self.started = true;
+        }
         self.pool.start_round(batch).map_err(|e| DispatchError::Transport(e.to_string()))?;
+        self.publish_policies()?;
         let mut waiting_since = Instant::now();
         while !self.pool.is_complete() {
-            self.grant();
-            let mut frames = Vec::new();
-            self.link
-                .recv(TICK, &mut |from, frame| frames.push((from, codec::decode_datagram(frame))))
-                .map_err(link_error)?;
-            for (from, msg) in frames {
-                self.handle(from, msg);
-            }
-            for e in self.pool.expire(self.now_ms()) {
-                let name = self.name(e.worker);
-                if e.newly_suspected {
-                    tracing::warn!(
-                        "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of \
-                         hanging and gets no work until it answers; its episodes go to other workers",
-                        e.worker.0,
-                        e.lease.0,
-                        e.deadline_ms
-                    );
-                } else {
-                    tracing::warn!(
-                        "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to \
-                         other workers",
-                        e.lease.0,
-                        e.worker.0,
-                        e.deadline_ms
-                    );
-                }
-            }
-            if self.last_liveness.elapsed() >= LIVENESS_EVERY {
-                self.check_liveness()?;
-            }
+            self.serve_once()?;
+            self.publish_status();
             if self.active_workers() > 0 {
                 waiting_since = Instant::now();
             } else if self.local.all_exited() {
-                return Err(DispatchError::Transport(format!(
-                    "every worker process this run started has exited: {}; fix the cause and continue \
-                     with `curio resume`",
-                    self.local.exits.join("; ")
-                )));
+                return Err(self.all_exited());
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
                 tracing::warn!("no workers: {}", self.waiting_hint);
@@ -607,61 +815,148 @@ impl<L: LearnerLink> Drop for PoolDispatch<L> {
 mod tests {
     use std::collections::VecDeque;
 
-    use curio_proto::{ActionMode, EpisodeSpec, GaussianSnapshot, PolicySnapshot};
+    use curio_proto::{
+        ActionMode, EpisodeSpec, GaussianSnapshot, Lease, LeasePolicy, Pair, PairPeer, PolicyId,
+        PolicySnapshot, PolicyUpdate,
+    };
     use curio_worker::{EpisodeRunner, make_env};
 
     use super::*;
 
     /// A link whose peers are simulated workers inside it: each answers a
     /// welcome with a work request and a lease with its results, as the
-    /// worker session does, with no transport at all.
+    /// worker session does, with no transport at all. A lease that names
+    /// a published update the worker lacks is parked and the worker asks
+    /// for the update, as the session does.
     struct MemoryLink {
         /// Frames towards the learner.
         inbox: VecDeque<(u32, Vec<u8>)>,
+        /// Frames that arrive later: after so many receives.
+        later: Vec<(usize, u32, Vec<u8>)>,
+        receives: usize,
         runner: EpisodeRunner,
         /// Peers that are gone.
         gone: Vec<u32>,
         /// Every message the learner sent, with its peer.
         sent: Vec<(u32, Message)>,
         released: Vec<u32>,
+        /// Whether the link fans out, and which peers see what is published.
+        fans_out: bool,
+        subscribers: Vec<u32>,
+        /// Every message published.
+        published: Vec<Message>,
+        /// The updates each peer has.
+        updates: Vec<(u32, PolicyUpdate)>,
+        parked: Vec<(u32, Lease)>,
+        statuses: Vec<Vec<u8>>,
     }
 
     impl MemoryLink {
-        fn answer(&mut self, peer: u32, msg: &Message) {
-            let reply = match msg {
-                Message::Welcome(w) => Message::WorkRequest(WorkRequest {
-                    worker_id: w.worker_id,
-                    max_episodes: 4,
-                    learner_token: w.learner_token,
-                }),
-                Message::Lease(lease) => {
-                    let token = self
-                        .sent
-                        .iter()
-                        .find_map(|(_, m)| match m {
-                            Message::Welcome(w) => Some((w.worker_id, w.learner_token)),
-                            _ => None,
-                        })
-                        .unwrap();
-                    let results = self.runner.run_lease_part(lease, 0..lease.episodes.len(), &|_| None);
-                    self.inbox.push_back((
+        fn new(hellos: &[(u32, &str)]) -> Self {
+            let env = make_env("toy").unwrap();
+            let inbox = hellos
+                .iter()
+                .map(|&(peer, name)| {
+                    (
                         peer,
-                        codec::encode(&Message::Results(Results {
-                            worker_id: token.0,
-                            lease_id: lease.lease_id,
-                            learner_token: token.1,
-                            results,
-                        })),
-                    ));
-                    Message::WorkRequest(WorkRequest {
-                        worker_id: token.0,
-                        max_episodes: 4,
-                        learner_token: token.1,
-                    })
-                }
-                _ => return,
+                        codec::encode(&Message::Hello(curio_worker::runtime::hello(
+                            env.as_ref(),
+                            name,
+                            4,
+                            false,
+                        ))),
+                    )
+                })
+                .collect();
+            Self {
+                inbox,
+                later: Vec::new(),
+                receives: 0,
+                runner: EpisodeRunner::new(make_env("toy").unwrap()),
+                gone: Vec::new(),
+                sent: Vec::new(),
+                released: Vec::new(),
+                fans_out: false,
+                subscribers: Vec::new(),
+                published: Vec::new(),
+                updates: Vec::new(),
+                parked: Vec::new(),
+                statuses: Vec::new(),
+            }
+        }
+
+        fn welcome_of(&self, peer: u32) -> (WorkerId, u64) {
+            self.sent
+                .iter()
+                .rev()
+                .find_map(|(p, m)| match m {
+                    Message::Welcome(w) if *p == peer => Some((w.worker_id, w.learner_token)),
+                    _ => None,
+                })
+                .unwrap()
+        }
+
+        /// Runs `lease` for `peer` if it has every policy the lease names;
+        /// else asks for the missing update and parks the lease.
+        fn run_or_park(&mut self, peer: u32, lease: Lease) {
+            let (worker_id, learner_token) = self.welcome_of(peer);
+            let lookup = |id: &PolicyId| {
+                self.updates
+                    .iter()
+                    .find(|(p, u)| *p == peer && (u.trial, u.iteration) == (id.trial, id.iteration))
+                    .and_then(|(_, u)| u.snapshots.get(id.index as usize).cloned())
             };
-            self.inbox.push_back((peer, codec::encode(&reply)));
+            let missing = lease.policies.iter().find_map(|p| match p {
+                LeasePolicy::Published(id) if lookup(id).is_none() => Some(*id),
+                _ => None,
+            });
+            if let Some(id) = missing {
+                let request =
+                    PolicyRequest { worker_id, learner_token, trial: id.trial, iteration: id.iteration };
+                self.inbox.push_back((peer, codec::encode(&Message::PolicyRequest(request))));
+                self.parked.push((peer, lease));
+                return;
+            }
+            let results = self.runner.run_lease_part(&lease, 0..lease.episodes.len(), &lookup);
+            let results = Results { worker_id, lease_id: lease.lease_id, learner_token, results };
+            self.inbox.push_back((peer, codec::encode(&Message::Results(results))));
+            let more = WorkRequest { worker_id, max_episodes: 4, learner_token };
+            self.inbox.push_back((peer, codec::encode(&Message::WorkRequest(more))));
+        }
+
+        fn got_update(&mut self, peer: u32, update: PolicyUpdate) {
+            self.updates.push((peer, update));
+            let parked: Vec<(u32, Lease)> = std::mem::take(&mut self.parked);
+            for (p, lease) in parked {
+                if p == peer {
+                    self.run_or_park(p, lease);
+                } else {
+                    self.parked.push((p, lease));
+                }
+            }
+        }
+
+        fn answer(&mut self, peer: u32, msg: &Message) {
+            match msg {
+                Message::Welcome(w) => {
+                    let reply = WorkRequest {
+                        worker_id: w.worker_id,
+                        max_episodes: 4,
+                        learner_token: w.learner_token,
+                    };
+                    self.inbox.push_back((peer, codec::encode(&Message::WorkRequest(reply))));
+                }
+                Message::Lease(lease) => self.run_or_park(peer, lease.clone()),
+                Message::PolicyUpdate(u) => self.got_update(peer, u.clone()),
+                _ => {}
+            }
+        }
+
+        fn leases(&self) -> Vec<&Lease> {
+            self.sent
+                .iter()
+                .filter_map(|(_, m)| if let Message::Lease(l) = m { Some(l) } else { None })
+                .collect()
         }
     }
 
@@ -670,6 +965,12 @@ mod tests {
         const PEER_KIND: &'static str = "peer";
 
         fn recv(&mut self, _: Duration, on_frame: &mut dyn FnMut(u32, &[u8])) -> Result<usize, LinkError> {
+            self.receives += 1;
+            let now = self.receives;
+            let (due, later): (Vec<_>, Vec<_>) =
+                std::mem::take(&mut self.later).into_iter().partition(|l| l.0 <= now);
+            self.later = later;
+            self.inbox.extend(due.into_iter().map(|(_, peer, frame)| (peer, frame)));
             let n = self.inbox.len();
             for (peer, frame) in self.inbox.drain(..) {
                 on_frame(peer, &frame);
@@ -682,8 +983,8 @@ mod tests {
                 return Ok(Delivery::Dropped);
             }
             let msg = codec::decode_datagram(frame).unwrap();
+            self.sent.push((peer, msg.clone()));
             self.answer(peer, &msg);
-            self.sent.push((peer, msg));
             Ok(Delivery::Delivered)
         }
 
@@ -694,50 +995,88 @@ mod tests {
         fn release(&mut self, peer: u32) {
             self.released.push(peer);
         }
+
+        fn fans_out(&self) -> bool {
+            self.fans_out
+        }
+
+        fn publish(&mut self, frame: &[u8]) -> Result<Delivery, LinkError> {
+            let msg = codec::decode_datagram(frame).unwrap();
+            self.published.push(msg.clone());
+            if let Message::PolicyUpdate(u) = msg {
+                for peer in self.subscribers.clone() {
+                    self.got_update(peer, u.clone());
+                }
+            }
+            Ok(Delivery::Delivered)
+        }
+
+        fn publish_status(&mut self, status: &[u8]) {
+            self.statuses.push(status.to_vec());
+        }
     }
 
-    fn batch(episodes: u64) -> EpisodeBatch {
+    fn gaussian(shift: f64) -> PolicySnapshot {
+        PolicySnapshot::Gaussian(GaussianSnapshot {
+            mean: vec![0.1 + shift, -0.2, 0.3],
+            chol: vec![0.4, 0.0, 0.0, 0.1, 0.3, 0.0, 0.0, 0.0, 0.2],
+        })
+    }
+
+    /// `trials` trials of `episodes` episodes, trial t at iteration t + 1
+    /// with policy t.
+    fn trials_batch(trials: u32, episodes: u64) -> EpisodeBatch {
         EpisodeBatch {
             seed: 5,
-            policies: vec![PolicySnapshot::Gaussian(GaussianSnapshot {
-                mean: vec![0.1, -0.2, 0.3],
-                chol: vec![0.4, 0.0, 0.0, 0.1, 0.3, 0.0, 0.0, 0.0, 0.2],
-            })],
-            episodes: (0..episodes)
-                .map(|episode| EpisodeSpec {
-                    trial: 0,
-                    iteration: 0,
-                    episode,
-                    context: vec![0.1 * episode as f64 - 0.5, 0.2],
-                    policy: 0,
-                    mode: ActionMode::Sample,
+            policies: (0..trials).map(|t| gaussian(0.1 * f64::from(t))).collect(),
+            episodes: (0..trials)
+                .flat_map(|trial| {
+                    (0..episodes).map(move |episode| EpisodeSpec {
+                        trial,
+                        iteration: trial + 1,
+                        episode,
+                        context: vec![0.1 * episode as f64 - 0.5, 0.2],
+                        policy: trial,
+                        mode: ActionMode::Sample,
+                    })
                 })
                 .collect(),
         }
     }
 
+    fn batch(episodes: u64) -> EpisodeBatch {
+        trials_batch(1, episodes)
+    }
+
+    fn new_driver<L: LearnerLink>(link: L, settings: LeaseSettings) -> PoolDispatch<L> {
+        let env = make_env("toy").unwrap();
+        let lease = LeaseSettings { run_id: "memory".into(), ..settings };
+        PoolDispatch::new(link, TaskShape::of(env.as_ref()), lease, "none".into()).unwrap()
+    }
+
+    fn in_process(b: &EpisodeBatch) -> Vec<EpisodeResult> {
+        EpisodeRunner::new(make_env("toy").unwrap()).run(b, &b.episodes)
+    }
+
     #[test]
     fn the_driver_runs_a_round_over_any_link_and_forgets_departed_peers() {
-        let env = make_env("toy").unwrap();
-        let hello = curio_worker::runtime::hello(env.as_ref(), "memory", 4, false);
-        let link = MemoryLink {
-            inbox: VecDeque::from([(7, codec::encode(&Message::Hello(hello))), (9, b"garbage".to_vec())]),
-            runner: EpisodeRunner::new(make_env("toy").unwrap()),
-            gone: Vec::new(),
-            sent: Vec::new(),
-            released: Vec::new(),
-        };
-        let lease = LeaseSettings { run_id: "memory".into(), ..LeaseSettings::default() };
-        let mut driver = PoolDispatch::new(link, TaskShape::of(env.as_ref()), lease, "none".into()).unwrap();
+        let mut link = MemoryLink::new(&[(7, "memory")]);
+        link.inbox.push_back((9, b"garbage".to_vec()));
+        let mut driver = new_driver(link, LeaseSettings::default());
         let b = batch(10);
-        let want = EpisodeRunner::new(make_env("toy").unwrap()).run(&b, &b.episodes);
+        let want = in_process(&b);
         let got = driver.run(b).unwrap();
         assert_eq!(got, want, "the same results as in process");
         assert_eq!(driver.active_workers(), 1);
         assert_eq!(driver.bad_frames, 1, "the garbage was counted");
         assert!(driver.link.sent.iter().all(|(peer, _)| *peer == 7), "only the worker was answered");
-        let leases = driver.link.sent.iter().filter(|(_, m)| matches!(m, Message::Lease(_))).count();
-        assert!(leases >= 3, "at most 4 episodes a lease: {leases} leases");
+        let leases = driver.link.leases();
+        assert!(leases.len() >= 3, "at most 4 episodes a lease: {} leases", leases.len());
+        assert!(
+            leases.iter().all(|l| l.policies.iter().all(|p| matches!(p, LeasePolicy::Inline(_)))),
+            "a link that does not fan out gets its policies inline"
+        );
+        assert!(driver.link.published.is_empty());
 
         // The worker departs: the next liveness check retires it and
         // releases its outbox.
@@ -745,6 +1084,155 @@ mod tests {
         driver.check_liveness().unwrap();
         assert_eq!(driver.active_workers(), 0);
         assert_eq!(driver.link.released, [7]);
+        driver.finish(true);
+    }
+
+    #[test]
+    fn a_link_that_fans_out_gets_each_update_published_once_and_requests_answered() {
+        // Worker 7 sees what is published, worker 8 misses it and asks.
+        let mut link = MemoryLink::new(&[(7, "seeing"), (8, "asking")]);
+        link.fans_out = true;
+        link.subscribers = vec![7];
+        let mut driver = new_driver(link, LeaseSettings::default());
+        for round in 0..2 {
+            let b = trials_batch(2, 12);
+            let want = in_process(&b);
+            assert_eq!(driver.run(b).unwrap(), want, "round {round}: the results of inline policies");
+        }
+        let link = &driver.link;
+        let published: Vec<(u32, u32)> = link
+            .published
+            .iter()
+            .map(|m| match m {
+                Message::PolicyUpdate(u) => (u.trial, u.iteration),
+                other => panic!("only updates are published, got {}", other.kind()),
+            })
+            .collect();
+        assert_eq!(published, [(0, 1), (1, 2), (0, 1), (1, 2)], "each update once per round");
+        assert!(
+            link.leases().iter().all(|l| l.policies.iter().all(|p| matches!(p, LeasePolicy::Published(_)))),
+            "leases only name their policies"
+        );
+        let sent_updates: Vec<u32> = link
+            .sent
+            .iter()
+            .filter(|(_, m)| matches!(m, Message::PolicyUpdate(_)))
+            .map(|(peer, _)| *peer)
+            .collect();
+        assert!(!sent_updates.is_empty() && sent_updates.iter().all(|&p| p == 8), "{sent_updates:?}");
+        assert!(link.leases().len() > 2 && driver.status().workers.iter().all(|w| w.episodes_done > 0));
+
+        // A request for an update the round does not have is ignored.
+        let (worker_id, learner_token) = driver.link.welcome_of(8);
+        let before = driver.link.sent.len();
+        let request = PolicyRequest { worker_id, learner_token, trial: 5, iteration: 9 };
+        driver.handle(8, Ok(Message::PolicyRequest(request)));
+        assert_eq!(driver.link.sent.len(), before);
+        // One with another learner's token too.
+        let request = PolicyRequest { worker_id, learner_token: learner_token ^ 1, trial: 0, iteration: 1 };
+        driver.pool.start_round(trials_batch(1, 1)).unwrap();
+        driver.handle(8, Ok(Message::PolicyRequest(request.clone())));
+        assert_eq!(driver.link.sent.len(), before);
+        assert_eq!(driver.foreign_frames, 1);
+        driver.handle(8, Ok(Message::PolicyRequest(PolicyRequest { learner_token, ..request })));
+        assert!(matches!(driver.link.sent.last(), Some((8, Message::PolicyUpdate(u))) if u.trial == 0));
+    }
+
+    #[test]
+    fn the_first_round_waits_for_min_workers() {
+        let mut link = MemoryLink::new(&[(7, "early")]);
+        let env = make_env("toy").unwrap();
+        let late = curio_worker::runtime::hello(env.as_ref(), "late", 4, false);
+        link.later.push((20, 8, codec::encode(&Message::Hello(late))));
+        let mut driver = new_driver(link, LeaseSettings { min_workers: 2, ..LeaseSettings::default() });
+        let b = batch(16);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        let sent = &driver.link.sent;
+        let second_welcome =
+            sent.iter().position(|(p, m)| *p == 8 && matches!(m, Message::Welcome(_))).unwrap();
+        let first_lease = sent.iter().position(|(_, m)| matches!(m, Message::Lease(_))).unwrap();
+        assert!(first_lease > second_welcome, "no lease before both joined: {first_lease} {second_welcome}");
+        // The next round does not wait again.
+        driver.link.gone.push(8);
+        driver.check_liveness().unwrap();
+        let b = batch(4);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+
+        // Without min_workers, the first lease goes out with the first
+        // welcome.
+        let mut link = MemoryLink::new(&[(7, "early")]);
+        link.later.push((
+            20,
+            8,
+            codec::encode(&Message::Hello(curio_worker::runtime::hello(env.as_ref(), "late", 4, false))),
+        ));
+        let mut eager = new_driver(link, LeaseSettings::default());
+        eager.run(batch(16)).unwrap();
+        assert!(eager.link.sent.iter().all(|(p, _)| *p == 7), "the round was over before the late one came");
+    }
+
+    #[test]
+    fn the_status_names_every_worker_and_reaches_the_link_as_json() {
+        let link = MemoryLink::new(&[(7, "sim-a"), (8, "sim-b")]);
+        let mut driver = new_driver(link, LeaseSettings::default());
+        driver.run(trials_batch(2, 10)).unwrap();
+        let status = driver.status();
+        assert_eq!((status.run_id.as_str(), status.task.as_str()), ("memory", "toy"));
+        assert_eq!(status.protocol_version, PROTOCOL_VERSION);
+        assert_eq!(status.workers.len(), 2);
+        let host = curio_worker::runtime::host_name();
+        for (w, (name, peer)) in status.workers.iter().zip([("sim-a", "peer 7"), ("sim-b", "peer 8")]) {
+            assert_eq!((w.name.as_str(), w.peer.as_str(), w.host.as_str()), (name, peer, host.as_str()));
+            assert_eq!((w.capacity, w.results_rejected, w.state), (4, 0, WorkerState::Active));
+            assert!(w.last_seen_ms_ago < 60_000);
+        }
+        assert_eq!(status.workers.iter().map(|w| w.episodes_done).sum::<u64>(), 20);
+        assert_eq!((status.open_leases, status.queued_episodes), (0, 0));
+        assert!(status.trials.is_empty(), "the round's results were taken");
+        assert!(status.episodes_per_s_10s > 0.0);
+
+        // The link got the status of the round's start, as JSON.
+        let first: PoolStatus = serde_json::from_slice(&driver.link.statuses[0]).unwrap();
+        assert_eq!(
+            first.trials,
+            [TrialStatus { trial: 0, iteration: 1 }, TrialStatus { trial: 1, iteration: 2 }]
+        );
+        assert_eq!(first.queued_episodes, 20);
+        let text = status.render_text();
+        assert!(text.contains("sim-a") && text.contains("peer 8"), "{text}");
+    }
+
+    #[test]
+    fn a_pair_of_links_serves_workers_of_both_and_routes_by_peer() {
+        let mut shm = MemoryLink::new(&[(1, "local")]);
+        shm.inbox.push_back((1, b"garbage".to_vec()));
+        let mut net = MemoryLink::new(&[(1, "remote")]);
+        net.fans_out = true;
+        net.subscribers = vec![1];
+        let pair = Pair::new(shm, net);
+        assert!(pair.fans_out());
+        let mut driver = new_driver(pair, LeaseSettings::default());
+        let b = trials_batch(2, 12);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        assert_eq!(driver.bad_frames, 1);
+        let (shm, net) = (&driver.link.first, &driver.link.second);
+        assert!(shm.published.is_empty() && net.published.len() == 2, "published where it fans out");
+        assert!(!shm.leases().is_empty() && !net.leases().is_empty(), "both workers ran episodes");
+        // The local worker asked for the updates it was not published.
+        assert!(shm.sent.iter().any(|(_, m)| matches!(m, Message::PolicyUpdate(_))));
+        assert_eq!(shm.statuses.len(), net.statuses.len(), "the status goes to both");
+        let peers: Vec<String> = driver.status().workers.iter().map(|w| w.peer.clone()).collect();
+        assert_eq!(peers, ["peer 1", "peer 1"]);
+
+        driver.link.second.gone.push(1);
+        driver.check_liveness().unwrap();
+        assert_eq!(driver.active_workers(), 1);
+        assert_eq!((driver.link.first.released.len(), driver.link.second.released.as_slice()), (0, &[1][..]));
+        assert_eq!(driver.link.peer_kind(PairPeer::First(1)), "peer");
+        assert_eq!(PairPeer::<u32, u32>::Second(4).to_string(), "4");
         driver.finish(true);
     }
 }
