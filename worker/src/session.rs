@@ -18,12 +18,31 @@
 //!    the [`Results`] of its part and then asks for as many episodes as are
 //!    free again. Threads send with a clone of the link's
 //!    [`WorkerLink::Sender`], so a result leaves the moment it is ready.
+//!    A lease that names published policies the worker does not have
+//!    ([`LeasePolicy::Published`]) is parked, never run without them: the
+//!    worker asks for the missing update with a [`PolicyRequest`] (again
+//!    every 500 ms while it is missing) and runs the lease as soon as the
+//!    [`PolicyUpdate`](curio_proto::PolicyUpdate) arrives. A parked lease
+//!    older than its `deadline_ms` is dropped (the learner leases its
+//!    episodes again); its episodes are never reported as failures.
 //! 4. A heartbeat every two seconds; a work request the link dropped is
 //!    sent again with it.
 //! 5. [`Shutdown`] from the learner ends the worker; so do the stop flag (the
 //!    binary sets it on SIGINT and SIGTERM: the worker says it is leaving, and
 //!    its unfinished leases go back to the learner's queue) and the death of
 //!    the learner ([`WorkerLink::learner_alive`]).
+//!
+//! With [`Options::rejoin`] (network workers), losing the learner (its
+//! death, or its [`ShutdownReason::LearnerStopping`]) does not end the
+//! worker: it logs that it waits, forgets its welcome and says hello until
+//! a learner welcomes it again; the end of the run, a refusal, a quarantine
+//! and the stop flag still end it. Whenever the link's
+//! [`epoch`](WorkerLink::epoch) changes (it regained its learner or
+//! reopened its session), a welcomed worker says hello again: the learner
+//! answers with the same welcome if it still knows the worker, else with a
+//! new one, which the worker takes. Results of episodes that started before
+//! go out with the id and token they were leased under; the learner drops
+//! what it no longer wants.
 //!
 //! Frames that do not decode, that fail validation or that claim to come
 //! from anyone but the learner are dropped: one bad frame must not end a
@@ -45,8 +64,8 @@ use curio_proto::codec::{self, limits::MAX_EPISODES};
 #[cfg(feature = "shm")]
 use curio_proto::shm::ShmError;
 use curio_proto::{
-    Delivery, FrameSender, Heartbeat, Hello, Lease, LinkError, Message, PolicyId, PolicySnapshot, Refusal,
-    Results, Shutdown, ShutdownReason, WorkRequest, WorkerId, WorkerLink,
+    Delivery, FrameSender, Heartbeat, Hello, Lease, LeasePolicy, LinkError, Message, PolicyId, PolicyRequest,
+    PolicySnapshot, Refusal, Results, Shutdown, ShutdownReason, WorkRequest, WorkerId, WorkerLink,
 };
 
 use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
@@ -86,6 +105,13 @@ pub struct Options {
     pub cost: EpisodeCost,
     /// Print a line on stderr when the worker joins and leaves.
     pub log: bool,
+    /// Outlive the learner: when it is lost (its process is gone, or it
+    /// says it stops), wait for it, or its successor, to come back and
+    /// join it again, instead of ending (network workers). The end of the
+    /// run, a refusal, a quarantine and the stop flag still end the
+    /// session; [`join_timeout`](Self::join_timeout) applies to each wait.
+    /// Default false.
+    pub rejoin: bool,
 }
 
 impl Options {
@@ -102,6 +128,7 @@ impl Options {
             join_timeout: None,
             cost: EpisodeCost::None,
             log: true,
+            rejoin: false,
         }
     }
 
@@ -203,6 +230,8 @@ const HELLO_UNHEARD_EVERY: Duration = Duration::from_millis(50);
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 /// How often a welcomed worker sends a heartbeat.
 const HEARTBEAT_EVERY: Duration = Duration::from_secs(2);
+/// How often a worker asks again for a policy update a parked lease needs.
+const REQUEST_EVERY: Duration = Duration::from_millis(500);
 
 /// Snapshots the learner published, by id, for leases that name them.
 type Published = Arc<RwLock<HashMap<PolicyId, PolicySnapshot>>>;
@@ -280,14 +309,33 @@ impl Session {
                 .map_err(ServeError::Thread)?;
         }
 
-        let started = Instant::now();
+        let mut started = Instant::now();
         let mut worker: Option<WorkerId> = None;
         let mut token = 0u64;
         let mut last_hello: Option<Instant> = None;
         let mut hello_delivered = false;
+        // A welcomed worker whose link changed epoch said hello again and
+        // waits for the learner's answer.
+        let mut rehello = false;
+        let mut epoch = link.epoch();
+        let mut parked: Vec<Parked> = Vec::new();
         let mut last_liveness = Instant::now();
         let mut last_heartbeat = Instant::now();
         let mut heartbeats = 0u64;
+        // A lease goes to the threads with its published snapshots put in
+        // (it has them all): a later update that replaces them cannot take
+        // them from under a queued part.
+        let dispatch = |mut lease: Lease, worker: WorkerId, token: u64| -> Result<(), ServeError> {
+            resolve(&mut lease, &published);
+            let lease = Arc::new(lease);
+            for range in split_evenly(lease.episodes.len(), options.threads) {
+                let job = Job { worker, token, lease: Arc::clone(&lease), range };
+                if jobs.send(job).is_err() {
+                    return Err(ServeError::Options("the episode threads stopped".into()));
+                }
+            }
+            Ok(())
+        };
         loop {
             if stop.load(Ordering::Relaxed) {
                 if let Some(id) = worker {
@@ -301,6 +349,16 @@ impl Session {
                 return Err(e.into());
             }
             let now = Instant::now();
+            let current = link.epoch();
+            if current != epoch {
+                // The link regained its learner or reopened its session: the
+                // learner may have forgotten this worker. Say hello at once.
+                epoch = current;
+                last_hello = None;
+                hello_delivered = false;
+                rehello = worker.is_some();
+            }
+            let mut lost = false;
             match worker {
                 None => {
                     if let Some(limit) = options.join_timeout
@@ -318,13 +376,20 @@ impl Session {
                     }
                 }
                 Some(id) => {
+                    if rehello && last_hello.is_none_or(|t| now.duration_since(t) >= HELLO_EVERY) {
+                        send(&outbox, &Message::Hello(hello.clone()))?;
+                        last_hello = Some(now);
+                    }
                     if now.duration_since(last_liveness) >= LIVENESS_EVERY {
                         last_liveness = now;
                         if !link.learner_alive()? {
-                            return Ok(Exit::LearnerGone);
+                            if !options.rejoin {
+                                return Ok(Exit::LearnerGone);
+                            }
+                            lost = true;
                         }
                     }
-                    if now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
+                    if !lost && now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
                         last_heartbeat = now;
                         heartbeats += 1;
                         let beat = Heartbeat { worker_id: id, sequence: heartbeats, learner_token: token };
@@ -341,64 +406,120 @@ impl Session {
                 }
             }
 
+            // Parked leases: drop those past their deadline (the learner
+            // leases their episodes again), ask again for what is missing.
+            let before = parked.len();
+            parked.retain(|p| {
+                let keep = now.duration_since(p.since) < Duration::from_millis(p.lease.deadline_ms);
+                if !keep {
+                    outstanding.fetch_sub(p.lease.episodes.len() as u32, Ordering::Relaxed);
+                    log_line(
+                        options,
+                        &format!(
+                            "dropped lease {}: the policies it names did not arrive within its deadline",
+                            p.lease.lease_id.0
+                        ),
+                    );
+                }
+                keep
+            });
+            if parked.len() < before
+                && let Some(id) = worker
+            {
+                let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                send(&outbox, &work_request(id, token, free))?;
+            }
+            for p in &mut parked {
+                if now.duration_since(p.last_request) >= REQUEST_EVERY {
+                    p.last_request = now;
+                    request_missing(&outbox, &p.lease, &published, p.worker, p.token)?;
+                }
+            }
+
             let mut inbound = Vec::new();
             let tick = if worker.is_none() && !hello_delivered { HELLO_UNHEARD_EVERY } else { TICK };
-            link.recv(tick, &mut |frame| {
-                if let Ok(msg) = codec::decode_datagram(frame) {
-                    inbound.push(msg);
-                }
-            })?;
+            if !lost {
+                link.recv(tick, &mut |frame| {
+                    if let Ok(msg) = codec::decode_datagram(frame) {
+                        inbound.push(msg);
+                    }
+                })?;
+            }
             for msg in inbound {
                 match msg {
-                    Message::Welcome(w) if worker.is_none() && w.run_id == options.run_id => {
+                    Message::Welcome(w) if (worker.is_none() || rehello) && w.run_id == options.run_id => {
+                        let again = worker.is_some();
+                        let changed = worker != Some(w.worker_id) || token != w.learner_token;
                         worker = Some(w.worker_id);
                         token = w.learner_token;
+                        rehello = false;
                         last_liveness = Instant::now();
-                        log_line(
-                            options,
-                            &format!(
-                                "joined run {} as worker {} ({} × {} episodes at once)",
-                                w.run_id, w.worker_id.0, options.threads, options.episodes_per_thread
-                            ),
-                        );
+                        if !again {
+                            log_line(
+                                options,
+                                &format!(
+                                    "joined run {} as worker {} ({} × {} episodes at once)",
+                                    w.run_id, w.worker_id.0, options.threads, options.episodes_per_thread
+                                ),
+                            );
+                        } else if changed {
+                            log_line(
+                                options,
+                                &format!("rejoined run {} as worker {}", w.run_id, w.worker_id.0),
+                            );
+                        }
                         let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
                         send(&outbox, &work_request(w.worker_id, token, free))?;
                     }
                     Message::Refusal(r) if worker.is_none() => return Ok(Exit::Refused(r)),
                     Message::Lease(lease) => {
                         let Some(id) = worker else { continue };
-                        let lease = Arc::new(lease);
-                        let n = lease.episodes.len();
-                        outstanding.fetch_add(n as u32, Ordering::Relaxed);
-                        for range in split_evenly(n, options.threads) {
-                            let job = Job { worker: id, token, lease: Arc::clone(&lease), range };
-                            if jobs.send(job).is_err() {
-                                return Err(ServeError::Options("the episode threads stopped".into()));
-                            }
+                        outstanding.fetch_add(lease.episodes.len() as u32, Ordering::Relaxed);
+                        if missing(&lease, &published).is_empty() {
+                            dispatch(lease, id, token)?;
+                        } else {
+                            // Never run without its policies: wait for them.
+                            request_missing(&outbox, &lease, &published, id, token)?;
+                            parked.push(Parked { lease, worker: id, token, since: now, last_request: now });
                         }
                     }
                     Message::PolicyUpdate(update) => {
-                        let mut map = published.write().unwrap_or_else(std::sync::PoisonError::into_inner);
-                        // Keep the newest update of each trial only.
-                        map.retain(|k, _| k.trial != update.trial || k.iteration >= update.iteration);
-                        for (index, snapshot) in update.snapshots.into_iter().enumerate() {
-                            let id = PolicyId {
-                                trial: update.trial,
-                                iteration: update.iteration,
-                                index: index as u32,
-                            };
-                            map.insert(id, snapshot);
+                        if update.run_id != options.run_id {
+                            continue;
+                        }
+                        {
+                            let mut map =
+                                published.write().unwrap_or_else(std::sync::PoisonError::into_inner);
+                            // Keep the newest update of each trial only.
+                            map.retain(|k, _| k.trial != update.trial || k.iteration >= update.iteration);
+                            for (index, snapshot) in update.snapshots.into_iter().enumerate() {
+                                let id = PolicyId {
+                                    trial: update.trial,
+                                    iteration: update.iteration,
+                                    index: index as u32,
+                                };
+                                map.insert(id, snapshot);
+                            }
+                        }
+                        let (ready, waiting): (Vec<Parked>, Vec<Parked>) =
+                            parked.drain(..).partition(|p| missing(&p.lease, &published).is_empty());
+                        parked = waiting;
+                        for p in ready {
+                            dispatch(p.lease, p.worker, p.token)?;
                         }
                     }
-                    Message::Shutdown(s) => {
-                        return Ok(match s.reason {
-                            ShutdownReason::RunFinished => Exit::RunFinished,
-                            ShutdownReason::Quarantined(why) => Exit::Quarantined(why),
-                            ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {
-                                Exit::LearnerStopping
+                    Message::Shutdown(s) => match s.reason {
+                        ShutdownReason::RunFinished => return Ok(Exit::RunFinished),
+                        ShutdownReason::Quarantined(why) => return Ok(Exit::Quarantined(why)),
+                        ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {
+                            if !options.rejoin {
+                                return Ok(Exit::LearnerStopping);
                             }
-                        });
-                    }
+                            // A stopping learner also answers a hello so:
+                            // only a welcomed worker has something to lose.
+                            lost |= worker.is_some();
+                        }
+                    },
                     // Messages a learner does not send, or repeats of the
                     // session's first answer.
                     Message::Welcome(_)
@@ -409,9 +530,88 @@ impl Session {
                     | Message::Heartbeat(_)
                     | Message::PolicyRequest(_) => {}
                 }
+                if lost {
+                    break;
+                }
+            }
+            if lost {
+                // Forget the welcome and what this learner published; say
+                // hello until a learner welcomes the worker again. Episodes
+                // running now still report to the old learner.
+                log_line(
+                    options,
+                    &format!("lost the learner of run {}; waiting for it to come back", options.run_id),
+                );
+                worker = None;
+                token = 0;
+                rehello = false;
+                last_hello = None;
+                hello_delivered = false;
+                started = Instant::now();
+                for p in parked.drain(..) {
+                    outstanding.fetch_sub(p.lease.episodes.len() as u32, Ordering::Relaxed);
+                }
+                published.write().unwrap_or_else(std::sync::PoisonError::into_inner).clear();
             }
         }
     }
+}
+
+/// A lease whose published policies have not arrived yet.
+struct Parked {
+    lease: Lease,
+    /// The id and token of the welcome it came under.
+    worker: WorkerId,
+    token: u64,
+    /// When it arrived: it is dropped `deadline_ms` later.
+    since: Instant,
+    last_request: Instant,
+}
+
+/// The `(trial, iteration)`s of the published policies `lease` names that
+/// the worker does not have, ascending.
+fn missing(lease: &Lease, published: &Published) -> Vec<(u32, u32)> {
+    let map = published.read().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let mut out: Vec<(u32, u32)> = lease
+        .policies
+        .iter()
+        .filter_map(|p| match p {
+            LeasePolicy::Published(id) if !map.contains_key(id) => Some((id.trial, id.iteration)),
+            _ => None,
+        })
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// Puts the published snapshots `lease` names and the worker has into it.
+fn resolve(lease: &mut Lease, published: &Published) {
+    let map = published.read().unwrap_or_else(std::sync::PoisonError::into_inner);
+    for p in &mut lease.policies {
+        if let LeasePolicy::Published(id) = p
+            && let Some(snapshot) = map.get(id)
+        {
+            *p = LeasePolicy::Inline(snapshot.clone());
+        }
+    }
+}
+
+/// Asks the learner for every update `lease` names and the worker lacks.
+fn request_missing(
+    outbox: &impl FrameSender,
+    lease: &Lease,
+    published: &Published,
+    worker: WorkerId,
+    learner_token: u64,
+) -> Result<(), LinkError> {
+    for (trial, iteration) in missing(lease, published) {
+        send(
+            outbox,
+            &Message::PolicyRequest(PolicyRequest { worker_id: worker, learner_token, trial, iteration }),
+        )?;
+    }
+    Ok(())
 }
 
 fn work_request(worker: WorkerId, learner_token: u64, free: u32) -> Message {
@@ -700,5 +900,266 @@ mod tests {
             .collect();
         got.sort_by_key(|r| r.episode);
         assert_eq!(got, direct, "the same results as one runner gives");
+    }
+
+    /// A worker link over channels, with a learner played by the test
+    /// thread: it can lose its learner and change its epoch at will.
+    struct ChannelLink {
+        from_learner: mpsc::Receiver<Vec<u8>>,
+        to_learner: ChannelSender,
+        alive: Arc<AtomicBool>,
+        epoch: Arc<std::sync::atomic::AtomicU64>,
+    }
+
+    #[derive(Clone)]
+    struct ChannelSender(mpsc::Sender<Message>);
+
+    impl FrameSender for ChannelSender {
+        fn send(&self, frame: &[u8]) -> Result<Delivery, LinkError> {
+            let _ = self.0.send(codec::decode_datagram(frame).unwrap());
+            Ok(Delivery::Delivered)
+        }
+    }
+
+    impl WorkerLink for ChannelLink {
+        type Sender = ChannelSender;
+
+        fn recv(&mut self, timeout: Duration, on_frame: &mut dyn FnMut(&[u8])) -> Result<usize, LinkError> {
+            let mut n = 0;
+            if let Ok(frame) = self.from_learner.recv_timeout(timeout) {
+                on_frame(&frame);
+                n += 1;
+                while let Ok(frame) = self.from_learner.try_recv() {
+                    on_frame(&frame);
+                    n += 1;
+                }
+            }
+            Ok(n)
+        }
+
+        fn sender(&self) -> ChannelSender {
+            self.to_learner.clone()
+        }
+
+        fn learner_alive(&mut self) -> Result<bool, LinkError> {
+            Ok(self.alive.load(Ordering::Relaxed))
+        }
+
+        fn epoch(&self) -> u64 {
+            self.epoch.load(Ordering::Relaxed)
+        }
+    }
+
+    /// The learner's side of a [`ChannelLink`], and the worker's thread.
+    struct Learner {
+        to_worker: mpsc::Sender<Vec<u8>>,
+        from_worker: mpsc::Receiver<Message>,
+        alive: Arc<AtomicBool>,
+        epoch: Arc<std::sync::atomic::AtomicU64>,
+        /// Everything the worker sent, in order.
+        seen: Vec<Message>,
+        session: Option<thread::JoinHandle<Result<Exit, String>>>,
+    }
+
+    impl Learner {
+        fn start(options: Options) -> Self {
+            let (to_worker, from_learner) = mpsc::channel();
+            let (tx, from_worker) = mpsc::channel();
+            let alive = Arc::new(AtomicBool::new(true));
+            let epoch = Arc::new(std::sync::atomic::AtomicU64::new(0));
+            let link = ChannelLink {
+                from_learner,
+                to_learner: ChannelSender(tx),
+                alive: Arc::clone(&alive),
+                epoch: Arc::clone(&epoch),
+            };
+            let session = thread::spawn(move || {
+                let stop = AtomicBool::new(false);
+                Session::new(&options).unwrap().run(link, &stop).map_err(|e| e.to_string())
+            });
+            Self { to_worker, from_worker, alive, epoch, seen: Vec::new(), session: Some(session) }
+        }
+
+        fn send(&self, msg: Message) {
+            self.to_worker.send(codec::encode(&msg)).unwrap();
+        }
+
+        /// Waits for the first message from now on that `wanted` accepts.
+        fn expect(&mut self, what: &str, wanted: impl Fn(&Message) -> bool) -> Message {
+            let deadline = Instant::now() + Duration::from_secs(30);
+            loop {
+                let left = deadline.saturating_duration_since(Instant::now());
+                let msg = self
+                    .from_worker
+                    .recv_timeout(left)
+                    .unwrap_or_else(|_| panic!("no {what} within 30 s; the worker sent {:?}", self.seen));
+                self.seen.push(msg.clone());
+                if wanted(&msg) {
+                    return msg;
+                }
+            }
+        }
+
+        fn welcome(&mut self, id: u64, token: u64) {
+            self.expect("hello", |m| matches!(m, Message::Hello(_)));
+            self.send(Message::Welcome(curio_proto::Welcome {
+                run_id: "memory".into(),
+                worker_id: WorkerId(id),
+                accepted_capacity: 4,
+                learner_token: token,
+            }));
+            self.expect("work request", |m| {
+                matches!(m, Message::WorkRequest(r) if (r.worker_id, r.learner_token) == (WorkerId(id), token))
+            });
+        }
+
+        /// The results of `lease`, seen already or awaited.
+        fn results(&mut self, lease: u64) -> Results {
+            let of_lease = |m: &Message| matches!(m, Message::Results(r) if r.lease_id.0 == lease);
+            let m = match self.seen.iter().find(|m| of_lease(m)) {
+                Some(m) => m.clone(),
+                None => self.expect("results", of_lease),
+            };
+            let Message::Results(r) = m else { unreachable!() };
+            r
+        }
+
+        fn finish(mut self, reason: ShutdownReason) -> Exit {
+            self.send(Message::Shutdown(Shutdown { reason }));
+            self.session.take().unwrap().join().unwrap().unwrap()
+        }
+    }
+
+    fn options(rejoin: bool) -> Options {
+        let mut options = Options::new("memory", "toy");
+        options.episodes_per_thread = 4;
+        options.join_timeout = Some(Duration::from_secs(30));
+        options.log = false;
+        options.rejoin = rejoin;
+        options
+    }
+
+    /// `lease(id)` with its policy published as `(trial 0, iteration)`.
+    fn published_lease(id: u64, iteration: u32, deadline_ms: u64) -> (Lease, curio_proto::PolicyUpdate) {
+        let mut l = lease(id);
+        l.iteration = iteration;
+        l.deadline_ms = deadline_ms;
+        let LeasePolicy::Inline(snapshot) = l.policies[0].clone() else { unreachable!() };
+        l.policies = vec![LeasePolicy::Published(PolicyId { trial: 0, iteration, index: 0 })];
+        let update = curio_proto::PolicyUpdate {
+            run_id: "memory".into(),
+            trial: 0,
+            iteration,
+            snapshots: vec![snapshot],
+        };
+        (l, update)
+    }
+
+    fn is_request(m: &Message, iteration: u32) -> bool {
+        matches!(m, Message::PolicyRequest(r)
+            if (r.worker_id, r.learner_token, r.trial, r.iteration) == (WorkerId(5), 99, 0, iteration))
+    }
+
+    #[test]
+    fn a_published_lease_waits_for_its_update_and_gives_the_inline_results() {
+        let mut learner = Learner::start(options(false));
+        learner.welcome(5, 99);
+        let (leased, update) = published_lease(1, 0, 60_000);
+        learner.send(Message::Lease(leased.clone()));
+        learner.expect("a policy request", |m| is_request(m, 0));
+        let asked = Instant::now();
+        learner.expect("the request again", |m| is_request(m, 0));
+        assert!(asked.elapsed() >= Duration::from_millis(300), "asked again after about 500 ms");
+        assert!(
+            !learner.seen.iter().any(|m| matches!(m, Message::Results(_))),
+            "nothing ran without its policy"
+        );
+        learner.send(Message::PolicyUpdate(update));
+        let got = learner.results(1);
+        assert_eq!((got.worker_id, got.learner_token), (WorkerId(5), 99));
+        let want = EpisodeRunner::new(make_env("toy").unwrap()).run_lease_part(&lease(1), 0..2, &|_| None);
+        assert_eq!(got.results, want, "the results of the inline lease");
+
+        // A later lease of the same update runs at once.
+        let (again, _) = published_lease(2, 0, 60_000);
+        learner.send(Message::Lease(again));
+        learner.results(2);
+
+        // A lease whose update never comes is dropped at its deadline, its
+        // room offered again, and nothing reported for it.
+        let (doomed, _) = published_lease(3, 1, 300);
+        let sent = Instant::now();
+        learner.send(Message::Lease(doomed));
+        learner.expect("a policy request", |m| is_request(m, 1));
+        learner.expect("the room offered again", |m| {
+            matches!(m, Message::WorkRequest(r) if r.max_episodes == 4)
+                && sent.elapsed() >= Duration::from_millis(300)
+        });
+        assert!(!learner.seen.iter().any(|m| matches!(m, Message::Results(r) if r.lease_id.0 == 3)));
+        // Its update arriving late runs nothing.
+        let (_, late) = published_lease(3, 1, 300);
+        learner.send(Message::PolicyUpdate(late));
+        assert_eq!(learner.finish(ShutdownReason::RunFinished), Exit::RunFinished);
+    }
+
+    #[test]
+    fn with_rejoin_a_lost_learner_is_waited_for_and_its_successor_joined() {
+        let mut learner = Learner::start(options(true));
+        learner.welcome(5, 99);
+        // The learner's process is gone: the worker says hello again.
+        learner.alive.store(false, Ordering::Relaxed);
+        learner.expect("a new hello", |m| matches!(m, Message::Hello(_)));
+        learner.alive.store(true, Ordering::Relaxed);
+        learner.send(Message::Welcome(curio_proto::Welcome {
+            run_id: "memory".into(),
+            worker_id: WorkerId(6),
+            accepted_capacity: 4,
+            learner_token: 100,
+        }));
+        learner.expect(
+            "a work request to the new learner",
+            |m| matches!(m, Message::WorkRequest(r) if (r.worker_id, r.learner_token) == (WorkerId(6), 100)),
+        );
+        learner.send(Message::Lease(lease(1)));
+        let got = learner.results(1);
+        assert_eq!((got.worker_id, got.learner_token), (WorkerId(6), 100));
+        // A learner that stops is waited for too.
+        learner.send(Message::Shutdown(Shutdown { reason: ShutdownReason::LearnerStopping }));
+        learner.welcome(7, 101);
+        let (published, _) = published_lease(2, 0, 60_000);
+        learner.send(Message::Lease(published));
+        learner.expect("a request of the new worker", |m| {
+            matches!(m, Message::PolicyRequest(r) if (r.worker_id, r.learner_token) == (WorkerId(7), 101))
+        });
+        assert_eq!(learner.finish(ShutdownReason::RunFinished), Exit::RunFinished);
+
+        // Without rejoin, either ends the session.
+        let mut learner = Learner::start(options(false));
+        learner.welcome(5, 99);
+        assert_eq!(learner.finish(ShutdownReason::LearnerStopping), Exit::LearnerStopping);
+        let mut learner = Learner::start(options(false));
+        learner.welcome(5, 99);
+        learner.alive.store(false, Ordering::Relaxed);
+        assert_eq!(learner.session.take().unwrap().join().unwrap().unwrap(), Exit::LearnerGone);
+    }
+
+    #[test]
+    fn an_epoch_change_makes_a_welcomed_worker_say_hello_again() {
+        let mut options = options(false);
+        options.cost = EpisodeCost::Sleep(Duration::from_millis(200));
+        let mut learner = Learner::start(options);
+        learner.welcome(5, 99);
+        learner.send(Message::Lease(lease(1)));
+        // While the lease runs, the link reopens its session.
+        learner.epoch.store(1, Ordering::Relaxed);
+        learner.welcome(8, 123);
+        // The episodes leased before report with the old welcome.
+        let got = learner.results(1);
+        assert_eq!((got.worker_id, got.learner_token), (WorkerId(5), 99));
+        // The same welcome again (a learner that still knew the worker)
+        // changes nothing.
+        learner.epoch.store(2, Ordering::Relaxed);
+        learner.welcome(8, 123);
+        assert_eq!(learner.finish(ShutdownReason::RunFinished), Exit::RunFinished);
     }
 }
