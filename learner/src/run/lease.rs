@@ -175,9 +175,9 @@ pub struct LeaseSettings {
     /// one frame turns it on.
     pub publish_policies: bool,
     /// How many workers must be active before the pool driver starts its
-    /// first round, at most [`MAX_EPISODES`]. Default 0: start at once (a
-    /// round waits for workers anyway). Read by the driver, not the pool.
-    pub min_workers: u32,
+    /// first round. Default 0: start at once (a round waits for workers
+    /// anyway). Read by the driver, not the pool.
+    pub min_workers: u16,
 }
 
 impl Default for LeaseSettings {
@@ -213,8 +213,7 @@ impl LeaseSettings {
         within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
         within("min_lease_deadline_ms", self.min_lease_deadline_ms, 1, u64::MAX)?;
         within("deadline_multiple", self.deadline_multiple.into(), 1, 1000)?;
-        within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)?;
-        within("min_workers", self.min_workers.into(), 0, MAX_EPISODES as u64)
+        within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
     }
 }
 
