@@ -42,7 +42,7 @@ pub use bounds::{BoundsError, BoxBounds};
 pub use codec::{DatagramError, DecodeError, EncodeError, ValidationError};
 pub use episode::{ActionMode, EpisodeBatch, EpisodeFailure, EpisodeOutcome, EpisodeResult, EpisodeSpec};
 pub use features::{FeatureError, FeatureMap};
-pub use link::{Delivery, FrameSender, LearnerLink, LinkError, WorkerLink};
+pub use link::{Delivery, FrameSender, LearnerLink, LinkError, Pair, PairPeer, WorkerLink};
 pub use policy::{
     ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot, PolicySnapshot,
     SnapshotError,
@@ -51,6 +51,6 @@ pub use rng::{Purpose, Stream, StreamKey};
 pub use run_id::{InvalidRunId, MAX_RUN_ID_LEN, RunId};
 pub use task::{TaskSpec, TaskSpecError};
 pub use wire::{
-    Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyUpdate, Refusal,
-    RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,
+    Heartbeat, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, Message, PolicyId, PolicyRequest,
+    PolicyUpdate, Refusal, RefusalReason, Results, Shutdown, ShutdownReason, Welcome, WorkRequest, WorkerId,
 };
