@@ -482,7 +482,7 @@ fn status(
     config: Option<PathBuf>,
     json: bool,
 ) -> Result<ExitCode> {
-    use crate::run::status::PoolStatus;
+    use crate::run::pool::status::PoolStatus;
     let run = run_id.as_deref().map(curio_proto::RunId::new).transpose().context("--run")?;
     let endpoints = connect.join(", ");
     let net = curio_proto::net::NetSettings { endpoints: connect, config_file: config, ..Default::default() };

@@ -12,13 +12,27 @@
 //! - `round/*`: one round of 20 `toy` episodes (a thesis iteration of one
 //!   trial) in process and on one or two worker processes: the latency a
 //!   transport adds to every iteration.
+//! - `net_overhead/*`: the 4096-episode batch of `overhead` on one worker
+//!   process over zenoh on loopback, leases of up to 1024 episodes.
+//! - `net_scaling/*`: the 1 ms episodes of `scaling` on 1, 2 and 4 worker
+//!   processes over zenoh on loopback.
+//! - `net_ingest/*`: 64 worker sessions (one thread each, in the bench's
+//!   process, each with its own zenoh client session) against one learner:
+//!   how many results a second the learner absorbs.
+//! - `net_round/*`: one 20-episode round over zenoh, with the bytes on the
+//!   wire per round printed once.
 
 use std::ffi::OsString;
 use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use curio_learner::run::lease::{LeaseSettings, TaskShape};
+use curio_learner::run::pool::PoolDispatch;
 use curio_learner::run::shm::{ShmDispatch, ShmSettings, WorkerCommand};
+use curio_proto::RunId;
+use curio_proto::net::{NetLearnerLink, NetSettings, NetWorkerLink};
+use curio_worker::session::{Options, Session};
 use curio_learner::run::{Dispatch, InProcess};
 use curio_proto::{ActionMode, EpisodeBatch, EpisodeSpec, GaussianSnapshot, PolicySnapshot};
 use curio_worker::{EpisodeRunner, make_env};
@@ -111,5 +125,137 @@ fn round(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, overhead, scaling, round);
+/// A loopback port nobody listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A learner listening on loopback, and `workers` `curio-worker --connect`
+/// processes with `extra` arguments, joined.
+struct NetBench {
+    driver: PoolDispatch<NetLearnerLink>,
+    children: Vec<std::process::Child>,
+}
+
+impl Drop for NetBench {
+    fn drop(&mut self) {
+        self.driver.finish(true);
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn net(tag: &str, workers: usize, extra: &[&str], lease: u32) -> NetBench {
+    let run = RunId::new(&format!("bench-{tag}-{}", std::process::id())).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let link = NetLearnerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("listen");
+    let mut settings = LeaseSettings { run_id: run.as_str().to_owned(), ..LeaseSettings::default() };
+    settings.max_episodes_per_lease = lease;
+    settings.min_workers = workers as u16;
+    let spec = curio_worker::task_spec("toy").unwrap();
+    let driver = PoolDispatch::new(link, TaskShape::from(&spec), settings, "none".into()).expect("driver");
+    let children = (0..workers)
+        .map(|_| {
+            std::process::Command::new(WORKER)
+                .args(["--connect", &endpoint, "--task", "toy", "--quiet", "--run", run.as_str()])
+                .args(extra)
+                .stdin(std::process::Stdio::null())
+                .spawn()
+                .expect("start a worker")
+        })
+        .collect();
+    let mut bench = NetBench { driver, children };
+    bench.driver.run(toy_batch(64)).expect("warm-up round");
+    bench
+}
+
+fn net_overhead(c: &mut Criterion) {
+    let n = 4096;
+    let batch = toy_batch(n);
+    let mut group = c.benchmark_group("net_overhead");
+    group.throughput(Throughput::Elements(n));
+    group.measurement_time(Duration::from_secs(5));
+    let mut one = net("overhead", 1, &["--episodes-per-thread", "1024"], 1024);
+    group.bench_function("zenoh_1_worker", |b| b.iter(|| black_box(one.driver.run(batch.clone()).unwrap())));
+    drop(one);
+    group.finish();
+}
+
+fn net_scaling(c: &mut Criterion) {
+    let n = 400;
+    let batch = toy_batch(n);
+    let mut group = c.benchmark_group("net_scaling");
+    group.throughput(Throughput::Elements(n));
+    group.sample_size(10);
+    group.measurement_time(Duration::from_secs(8));
+    for workers in [1, 2, 4] {
+        let mut bench = net(&format!("scaling{workers}"), workers, &["--spin-us", "1000"], 64);
+        group.bench_function(format!("spin_1ms_{workers}_workers"), |b| {
+            b.iter(|| black_box(bench.driver.run(batch.clone()).unwrap()));
+        });
+    }
+    group.finish();
+}
+
+fn net_ingest(c: &mut Criterion) {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+    let sessions = 64;
+    let run = RunId::new(&format!("bench-ingest-{}", std::process::id())).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let link = NetLearnerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("listen");
+    let mut settings = LeaseSettings { run_id: run.as_str().to_owned(), ..LeaseSettings::default() };
+    settings.max_episodes_per_lease = 256;
+    settings.min_workers = sessions as u16;
+    let spec = curio_worker::task_spec("toy").unwrap();
+    let mut driver = PoolDispatch::new(link, TaskShape::from(&spec), settings, "none".into()).expect("driver");
+    let stop = Arc::new(AtomicBool::new(false));
+    let threads: Vec<_> = (0..sessions)
+        .map(|i| {
+            let (run, endpoint, stop) = (run.clone(), endpoint.clone(), Arc::clone(&stop));
+            std::thread::spawn(move || {
+                let mut options = Options::new(run.as_str(), "toy");
+                options.name = format!("synthetic-{i}");
+                options.episodes_per_thread = 256;
+                options.log = false;
+                let link = NetWorkerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("connect");
+                let _ = Session::new(&options).expect("session").run(link, &stop);
+            })
+        })
+        .collect();
+    let n = 64 * 1024;
+    let batch = toy_batch(n);
+    driver.run(toy_batch(64)).expect("warm-up round");
+    let mut group = c.benchmark_group("net_ingest");
+    group.throughput(Throughput::Elements(n));
+    group.sample_size(10);
+    group.measurement_time(Duration::from_secs(10));
+    group.bench_function("64_sessions", |b| b.iter(|| black_box(driver.run(batch.clone()).unwrap())));
+    group.finish();
+    driver.finish(true);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for t in threads {
+        let _ = t.join();
+    }
+}
+
+fn net_round(c: &mut Criterion) {
+    let batch = toy_batch(20);
+    let mut group = c.benchmark_group("net_round");
+    group.measurement_time(Duration::from_secs(4));
+    let mut bench = net("round", 1, &[], 64);
+    let (sent, received) = (bench.driver.link().bytes_sent(), bench.driver.link().bytes_received());
+    bench.driver.run(batch.clone()).unwrap();
+    eprintln!(
+        "net_round: one 20-episode toy round puts {} bytes on the wire from the learner and {} to it",
+        bench.driver.link().bytes_sent() - sent,
+        bench.driver.link().bytes_received() - received
+    );
+    group.bench_function("zenoh_1_worker", |b| b.iter(|| black_box(bench.driver.run(batch.clone()).unwrap())));
+    group.finish();
+}
+
+criterion_group!(benches, overhead, scaling, round, net_overhead, net_scaling, net_ingest, net_round);
 criterion_main!(benches);

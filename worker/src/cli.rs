@@ -118,7 +118,7 @@ pub fn run(args: WorkerArgs) -> ExitCode {
     }
     options.threads = args.threads as usize;
     options.episodes_per_thread = args.episodes_per_thread;
-    if let Some(name) = args.name {
+    if let Some(name) = args.name.clone() {
         options.name = name;
     }
     options.join_timeout = args.join_timeout.map(Duration::from_secs);

@@ -108,7 +108,7 @@ impl NetDispatch {
         }
         let mut lease = settings.lease.clone();
         lease.run_id = settings.run_id.clone();
-        lease.min_workers = settings.min_workers;
+        lease.min_workers = u16::try_from(settings.min_workers).unwrap_or(u16::MAX);
         let endpoints = settings.net.endpoints.join(", ");
         let hint = format!(
             "start one with `curio-worker --connect {} --task {}`",
