@@ -1,0 +1,309 @@
+//! Checks of the files in deploy/: the zenoh configurations parse and hold
+//! the settings curio relies on.
+
+mod util;
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use serde_json::Value;
+
+// ---------------------------------------------------------------------------
+// zenoh configurations
+
+/// Turns the JSON5 the deploy files are written in into JSON: `//` and
+/// `/* */` comments, unquoted keys and trailing commas. Any other JSON5
+/// feature (single quotes, hexadecimal or signed numbers, `Infinity`) is an
+/// error rather than something passed on unchecked, so that a file this
+/// does not understand fails the test instead of being half-read.
+fn json5_to_json(src: &str) -> Result<String, String> {
+    let chars: Vec<char> = src.chars().collect();
+    let mut out = String::with_capacity(src.len());
+    let mut i = 0;
+    let line_of = |i: usize| chars[..i].iter().filter(|&&c| c == '\n').count() + 1;
+    while i < chars.len() {
+        let c = chars[i];
+        match c {
+            '"' => {
+                let start = i;
+                out.push('"');
+                i += 1;
+                loop {
+                    match chars.get(i) {
+                        None => return Err(format!("line {}: unterminated string", line_of(start))),
+                        Some('\\') => {
+                            out.push('\\');
+                            out.push(*chars.get(i + 1).ok_or("unterminated escape")?);
+                            i += 2;
+                        }
+                        Some('"') => {
+                            out.push('"');
+                            i += 1;
+                            break;
+                        }
+                        Some('\n') => return Err(format!("line {}: line break in a string", line_of(i))),
+                        Some(&other) => {
+                            out.push(other);
+                            i += 1;
+                        }
+                    }
+                }
+            }
+            '/' if chars.get(i + 1) == Some(&'/') => {
+                while i < chars.len() && chars[i] != '\n' {
+                    i += 1;
+                }
+            }
+            '/' if chars.get(i + 1) == Some(&'*') => {
+                let start = i;
+                i += 2;
+                loop {
+                    if i + 1 >= chars.len() {
+                        return Err(format!("line {}: unterminated comment", line_of(start)));
+                    }
+                    if chars[i] == '*' && chars[i + 1] == '/' {
+                        i += 2;
+                        break;
+                    }
+                    i += 1;
+                }
+            }
+            '}' | ']' => {
+                let kept = out.trim_end().len();
+                out.truncate(kept);
+                if out.ends_with(',') {
+                    out.pop();
+                }
+                out.push(c);
+                i += 1;
+            }
+            '0' if chars.get(i + 1).is_some_and(|n| *n == 'x' || *n == 'X') => {
+                return Err(format!("line {}: hexadecimal numbers are not read", line_of(i)));
+            }
+            c if c.is_ascii_digit() || c == '-' => {
+                // A number, copied for serde_json to judge.
+                while i < chars.len() && (chars[i].is_ascii_digit() || "-+.eE".contains(chars[i])) {
+                    out.push(chars[i]);
+                    i += 1;
+                }
+            }
+            c if c.is_ascii_alphabetic() || c == '_' || c == '$' => {
+                let start = i;
+                while i < chars.len()
+                    && (chars[i].is_ascii_alphanumeric() || chars[i] == '_' || chars[i] == '$')
+                {
+                    i += 1;
+                }
+                let word: String = chars[start..i].iter().collect();
+                let mut j = i;
+                while j < chars.len() && chars[j].is_whitespace() {
+                    j += 1;
+                }
+                if chars.get(j) == Some(&':') {
+                    out.push('"');
+                    out.push_str(&word);
+                    out.push('"');
+                } else if matches!(word.as_str(), "true" | "false" | "null") {
+                    out.push_str(&word);
+                } else {
+                    return Err(format!(
+                        "line {}: `{word}` is neither a key nor true, false or null",
+                        line_of(start)
+                    ));
+                }
+            }
+            '\'' | '+' => {
+                return Err(format!("line {}: `{c}` is JSON5 this check does not read", line_of(i)));
+            }
+            _ => {
+                out.push(c);
+                i += 1;
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn parse_json5(src: &str) -> Result<Value, String> {
+    let json = json5_to_json(src)?;
+    serde_json::from_str(&json).map_err(|e| format!("{e}"))
+}
+
+#[test]
+fn json5_reader_reads_comments_bare_keys_and_trailing_commas() {
+    let v = parse_json5(
+        r#"// a comment
+        {
+          mode: "router", /* inline */ "quoted": 1,
+          list: ["a//b", "c\"d",],
+          nested: { enabled: false, n: -3.5e2, },
+        }"#,
+    )
+    .unwrap();
+    assert_eq!(v["mode"], "router");
+    assert_eq!(v["quoted"], 1);
+    assert_eq!(v["list"], serde_json::json!(["a//b", "c\"d"]));
+    assert_eq!(v["nested"]["enabled"], false);
+    assert_eq!(v["nested"]["n"], -350.0);
+}
+
+#[test]
+fn json5_reader_refuses_what_it_does_not_read() {
+    for bad in [
+        "{ a: 'single' }",
+        "{ a: 0x10 }",
+        "{ a: +1 }",
+        "{ a: Infinity }",
+        "{ a: 1 /* open",
+        "{ a: \"open }",
+        "{ a: 1 b: 2 }",
+        "{ a: 1,, }",
+    ] {
+        assert!(parse_json5(bad).is_err(), "accepted {bad:?}");
+    }
+}
+
+fn deploy_dir() -> PathBuf {
+    util::root().join("deploy")
+}
+
+fn zenoh_configs() -> Vec<(String, Value)> {
+    let dir = deploy_dir().join("zenoh");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|entry| entry.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json5"))
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .map(|path| {
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            let src = std::fs::read_to_string(path).unwrap();
+            let value = parse_json5(&src).unwrap_or_else(|e| panic!("{name}: {e}"));
+            (name, value)
+        })
+        .collect()
+}
+
+/// The value at a `/`-separated path, or a panic naming the file and path.
+fn at<'a>(file: &str, v: &'a Value, path: &str) -> &'a Value {
+    let mut cur = v;
+    for part in path.split('/') {
+        cur = cur.get(part).unwrap_or_else(|| panic!("{file}: no `{path}`"));
+    }
+    cur
+}
+
+fn strings<'a>(file: &str, v: &'a Value, path: &str) -> Vec<&'a str> {
+    at(file, v, path)
+        .as_array()
+        .unwrap_or_else(|| panic!("{file}: `{path}` is not a list"))
+        .iter()
+        .map(|s| s.as_str().unwrap_or_else(|| panic!("{file}: `{path}` holds a non-string")))
+        .collect()
+}
+
+#[test]
+fn zenoh_configs_parse_and_hold_the_settings_curio_relies_on() {
+    let configs = zenoh_configs();
+    let names: Vec<&str> = configs.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["learner-tls.json5", "learner.json5", "worker-tls.json5", "worker.json5"]);
+    for (file, v) in &configs {
+        let file = file.as_str();
+        let learner = file.starts_with("learner");
+        assert_eq!(at(file, v, "mode"), if learner { "router" } else { "client" }, "{file}");
+        assert_eq!(at(file, v, "scouting/multicast/enabled"), false, "{file}");
+        assert_eq!(at(file, v, "scouting/gossip/enabled"), false, "{file}");
+        assert_eq!(at(file, v, "transport/link/tx/lease"), 3000, "{file}");
+        assert_eq!(at(file, v, "transport/link/tx/keep_alive"), 4, "{file}");
+        assert_eq!(at(file, v, "transport/link/rx/max_message_size"), (64 << 20) + (64 << 10), "{file}");
+        let tls = file.ends_with("-tls.json5");
+        let scheme = if tls { "tls/" } else { "tcp/" };
+        if learner {
+            let listen = strings(file, v, "listen/endpoints");
+            assert_eq!(listen, [format!("{scheme}0.0.0.0:7447")], "{file}");
+        } else {
+            let connect = strings(file, v, "connect/endpoints");
+            assert!(connect.len() == 1 && connect[0].starts_with(scheme), "{file}: {connect:?}");
+            for key in ["period_init_ms", "period_max_ms"] {
+                let ms = at(file, v, &format!("connect/retry/{key}")).as_u64().unwrap();
+                assert!((200..=500).contains(&ms), "{file}: connect/retry/{key} = {ms}");
+            }
+        }
+        if tls {
+            assert_eq!(strings(file, v, "transport/link/protocols"), ["tls"], "{file}");
+            let side = if learner { "listen" } else { "connect" };
+            for key in [
+                "root_ca_certificate".to_owned(),
+                format!("{side}_certificate"),
+                format!("{side}_private_key"),
+            ] {
+                let path = at(file, v, &format!("transport/link/tls/{key}")).as_str().unwrap();
+                assert!(path.starts_with("/etc/curio/"), "{file}: {key} = {path}");
+            }
+            // Both sides: a client sends its certificate only with mTLS on.
+            assert_eq!(at(file, v, "transport/link/tls/enable_mtls"), true, "{file}");
+            if learner {
+                assert!(at(file, v, "transport/auth/usrpwd/dictionary_file").is_string(), "{file}");
+                check_acl(file, at(file, v, "access_control"));
+            } else {
+                assert_eq!(at(file, v, "transport/link/tls/verify_name_on_connect"), true, "{file}");
+                assert_eq!(at(file, v, "transport/auth/usrpwd/user"), "curio-worker", "{file}");
+                assert!(at(file, v, "transport/auth/usrpwd/password").is_string(), "{file}");
+            }
+        } else {
+            assert!(v.get("access_control").is_none(), "{file}: an ACL without authentication names nobody");
+        }
+    }
+}
+
+/// The ACL denies by default, every reference resolves, and what workers
+/// may send is confined to their own part of the key space.
+fn check_acl(file: &str, acl: &Value) {
+    const MESSAGES: [&str; 9] = [
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "reply",
+        "declare_queryable",
+        "liveliness_token",
+        "liveliness_query",
+        "declare_liveliness_subscriber",
+    ];
+    assert_eq!(acl["enabled"], true, "{file}");
+    assert_eq!(acl["default_permission"], "deny", "{file}");
+    let rules = acl["rules"].as_array().unwrap();
+    let mut rule_ids = BTreeSet::new();
+    for rule in rules {
+        let id = rule["id"].as_str().unwrap();
+        assert!(rule_ids.insert(id), "{file}: rule `{id}` twice");
+        assert_eq!(rule["permission"], "allow", "{file}: rule `{id}`");
+        for m in strings(file, rule, "messages") {
+            assert!(MESSAGES.contains(&m), "{file}: rule `{id}`: unknown message `{m}`");
+        }
+        let flows = strings(file, rule, "flows");
+        assert!(flows.iter().all(|f| ["ingress", "egress"].contains(f)), "{file}: rule `{id}`: {flows:?}");
+        for k in strings(file, rule, "key_exprs") {
+            assert!(k.starts_with("curio/*/"), "{file}: rule `{id}`: key `{k}` outside curio/<run>/");
+        }
+        // Nothing a client sends may reach the learner's side of the key space.
+        if flows.contains(&"ingress") && strings(file, rule, "messages").contains(&"put") {
+            assert_eq!(strings(file, rule, "key_exprs"), ["curio/*/up/*"], "{file}: rule `{id}`");
+        }
+    }
+    let subject_ids: BTreeSet<&str> =
+        acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+    let mut used = BTreeSet::new();
+    for policy in acl["policies"].as_array().unwrap() {
+        for r in strings(file, policy, "rules") {
+            assert!(rule_ids.contains(r), "{file}: policy names an unknown rule `{r}`");
+            used.insert(r);
+        }
+        for s in strings(file, policy, "subjects") {
+            assert!(subject_ids.contains(s), "{file}: policy names an unknown subject `{s}`");
+        }
+    }
+    assert_eq!(used, rule_ids, "{file}: rules no policy uses");
+}
