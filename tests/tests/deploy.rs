@@ -1,10 +1,12 @@
 //! Checks of the files in deploy/: the zenoh configurations parse and hold
-//! the settings curio relies on.
+//! the settings curio relies on, and the systemd units pass `systemd-analyze
+//! verify` and start the right command lines.
 
 mod util;
 
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use serde_json::Value;
 
@@ -306,4 +308,225 @@ fn check_acl(file: &str, acl: &Value) {
         }
     }
     assert_eq!(used, rule_ids, "{file}: rules no policy uses");
+}
+
+// ---------------------------------------------------------------------------
+// systemd units
+
+const UNITS: [&str; 2] = ["curio-learner.service", "curio-worker@.service"];
+
+/// `program` if it is on the PATH.
+fn on_path(program: &str) -> Option<PathBuf> {
+    std::env::var_os("PATH")?.to_str()?.split(':').map(|d| Path::new(d).join(program)).find(|p| p.is_file())
+}
+
+/// `systemd-analyze verify` of `units` in `dir`: its complaints (a failed
+/// exit, or any line about these units, since it reports many mistakes,
+/// such as unknown keys or values, as warnings and still exits 0).
+fn verify(analyze: &Path, dir: &Path, units: &[&str]) -> Vec<String> {
+    let out = Command::new(analyze)
+        .arg("verify")
+        .arg("--man=no")
+        .args(units.iter().map(|u| dir.join(u)))
+        .output()
+        .expect("run systemd-analyze");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let mut problems: Vec<String> = text
+        .lines()
+        .filter(|l| l.contains("curio-") || l.contains(&*dir.to_string_lossy()))
+        .map(str::to_owned)
+        .collect();
+    if !out.status.success() {
+        problems.push(format!("systemd-analyze verify exited with {}: {text}", out.status));
+    }
+    problems
+}
+
+fn copy_units(to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for unit in UNITS {
+        std::fs::copy(deploy_dir().join("systemd").join(unit), to.join(unit)).unwrap();
+    }
+}
+
+/// A lint: `systemd-analyze verify` of both units (the worker's template
+/// through an instance). Where systemd-analyze is not installed it is
+/// skipped, saying so on stderr; the unit's command lines are checked by
+/// `learner_unit_runs_or_resumes_and_worker_unit_passes_its_settings`,
+/// which does not need systemd.
+#[test]
+fn systemd_units_pass_systemd_analyze_verify_and_broken_ones_fail_it() {
+    let Some(analyze) = on_path("systemd-analyze") else {
+        eprintln!("skipped: systemd-analyze is not on the PATH (install systemd to lint the units)");
+        return;
+    };
+    let scratch = util::Scratch::new("units");
+    let good = scratch.path("good");
+    copy_units(&good);
+    let instances = ["curio-learner.service", "curio-worker@1.service"];
+    let problems = verify(&analyze, &good, &instances);
+    assert!(problems.is_empty(), "systemd-analyze verify: {problems:#?}");
+
+    // The lint can fail: each of these mistakes is reported.
+    for (i, (unit, from, to)) in [
+        ("curio-learner.service", "ExecStart=/bin/sh", "ExecStart=/nonexistent/sh"),
+        ("curio-worker@.service", "Restart=always", "Restart=sometimes"),
+        ("curio-worker@.service", "RestartSec=2s", "RestartSecs=2s"),
+        ("curio-learner.service", "[Service]", "[Servce]"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let dir = scratch.path(&format!("broken-{i}"));
+        copy_units(&dir);
+        let text = std::fs::read_to_string(dir.join(unit)).unwrap();
+        assert!(text.contains(from), "{unit} has no `{from}`");
+        std::fs::write(dir.join(unit), text.replacen(from, to, 1)).unwrap();
+        let problems = verify(&analyze, &dir, &instances);
+        assert!(!problems.is_empty(), "systemd-analyze verify accepts `{to}` in {unit}");
+    }
+}
+
+/// The `sh -c` script of a unit's ExecStart line as systemd hands it to
+/// the shell: `$$` is a `$`, `%H` the host name and `%i` the instance.
+fn exec_start_script(unit: &str, host: &str, instance: &str) -> String {
+    let text = std::fs::read_to_string(deploy_dir().join("systemd").join(unit)).unwrap();
+    let line =
+        text.lines().find(|l| l.starts_with("ExecStart=")).unwrap_or_else(|| panic!("{unit}: no ExecStart"));
+    let quoted = line.strip_prefix("ExecStart=/bin/sh -c '").unwrap_or_else(|| panic!("{unit}: {line}"));
+    let script = quoted.strip_suffix('\'').unwrap_or_else(|| panic!("{unit}: {line}"));
+    assert!(!script.contains('\'') && !script.contains('\\'), "{unit}: quoting this check does not read");
+    script.replace("$$", "$").replace("%H", host).replace("%i", instance)
+}
+
+/// Runs a unit's ExecStart script with stub programs in place of `curio`
+/// and `curio-worker` (each prints its name and arguments, one a line) and
+/// `env` as the environment file's settings.
+fn run_exec_start(unit: &str, stubs: &Path, env: &[(&str, &str)]) -> Vec<String> {
+    let script = exec_start_script(unit, "node7", "3")
+        .replace("/usr/local/bin/curio-worker", &stubs.join("curio-worker").to_string_lossy())
+        .replace("/usr/local/bin/curio ", &format!("{} ", stubs.join("curio").display()));
+    assert!(!script.contains("/usr/local/bin"), "{unit}: a program this check does not stub: {script}");
+    let out = Command::new("/bin/sh")
+        .arg("-c")
+        .arg(&script)
+        .env_clear()
+        .env("PATH", "/usr/bin:/bin")
+        .envs(env.iter().copied())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{unit}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().map(str::to_owned).collect()
+}
+
+#[test]
+fn learner_unit_runs_or_resumes_and_worker_unit_passes_its_settings() {
+    let scratch = util::Scratch::new("exec-start");
+    let stubs = scratch.path("bin");
+    std::fs::create_dir_all(&stubs).unwrap();
+    for name in ["curio", "curio-worker"] {
+        let stub = stubs.join(name);
+        std::fs::write(&stub, format!("#!/bin/sh\necho {name}\nfor a in \"$@\"; do echo \"$a\"; done\n"))
+            .unwrap();
+        std::fs::set_permissions(&stub, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    }
+    let run_dir = scratch.path("runs/reaching");
+    let run_dir = run_dir.to_str().unwrap();
+    let learner_env = [
+        ("CURIO_EXPERIMENT", "/etc/curio/experiments/reaching.toml"),
+        ("CURIO_RUN_DIR", run_dir),
+        ("CURIO_LISTEN", "tcp/0.0.0.0:7447"),
+        ("CURIO_LEARNER_ARGS", "--workers 0 --min-workers 4"),
+    ];
+    let args = |list: &[&str]| list.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    // No run yet: the experiment starts.
+    assert_eq!(
+        run_exec_start("curio-learner.service", &stubs, &learner_env),
+        args(&[
+            "curio",
+            "run",
+            "/etc/curio/experiments/reaching.toml",
+            "--out",
+            run_dir,
+            "--listen",
+            "tcp/0.0.0.0:7447",
+            "--workers",
+            "0",
+            "--min-workers",
+            "4"
+        ])
+    );
+    // A run directory: it continues.
+    std::fs::create_dir_all(run_dir).unwrap();
+    std::fs::write(Path::new(run_dir).join("config.toml"), "").unwrap();
+    assert_eq!(
+        run_exec_start("curio-learner.service", &stubs, &learner_env),
+        args(&[
+            "curio",
+            "resume",
+            run_dir,
+            "--listen",
+            "tcp/0.0.0.0:7447",
+            "--workers",
+            "0",
+            "--min-workers",
+            "4"
+        ])
+    );
+
+    let worker_env = [("CURIO_CONNECT", "tls/learner.example.org:7447"), ("CURIO_TASK", "reaching")];
+    let nproc = String::from_utf8(Command::new("nproc").output().unwrap().stdout).unwrap().trim().to_owned();
+    assert_eq!(
+        run_exec_start("curio-worker@.service", &stubs, &worker_env),
+        args(&[
+            "curio-worker",
+            "--connect",
+            "tls/learner.example.org:7447",
+            "--task",
+            "reaching",
+            "--threads",
+            &nproc,
+            "--name",
+            "node7-3"
+        ])
+    );
+    let worker_env = [
+        ("CURIO_CONNECT", "tcp/10.0.0.1:7447"),
+        ("CURIO_TASK", "toy"),
+        ("CURIO_THREADS", "6"),
+        ("CURIO_RUN", "toy-2"),
+        ("CURIO_WORKER_ARGS", "--zenoh-config /etc/curio/zenoh/worker.json5"),
+    ];
+    assert_eq!(
+        run_exec_start("curio-worker@.service", &stubs, &worker_env),
+        args(&[
+            "curio-worker",
+            "--connect",
+            "tcp/10.0.0.1:7447",
+            "--task",
+            "toy",
+            "--threads",
+            "6",
+            "--name",
+            "node7-3",
+            "--run",
+            "toy-2",
+            "--zenoh-config",
+            "/etc/curio/zenoh/worker.json5"
+        ])
+    );
+}
+
+#[test]
+fn worker_unit_does_not_restart_a_refused_worker() {
+    let text = std::fs::read_to_string(deploy_dir().join("systemd/curio-worker@.service")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert!(lines.contains(&"Restart=always"));
+    assert!(lines.contains(&"RestartPreventExitStatus=2 3 4"));
+    assert!(lines.contains(&"EnvironmentFile=/etc/curio/worker.env"));
+    let text = std::fs::read_to_string(deploy_dir().join("systemd/curio-learner.service")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert!(lines.contains(&"Restart=on-failure"));
+    assert!(lines.contains(&"EnvironmentFile=/etc/curio/learner.env"));
+    assert!(lines.contains(&"User=curio"));
 }
