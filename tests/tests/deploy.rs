@@ -1,12 +1,15 @@
 //! Checks of the files in deploy/: the zenoh configurations parse and hold
-//! the settings curio relies on, and the systemd units pass `systemd-analyze
-//! verify` and start the right command lines.
+//! the settings curio relies on, the systemd units pass `systemd-analyze
+//! verify` and start the right command lines, and `deploy/netns-cluster.sh`
+//! starts everyone in their namespace and cleans up however it ends.
 
 mod util;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::thread;
+use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
@@ -529,4 +532,185 @@ fn worker_unit_does_not_restart_a_refused_worker() {
     assert!(lines.contains(&"Restart=on-failure"));
     assert!(lines.contains(&"EnvironmentFile=/etc/curio/learner.env"));
     assert!(lines.contains(&"User=curio"));
+}
+
+// ---------------------------------------------------------------------------
+// deploy/netns-cluster.sh
+
+fn script() -> PathBuf {
+    deploy_dir().join("netns-cluster.sh")
+}
+
+#[test]
+fn netns_cluster_script_passes_bash_n_and_shellcheck() {
+    let out = Command::new("bash").arg("-n").arg(script()).output().unwrap();
+    assert!(out.status.success(), "bash -n: {}", String::from_utf8_lossy(&out.stderr));
+    match on_path("shellcheck") {
+        Some(shellcheck) => {
+            let out = Command::new(shellcheck).arg(script()).output().unwrap();
+            assert!(out.status.success(), "shellcheck: {}", String::from_utf8_lossy(&out.stdout));
+        }
+        None => eprintln!("shellcheck is not installed: only `bash -n` checked the script"),
+    }
+}
+
+/// Stand-ins for `curio` and `curio-worker`: each appends
+/// `<name> <namespace> <pid> <arguments>` to `$FAKE_LOG`, then sleeps; with
+/// `FAKE_FINISH=1` the learner creates its `--out` directory and ends.
+fn fake_bin(scratch: &util::Scratch) -> PathBuf {
+    let dir = scratch.path("bin");
+    std::fs::create_dir_all(&dir).unwrap();
+    let fake = r#"#!/bin/sh
+name=$(basename "$0")
+echo "$name $(ip netns identify $$) $$ $*" >>"$FAKE_LOG"
+if [ "$name" = curio ] && [ "${FAKE_FINISH:-}" = 1 ]; then
+    while [ $# -gt 0 ]; do
+        if [ "$1" = --out ]; then mkdir -p "$2"; fi
+        shift
+    done
+    echo "final eval reward 1.0"
+    exit 0
+fi
+exec sleep 60
+"#;
+    for name in ["curio", "curio-worker"] {
+        std::fs::write(dir.join(name), fake).unwrap();
+        std::fs::set_permissions(dir.join(name), std::os::unix::fs::PermissionsExt::from_mode(0o755))
+            .unwrap();
+    }
+    dir
+}
+
+fn script_namespaces(pid: u32) -> Vec<String> {
+    let out = Command::new("ip").args(["netns", "list"]).output().expect("run `ip netns list` (iproute2)");
+    assert!(out.status.success(), "ip netns list needs root: {}", String::from_utf8_lossy(&out.stderr));
+    let prefix = format!("curio-nc-{pid}-");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|n| n.starts_with(&prefix))
+        .map(str::to_owned)
+        .collect()
+}
+
+/// Waits until `path` holds `lines` lines.
+fn wait_lines(path: &Path, lines: usize, child: &mut std::process::Child) -> Vec<String> {
+    let deadline = Instant::now() + util::PATIENCE;
+    loop {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        if text.lines().count() >= lines {
+            return text.lines().map(str::to_owned).collect();
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the script ended early: {text}");
+        assert!(Instant::now() < deadline, "{} has {text:?} after {:?}", path.display(), util::PATIENCE);
+        thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn wait_exit(child: &mut std::process::Child) -> std::process::ExitStatus {
+    let deadline = Instant::now() + util::PATIENCE;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(Instant::now() < deadline, "the script is still running after {:?}", util::PATIENCE);
+        thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Whether a process is gone (or a zombie nobody has reaped yet).
+fn gone(pid: &str) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z')),
+    }
+}
+
+fn start_script(scratch: &util::Scratch, workers: usize, finish: bool) -> std::process::Child {
+    Command::new(script())
+        .arg(workers.to_string())
+        .env("CURIO_BIN_DIR", fake_bin(scratch))
+        .env("CURIO_OUT", scratch.path("out"))
+        .env("FAKE_LOG", scratch.path("fake.log"))
+        .env("FAKE_FINISH", if finish { "1" } else { "0" })
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start deploy/netns-cluster.sh")
+}
+
+#[test]
+fn netns_cluster_script_starts_everyone_in_their_namespace_and_cleans_up_on_sigint() {
+    let scratch = util::Scratch::new("netns-script-int");
+    let mut child = start_script(&scratch, 2, false);
+    let pid = child.id();
+    let mut started = wait_lines(&scratch.path("fake.log"), 3, &mut child);
+    started.sort();
+    let base = format!("curio-nc-{pid}");
+    let fields: Vec<Vec<&str>> = started.iter().map(|l| l.split(' ').collect()).collect();
+    // The learner in host 0, listening on its address; a worker in each other host.
+    assert_eq!(fields[0][..2], ["curio", format!("{base}-0").as_str()], "{started:#?}");
+    assert!(
+        started[0].ends_with("--listen tcp/10.77.0.1:7447 --workers 0 --min-workers 2"),
+        "{}",
+        started[0]
+    );
+    for w in 1..=2 {
+        assert_eq!(fields[w][..2], ["curio-worker", format!("{base}-{w}").as_str()], "{started:#?}");
+        assert!(started[w].contains("--connect tcp/10.77.0.1:7447 --task toy --threads 1"), "{}", started[w]);
+    }
+    let mut namespaces = script_namespaces(pid);
+    namespaces.sort();
+    assert_eq!(
+        namespaces,
+        [format!("{base}-0"), format!("{base}-1"), format!("{base}-2"), format!("{base}-hub")]
+    );
+    // The workers reach the learner through the bridge.
+    let ping = Command::new("ip")
+        .args(["netns", "exec", &format!("{base}-2"), "ping", "-c1", "-W2", "-n", "-q", "10.77.0.1"])
+        .output()
+        .unwrap();
+    assert!(
+        ping.status.success(),
+        "worker 2 cannot reach the learner: {}",
+        String::from_utf8_lossy(&ping.stdout)
+    );
+
+    assert!(Command::new("kill").args(["-INT", &pid.to_string()]).status().unwrap().success());
+    let status = wait_exit(&mut child);
+    assert_eq!(status.code(), Some(130), "exit status after SIGINT");
+    assert_eq!(script_namespaces(pid), Vec::<String>::new(), "namespaces left after SIGINT");
+    for f in &fields {
+        assert!(gone(f[2]), "{} (pid {}) still runs", f[0], f[2]);
+    }
+}
+
+#[test]
+fn netns_cluster_script_prints_the_run_directory_and_cleans_up_when_the_run_ends() {
+    let scratch = util::Scratch::new("netns-script-end");
+    let mut child = start_script(&scratch, 1, true);
+    let pid = child.id();
+    let status = wait_exit(&mut child);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let run_dir = scratch.path("out/toy");
+    assert!(stdout.contains(&format!("run directory: {}", run_dir.display())), "{stdout}");
+    assert!(run_dir.is_dir());
+    assert_eq!(script_namespaces(pid), Vec::<String>::new(), "namespaces left after the run");
+    // The worker (which would have slept for a minute) was stopped.
+    let log = std::fs::read_to_string(scratch.path("fake.log")).unwrap_or_default();
+    for line in log.lines() {
+        let pid = line.split(' ').nth(2).unwrap();
+        assert!(gone(pid), "still runs: {line}");
+    }
+}
+
+#[test]
+fn netns_cluster_script_refuses_bad_arguments() {
+    for args in [&[][..], &["0"], &["x"], &["2", "a.toml", "extra"]] {
+        let out = Command::new(script()).args(args).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("usage:"));
+    }
 }
