@@ -148,3 +148,22 @@ fn namespaces_of_dead_test_processes_are_removed() {
     assert!(!left.contains(&stale), "the namespace of a dead process is left");
     assert!(left.contains(&alive), "the namespace of a live process was removed");
 }
+
+/// Without the privileges, a cluster is not silently skipped: `new`
+/// panics naming what it needs. Runs one of the tests above again as user
+/// `nobody` (uid 65534, through util-linux's `setpriv`).
+#[test]
+fn without_privileges_a_cluster_panics_saying_what_it_needs() {
+    let exe = std::env::current_exe().unwrap();
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all", "--bounding-set=-all"])
+        .arg(&exe)
+        .args(["--exact", "a_command_runs_inside_its_host_with_the_programs_own_pid", "--test-threads=1"])
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("run setpriv (util-linux)");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success(), "the test passed without privileges: {text}");
+    assert!(text.contains("1 failed"), "{text}");
+    assert!(text.contains("need root (CAP_SYS_ADMIN and CAP_NET_ADMIN)"), "{text}");
+}
