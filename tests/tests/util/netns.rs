@@ -3,9 +3,11 @@
 //! by a veth pair, like machines on one switch.
 //!
 //! ```text
-//!   hub namespace:   br0 ── h0 ── h1 ── … (hub ends of the veth pairs)
-//!                           │     │
-//!   host i:                 eth0  eth0     10.77.0.(i+1)/24, and lo
+//!   hub:           br0 (a bridge)
+//!                 /   \
+//!               h0     h1     …   the hub's ends of the veth pairs
+//!               |      |
+//!   hosts:      eth0   eth0   …   host i: 10.77.0.(i+1)/24, and lo
 //! ```
 //!
 //! Each cluster has its own hub, so every cluster uses the same addresses
@@ -16,6 +18,12 @@
 //! clusters of the process). [`NetCluster::new`] removes the namespaces of
 //! test processes that no longer live, and dropping a cluster (also while
 //! a test panics) removes its own.
+//!
+//! A program with its log collected, killed when dropped:
+//! `Proc::start("ip", &["netns", "exec", cluster.netns(i), WORKER, …])`,
+//! the same command [`NetCluster::command`] builds. Stop the programs
+//! before the cluster is dropped (declare the cluster first, so that it is
+//! dropped last).
 //!
 //! This needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and iproute2's `ip`;
 //! without them [`NetCluster::new`] panics saying so. A test that uses it
