@@ -71,6 +71,11 @@ pub struct PolicyId {
     pub iteration: u32,
     /// Position in [`PolicyUpdate::snapshots`].
     pub index: u32,
+    /// [`PolicyUpdate::publication`] of the update: two updates of one
+    /// `(trial, iteration)` (the training and the evaluation round, or
+    /// those of two learner instances) never share it, so a snapshot kept
+    /// from another update is never taken for this one.
+    pub publication: u64,
 }
 
 /// Every message of the protocol.
@@ -277,8 +282,12 @@ pub struct PolicyUpdate {
     pub trial: u32,
     /// Iteration.
     pub iteration: u32,
+    /// A number no other update of this learner instance has, and that
+    /// another instance's updates have only by a 1 in 2⁶⁴ chance (it
+    /// starts from the instance's random token).
+    pub publication: u64,
     /// The snapshots, at least one; snapshot `i` is
-    /// `PolicyId { trial, iteration, index: i }`.
+    /// `PolicyId { trial, iteration, index: i, publication }`.
     pub snapshots: Vec<PolicySnapshot>,
 }
 
@@ -297,6 +306,8 @@ pub struct PolicyRequest {
     pub trial: u32,
     /// Iteration of the update.
     pub iteration: u32,
+    /// [`PolicyUpdate::publication`] of the update.
+    pub publication: u64,
 }
 
 /// Finished episodes of one lease.

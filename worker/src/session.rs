@@ -508,6 +508,7 @@ impl Session {
                                     trial: update.trial,
                                     iteration: update.iteration,
                                     index: index as u32,
+                                    publication: update.publication,
                                 };
                                 map.insert(id, snapshot);
                             }
@@ -579,15 +580,17 @@ struct Parked {
     last_request: Instant,
 }
 
-/// The `(trial, iteration)`s of the published policies `lease` names that
-/// the worker does not have, ascending.
-fn missing(lease: &Lease, published: &Published) -> Vec<(u32, u32)> {
+/// The `(trial, iteration, publication)`s of the published policies
+/// `lease` names that the worker does not have, ascending.
+fn missing(lease: &Lease, published: &Published) -> Vec<(u32, u32, u64)> {
     let map = published.read().unwrap_or_else(std::sync::PoisonError::into_inner);
-    let mut out: Vec<(u32, u32)> = lease
+    let mut out: Vec<(u32, u32, u64)> = lease
         .policies
         .iter()
         .filter_map(|p| match p {
-            LeasePolicy::Published(id) if !map.contains_key(id) => Some((id.trial, id.iteration)),
+            LeasePolicy::Published(id) if !map.contains_key(id) => {
+                Some((id.trial, id.iteration, id.publication))
+            }
             _ => None,
         })
         .collect();
@@ -616,10 +619,16 @@ fn request_missing(
     worker: WorkerId,
     learner_token: u64,
 ) -> Result<(), LinkError> {
-    for (trial, iteration) in missing(lease, published) {
+    for (trial, iteration, publication) in missing(lease, published) {
         send(
             outbox,
-            &Message::PolicyRequest(PolicyRequest { worker_id: worker, learner_token, trial, iteration }),
+            &Message::PolicyRequest(PolicyRequest {
+                worker_id: worker,
+                learner_token,
+                trial,
+                iteration,
+                publication,
+            }),
         )?;
     }
     Ok(())
@@ -1052,23 +1061,39 @@ mod tests {
 
     /// `lease(id)` with its policy published as `(trial 0, iteration)`.
     fn published_lease(id: u64, iteration: u32, deadline_ms: u64) -> (Lease, curio_proto::PolicyUpdate) {
+        published_lease_of(id, iteration, deadline_ms, 1)
+    }
+
+    /// The same, published as `publication`.
+    fn published_lease_of(
+        id: u64,
+        iteration: u32,
+        deadline_ms: u64,
+        publication: u64,
+    ) -> (Lease, curio_proto::PolicyUpdate) {
         let mut l = lease(id);
         l.iteration = iteration;
         l.deadline_ms = deadline_ms;
         let LeasePolicy::Inline(snapshot) = l.policies[0].clone() else { unreachable!() };
-        l.policies = vec![LeasePolicy::Published(PolicyId { trial: 0, iteration, index: 0 })];
+        l.policies = vec![LeasePolicy::Published(PolicyId { trial: 0, iteration, index: 0, publication })];
         let update = curio_proto::PolicyUpdate {
             run_id: "memory".into(),
             trial: 0,
             iteration,
+            publication,
             snapshots: vec![snapshot],
         };
         (l, update)
     }
 
     fn is_request(m: &Message, iteration: u32) -> bool {
+        is_request_of(m, iteration, 1)
+    }
+
+    fn is_request_of(m: &Message, iteration: u32, publication: u64) -> bool {
         matches!(m, Message::PolicyRequest(r)
-            if (r.worker_id, r.learner_token, r.trial, r.iteration) == (WorkerId(5), 99, 0, iteration))
+            if (r.worker_id, r.learner_token, r.trial, r.iteration, r.publication)
+                == (WorkerId(5), 99, 0, iteration, publication))
     }
 
     #[test]
@@ -1095,6 +1120,22 @@ mod tests {
         let (again, _) = published_lease(2, 0, 60_000);
         learner.send(Message::Lease(again));
         learner.results(2);
+
+        // Another update of the same trial and iteration (the evaluation
+        // round's, or another learner's) is another publication: a lease
+        // naming it never runs on the snapshot kept from the first.
+        let (other, mut other_update) = published_lease_of(4, 0, 60_000, 2);
+        let PolicySnapshot::Gaussian(g) = &mut other_update.snapshots[0] else { unreachable!() };
+        g.mean.iter_mut().for_each(|m| *m += 0.25);
+        learner.send(Message::Lease(other.clone()));
+        learner.expect("a request for the other publication", |m| is_request_of(m, 0, 2));
+        assert!(!learner.seen.iter().any(|m| matches!(m, Message::Results(r) if r.lease_id.0 == 4)));
+        let mut inline = other.clone();
+        inline.policies = vec![LeasePolicy::Inline(other_update.snapshots[0].clone())];
+        learner.send(Message::PolicyUpdate(other_update));
+        let got = learner.results(4);
+        let want = EpisodeRunner::new(make_env("toy").unwrap()).run_lease_part(&inline, 0..2, &|_| None);
+        assert_eq!(got.results, want, "the results of the other publication's snapshot");
 
         // A lease whose update never comes is dropped at its deadline, its
         // room offered again, and nothing reported for it.

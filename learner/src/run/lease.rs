@@ -488,10 +488,12 @@ struct Round {
     /// policy's position in that update, ascending batch index.
     groups: BTreeMap<(u32, u32), Vec<u32>>,
     publish: bool,
+    /// The publication number of this round's updates.
+    publication: u64,
 }
 
 impl Round {
-    fn new(batch: EpisodeBatch, run_id: &str, publish: bool) -> Result<Self, LeaseError> {
+    fn new(batch: EpisodeBatch, run_id: &str, publish: bool, publication: u64) -> Result<Self, LeaseError> {
         let n = batch.episodes.len();
         let mut index = BTreeMap::new();
         let mut results = vec![None; n];
@@ -537,6 +539,7 @@ impl Round {
                     run_id: run_id.to_owned(),
                     trial,
                     iteration,
+                    publication,
                     snapshots: used.iter().map(|&p| batch.policies[p as usize].clone()).collect(),
                 })
                 .collect()
@@ -554,6 +557,7 @@ impl Round {
             updates,
             groups,
             publish,
+            publication,
         })
     }
 
@@ -563,7 +567,7 @@ impl Round {
             self.groups
                 .get(&(trial, iteration))
                 .and_then(|used| used.binary_search(&policy).ok())
-                .map(|index| PolicyId { trial, iteration, index: index as u32 })
+                .map(|index| PolicyId { trial, iteration, index: index as u32, publication: self.publication })
         } else {
             None
         };
@@ -617,6 +621,9 @@ pub struct LeasePool {
     counters: PoolProgress,
     /// Durations of the most recent fully reported leases, oldest first.
     durations: VecDeque<u64>,
+    /// Rounds started after the first: the first round's updates are
+    /// publication `learner_token`, the next `learner_token + 1`, and so on.
+    rounds_started: u64,
 }
 
 impl LeasePool {
@@ -628,7 +635,7 @@ impl LeasePool {
     /// `(trial, episode)`.
     pub fn new(batch: EpisodeBatch, settings: LeaseSettings) -> Result<Self, LeaseError> {
         settings.validate()?;
-        let round = Round::new(batch, &settings.run_id, settings.publish_policies)?;
+        let round = Round::new(batch, &settings.run_id, settings.publish_policies, settings.learner_token)?;
         let pool = Self {
             settings,
             workers: BTreeMap::new(),
@@ -637,6 +644,7 @@ impl LeasePool {
             round,
             counters: PoolProgress::default(),
             durations: VecDeque::new(),
+            rounds_started: 0,
         };
         pool.debug_check();
         Ok(pool)
@@ -664,7 +672,9 @@ impl LeasePool {
     /// changes), [`LeaseError::DuplicateEpisode`] as in [`new`](Self::new).
     pub fn start_round(&mut self, batch: EpisodeBatch) -> Result<(), LeaseError> {
         self.incomplete()?;
-        self.round = Round::new(batch, &self.settings.run_id, self.settings.publish_policies)?;
+        self.rounds_started += 1;
+        let publication = self.settings.learner_token.wrapping_add(self.rounds_started);
+        self.round = Round::new(batch, &self.settings.run_id, self.settings.publish_policies, publication)?;
         self.debug_check();
         Ok(())
     }
@@ -678,15 +688,16 @@ impl LeasePool {
         &self.round.updates
     }
 
-    /// The current round's policy update of `(trial, iteration)`, if it has
-    /// one.
+    /// The current round's policy update of `(trial, iteration)` with
+    /// `publication`, if it has one.
     #[must_use]
-    pub fn policy_update(&self, trial: u32, iteration: u32) -> Option<&PolicyUpdate> {
+    pub fn policy_update(&self, trial: u32, iteration: u32, publication: u64) -> Option<&PolicyUpdate> {
         self.round
             .updates
             .binary_search_by_key(&(trial, iteration), |u| (u.trial, u.iteration))
             .ok()
             .map(|i| &self.round.updates[i])
+            .filter(|u| u.publication == publication)
     }
 
     /// The `(trial, iteration)`s of the current round's episodes, ascending.
@@ -1187,7 +1198,7 @@ impl LeasePool {
         let seed = self.round.batch.seed;
         let round = std::mem::replace(
             &mut self.round,
-            Round::new(EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() }, "", false)
+            Round::new(EpisodeBatch { seed, policies: Vec::new(), episodes: Vec::new() }, "", false, 0)
                 .expect("an empty batch is valid"),
         );
         let mut results = round.results;

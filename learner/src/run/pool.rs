@@ -383,7 +383,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
     /// Answers a worker's policy request with the update, if the round has
     /// it; else the request is ignored and the lease expires.
     fn policy_request(&mut self, w: WorkerId, r: &PolicyRequest) {
-        let Some(update) = self.pool.policy_update(r.trial, r.iteration).cloned() else { return };
+        let Some(update) = self.pool.policy_update(r.trial, r.iteration, r.publication).cloned() else { return };
         let Some(peer) = self.joined.get(&w).map(|j| j.peer) else { return };
         if let Err(e) = self.send(peer, &Message::PolicyUpdate(update)) {
             tracing::warn!("cannot send worker {} ({}) its policy update: {e}", w.0, self.name(w));
@@ -903,7 +903,9 @@ mod tests {
             let lookup = |id: &PolicyId| {
                 self.updates
                     .iter()
-                    .find(|(p, u)| *p == peer && (u.trial, u.iteration) == (id.trial, id.iteration))
+                    .find(|(p, u)| {
+                        *p == peer && (u.trial, u.iteration, u.publication) == (id.trial, id.iteration, id.publication)
+                    })
                     .and_then(|(_, u)| u.snapshots.get(id.index as usize).cloned())
             };
             let missing = lease.policies.iter().find_map(|p| match p {
@@ -911,8 +913,13 @@ mod tests {
                 _ => None,
             });
             if let Some(id) = missing {
-                let request =
-                    PolicyRequest { worker_id, learner_token, trial: id.trial, iteration: id.iteration };
+                let request = PolicyRequest {
+                    worker_id,
+                    learner_token,
+                    trial: id.trial,
+                    iteration: id.iteration,
+                    publication: id.publication,
+                };
                 self.inbox.push_back((peer, codec::encode(&Message::PolicyRequest(request))));
                 self.parked.push((peer, lease));
                 return;
@@ -1125,12 +1132,14 @@ mod tests {
         // A request for an update the round does not have is ignored.
         let (worker_id, learner_token) = driver.link.welcome_of(8);
         let before = driver.link.sent.len();
-        let request = PolicyRequest { worker_id, learner_token, trial: 5, iteration: 9 };
+        let request = PolicyRequest { worker_id, learner_token, trial: 5, iteration: 9, publication: 0 };
         driver.handle(8, Ok(Message::PolicyRequest(request)));
         assert_eq!(driver.link.sent.len(), before);
         // One with another learner's token too.
-        let request = PolicyRequest { worker_id, learner_token: learner_token ^ 1, trial: 0, iteration: 1 };
         driver.pool.start_round(trials_batch(1, 1)).unwrap();
+        let publication = driver.pool.policy_updates()[0].publication;
+        let request =
+            PolicyRequest { worker_id, learner_token: learner_token ^ 1, trial: 0, iteration: 1, publication };
         driver.handle(8, Ok(Message::PolicyRequest(request.clone())));
         assert_eq!(driver.link.sent.len(), before);
         assert_eq!(driver.foreign_frames, 1);

@@ -72,7 +72,7 @@ fn lease() -> Lease {
         trial: 1,
         iteration: 17,
         policies: vec![
-            LeasePolicy::Published(PolicyId { trial: 1, iteration: 17, index: 0 }),
+            LeasePolicy::Published(PolicyId { trial: 1, iteration: 17, index: 0, publication: 0x0b0e_5eed_0000_0003 }),
             LeasePolicy::Inline(gaussian()),
         ],
         episodes: vec![
@@ -149,6 +149,7 @@ fn examples() -> Vec<Message> {
             run_id: "run-3".into(),
             trial: 1,
             iteration: 17,
+            publication: 0x0b0e_5eed_0000_0003,
             snapshots: vec![linear_gaussian(), rbf_gaussian(), mixture(), gaussian()],
         }),
         Message::Results(results()),
@@ -163,6 +164,7 @@ fn examples() -> Vec<Message> {
             learner_token: 0x005e_ed0f_1ea7,
             trial: 1,
             iteration: 17,
+            publication: 0x0b0e_5eed_0000_0003,
         }),
     ]
 }
@@ -411,6 +413,7 @@ fn encode_refuses_a_payload_above_the_limit() {
         run_id: "r".into(),
         trial: 0,
         iteration: 0,
+        publication: 0,
         snapshots: vec![PolicySnapshot::Gaussian(GaussianSnapshot {
             mean: vec![0.0; MAX_PAYLOAD / 8 + 1],
             chol: vec![],
@@ -656,6 +659,7 @@ fn lease_s(ds: usize, da: usize) -> impl Strategy<Value = Lease> {
     let policy = prop_oneof![
         snapshot(ds, da).prop_map(LeasePolicy::Inline),
         any::<(u32, u32, u32)>().prop_map(|(trial, iteration, index)| LeasePolicy::Published(PolicyId {
+            publication: u64::from(index) * 3,
             trial,
             iteration,
             index
@@ -778,6 +782,7 @@ fn message() -> impl Strategy<Value = Message> {
                     run_id,
                     trial,
                     iteration,
+                    publication: u64::from(trial) << 32 | u64::from(iteration),
                     snapshots
                 })
             ),
@@ -801,6 +806,7 @@ fn message() -> impl Strategy<Value = Message> {
                     learner_token: w ^ 7,
                     trial,
                     iteration,
+                    publication: w.rotate_left(17),
                 })
             }),
         ]

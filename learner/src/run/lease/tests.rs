@@ -736,8 +736,11 @@ fn a_round_publishes_one_update_per_trial_iteration_in_batch_order() {
     assert_eq!(updates[0].snapshots, [b.policies[0].clone(), b.policies[2].clone()], "ascending, distinct");
     assert_eq!((updates[1].trial, updates[1].iteration), (1, 3));
     assert_eq!(updates[1].snapshots, b.policies[3..6].to_vec());
-    assert_eq!(pool.policy_update(1, 3), Some(&updates[1]));
-    assert_eq!(pool.policy_update(1, 2), None);
+    let publication = updates[0].publication;
+    assert!(updates.iter().all(|u| u.publication == publication), "one publication per round");
+    assert_eq!(pool.policy_update(1, 3, publication), Some(&updates[1]));
+    assert_eq!(pool.policy_update(1, 2, publication), None);
+    assert_eq!(pool.policy_update(1, 3, publication ^ 1), None, "another round's update");
     assert_eq!(pool.round_iterations(), [(0, 2), (1, 3)]);
 
     let w = join(&mut pool, 8);
@@ -746,15 +749,15 @@ fn a_round_publishes_one_update_per_trial_iteration_in_batch_order() {
     assert_eq!(
         leases[0].policies,
         [
-            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 1 }),
-            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 0 }),
+            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 1, publication }),
+            LeasePolicy::Published(PolicyId { trial: 0, iteration: 2, index: 0, publication }),
         ]
     );
     assert_eq!(leases[0].episodes.iter().map(|e| e.policy).collect::<Vec<_>>(), [0, 1, 0]);
     assert_eq!(
         leases[1].policies,
         (0..3)
-            .map(|index| LeasePolicy::Published(PolicyId { trial: 1, iteration: 3, index }))
+            .map(|index| LeasePolicy::Published(PolicyId { trial: 1, iteration: 3, index, publication }))
             .collect::<Vec<_>>()
     );
     let _ = pool.take_results();
