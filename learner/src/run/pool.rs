@@ -13,7 +13,10 @@
 //! link's, not the message's, idea of the sender). A worker is known by the
 //! peer its hello came from, and the pool judges every later message by
 //! that. Malformed, oversized and unexpected frames are dropped and
-//! counted, never acted on.
+//! counted, never acted on. A hello from a welcomed worker's peer (its
+//! welcome crossed the hello, or its link reconnected) gets the same
+//! welcome again; one from the peer of a worker that left or was taken for
+//! dead joins it anew with a new id; a quarantined worker's is ignored.
 //!
 //! **How much a worker gets.** A work request states the worker's free
 //! capacity; the learner remembers it and grants from it whenever episodes
@@ -536,11 +539,18 @@ impl<L: LearnerLink> PoolDispatch<L> {
         }
         match (msg, known) {
             (Message::Hello(h), None) => self.hello(from, &h),
-            (Message::Hello(_), Some(w)) => {
-                // The welcome crossed a repeated hello: answer it again.
+            (Message::Hello(h), Some(w)) => {
                 if let Some(j) = self.joined.get(&w) {
+                    // The welcome crossed a repeated hello, or the worker's
+                    // link reconnected: answer with the same welcome.
                     let (peer, welcome) = (j.peer, j.welcome.clone());
                     let _ = self.send(peer, &welcome);
+                } else if self.pool.quarantine_reason(w).is_none() {
+                    // A worker this learner retired (it left or was taken
+                    // for dead) is back: it joins anew. A quarantined one
+                    // stays out.
+                    self.by_peer.remove(&from);
+                    self.hello(from, &h);
                 }
             }
             (Message::WorkRequest(WorkRequest { worker_id, max_episodes, learner_token }), Some(w))
@@ -1084,6 +1094,19 @@ mod tests {
         driver.check_liveness().unwrap();
         assert_eq!(driver.active_workers(), 0);
         assert_eq!(driver.link.released, [7]);
+
+        // It comes back (its link reconnected) and says hello again: a
+        // worker the learner forgot joins anew, with a new id.
+        driver.link.gone.clear();
+        let env = make_env("toy").unwrap();
+        let hello = curio_worker::runtime::hello(env.as_ref(), "memory", 4, false);
+        driver.link.inbox.push_back((7, codec::encode(&Message::Hello(hello))));
+        let b = batch(6);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        let (id, _) = driver.link.welcome_of(7);
+        assert_eq!(id, WorkerId(2), "a new welcome");
+        assert_eq!(driver.active_workers(), 1);
         driver.finish(true);
     }
 
