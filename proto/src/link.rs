@@ -308,3 +308,117 @@ impl<A: LearnerLink, B: LearnerLink> LearnerLink for Pair<A, B> {
         self.second.publish_status(status);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+    use std::time::Instant;
+
+    use super::*;
+
+    /// A learner link over a queue of frames; `endless` always has one more.
+    #[derive(Default)]
+    struct Queue {
+        frames: VecDeque<(u8, Vec<u8>)>,
+        endless: bool,
+        fans_out: bool,
+        sent: Vec<(u8, Vec<u8>)>,
+        published: usize,
+        statuses: usize,
+        released: Vec<u8>,
+    }
+
+    impl LearnerLink for Queue {
+        type Peer = u8;
+        const PEER_KIND: &'static str = "queue peer";
+
+        fn recv(
+            &mut self,
+            timeout: Duration,
+            on_frame: &mut dyn FnMut(u8, &[u8]),
+        ) -> Result<usize, LinkError> {
+            if self.endless {
+                on_frame(0, b"more");
+                return Ok(1);
+            }
+            if self.frames.is_empty() {
+                std::thread::sleep(timeout);
+            }
+            let n = self.frames.len();
+            for (peer, frame) in self.frames.drain(..) {
+                on_frame(peer, &frame);
+            }
+            Ok(n)
+        }
+
+        fn send(&mut self, peer: u8, frame: &[u8]) -> Result<Delivery, LinkError> {
+            self.sent.push((peer, frame.to_vec()));
+            Ok(Delivery::Delivered)
+        }
+
+        fn departed(&mut self, peers: &[u8]) -> Result<Vec<u8>, LinkError> {
+            Ok(peers.iter().copied().filter(|p| *p >= 100).collect())
+        }
+
+        fn release(&mut self, peer: u8) {
+            self.released.push(peer);
+        }
+
+        fn fans_out(&self) -> bool {
+            self.fans_out
+        }
+
+        fn publish(&mut self, _frame: &[u8]) -> Result<Delivery, LinkError> {
+            self.published += 1;
+            Ok(Delivery::Delivered)
+        }
+
+        fn publish_status(&mut self, _status: &[u8]) {
+            self.statuses += 1;
+        }
+    }
+
+    #[test]
+    fn a_pair_receives_from_both_without_starving_either_and_routes_by_peer() {
+        // A first link that never runs dry does not keep the second's
+        // frames waiting.
+        let first = Queue { endless: true, ..Queue::default() };
+        let second = Queue { frames: VecDeque::from([(7, b"net".to_vec())]), ..Queue::default() };
+        let mut pair = Pair::new(first, second);
+        let mut got = Vec::new();
+        pair.recv(Duration::from_secs(5), &mut |p, f| got.push((p, f.to_vec()))).unwrap();
+        assert_eq!(got, [(PairPeer::First(0), b"more".to_vec()), (PairPeer::Second(7), b"net".to_vec())]);
+
+        // Two empty links: the receive waits for its timeout, no longer
+        // than a little over it.
+        let mut pair = Pair::new(Queue::default(), Queue::default());
+        let start = Instant::now();
+        let n = pair.recv(Duration::from_millis(30), &mut |_, _| panic!("no frames")).unwrap();
+        assert_eq!(n, 0);
+        assert!(start.elapsed() >= Duration::from_millis(30) && start.elapsed() < Duration::from_secs(5));
+
+        // Sends, departures and releases go to the peer's own link.
+        pair.send(PairPeer::First(3), b"a").unwrap();
+        pair.send(PairPeer::Second(3), b"b").unwrap();
+        assert_eq!(
+            (pair.first.sent.as_slice(), pair.second.sent.as_slice()),
+            (&[(3, b"a".to_vec())][..], &[(3, b"b".to_vec())][..])
+        );
+        let gone = pair.departed(&[PairPeer::First(1), PairPeer::First(100), PairPeer::Second(101)]).unwrap();
+        assert_eq!(gone, [PairPeer::First(100), PairPeer::Second(101)]);
+        pair.release(PairPeer::Second(9));
+        assert_eq!((pair.first.released.len(), pair.second.released.as_slice()), (0, &[9][..]));
+        assert_eq!(pair.peer_kind(PairPeer::Second(9)), "queue peer");
+        assert_eq!(PairPeer::<u8, u8>::Second(9).to_string(), "9");
+
+        // Publishing goes where a link fans out; the status to both.
+        assert!(!pair.fans_out());
+        assert_eq!(pair.publish(b"u").unwrap(), Delivery::Dropped);
+        pair.second.fans_out = true;
+        assert!(pair.fans_out());
+        assert_eq!(pair.publish(b"u").unwrap(), Delivery::Delivered);
+        assert_eq!((pair.first.published, pair.second.published), (0, 1));
+        pair.publish_status(b"{}");
+        assert_eq!((pair.first.statuses, pair.second.statuses), (1, 1));
+    }
+}
