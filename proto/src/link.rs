@@ -207,7 +207,9 @@ impl<PA: core::fmt::Display, PB: core::fmt::Display> core::fmt::Display for Pair
 /// drains the second without waiting, until a frame arrived or the timeout
 /// is spent. Sends, departures and releases go to the peer's own link;
 /// [`publish`](LearnerLink::publish) goes to each link that fans out, the
-/// status to both.
+/// status to both. A pair fans out if either link does; the workers of the
+/// other then ask for each published update, which the learner sends them
+/// one by one.
 #[derive(Debug)]
 pub struct Pair<A, B> {
     /// The first link.
