@@ -471,7 +471,9 @@ impl Session {
                         let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
                         send(&outbox, &work_request(w.worker_id, token, free))?;
                     }
-                    Message::Refusal(r) if worker.is_none() => return Ok(Exit::Refused(r)),
+                    Message::Refusal(r) if worker.is_none() || rehello => {
+                        return Ok(Exit::Refused(r));
+                    }
                     Message::Lease(lease) => {
                         let Some(id) = worker else { continue };
                         outstanding.fetch_add(lease.episodes.len() as u32, Ordering::Relaxed);
@@ -1160,6 +1162,12 @@ mod tests {
         // changes nothing.
         learner.epoch.store(2, Ordering::Relaxed);
         learner.welcome(8, 123);
-        assert_eq!(learner.finish(ShutdownReason::RunFinished), Exit::RunFinished);
+        // A learner that now refuses the worker ends it.
+        learner.epoch.store(3, Ordering::Relaxed);
+        learner.expect("a hello", |m| matches!(m, Message::Hello(_)));
+        let reasons = vec![curio_proto::RefusalReason::Other("the run is full".into())];
+        learner.send(Message::Refusal(Refusal { run_id: "memory".into(), reasons }));
+        let exit = learner.session.take().unwrap().join().unwrap().unwrap();
+        assert!(matches!(exit, Exit::Refused(_)), "{exit:?}");
     }
 }
