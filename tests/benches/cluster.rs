@@ -30,11 +30,11 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use curio_learner::run::lease::{LeaseSettings, TaskShape};
 use curio_learner::run::pool::PoolDispatch;
 use curio_learner::run::shm::{ShmDispatch, ShmSettings, WorkerCommand};
+use curio_learner::run::{Dispatch, InProcess};
 use curio_proto::RunId;
 use curio_proto::net::{NetLearnerLink, NetSettings, NetWorkerLink};
-use curio_worker::session::{Options, Session};
-use curio_learner::run::{Dispatch, InProcess};
 use curio_proto::{ActionMode, EpisodeBatch, EpisodeSpec, GaussianSnapshot, PolicySnapshot};
+use curio_worker::session::{Options, Session};
 use curio_worker::{EpisodeRunner, make_env};
 
 const WORKER: &str = env!("CARGO_BIN_EXE_curio-worker-under-test");
@@ -210,7 +210,8 @@ fn net_ingest(c: &mut Criterion) {
     settings.max_episodes_per_lease = 256;
     settings.min_workers = sessions as u16;
     let spec = curio_worker::task_spec("toy").unwrap();
-    let mut driver = PoolDispatch::new(link, TaskShape::from(&spec), settings, "none".into()).expect("driver");
+    let mut driver =
+        PoolDispatch::new(link, TaskShape::from(&spec), settings, "none".into()).expect("driver");
     let stop = Arc::new(AtomicBool::new(false));
     let threads: Vec<_> = (0..sessions)
         .map(|i| {
@@ -220,7 +221,8 @@ fn net_ingest(c: &mut Criterion) {
                 options.name = format!("synthetic-{i}");
                 options.episodes_per_thread = 256;
                 options.log = false;
-                let link = NetWorkerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("connect");
+                let link =
+                    NetWorkerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("connect");
                 let _ = Session::new(&options).expect("session").run(link, &stop);
             })
         })
@@ -253,7 +255,8 @@ fn net_round(c: &mut Criterion) {
         bench.driver.link().bytes_sent() - sent,
         bench.driver.link().bytes_received() - received
     );
-    group.bench_function("zenoh_1_worker", |b| b.iter(|| black_box(bench.driver.run(batch.clone()).unwrap())));
+    group
+        .bench_function("zenoh_1_worker", |b| b.iter(|| black_box(bench.driver.run(batch.clone()).unwrap())));
     group.finish();
 }
 

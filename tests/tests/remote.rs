@@ -147,7 +147,10 @@ fn a_killed_and_a_cut_off_worker_change_nothing_and_the_cut_one_rejoins() {
 /// An experiment whose leases and results are large frames (≥ 32 KB):
 /// 1 500 toy episodes an iteration over three workers.
 fn large_frames_experiment(scratch: &Scratch) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(preset("toy")).unwrap().replace("episodes = 20", "episodes = 1500");
+    let text = std::fs::read_to_string(preset("toy"))
+        .unwrap()
+        .replace("episodes = 20", "episodes = 1500")
+        .replace("max_samples = 200", "max_samples = 1500");
     let path = scratch.path("toy-large.toml");
     std::fs::write(&path, text).unwrap();
     path

@@ -291,7 +291,12 @@ mod tests {
             seed: b.seed,
             trial: 1,
             iteration: 2,
-            policies: vec![LeasePolicy::Published(PolicyId { trial: 1, iteration: 2, index: 0, publication: 5 })],
+            policies: vec![LeasePolicy::Published(PolicyId {
+                trial: 1,
+                iteration: 2,
+                index: 0,
+                publication: 5,
+            })],
             episodes: b.episodes[..5]
                 .iter()
                 .map(|e| LeasedEpisode {

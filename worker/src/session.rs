@@ -25,8 +25,9 @@
 //!    [`PolicyUpdate`](curio_proto::PolicyUpdate) arrives. A parked lease
 //!    older than its `deadline_ms` is dropped (the learner leases its
 //!    episodes again); its episodes are never reported as failures.
-//! 4. A heartbeat every two seconds; a work request the link dropped is
-//!    sent again with it.
+//! 4. A heartbeat every two seconds, with a work request for the free room
+//!    if there is any (a network link may have lost the last one without
+//!    saying so) or if the link dropped the last one.
 //! 5. [`Shutdown`] from the learner ends the worker; so do the stop flag (the
 //!    binary sets it on SIGINT and SIGTERM: the worker says it is leaving, and
 //!    its unfinished leases go back to the learner's queue) and the death of
@@ -405,10 +406,12 @@ impl Session {
                         heartbeats += 1;
                         let beat = Heartbeat { worker_id: id, sequence: heartbeats, learner_token: token };
                         send(&outbox, &Message::Heartbeat(beat))?;
-                        // A work request the learner's full buffer dropped: ask
-                        // again, or the learner never learns of the free room.
-                        if unheard_request.swap(false, Ordering::Relaxed) {
-                            let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                        // Free room is offered again with every heartbeat: a
+                        // work request the learner's full buffer dropped, or
+                        // one a network link lost without a word (zenoh never
+                        // says), would otherwise leave the worker idle for good.
+                        let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
+                        if unheard_request.swap(false, Ordering::Relaxed) || free > 0 {
                             if !send(&outbox, &work_request(id, token, free))?.delivered() {
                                 unheard_request.store(true, Ordering::Relaxed);
                             }

@@ -564,10 +564,9 @@ impl Round {
     /// How a lease of `(trial, iteration)` names batch policy `policy`.
     fn lease_policy(&self, trial: u32, iteration: u32, policy: u32) -> LeasePolicy {
         let published = if self.publish {
-            self.groups
-                .get(&(trial, iteration))
-                .and_then(|used| used.binary_search(&policy).ok())
-                .map(|index| PolicyId { trial, iteration, index: index as u32, publication: self.publication })
+            self.groups.get(&(trial, iteration)).and_then(|used| used.binary_search(&policy).ok()).map(
+                |index| PolicyId { trial, iteration, index: index as u32, publication: self.publication },
+            )
         } else {
             None
         };

@@ -386,7 +386,9 @@ impl<L: LearnerLink> PoolDispatch<L> {
     /// Answers a worker's policy request with the update, if the round has
     /// it; else the request is ignored and the lease expires.
     fn policy_request(&mut self, w: WorkerId, r: &PolicyRequest) {
-        let Some(update) = self.pool.policy_update(r.trial, r.iteration, r.publication).cloned() else { return };
+        let Some(update) = self.pool.policy_update(r.trial, r.iteration, r.publication).cloned() else {
+            return;
+        };
         let Some(peer) = self.joined.get(&w).map(|j| j.peer) else { return };
         if let Err(e) = self.send(peer, &Message::PolicyUpdate(update)) {
             tracing::warn!("cannot send worker {} ({}) its policy update: {e}", w.0, self.name(w));
@@ -914,7 +916,9 @@ mod tests {
                 self.updates
                     .iter()
                     .find(|(p, u)| {
-                        *p == peer && (u.trial, u.iteration, u.publication) == (id.trial, id.iteration, id.publication)
+                        *p == peer
+                            && (u.trial, u.iteration, u.publication)
+                                == (id.trial, id.iteration, id.publication)
                     })
                     .and_then(|(_, u)| u.snapshots.get(id.index as usize).cloned())
             };
@@ -1161,8 +1165,13 @@ mod tests {
         // One with another learner's token too.
         driver.pool.start_round(trials_batch(1, 1)).unwrap();
         let publication = driver.pool.policy_updates()[0].publication;
-        let request =
-            PolicyRequest { worker_id, learner_token: learner_token ^ 1, trial: 0, iteration: 1, publication };
+        let request = PolicyRequest {
+            worker_id,
+            learner_token: learner_token ^ 1,
+            trial: 0,
+            iteration: 1,
+            publication,
+        };
         driver.handle(8, Ok(Message::PolicyRequest(request.clone())));
         assert_eq!(driver.link.sent.len(), before);
         assert_eq!(driver.foreign_frames, 1);

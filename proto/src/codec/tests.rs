@@ -72,7 +72,12 @@ fn lease() -> Lease {
         trial: 1,
         iteration: 17,
         policies: vec![
-            LeasePolicy::Published(PolicyId { trial: 1, iteration: 17, index: 0, publication: 0x0b0e_5eed_0000_0003 }),
+            LeasePolicy::Published(PolicyId {
+                trial: 1,
+                iteration: 17,
+                index: 0,
+                publication: 0x0b0e_5eed_0000_0003,
+            }),
             LeasePolicy::Inline(gaussian()),
         ],
         episodes: vec![
