@@ -307,13 +307,10 @@ fn config(side: Side, settings: &NetSettings) -> Result<zenoh::Config, NetError>
         // Room for a few large frames per link before a put must wait.
         insert(&mut config, "transport/link/tx/queue/size/data", "16")?;
     }
-    if side == Side::Worker {
-        if !has("retry") {
-            let retry = format!(
-                "{{period_init_ms: {RETRY_MS}, period_max_ms: {RETRY_MS}, period_increase_factor: 1.0}}"
-            );
-            insert(&mut config, "connect/retry", &retry)?;
-        }
+    if side == Side::Worker && !has("retry") {
+        let retry =
+            format!("{{period_init_ms: {RETRY_MS}, period_max_ms: {RETRY_MS}, period_increase_factor: 1.0}}");
+        insert(&mut config, "connect/retry", &retry)?;
     }
     Ok(config)
 }
@@ -576,10 +573,11 @@ impl NetLearnerLink {
                 }
             }
             Event::Token { node, alive } => {
-                if alive || self.tokens.contains_key(&node) || self.nodes.contains_key(&node) {
-                    if self.tokens.len() < MAX_NODES || self.tokens.contains_key(&node) {
-                        self.tokens.insert(node, alive);
-                    }
+                let known = self.tokens.contains_key(&node);
+                if (alive || known || self.nodes.contains_key(&node))
+                    && (known || self.tokens.len() < MAX_NODES)
+                {
+                    self.tokens.insert(node, alive);
                 }
                 0
             }

@@ -411,10 +411,10 @@ impl Session {
                         // one a network link lost without a word (zenoh never
                         // says), would otherwise leave the worker idle for good.
                         let free = capacity.saturating_sub(outstanding.load(Ordering::Relaxed));
-                        if unheard_request.swap(false, Ordering::Relaxed) || free > 0 {
-                            if !send(&outbox, &work_request(id, token, free))?.delivered() {
-                                unheard_request.store(true, Ordering::Relaxed);
-                            }
+                        if (unheard_request.swap(false, Ordering::Relaxed) || free > 0)
+                            && !send(&outbox, &work_request(id, token, free))?.delivered()
+                        {
+                            unheard_request.store(true, Ordering::Relaxed);
                         }
                     }
                 }
