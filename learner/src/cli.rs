@@ -522,7 +522,13 @@ pub fn main() -> ExitCode {
     }
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("CURIO_LOG").unwrap_or_else(|_| "warn".into()),
+            // zenoh's own info lines (its id, its locators) are noise next to
+            // curio's; `CURIO_LOG=…,zenoh=info` still shows them.
+            match std::env::var("CURIO_LOG") {
+                Ok(f) if f.contains("zenoh") => tracing_subscriber::EnvFilter::new(f),
+                Ok(f) => tracing_subscriber::EnvFilter::new(format!("{f},zenoh=warn")),
+                Err(_) => tracing_subscriber::EnvFilter::new("warn"),
+            },
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))

@@ -315,6 +315,16 @@ fn config(side: Side, settings: &NetSettings) -> Result<zenoh::Config, NetError>
     Ok(config)
 }
 
+/// Checks that `settings` (its configuration file above all) make a usable
+/// zenoh configuration for the learner (`learner`) or a worker, without
+/// opening anything.
+///
+/// # Errors
+/// [`NetError::Config`] naming what is wrong.
+pub fn check_config(settings: &NetSettings, learner: bool) -> Result<(), NetError> {
+    config(if learner { Side::Learner } else { Side::Worker }, settings).map(drop)
+}
+
 /// `["a","b"]` with JSON string escapes.
 fn serde_json_list(items: &[String]) -> String {
     let quoted: Vec<String> = items

@@ -714,3 +714,19 @@ fn netns_cluster_script_refuses_bad_arguments() {
         assert!(String::from_utf8_lossy(&out.stderr).contains("usage:"));
     }
 }
+
+#[test]
+fn zenoh_configs_load_in_zenoh_as_curio_reads_them_and_a_typo_does_not() {
+    use curio_proto::net::{NetSettings, check_config};
+    let dir = util::root().join("deploy/zenoh");
+    for (name, _) in zenoh_configs() {
+        let settings = NetSettings { config_file: Some(dir.join(&name)), ..NetSettings::default() };
+        check_config(&settings, name.starts_with("learner")).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    let scratch = util::Scratch::new("zenoh-typo");
+    let text = std::fs::read_to_string(dir.join("worker.json5")).unwrap().replace("keep_alive", "keep_alive_ms");
+    let typo = scratch.path("typo.json5");
+    std::fs::write(&typo, text).unwrap();
+    let e = check_config(&NetSettings { config_file: Some(typo), ..NetSettings::default() }, false).unwrap_err();
+    assert!(e.to_string().contains("typo.json5"), "{e}");
+}
