@@ -245,7 +245,15 @@ impl TransportArgs {
         if !self.listen.is_empty() {
             return self.net(dir, task_id, quiet);
         }
+        if let Some(k) = self.min_workers
+            && k > u32::from(u16::MAX)
+        {
+            bail!("--min-workers must be at most {}, got {k}", u16::MAX);
+        }
         match self.transport {
+            TransportKind::Inproc if self.min_workers.is_some() => {
+                bail!("--min-workers needs worker processes: add --transport shm or --listen ENDPOINT")
+            }
             TransportKind::Inproc => Ok(Transport::InProcess),
             TransportKind::Shm => self.shm(dir, task_id, quiet),
         }
@@ -255,6 +263,9 @@ impl TransportArgs {
     fn net(self, dir: &Path, task_id: &str, quiet: bool) -> Result<Transport> {
         use crate::run::net::NetTransportSettings;
         let min_workers = self.min_workers.unwrap_or(1);
+        if min_workers > u32::from(u16::MAX) {
+            bail!("--min-workers must be at most {}, got {min_workers}", u16::MAX);
+        }
         let listen = self.listen.clone();
         let config = self.zenoh_config.clone();
         let run_id = match &self.run_id {
@@ -313,6 +324,7 @@ impl TransportArgs {
         settings.command = self.worker_bin.map(|program| WorkerCommand { program, args: Vec::new() });
         settings.worker_args = self.worker_arg;
         settings.lease.lease_deadline_ms = self.lease_deadline_ms;
+        settings.lease.min_workers = u16::try_from(self.min_workers.unwrap_or(0)).unwrap_or(u16::MAX);
         if !quiet {
             tell!(
                 "run id {run_id}: {} worker process(es); add more with `curio-worker --shm --run {run_id} --task {task_id}`",

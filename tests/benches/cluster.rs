@@ -147,9 +147,20 @@ impl Drop for NetBench {
     }
 }
 
+/// Where the learner listens and how workers are started: on loopback, or,
+/// with `CURIO_BENCH_LISTEN=ADDR` and `CURIO_BENCH_WORKER_NETNS=NS` (what
+/// `tests/benches/netns.sh` sets), on ADDR with the workers in network
+/// namespace NS.
+fn placement() -> (String, Option<String>) {
+    match (std::env::var("CURIO_BENCH_LISTEN"), std::env::var("CURIO_BENCH_WORKER_NETNS")) {
+        (Ok(addr), Ok(ns)) => (format!("tcp/{addr}:7447"), Some(ns)),
+        _ => (format!("tcp/127.0.0.1:{}", free_port()), None),
+    }
+}
+
 fn net(tag: &str, workers: usize, extra: &[&str], lease: u32) -> NetBench {
     let run = RunId::new(&format!("bench-{tag}-{}", std::process::id())).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (endpoint, netns) = placement();
     let link = NetLearnerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("listen");
     let mut settings = LeaseSettings { run_id: run.as_str().to_owned(), ..LeaseSettings::default() };
     settings.max_episodes_per_lease = lease;
@@ -158,8 +169,15 @@ fn net(tag: &str, workers: usize, extra: &[&str], lease: u32) -> NetBench {
     let driver = PoolDispatch::new(link, TaskShape::from(&spec), settings, "none".into()).expect("driver");
     let children = (0..workers)
         .map(|_| {
-            std::process::Command::new(WORKER)
-                .args(["--connect", &endpoint, "--task", "toy", "--quiet", "--run", run.as_str()])
+            let mut cmd = match &netns {
+                Some(ns) => {
+                    let mut c = std::process::Command::new("ip");
+                    c.args(["netns", "exec", ns, WORKER]);
+                    c
+                }
+                None => std::process::Command::new(WORKER),
+            };
+            cmd.args(["--connect", &endpoint, "--task", "toy", "--quiet", "--run", run.as_str()])
                 .args(extra)
                 .stdin(std::process::Stdio::null())
                 .spawn()

@@ -25,10 +25,22 @@ fn shm_runs_equal_the_in_process_run_with_one_and_three_workers() {
         for workers in ["1", "3"] {
             let out = scratch.path(&format!("{preset_name}-shm-{workers}"));
             let run_id = scratch.run_id(&format!("{preset_name}-{workers}"));
-            let mut all = vec!["--transport", "shm", "--workers", workers, "--run-id", &run_id];
+            // Every started worker must run episodes: the first round waits
+            // until all have joined.
+            let mut all = vec![
+                "--transport",
+                "shm",
+                "--workers",
+                workers,
+                "--min-workers",
+                workers,
+                "--run-id",
+                &run_id,
+            ];
             all.extend_from_slice(&args);
             let mut learner = learner(preset_name, &out, &all);
             learner.success();
+            learner.log.wait_for(&[&format!("{workers} worker(s) joined; starting")], 1);
             assert_same_run(&expected, &out);
             let joined = learner.log.matching(&["joined with capacity"]);
             assert_eq!(joined.len(), workers.parse::<usize>().unwrap(), "{}", learner.text());

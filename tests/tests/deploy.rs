@@ -724,9 +724,11 @@ fn zenoh_configs_load_in_zenoh_as_curio_reads_them_and_a_typo_does_not() {
         check_config(&settings, name.starts_with("learner")).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
     let scratch = util::Scratch::new("zenoh-typo");
-    let text = std::fs::read_to_string(dir.join("worker.json5")).unwrap().replace("keep_alive", "keep_alive_ms");
+    let text =
+        std::fs::read_to_string(dir.join("worker.json5")).unwrap().replace("keep_alive", "keep_alive_ms");
     let typo = scratch.path("typo.json5");
     std::fs::write(&typo, text).unwrap();
-    let e = check_config(&NetSettings { config_file: Some(typo), ..NetSettings::default() }, false).unwrap_err();
+    let e =
+        check_config(&NetSettings { config_file: Some(typo), ..NetSettings::default() }, false).unwrap_err();
     assert!(e.to_string().contains("typo.json5"), "{e}");
 }
