@@ -27,9 +27,18 @@ fn endpoint(cluster: &NetCluster) -> String {
     format!("tcp/{}:{PORT}", cluster.addr(0))
 }
 
-/// `curio run PRESET --out OUT --quiet --listen … --workers 0 ARGS…` on host 0.
+/// `curio run PRESET --out OUT --quiet --listen … ARGS…` on host 0.
 fn net_learner(cluster: &NetCluster, preset_name: &str, out: &std::path::Path, args: &[&str]) -> Proc {
-    let experiment = preset(preset_name);
+    net_learner_of(cluster, &preset(preset_name), out, args)
+}
+
+/// The same for an experiment file the test wrote.
+fn net_learner_of(
+    cluster: &NetCluster,
+    experiment: &std::path::Path,
+    out: &std::path::Path,
+    args: &[&str],
+) -> Proc {
     let listen = endpoint(cluster);
     let mut all = vec![
         "run",
@@ -62,6 +71,24 @@ fn assert_all_ran(learner: &Proc, names: &[&str]) {
         assert!(!mine.is_empty(), "no closing line of {name}: {}", learner.text());
         assert!(mine.iter().any(|l| !l.contains(" ran 0 episodes")), "{name} ran nothing: {mine:?}");
     }
+}
+
+/// The in-process reference of toy with `args`, and the same run started
+/// on host 0 with `--workers 0 --min-workers K` and `args`: (reference
+/// directory, run directory, learner).
+fn toy_run(
+    cluster: &NetCluster,
+    scratch: &Scratch,
+    name: &str,
+    args: &[&str],
+    min_workers: &str,
+) -> (std::path::PathBuf, std::path::PathBuf, Proc) {
+    let expected = reference(scratch, "toy", args);
+    let out = scratch.path(name);
+    let mut all = vec!["--workers", "0", "--min-workers", min_workers];
+    all.extend_from_slice(args);
+    let learner = net_learner(cluster, "toy", &out, &all);
+    (expected, out, learner)
 }
 
 #[test]
@@ -109,12 +136,8 @@ fn local_and_remote_workers_share_one_pool() {
 fn a_killed_and_a_cut_off_worker_change_nothing_and_the_cut_one_rejoins() {
     let cluster = NetCluster::new("faults", 4);
     let scratch = Scratch::new("net-faults");
-    let args = ["--iterations", "60", "--trials", "1"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("toy-faults");
-    let mut all = vec!["--workers", "0", "--min-workers", "3"];
-    all.extend_from_slice(&args);
-    let mut learner = net_learner(&cluster, "toy", &out, &all);
+    let (expected, out, mut learner) =
+        toy_run(&cluster, &scratch, "toy-faults", &["--iterations", "60", "--trials", "1"], "3");
     let slow = "--sleep-us=20000";
     let doomed = net_worker(&cluster, 1, "toy", &[slow]);
     let _cut = net_worker(&cluster, 2, "toy", &[slow]);
@@ -169,19 +192,9 @@ fn a_five_second_cut_while_large_frames_flow_changes_nothing() {
         learner_of(&experiment, &expected, &all).success();
     }
     let out = scratch.path("large-net");
-    let listen = endpoint(&cluster);
-    let mut all = vec![
-        "run",
-        experiment.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-        "--listen",
-        &listen,
-    ];
-    all.extend_from_slice(&["--workers", "0", "--min-workers", "3"]);
+    let mut all = vec!["--workers", "0", "--min-workers", "3"];
     all.extend_from_slice(&args);
-    let mut learner = on_host(&cluster, 0, CURIO, &all);
+    let mut learner = net_learner_of(&cluster, &experiment, &out, &all);
     let slow = "--sleep-us=1000";
     let many = "--episodes-per-thread=1024";
     let _workers: Vec<Proc> = (1..=3).map(|i| net_worker(&cluster, i, "toy", &[slow, many])).collect();
@@ -207,12 +220,8 @@ fn a_five_second_cut_while_large_frames_flow_changes_nothing() {
 fn remote_workers_wait_for_a_killed_learner_and_the_resumed_run_is_unchanged() {
     let cluster = NetCluster::new("resume", 3);
     let scratch = Scratch::new("net-resume");
-    let args = ["--iterations", "30", "--trials", "1"];
-    let expected = reference(&scratch, "toy", &args);
-    let out = scratch.path("toy-resume");
-    let mut all = vec!["--workers", "0", "--min-workers", "2"];
-    all.extend_from_slice(&args);
-    let mut learner = net_learner(&cluster, "toy", &out, &all);
+    let (expected, out, mut learner) =
+        toy_run(&cluster, &scratch, "toy-resume", &["--iterations", "30", "--trials", "1"], "2");
     let slow = "--sleep-us=3000";
     let mut workers: Vec<Proc> = (1..=2).map(|i| net_worker(&cluster, i, "toy", &[slow])).collect();
     learner.log.wait_for(&["2 worker(s) joined; starting"], 1);
