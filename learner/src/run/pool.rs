@@ -376,7 +376,7 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 .map_err(|e| DispatchError::Transport(e.to_string()))?;
             if !self.link.publish(&frame).map_err(link_error)?.delivered() {
                 tracing::warn!(
-                    "the policy update of trial {trial} iteration {iteration} reached no worker; workers ask                      for it when a lease names it"
+                    "the policy update of trial {trial} iteration {iteration} reached no worker; workers ask for it when a lease names it"
                 );
             }
         }
@@ -447,14 +447,14 @@ impl<L: LearnerLink> PoolDispatch<L> {
             let name = self.name(e.worker);
             if e.newly_suspected {
                 tracing::warn!(
-                    "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of hanging                      and gets no work until it answers; its episodes go to other workers",
+                    "worker {} ({name}) let lease {} pass its deadline of {} ms: it is suspected of hanging and gets no work until it answers; its episodes go to other workers",
                     e.worker.0,
                     e.lease.0,
                     e.deadline_ms
                 );
             } else {
                 tracing::warn!(
-                    "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to other                      workers",
+                    "lease {} of worker {} ({name}) passed its deadline of {} ms; its episodes go to other workers",
                     e.lease.0,
                     e.worker.0,
                     e.deadline_ms
