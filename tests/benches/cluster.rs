@@ -21,6 +21,8 @@
 //!   how many results a second the learner absorbs.
 //! - `net_round/*`: one 20-episode round over zenoh, with the bytes on the
 //!   wire per round printed once.
+//! - `net_link/*`: one 64-byte frame from the learner's link to a worker's
+//!   and back, without the pool or the session.
 
 use std::ffi::OsString;
 use std::hint::black_box;
@@ -278,5 +280,41 @@ fn net_round(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, overhead, scaling, round, net_overhead, net_scaling, net_ingest, net_round);
+/// One frame from the learner's link to a worker's and back, no pool, no
+/// session: what the links themselves cost.
+fn net_link(c: &mut Criterion) {
+    use curio_proto::{LearnerLink, WorkerLink};
+    let run = RunId::new(&format!("bench-link-{}", std::process::id())).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut learner = NetLearnerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("listen");
+    let mut worker = NetWorkerLink::open(&run, &NetSettings::with_endpoints(&[&endpoint])).expect("connect");
+    // Learn the worker's peer.
+    let peer = loop {
+        worker.send(b"hello").unwrap();
+        let mut got = None;
+        learner.recv(Duration::from_millis(100), &mut |p, _| got = Some(p)).unwrap();
+        if let Some(p) = got {
+            break p;
+        }
+    };
+    let frame = vec![7u8; 64];
+    let mut group = c.benchmark_group("net_link");
+    group.bench_function("round_trip_64B", |b| {
+        b.iter(|| {
+            learner.send(peer, &frame).unwrap();
+            let mut n = 0;
+            while n == 0 {
+                n = worker.recv(Duration::from_secs(1), &mut |_| {}).unwrap();
+            }
+            worker.send(&frame).unwrap();
+            let mut n = 0;
+            while n == 0 {
+                n = learner.recv(Duration::from_secs(1), &mut |_, _| {}).unwrap();
+            }
+        });
+    });
+    group.finish();
+}
+
+criterion_group!(benches, overhead, scaling, round, net_overhead, net_scaling, net_ingest, net_round, net_link);
 criterion_main!(benches);
