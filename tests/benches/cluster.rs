@@ -316,5 +316,15 @@ fn net_link(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, overhead, scaling, round, net_overhead, net_scaling, net_ingest, net_round, net_link);
+criterion_group!(
+    benches,
+    overhead,
+    scaling,
+    round,
+    net_overhead,
+    net_scaling,
+    net_ingest,
+    net_round,
+    net_link
+);
 criterion_main!(benches);
