@@ -401,7 +401,6 @@ pub struct NetLearnerLink {
     status: Arc<Mutex<Vec<u8>>>,
     beat_stop: Arc<AtomicBool>,
     beat: Option<thread::JoinHandle<()>>,
-    locators: Vec<String>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     _queryable: zenoh::query::Queryable<()>,
     _token: zenoh::liveliness::LivelinessToken,
@@ -411,7 +410,6 @@ impl std::fmt::Debug for NetLearnerLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("NetLearnerLink")
             .field("run", &self.run)
-            .field("locators", &self.locators)
             .field("nodes", &self.nodes.len())
             .finish_non_exhaustive()
     }
@@ -494,7 +492,6 @@ impl NetLearnerLink {
                 })
                 .map_err(|e| NetError::Open(format!("cannot start the beat thread: {e}")))?
         };
-        let locators = settings.endpoints.clone();
         Ok(Self {
             run: run.clone(),
             session,
@@ -510,7 +507,6 @@ impl NetLearnerLink {
             status,
             beat_stop,
             beat: Some(beat),
-            locators,
             _subscribers: vec![frames, tokens],
             _queryable: queryable,
             _token: token,
@@ -521,13 +517,6 @@ impl NetLearnerLink {
     #[must_use]
     pub fn run(&self) -> &RunId {
         &self.run
-    }
-
-    /// The endpoints the learner listens on, as given (empty: those of the
-    /// configuration file).
-    #[must_use]
-    pub fn locators(&self) -> &[String] {
-        &self.locators
     }
 
     /// Frames dropped because the inbox was full.
@@ -850,12 +839,8 @@ impl NetWorkerLink {
                 }
                 Err(e) => return Err(e),
             }
-            let until = Instant::now() + pause;
-            while Instant::now() < until {
-                if stop.load(Ordering::Relaxed) {
-                    return Ok(None);
-                }
-                thread::sleep(Duration::from_millis(50));
+            if !pause_unless_stopped(pause, stop) {
+                return Ok(None);
             }
             pause = (pause * 2).min(Duration::from_secs(5));
         }
@@ -1031,6 +1016,19 @@ impl WorkerLink for NetWorkerLink {
     fn epoch(&self) -> u64 {
         self.reopened + self.state.appearances.load(Ordering::Acquire)
     }
+}
+
+/// Sleeps `pause` unless `stop` is set meanwhile (looked at every 50 ms);
+/// says whether it slept the whole pause.
+pub fn pause_unless_stopped(pause: Duration, stop: &AtomicBool) -> bool {
+    let until = Instant::now() + pause;
+    while Instant::now() < until {
+        if stop.load(Ordering::Relaxed) {
+            return false;
+        }
+        thread::sleep(Duration::from_millis(50).min(until.saturating_duration_since(Instant::now())));
+    }
+    !stop.load(Ordering::Relaxed)
 }
 
 /// A line on stderr (proto has no logging framework).

@@ -9,11 +9,11 @@
 
 #![allow(clippy::disallowed_methods)] // the clock, for waits only
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use curio_proto::RunId;
-use curio_proto::net::{NetError, NetSettings, NetWorkerLink, list_runs};
+use curio_proto::net::{NetError, NetSettings, NetWorkerLink, list_runs, pause_unless_stopped};
 
 use crate::session::{Exit, Options, ServeError, Session};
 
@@ -53,12 +53,8 @@ fn find_run(
                 &format!("{why} at {}; trying again", net.endpoints.join(", ")),
             );
         }
-        let until = Instant::now() + pause;
-        while Instant::now() < until {
-            if stop.load(Ordering::Relaxed) {
-                return Ok(Err(Exit::Interrupted));
-            }
-            std::thread::sleep(Duration::from_millis(50));
+        if !pause_unless_stopped(pause, stop) {
+            return Ok(Err(Exit::Interrupted));
         }
         pause = (pause * 2).min(Duration::from_secs(5));
     }

@@ -75,8 +75,9 @@ impl NetTransportSettings {
 /// The learner's end of a cluster (module docs).
 pub struct NetDispatch {
     driver: Box<dyn Dispatch>,
+    /// Held for the dispatch's life (dropped after the driver).
     #[cfg(feature = "shm")]
-    _claim: Option<RunIdClaim>,
+    _claim: RunIdClaim,
 }
 
 impl std::fmt::Debug for NetDispatch {
@@ -115,33 +116,32 @@ impl NetDispatch {
             settings.net.endpoints.first().map_or("tcp/HOST:7447", String::as_str),
             settings.task_id
         );
+        // The claim comes first: a second learner with this run id on this
+        // host refuses before it listens.
         #[cfg(feature = "shm")]
-        {
-            let claim = claim_run_id(&run)?;
-            let net = NetLearnerLink::open(&run, &settings.net)
-                .map_err(|e| DispatchError::Start(format!("listening on {endpoints}: {e}")))?;
-            let shape = TaskShape::from(task);
-            let driver: Box<dyn Dispatch> = if settings.local.workers > 0 {
-                let shm = ShmLearnerLink::open(&run).map_err(start)?;
-                let mut local = settings.local.clone();
-                local.run_id.clone_from(&settings.run_id);
-                local.task_id.clone_from(&settings.task_id);
-                let mut driver =
-                    PoolDispatch::new(curio_proto::link::Pair::new(shm, net), shape, lease, hint)?;
-                start_workers(&local, driver.local_workers())?;
-                Box::new(driver)
-            } else {
-                Box::new(PoolDispatch::new(net, shape, lease, hint)?)
-            };
-            Ok(Self { driver, _claim: Some(claim) })
-        }
+        let claim = claim_run_id(&run)?;
+        let net = NetLearnerLink::open(&run, &settings.net)
+            .map_err(|e| DispatchError::Start(format!("listening on {endpoints}: {e}")))?;
+        let shape = TaskShape::from(task);
+        #[cfg(feature = "shm")]
+        let driver: Box<dyn Dispatch> = if settings.local.workers > 0 {
+            let shm = ShmLearnerLink::open(&run).map_err(start)?;
+            let mut local = settings.local.clone();
+            local.run_id.clone_from(&settings.run_id);
+            local.task_id.clone_from(&settings.task_id);
+            let mut driver = PoolDispatch::new(curio_proto::link::Pair::new(shm, net), shape, lease, hint)?;
+            start_workers(&local, driver.local_workers())?;
+            Box::new(driver)
+        } else {
+            Box::new(PoolDispatch::new(net, shape, lease, hint)?)
+        };
         #[cfg(not(feature = "shm"))]
-        {
-            let net = NetLearnerLink::open(&run, &settings.net)
-                .map_err(|e| DispatchError::Start(format!("listening on {endpoints}: {e}")))?;
-            let driver = Box::new(PoolDispatch::new(net, TaskShape::from(task), lease, hint)?);
-            Ok(Self { driver })
-        }
+        let driver: Box<dyn Dispatch> = Box::new(PoolDispatch::new(net, shape, lease, hint)?);
+        Ok(Self {
+            driver,
+            #[cfg(feature = "shm")]
+            _claim: claim,
+        })
     }
 }
 
