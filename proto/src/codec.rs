@@ -24,6 +24,7 @@
 
 use std::ops::RangeInclusive;
 
+use crate::bounds::BoxBounds;
 use crate::episode::EpisodeFailure;
 use crate::policy::{PolicySnapshot, SnapshotError};
 use crate::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
@@ -73,6 +74,8 @@ pub mod limits {
     pub const MAX_DIAGNOSTICS: usize = 256;
     /// Most reasons in one refusal.
     pub const MAX_REASONS: usize = 16;
+    /// Most `(name, value)` facts in a [`Hello`](crate::Hello).
+    pub const MAX_FACTS: usize = 32;
 }
 
 use limits::*;
@@ -255,6 +258,12 @@ pub fn decode(buf: &[u8]) -> Result<(Message, usize), DecodeError> {
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 #[non_exhaustive]
 pub enum ValidationError {
+    /// A box has a corner below its other corner.
+    #[error("{field} has an entry whose low corner is above its high corner")]
+    EmptyBox {
+        /// Which box.
+        field: &'static str,
+    },
     /// A name is empty.
     #[error("{field} is empty; give it a name")]
     EmptyName {
@@ -372,6 +381,25 @@ fn finite(field: &'static str, item: usize, v: &[f64]) -> VResult {
     Ok(())
 }
 
+/// A box of dimension `dim` with finite corners and `low <= high`: a
+/// decoded box has not been through its checked constructor.
+fn bounds(field: &'static str, b: &BoxBounds, dim: usize) -> VResult {
+    if b.low().len() != dim || b.high().len() != dim {
+        return Err(ValidationError::Length {
+            field,
+            item: 0,
+            expected: dim,
+            got: b.low().len().max(b.high().len()),
+        });
+    }
+    finite(field, 0, b.low())?;
+    finite(field, 0, b.high())?;
+    if b.low().iter().zip(b.high()).any(|(l, h)| l > h) {
+        return Err(ValidationError::EmptyBox { field });
+    }
+    Ok(())
+}
+
 /// Checks that `len` agrees with the first length seen for this field.
 fn same_len(field: &'static str, item: usize, seen: &mut Option<usize>, len: usize) -> VResult {
     match *seen {
@@ -424,7 +452,17 @@ pub fn validate(msg: &Message) -> VResult {
             name("task id", &h.task_id)?;
             range("context dimension", h.context_dim.into(), 1, MAX_DIM as u64)?;
             range("action dimension", h.action_dim.into(), 1, MAX_DIM as u64)?;
-            range("capacity", h.capacity.into(), 1, MAX_EPISODES as u64)
+            range("capacity", h.capacity.into(), 1, MAX_EPISODES as u64)?;
+            bounds("context box", &h.context_box, h.context_dim as usize)?;
+            if let Some(b) = &h.action_bounds {
+                bounds("action bounds", b, h.action_dim as usize)?;
+            }
+            count("facts", h.facts.len(), 0, MAX_FACTS)?;
+            for (k, v) in &h.facts {
+                name("fact name", k)?;
+                text("fact value", v, MAX_NAME_LEN)?;
+            }
+            Ok(())
         }
         Message::Welcome(w) => {
             name("run id", &w.run_id)?;
@@ -438,6 +476,11 @@ pub fn validate(msg: &Message) -> VResult {
                     RefusalReason::TaskId { expected, actual } => {
                         text("expected task id", expected, MAX_NAME_LEN)?;
                         text("actual task id", actual, MAX_NAME_LEN)?;
+                    }
+                    RefusalReason::ContextBox { expected, actual }
+                    | RefusalReason::ActionBounds { expected, actual } => {
+                        text("expected box", expected, MAX_TEXT_LEN)?;
+                        text("actual box", actual, MAX_TEXT_LEN)?;
                     }
                     RefusalReason::Other(detail) => text("refusal detail", detail, MAX_TEXT_LEN)?,
                     RefusalReason::ProtocolVersion { .. }
@@ -513,7 +556,11 @@ pub fn validate(msg: &Message) -> VResult {
             }
             Ok(())
         }
-        Message::Heartbeat(_) | Message::PolicyRequest(_) => Ok(()),
+        Message::Heartbeat(h) => match &h.paused {
+            Some(reason) => text("pause reason", reason, MAX_TEXT_LEN),
+            None => Ok(()),
+        },
+        Message::PolicyRequest(_) => Ok(()),
         Message::Shutdown(s) => match &s.reason {
             ShutdownReason::Quarantined(detail) => text("quarantine detail", detail, MAX_TEXT_LEN),
             ShutdownReason::RunFinished | ShutdownReason::LearnerStopping | ShutdownReason::WorkerLeaving => {

@@ -838,6 +838,10 @@ mod tests {
             action_dim: 3,
             capacity: u32::from(tag),
             hardware: false,
+            context_box: crate::bounds::BoxBounds::new(vec![0.0; 2], vec![1.0; 2]).unwrap(),
+            action_bounds: None,
+            episode_ms: 0,
+            facts: Vec::new(),
         });
         let bytes = codec::encode(&msg);
         (msg, bytes)
@@ -1000,6 +1004,7 @@ mod tests {
                 worker_id: WorkerId(9),
                 sequence: 1,
                 learner_token: 2,
+                paused: None,
             })))
             .unwrap();
             // Should the test process die first, do not linger.
@@ -1024,7 +1029,12 @@ mod tests {
         let got = recv_n(&rx, 1);
         assert_eq!(
             decode_all(&got),
-            [Message::Heartbeat(Heartbeat { worker_id: WorkerId(9), sequence: 1, learner_token: 2 })]
+            [Message::Heartbeat(Heartbeat {
+                worker_id: WorkerId(9),
+                sequence: 1,
+                learner_token: 2,
+                paused: None
+            })]
         );
         assert_eq!(rx.senders(), 1);
         let doomed = worker_node_name(&run, Mailbox(9));

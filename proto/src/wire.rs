@@ -29,6 +29,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::bounds::BoxBounds;
 use crate::episode::{ActionMode, EpisodeResult};
 use crate::policy::PolicySnapshot;
 
@@ -45,13 +46,18 @@ pub mod version {
     /// Version 3 added [`PolicyRequest`](super::PolicyRequest) (a worker
     /// asks for a [`PolicyUpdate`](super::PolicyUpdate) it missed) and the
     /// worker's [`Hello::host`](super::Hello::host).
-    pub const PROTOCOL_VERSION: u32 = 3;
+    ///
+    /// Version 4 added the task's boxes, the longest episode and the
+    /// worker's facts to [`Hello`](super::Hello) (workers that run a program
+    /// of their own declare them), and [`Heartbeat::paused`](super::Heartbeat::paused).
+    pub const PROTOCOL_VERSION: u32 = 4;
     /// The oldest protocol version whose frames this build still decodes.
     /// Version 1 workers report a task's NaN reward as a result with a NaN
     /// in it, which no learner can accept; a version 2 hello has no host
-    /// and a version 2 worker cannot ask for a missed policy update, so
-    /// neither is supported.
-    pub const MIN_SUPPORTED: u32 = 3;
+    /// and a version 2 worker cannot ask for a missed policy update; a
+    /// version 3 hello does not say the task's boxes, which a learner must
+    /// compare before it trusts a worker's actions. None is supported.
+    pub const MIN_SUPPORTED: u32 = 4;
 }
 
 /// A worker's id, assigned by the learner in [`Welcome`].
@@ -125,7 +131,7 @@ impl Message {
 }
 
 /// A worker's capabilities.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Hello {
     /// The protocol version the worker speaks
     /// ([`version::PROTOCOL_VERSION`] of its build).
@@ -145,6 +151,21 @@ pub struct Hello {
     pub capacity: u32,
     /// Whether episodes run on hardware (slow, not to be re-run lightly).
     pub hardware: bool,
+    /// The box the worker's task takes contexts from; the learner compares
+    /// it with the run's, bit for bit.
+    pub context_box: BoxBounds,
+    /// The box the worker keeps actions in, if its task has one; compared
+    /// like [`context_box`](Self::context_box).
+    pub action_bounds: Option<BoxBounds>,
+    /// The longest one episode may take on this worker, in milliseconds, as
+    /// its task declares it; 0 when the task does not say (the built-in
+    /// simulators take microseconds). A learner sizes a hardware worker's
+    /// lease deadlines from it.
+    pub episode_ms: u64,
+    /// Facts about the worker as `(name, value)` pairs (a robot's name, its
+    /// firmware), for logs and the run's status; at most
+    /// [`MAX_FACTS`](crate::codec::limits::MAX_FACTS).
+    pub facts: Vec<(String, String)>,
 }
 
 /// The learner accepts a worker.
@@ -209,6 +230,22 @@ pub enum RefusalReason {
         expected: u32,
         /// The worker's.
         actual: u32,
+    },
+    /// The context boxes differ.
+    #[error("the run's context box is {expected}, the worker's {actual}")]
+    ContextBox {
+        /// The run's, as text.
+        expected: String,
+        /// The worker's, as text.
+        actual: String,
+    },
+    /// The action bounds differ (or one side has none).
+    #[error("the run's action bounds are {expected}, the worker's {actual}")]
+    ActionBounds {
+        /// The run's, as text.
+        expected: String,
+        /// The worker's, as text.
+        actual: String,
     },
     /// Anything else (the run is full, hardware is not allowed, …).
     #[error("{0}")]
@@ -332,6 +369,12 @@ pub struct Heartbeat {
     pub sequence: u64,
     /// [`Welcome::learner_token`] of the learner that welcomed the worker.
     pub learner_token: u64,
+    /// Why the worker takes no new episodes now (an operator's pause, its
+    /// program asks for the operator), or `None` while it runs. The learner
+    /// grants a paused worker nothing and shows the reason in the run's
+    /// status; the worker keeps its leases and runs none of them until it
+    /// resumes. A worker sends a heartbeat at once when this changes.
+    pub paused: Option<String>,
 }
 
 /// The session ends.

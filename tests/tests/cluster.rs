@@ -223,6 +223,10 @@ fn a_malicious_local_publisher_neither_crashes_the_learner_nor_changes_the_run()
         action_dim: 3,
         capacity: 8,
         hardware: false,
+        context_box: curio_worker::make_env("toy").unwrap().context_bounds().clone(),
+        action_bounds: None,
+        episode_ms: 0,
+        facts: Vec::new(),
     };
     // Garbage, a header that claims 2 GiB, a frame over the size limit, a
     // frame with bytes after it, and a message with a NaN reward.

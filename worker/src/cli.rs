@@ -71,6 +71,13 @@ pub struct WorkerArgs {
     /// (tests).
     #[arg(long, value_name = "MICROSECONDS")]
     pub sleep_us: Option<u64>,
+    /// Declare this worker's episodes precious, as a robot's are: the
+    /// learner journals every result it sends (episodes.jsonl in the run
+    /// directory, which `curio resume` reads instead of running them again)
+    /// and leases its episodes to no other worker while it lives. With a
+    /// built-in task, a drill for a robot run (add --sleep-us).
+    #[arg(long)]
+    pub hardware: bool,
     /// Print nothing but errors.
     #[arg(long, short)]
     pub quiet: bool,
@@ -128,6 +135,9 @@ pub fn run(args: WorkerArgs) -> ExitCode {
         (None, None) => EpisodeCost::None,
     };
     options.log = !args.quiet;
+    options.hardware = args.hardware;
+    // What an episode is made to take, rounded up to whole milliseconds.
+    options.episode_ms = args.spin_us.or(args.sleep_us).map_or(0, |us| us.div_ceil(1000));
     let serve_network = |options: &Options, args: &WorkerArgs| -> Result<_, crate::serve::ServeError> {
         #[cfg(feature = "zenoh")]
         {

@@ -31,6 +31,10 @@ pub fn hello(env: &dyn Env, worker_name: &str, capacity: u32, hardware: bool) ->
         action_dim: env.action_dim() as u32,
         capacity,
         hardware,
+        context_box: env.context_bounds().clone(),
+        action_bounds: env.action_bounds().cloned(),
+        episode_ms: 0,
+        facts: Vec::new(),
     }
 }
 /// This machine's host name, for the hello: the kernel's

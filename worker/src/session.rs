@@ -113,6 +113,14 @@ pub struct Options {
     /// session; [`join_timeout`](Self::join_timeout) applies to each wait.
     /// Default false.
     pub rejoin: bool,
+    /// Declare the worker's episodes precious, as a robot's are
+    /// ([`Hello::hardware`]): the learner journals their results and does
+    /// not lease them to another worker while this one lives. Default
+    /// false.
+    pub hardware: bool,
+    /// The longest one episode may take, in milliseconds
+    /// ([`Hello::episode_ms`]); 0 (the default) says nothing.
+    pub episode_ms: u64,
 }
 
 impl Options {
@@ -130,6 +138,8 @@ impl Options {
             cost: EpisodeCost::None,
             log: true,
             rejoin: false,
+            hardware: false,
+            episode_ms: 0,
         }
     }
 
@@ -283,7 +293,8 @@ impl Session {
         let envs = (0..options.threads)
             .map(|_| make_env(&options.task_id).map(|env| with_cost(env, options.cost)))
             .collect::<Result<Vec<_>, _>>()?;
-        let hello = hello(envs[0].as_ref(), &options.name, options.capacity(), false);
+        let mut hello = hello(envs[0].as_ref(), &options.name, options.capacity(), options.hardware);
+        hello.episode_ms = options.episode_ms;
         Ok(Self { options: options.clone(), envs, hello })
     }
 
@@ -404,7 +415,12 @@ impl Session {
                     if !lost && now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
                         last_heartbeat = now;
                         heartbeats += 1;
-                        let beat = Heartbeat { worker_id: id, sequence: heartbeats, learner_token: token };
+                        let beat = Heartbeat {
+                            worker_id: id,
+                            sequence: heartbeats,
+                            learner_token: token,
+                            paused: None,
+                        };
                         send(&outbox, &Message::Heartbeat(beat))?;
                         // Free room is offered again with every heartbeat: a
                         // work request the learner's full buffer dropped, or

@@ -120,6 +120,7 @@
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
+use curio_proto::bounds::BoxBounds;
 use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
 use curio_proto::{
@@ -218,7 +219,7 @@ impl LeaseSettings {
 }
 
 /// What the run's workers must run: checked against every [`Hello`].
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct TaskShape {
     /// The task id, e.g. `"reaching"`.
     pub task_id: String,
@@ -226,6 +227,10 @@ pub struct TaskShape {
     pub context_dim: u32,
     /// Action dimension.
     pub action_dim: u32,
+    /// The context box; a worker's must equal it bit for bit.
+    pub context_box: BoxBounds,
+    /// The action bounds, if any; a worker's must equal them bit for bit.
+    pub action_bounds: Option<BoxBounds>,
 }
 
 impl From<&TaskSpec> for TaskShape {
@@ -236,6 +241,8 @@ impl From<&TaskSpec> for TaskShape {
             task_id: spec.task_id.clone(),
             context_dim: spec.context_dim() as u32,
             action_dim: spec.action_dim,
+            context_box: spec.context_box.clone(),
+            action_bounds: spec.action_bounds.clone(),
         }
     }
 }
@@ -248,8 +255,25 @@ impl TaskShape {
             task_id: env.task_id().to_owned(),
             context_dim: env.context_dim() as u32,
             action_dim: env.action_dim() as u32,
+            context_box: env.context_bounds().clone(),
+            action_bounds: env.action_bounds().cloned(),
         }
     }
+}
+
+/// Whether two boxes are the same, bit for bit.
+fn same_box(a: &BoxBounds, b: &BoxBounds) -> bool {
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    bits(a.low()) == bits(b.low()) && bits(a.high()) == bits(b.high())
+}
+
+/// A box as text for a refusal, `[l0, h0] × [l1, h1] …` (`none` for no
+/// box), cut to what a refusal may carry.
+fn describe_box(b: Option<&BoxBounds>) -> String {
+    let Some(b) = b else { return "none".to_owned() };
+    let text =
+        b.low().iter().zip(b.high()).map(|(l, h)| format!("[{l}, {h}]")).collect::<Vec<_>>().join(" × ");
+    truncated(&text, MAX_TEXT_LEN)
 }
 
 /// Why the pool cannot be built or advanced.
@@ -710,7 +734,8 @@ impl LeasePool {
     ///
     /// # Errors
     /// A [`Refusal`] listing each reason: protocol version, task id, context
-    /// and action dimension, and a capacity of zero.
+    /// and action dimension, context box and action bounds (compared bit for
+    /// bit where the dimensions agree), and a capacity of zero.
     pub fn hello(&mut self, hello: &Hello, expected: &TaskShape) -> Result<Welcome, Refusal> {
         let mut reasons = Vec::new();
         if !(MIN_SUPPORTED..=PROTOCOL_VERSION).contains(&hello.protocol_version) {
@@ -734,6 +759,23 @@ impl LeasePool {
         if hello.action_dim != expected.action_dim {
             reasons
                 .push(RefusalReason::ActionDim { expected: expected.action_dim, actual: hello.action_dim });
+        }
+        if hello.context_dim == expected.context_dim && !same_box(&hello.context_box, &expected.context_box) {
+            reasons.push(RefusalReason::ContextBox {
+                expected: describe_box(Some(&expected.context_box)),
+                actual: describe_box(Some(&hello.context_box)),
+            });
+        }
+        let same_bounds = match (&hello.action_bounds, &expected.action_bounds) {
+            (None, None) => true,
+            (Some(a), Some(b)) => same_box(a, b),
+            _ => false,
+        };
+        if hello.action_dim == expected.action_dim && !same_bounds {
+            reasons.push(RefusalReason::ActionBounds {
+                expected: describe_box(expected.action_bounds.as_ref()),
+                actual: describe_box(hello.action_bounds.as_ref()),
+            });
         }
         if hello.capacity == 0 {
             reasons.push(RefusalReason::Other(

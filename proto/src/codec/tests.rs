@@ -3,6 +3,7 @@ use std::path::PathBuf;
 use proptest::prelude::*;
 
 use super::*;
+use crate::bounds::BoxBounds;
 use crate::episode::{ActionMode, EpisodeOutcome, EpisodeResult};
 use crate::features::FeatureMap;
 use crate::policy::{ConditionalGmmSnapshot, GaussianSnapshot, GmrComponent, LinearGaussianSnapshot};
@@ -61,6 +62,10 @@ fn hello() -> Hello {
         action_dim: 25,
         capacity: 8,
         hardware: true,
+        context_box: BoxBounds::new(vec![0.0, -3.0], vec![3.0, 3.0]).unwrap(),
+        action_bounds: Some(BoxBounds::new(vec![-0.5; 25], vec![0.5; 25]).unwrap()),
+        episode_ms: 4000,
+        facts: vec![("robot".into(), "rig-7 arm".into()), ("firmware".into(), "2.1.0".into())],
     }
 }
 
@@ -141,6 +146,11 @@ fn examples() -> Vec<Message> {
                 RefusalReason::TaskId { expected: "reaching".into(), actual: "toy".into() },
                 RefusalReason::ContextDim { expected: 2, actual: 1 },
                 RefusalReason::ActionDim { expected: 25, actual: 3 },
+                RefusalReason::ContextBox {
+                    expected: "[0, 3] × [-3, 3]".into(),
+                    actual: "[0, 2] × [-3, 3]".into(),
+                },
+                RefusalReason::ActionBounds { expected: "none".into(), actual: "[-1, 1]".into() },
                 RefusalReason::Other("hardware workers are not allowed in this run".into()),
             ],
         }),
@@ -162,6 +172,7 @@ fn examples() -> Vec<Message> {
             worker_id: WorkerId(3),
             sequence: 1234,
             learner_token: 0x005e_ed0f_1ea7,
+            paused: Some("needs the operator: reset the ball".into()),
         }),
         Message::Shutdown(Shutdown { reason: ShutdownReason::Quarantined("3 malformed results".into()) }),
         Message::PolicyRequest(PolicyRequest {
@@ -540,6 +551,46 @@ fn validate_rejects_bad_names() {
 }
 
 #[test]
+fn validate_rejects_bad_boxes_and_facts() {
+    let mut h = hello();
+    h.context_box = BoxBounds::new(vec![0.0], vec![1.0]).unwrap();
+    assert_eq!(
+        validate(&Message::Hello(h)),
+        Err(ValidationError::Length { field: "context box", item: 0, expected: 2, got: 1 })
+    );
+    // A decoded box has not been through its constructor: forge one.
+    let forged = |low: f64, high: f64| {
+        let raw = bincode::serde::encode_to_vec((vec![low; 25], vec![high; 25]), bincode::config::standard())
+            .unwrap();
+        let (b, _): (BoxBounds, usize) =
+            bincode::serde::decode_from_slice(&raw, bincode::config::standard()).unwrap();
+        b
+    };
+    let mut h = hello();
+    h.action_bounds = Some(forged(1.0, -1.0));
+    assert_eq!(validate(&Message::Hello(h)), Err(ValidationError::EmptyBox { field: "action bounds" }));
+    let mut h = hello();
+    h.action_bounds = Some(forged(f64::NAN, 1.0));
+    assert_eq!(
+        validate(&Message::Hello(h)),
+        Err(ValidationError::NonFinite { field: "action bounds", item: 0 })
+    );
+    let mut h = hello();
+    h.facts = vec![("k".into(), "v".into()); MAX_FACTS + 1];
+    assert!(matches!(validate(&Message::Hello(h)), Err(ValidationError::Count { field: "facts", .. })));
+    let mut h = hello();
+    h.facts = vec![(String::new(), "v".into())];
+    assert_eq!(validate(&Message::Hello(h)), Err(ValidationError::EmptyName { field: "fact name" }));
+    let m = Message::Heartbeat(Heartbeat {
+        worker_id: WorkerId(1),
+        sequence: 1,
+        learner_token: 2,
+        paused: Some("x".repeat(MAX_TEXT_LEN + 1)),
+    });
+    assert!(matches!(validate(&m), Err(ValidationError::TooLong { field: "pause reason", .. })));
+}
+
+#[test]
 fn validate_rejects_unknown_policies_and_bad_counts() {
     let mut l = lease();
     l.episodes[1].policy = 5;
@@ -716,6 +767,15 @@ fn result_s(da: usize) -> impl Strategy<Value = EpisodeResult> {
     )
 }
 
+/// A valid box of dimension `dim`.
+fn box_s(dim: usize) -> impl Strategy<Value = BoxBounds> {
+    prop::collection::vec((-1e6..1e6f64, 0.0..1e6f64), dim).prop_map(|corners| {
+        let low: Vec<f64> = corners.iter().map(|c| c.0).collect();
+        let high = corners.iter().map(|c| c.0 + c.1).collect();
+        BoxBounds::new(low, high).unwrap()
+    })
+}
+
 fn reason() -> impl Strategy<Value = RefusalReason> {
     prop_oneof![
         any::<(u32, u32)>()
@@ -723,6 +783,8 @@ fn reason() -> impl Strategy<Value = RefusalReason> {
         (name_s(), name_s()).prop_map(|(expected, actual)| RefusalReason::TaskId { expected, actual }),
         any::<(u32, u32)>().prop_map(|(expected, actual)| RefusalReason::ContextDim { expected, actual }),
         any::<(u32, u32)>().prop_map(|(expected, actual)| RefusalReason::ActionDim { expected, actual }),
+        (text_s(), text_s()).prop_map(|(expected, actual)| RefusalReason::ContextBox { expected, actual }),
+        (text_s(), text_s()).prop_map(|(expected, actual)| RefusalReason::ActionBounds { expected, actual }),
         text_s().prop_map(RefusalReason::Other),
     ]
 }
@@ -739,30 +801,35 @@ fn shutdown_reason() -> impl Strategy<Value = ShutdownReason> {
 /// Random, valid messages of every kind.
 fn message() -> impl Strategy<Value = Message> {
     (1..4usize, 1..4usize).prop_flat_map(|(ds, da)| {
-        let dim = 1..=MAX_DIM as u32;
         let cap = 1..=MAX_EPISODES as u32;
         prop_oneof![
-            (any::<u32>(), name_s(), name_s(), name_s(), dim.clone(), dim, cap.clone(), any::<bool>())
+            (
+                (any::<u32>(), name_s(), name_s(), name_s(), cap.clone(), any::<bool>()),
+                (
+                    box_s(ds),
+                    prop::option::of(box_s(da)),
+                    any::<u64>(),
+                    prop::collection::vec((name_s(), name_s()), 0..3)
+                )
+            )
                 .prop_map(
-                    |(
-                        protocol_version,
-                        worker_name,
-                        host,
-                        task_id,
-                        context_dim,
-                        action_dim,
-                        capacity,
-                        hardware,
+                    move |(
+                        (protocol_version, worker_name, host, task_id, capacity, hardware),
+                        (context_box, action_bounds, episode_ms, facts),
                     )| {
                         Message::Hello(Hello {
                             protocol_version,
                             worker_name,
                             host,
                             task_id,
-                            context_dim,
-                            action_dim,
+                            context_dim: ds as u32,
+                            action_dim: da as u32,
                             capacity,
                             hardware,
+                            context_box,
+                            action_bounds,
+                            episode_ms,
+                            facts,
                         })
                     }
                 ),
@@ -801,8 +868,13 @@ fn message() -> impl Strategy<Value = Message> {
                     })
                 }
             ),
-            any::<(u64, u64)>().prop_map(|(w, sequence)| {
-                Message::Heartbeat(Heartbeat { worker_id: WorkerId(w), sequence, learner_token: w ^ 7 })
+            (any::<(u64, u64)>(), prop::option::of(text_s())).prop_map(|((w, sequence), paused)| {
+                Message::Heartbeat(Heartbeat {
+                    worker_id: WorkerId(w),
+                    sequence,
+                    learner_token: w ^ 7,
+                    paused,
+                })
             }),
             shutdown_reason().prop_map(|reason| Message::Shutdown(Shutdown { reason })),
             any::<(u64, u32, u32)>().prop_map(|(w, trial, iteration)| {

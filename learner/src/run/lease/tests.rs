@@ -125,6 +125,30 @@ fn a_mismatched_worker_is_refused_with_every_reason() {
     assert_eq!(refusal.reasons, [RefusalReason::ActionDim { expected: 3, actual: 2 }]);
     assert_eq!(pool.progress().workers, 0);
 
+    // Same dimensions, other boxes: refused with both, bit for bit.
+    let mut other = hello(4);
+    other.context_box =
+        curio_proto::bounds::BoxBounds::new(vec![-1.0, -1.0], vec![1.0, 1.0 + f64::EPSILON]).unwrap();
+    other.action_bounds = Some(curio_proto::bounds::BoxBounds::new(vec![-1.0; 3], vec![1.0; 3]).unwrap());
+    let refusal = pool.hello(&other, &shape()).unwrap_err();
+    assert_eq!(
+        refusal.reasons,
+        [
+            RefusalReason::ContextBox {
+                expected: "[-1, 1] × [-1, 1]".to_owned(),
+                actual: "[-1, 1] × [-1, 1.0000000000000002]".to_owned()
+            },
+            RefusalReason::ActionBounds {
+                expected: "none".to_owned(),
+                actual: "[-1, 1] × [-1, 1] × [-1, 1]".to_owned()
+            },
+        ]
+    );
+    assert_eq!(
+        refusal.reasons[1].to_string(),
+        "the run's action bounds are none, the worker's [-1, 1] × [-1, 1] × [-1, 1]"
+    );
+
     let welcome = pool.hello(&hello(1000), &shape()).unwrap();
     assert_eq!(welcome.run_id, "r1");
     assert_eq!(welcome.accepted_capacity, 64, "capped at max_episodes_per_lease");
