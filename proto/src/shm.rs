@@ -131,20 +131,24 @@ pub enum ShmError {
     #[error("run id {0:?} is invalid: use 1 to 64 ASCII letters, digits, '-' or '_'")]
     InvalidRunId(String),
     /// iceoryx2 rejected a node or service name.
-    #[error("iceoryx2 rejected the name {name:?}")]
+    #[error("iceoryx2 rejected the name {name:?}; use a shorter run id of ASCII letters, digits, '-' or '_'")]
     InvalidName {
         /// The rejected name.
         name: String,
     },
     /// The iceoryx2 node could not be created.
-    #[error("cannot create the iceoryx2 node: {0:?}; check that /tmp/iceoryx2 and /dev/shm are writable")]
+    #[error(
+        "cannot create the iceoryx2 node ({0:?}): check that /tmp and /dev/shm are writable by this user and not \
+         full (`df -h /dev/shm`)"
+    )]
     Node(NodeCreationFailure),
     /// The data service could not be opened or created (transient states
     /// such as `HangsInCreation` are retried for [`limits::OPEN_PATIENCE`]
     /// first).
     #[error(
-        "cannot open the data service {service:?}: {cause:?}; if a process of this run died just now, \
-         retry in a few seconds"
+        "cannot open the data service {service:?} ({cause:?}): if a process of this run died just now, \
+         retry in a few seconds; if it persists, a process of another version uses the same run id: stop it \
+         or choose another run id"
     )]
     DataService {
         /// The service name.
@@ -155,8 +159,9 @@ pub enum ShmError {
     /// The wake-up service could not be opened or created (transient states
     /// are retried first, as for the data service).
     #[error(
-        "cannot open the wake-up service {service:?}: {cause:?}; if a process of this run died just \
-         now, retry in a few seconds"
+        "cannot open the wake-up service {service:?} ({cause:?}): if a process of this run died just now, \
+         retry in a few seconds; if it persists, a process of another version uses the same run id: stop it \
+         or choose another run id"
     )]
     WakeService {
         /// The service name.
@@ -165,10 +170,17 @@ pub enum ShmError {
         cause: EventOpenOrCreateError,
     },
     /// A writer port could not be created (too many writers on the route?).
-    #[error("cannot create a writer port: {0:?}")]
+    #[error(
+        "cannot create a writer port ({0:?}): the route takes at most {max} writers; stop workers that are \
+         not needed, or wait a few seconds if many just died",
+        max = limits::MAX_WRITERS
+    )]
     Publisher(PublisherCreateError),
     /// A reader port could not be created.
-    #[error("cannot create a reader port: {0:?}")]
+    #[error(
+        "cannot create a reader port ({0:?}): another process may already read this route; check for a \
+         second learner or worker with the same run id"
+    )]
     Subscriber(SubscriberCreateError),
     /// Another process reads the route, which allows only one reader.
     #[error(
@@ -180,13 +192,23 @@ pub enum ShmError {
         service: String,
     },
     /// The wake-up notifier could not be created.
-    #[error("cannot create a wake-up notifier: {0:?}")]
+    #[error(
+        "cannot create a wake-up notifier ({0:?}): the route takes at most {max} writers; stop workers that \
+         are not needed",
+        max = limits::MAX_WRITERS
+    )]
     Notifier(NotifierCreateError),
     /// The wake-up listener could not be created.
-    #[error("cannot create a wake-up listener: {0:?}")]
+    #[error(
+        "cannot create a wake-up listener ({0:?}): another process may already listen on this route; check \
+         for a second learner or worker with the same run id"
+    )]
     Listener(ListenerCreateError),
     /// No shared-memory slot for the frame.
-    #[error("cannot loan {len} bytes of shared memory: {cause:?}")]
+    #[error(
+        "cannot loan {len} bytes of shared memory ({cause:?}): /dev/shm may be full (`df -h /dev/shm`); free \
+         it or give the container a larger one"
+    )]
     Loan {
         /// The frame length.
         len: usize,
@@ -194,22 +216,31 @@ pub enum ShmError {
         cause: LoanError,
     },
     /// The frame could not be delivered.
-    #[error("cannot send the frame: {0:?}")]
+    #[error(
+        "cannot send the frame ({0:?}): the reader's side of the route is gone or broken; restart the run's processes"
+    )]
     Send(SendError),
     /// The readers could not be woken up.
-    #[error("cannot wake up the reader: {0:?}")]
+    #[error(
+        "cannot wake up the reader ({0:?}): the reader's side of the route is gone or broken; restart the run's processes"
+    )]
     Notify(NotifierNotifyError),
     /// A frame could not be taken from shared memory.
-    #[error("cannot receive a frame: {0:?}")]
+    #[error(
+        "cannot receive a frame ({0:?}): a writer's shared memory is gone; the writer probably died, restart it"
+    )]
     Receive(ReceiveError),
     /// Waiting for a wake-up failed.
-    #[error("cannot wait for a wake-up: {0:?}")]
+    #[error("cannot wait for a wake-up ({0:?}): the wake-up service is broken; restart the run's processes")]
     Wait(ListenerWaitError),
     /// This user's iceoryx2 directories could not be worked out.
     #[error("cannot set up this user's iceoryx2 state: {0}")]
     UserState(String),
     /// The host's nodes could not be listed.
-    #[error("cannot list the iceoryx2 nodes: {0:?}")]
+    #[error(
+        "cannot list the iceoryx2 nodes ({0:?}): check that this user can read /tmp/iceoryx2-<uid> and that \
+         the learner and its workers run as the same user"
+    )]
     List(NodeListFailure),
 }
 

@@ -6,15 +6,15 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 
 use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
-use crate::core::context_box::ContextBox;
+use crate::core::context_box::{ContextBox, ContextBoxError};
 use crate::core::features::feature_matrix;
 use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
 use crate::core::reps::{DualSolver, RepsError, RepsProblem};
-use crate::core::retention::LocalActivation;
-use crate::core::sagg_riac::{SaggRiac, SaggRiacParams};
+use crate::core::retention::{LocalActivation, RetentionError};
+use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
 use crate::core::stats::{self, mean_std};
 use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, PolicyModel};
@@ -93,17 +93,38 @@ pub enum TrialError {
         message: String,
     },
     /// The context sampler or the retention rule failed.
-    #[error("trial {trial}, iteration {iteration}: {message} (experiment keys: {keys})")]
+    #[error("trial {trial}, iteration {iteration}: {cause} (experiment keys: {keys})")]
     Contexts {
         /// Trial.
         trial: u32,
         /// Iteration.
         iteration: u32,
-        /// Cause.
-        message: String,
+        /// What failed.
+        cause: ContextError,
         /// The experiment keys that shape the failed step.
         keys: &'static str,
     },
+}
+
+/// Which part of a trial's context handling failed, with its own error.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ContextError {
+    /// The task's context box is unusable.
+    #[error("the task's context box: {0}")]
+    Box(#[from] ContextBoxError),
+    /// The ActiveREPS context distribution or its context step.
+    #[error("context sampler failed: {0}")]
+    ActiveReps(#[from] ActiveRepsError),
+    /// The weighted KDE of the ActiveREPS contexts.
+    #[error("context sampler failed: {0}")]
+    Kde(#[from] KdeError),
+    /// The SAGG-RIAC regions.
+    #[error("context sampler failed: {0}")]
+    SaggRiac(#[from] SaggRiacError),
+    /// The local-activation retention rule.
+    #[error("retention rule failed: {0}")]
+    Retention(#[from] RetentionError),
 }
 
 /// A global policy in serialisable form (exact parameters, row-major).
@@ -292,7 +313,7 @@ fn context_box(exp: &Experiment, trial: u32, iteration: u32) -> Result<ContextBo
     ContextBox::new(exp.context_low.clone(), exp.context_high.clone()).map_err(|e| TrialError::Contexts {
         trial,
         iteration,
-        message: format!("the task's context box: {e}"),
+        cause: e.into(),
         keys: "task.id",
     })
 }
@@ -400,13 +421,8 @@ impl TrialState {
 
     /// A failure of the context sampler (`keys` are the experiment keys
     /// that shape it).
-    fn context_error(&self, keys: &'static str, message: impl std::fmt::Display) -> TrialError {
-        TrialError::Contexts {
-            trial: self.trial,
-            iteration: self.next_iteration,
-            message: format!("context sampler failed: {message}"),
-            keys,
-        }
+    fn context_error(&self, keys: &'static str, cause: impl Into<ContextError>) -> TrialError {
+        TrialError::Contexts { trial: self.trial, iteration: self.next_iteration, cause: cause.into(), keys }
     }
 
     fn context_box(&self, exp: &Experiment) -> Result<ContextBox, TrialError> {
@@ -602,15 +618,14 @@ impl TrialState {
         self.training.extend(batch).map_err(|cause| TrialError::Samples { trial: self.trial, cause })?;
         if let Some((bandwidth, bound)) = exp.retention.local_activation {
             let keys = "training_set.activation_bandwidth, training_set.activation_bound";
-            let retention_error = |e: &dyn std::fmt::Display| TrialError::Contexts {
+            let retention_error = |e: RetentionError| TrialError::Contexts {
                 trial: self.trial,
                 iteration,
-                message: format!("retention rule failed: {e}"),
+                cause: e.into(),
                 keys,
             };
-            let rule = LocalActivation::new(bandwidth, bound).map_err(|e| retention_error(&e))?;
-            let delete =
-                rule.deletions(self.training.contexts().as_ref()).map_err(|e| retention_error(&e))?;
+            let rule = LocalActivation::new(bandwidth, bound).map_err(retention_error)?;
+            let delete = rule.deletions(self.training.contexts().as_ref()).map_err(retention_error)?;
             self.training.remove_positions(&delete);
         }
         let context_step = self.context_step(exp)?;

@@ -106,6 +106,12 @@ pub enum RepsError {
     /// The conic solver failed.
     #[error("conic REPS solver ended with status {0}")]
     Conic(String),
+    /// The features' covariance over the samples has no eigendecomposition
+    /// (faer's iteration failed to converge), so their span cannot be found.
+    #[error(
+        "the features' covariance over the samples could not be eigendecomposed; check the features for huge or nearly equal values (their scale, the RBF widths)"
+    )]
+    Eigendecomposition,
 }
 
 /// A REPS problem: samples, base distribution, feature target and bound.
@@ -430,11 +436,12 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
     if target_is_mean && (returns_equal || r + 1 >= support) {
         return Ok(Prepared::Degenerate);
     }
-    if returns_equal {
-        // Equal returns but a target away from the base mean: any p meeting
-        // the features is optimal; solve with unit returns scale.
-        return Err(RepsError::NotConverged { iterations: 0, kl_error: 0.0, feature_error: f64::INFINITY });
-    }
+    // Equal returns but a target away from the base mean: every p that
+    // meets the features has the same value, and the dual on unit returns
+    // scale picks the one closest to q, the bound inactive (η at its floor)
+    // when that one lies within ε; a target no p within ε meets makes the
+    // solver report that it did not converge.
+    let scale = if returns_equal { 1.0 } else { scale };
     // Reduced features (Φ − 1μᵀ) W; the centred matrix is √q-scaled, so
     // undo that row scale where q > 0 (rows with q = 0 carry no weight but
     // still need their features for the weights they get: recompute them).
@@ -493,11 +500,7 @@ fn whiten(cov: MatRef<'_, f64>, mean: &[f64], target: &[f64]) -> Result<(Mat<f64
             return Ok((whitener, reduced));
         }
     }
-    let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::NotConverged {
-        iterations: 0,
-        kl_error: f64::NAN,
-        feature_error: f64::NAN,
-    })?;
+    let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::Eigendecomposition)?;
     let values: Vec<f64> = (0..d).map(|k| evd.S()[k]).collect();
     let basis = evd.U();
     let lambda_max = values.iter().copied().fold(0.0f64, f64::max);

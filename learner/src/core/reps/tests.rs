@@ -123,6 +123,36 @@ fn all_returns_equal_gives_the_base_distribution() {
 }
 
 #[test]
+fn equal_returns_and_a_shifted_target_give_the_closest_matching_distribution() {
+    // Five samples, features (1, i): the target mean 2.5 instead of 2.
+    let phi = Mat::from_fn(5, 2, |i, j| if j == 0 { 1.0 } else { i as f64 });
+    let problem =
+        RepsProblem::builder(&[3.0; 5], phi.as_ref()).epsilon(0.5).target(&[1.0, 2.5]).build().unwrap();
+    let sol = newton().solve(&problem).unwrap();
+    let mean: f64 = sol.weights.iter().enumerate().map(|(i, w)| w * i as f64).sum();
+    assert!((mean - 2.5).abs() <= 1e-9, "feature mean {mean}");
+    assert!(sol.feature_error <= 1e-9);
+    assert!(sol.kl <= 0.5 && !sol.kl_bound_active, "KL {} within the bound", sol.kl);
+    // The closest matching p is an exponential family in the feature:
+    // p_i ∝ exp(u i), so successive log-ratios are equal.
+    let ratios: Vec<f64> = sol.weights.windows(2).map(|w| (w[1] / w[0]).ln()).collect();
+    for r in &ratios {
+        assert!((r - ratios[0]).abs() <= 1e-6, "log-ratios {ratios:?}");
+    }
+    // Every matching p is worth 3; with the bound inactive the dual is
+    // taken at η's floor (1e-3 on unit scale), above 3 by at most η ε.
+    assert!((3.0..=3.0 + 1e-3 * 0.5).contains(&sol.dual_value), "dual {}", sol.dual_value);
+    // A target no p within ε meets: reported, not a silent wrong answer.
+    let far =
+        RepsProblem::builder(&[3.0; 5], phi.as_ref()).epsilon(0.01).target(&[1.0, 3.9]).build().unwrap();
+    assert!(
+        matches!(newton().solve(&far), Err(RepsError::NotConverged { .. })),
+        "{:?}",
+        newton().solve(&far)
+    );
+}
+
+#[test]
 fn a_single_sample_gets_all_the_weight() {
     let phi = Mat::from_fn(1, 3, |_, j| j as f64);
     let problem = RepsProblem::builder(&[-4.0], phi.as_ref()).build().unwrap();
