@@ -24,7 +24,7 @@ fn inputs(env: &dyn Env, seed: u64, n: usize) -> Vec<(Vec<f64>, Vec<f64>)> {
 }
 
 fn episodes(c: &mut Criterion) {
-    for id in ["toy", "reaching", "table-tennis"] {
+    for id in ["toy", "reaching", "table-tennis", "table-tennis-arm"] {
         let env = make_env(id).expect("known task");
         let cases = inputs(env.as_ref(), 11, 64);
         let mut i = 0;

@@ -12,6 +12,7 @@
 //! | `reaching`     | goal `(x, y) ∈ [0,3]×[−3,3]`    | 25 DMP forcing weights (rad)    |
 //! | `reaching-1d`  | goal `y ∈ [−3,3]`, `x = 1.5`    | 25 DMP forcing weights (rad)    |
 //! | `table-tennis` | ball launch velocity `(vx, vy)` | racket stroke end point (m), boxed |
+//! | `table-tennis-arm` | ball launch velocity `(vx, vy)` | 9 DMP goals of a 7-joint arm on rails, boxed by its limits |
 //!
 //! Inputs are checked before anything is simulated: wrong lengths, NaN or
 //! infinite numbers, contexts outside the context box and actions outside
@@ -19,6 +20,7 @@
 
 pub mod reaching;
 pub mod table_tennis;
+pub mod table_tennis_arm;
 pub mod toy;
 
 use std::fmt;
@@ -27,10 +29,11 @@ use curio_proto::TaskSpec;
 
 pub use reaching::Reaching;
 pub use table_tennis::{TableTennis, TableTennisConfig};
+pub use table_tennis_arm::TableTennisArm;
 pub use toy::{Toy, ToyNonFinite};
 
 /// The ids [`make_env`] knows, in the order they are listed to users.
-pub const KNOWN_TASKS: [&str; 4] = ["toy", "reaching", "reaching-1d", "table-tennis"];
+pub const KNOWN_TASKS: [&str; 5] = ["toy", "reaching", "reaching-1d", "table-tennis", "table-tennis-arm"];
 
 /// Most diagnostics an [`Outcome`] carries (kept inline, so a rollout does not
 /// allocate).
@@ -103,6 +106,7 @@ pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
         "reaching" => Ok(Box::new(Reaching::planar())),
         "reaching-1d" => Ok(Box::new(Reaching::fixed_x())),
         "table-tennis" => Ok(Box::new(TableTennis::new())),
+        "table-tennis-arm" => Ok(Box::new(TableTennisArm::new())),
         "toy-non-finite" => Ok(Box::new(ToyNonFinite::new())),
         other => Err(EnvError::UnknownTask { given: other.to_owned() }),
     }
@@ -121,7 +125,9 @@ pub fn task_spec(task_id: &str) -> Result<TaskSpec, EnvError> {
 #[non_exhaustive]
 pub enum EnvError {
     /// No task has this id.
-    #[error("unknown task id `{given}`, use one of: toy, reaching, reaching-1d, table-tennis")]
+    #[error(
+        "unknown task id `{given}`, use one of: toy, reaching, reaching-1d, table-tennis, table-tennis-arm"
+    )]
     UnknownTask {
         /// The id asked for.
         given: String,

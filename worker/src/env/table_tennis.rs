@@ -59,7 +59,7 @@ pub const TABLE_HALF_LENGTH: f64 = 1.37;
 /// Half the table's width (m); the table spans `y ∈ [−0.7625, 0.7625]`.
 pub const TABLE_HALF_WIDTH: f64 = 0.7625;
 
-const NAMES: &[&str] = &["min_distance", "hit", "landing_x", "landing_y", "on_table", "hit_time"];
+pub(crate) const NAMES: &[&str] = &["min_distance", "hit", "landing_x", "landing_y", "on_table", "hit_time"];
 
 /// The constants of the task. [`Default`] is the `table-tennis` task; the
 /// fields are public so tests and experiments can switch effects off.
@@ -243,23 +243,46 @@ impl BallPhysics {
 }
 
 #[inline]
-fn norm(v: &[f64; 3]) -> f64 {
+pub(crate) fn norm(v: &[f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
 #[inline]
-fn dot3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+pub(crate) fn dot3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 #[inline]
-fn lerp3(a: &[f64; 3], b: &[f64; 3], f: f64) -> [f64; 3] {
+pub(crate) fn lerp3(a: &[f64; 3], b: &[f64; 3], f: f64) -> [f64; 3] {
     [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2])]
 }
 
 #[inline]
-fn sub3(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+pub(crate) fn sub3(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+impl BallPhysics {
+    /// Where a return that leaves the racket at `hit` comes down through the
+    /// table plane: it first flies the `rest` of the hit's step, then steps
+    /// of `dt` for at most `limit` seconds; at the limit, where it is then.
+    #[must_use]
+    pub fn landing(&self, hit: &Hit, rest: f64, dt: f64, limit: f64) -> [f64; 2] {
+        let mut b = self.fly(&Ball { p: hit.position, v: hit.velocity_out }, rest);
+        let mut left = limit;
+        loop {
+            let next = self.fly(&b, dt);
+            if b.p[2] >= 0.0 && next.p[2] < 0.0 {
+                let c = self.fly(&b, self.time_to_plane(&b, dt));
+                break [c.p[0], c.p[1]];
+            }
+            b = next;
+            left -= dt;
+            if left <= 0.0 {
+                break [b.p[0], b.p[1]];
+            }
+        }
+    }
 }
 
 /// What happened in one episode, in more detail than the [`Outcome`].
@@ -272,6 +295,57 @@ pub struct Rally {
     /// Where the return came down on the table plane, if it did within the
     /// time limit; otherwise where it was at the limit.
     pub landing: Option<[f64; 2]>,
+}
+
+impl Rally {
+    /// Eq. 5.4: `−min_distance + I_hit (c − ‖landing − target‖)` with `c =
+    /// hit_bonus`.
+    #[must_use]
+    pub fn reward(&self, target: [f64; 2], hit_bonus: f64) -> f64 {
+        match self.landing {
+            Some(l) if self.hit.is_some() => {
+                let (dx, dy) = (l[0] - target[0], l[1] - target[1]);
+                -self.min_distance + hit_bonus - (dx * dx + dy * dy).sqrt()
+            }
+            _ => -self.min_distance,
+        }
+    }
+
+    /// The episode's outcome with `reward` and the diagnostics
+    /// `min_distance, hit, landing_x, landing_y, on_table, hit_time`.
+    #[must_use]
+    pub fn outcome(&self, reward: f64) -> Outcome {
+        let landing = self.landing.unwrap_or([0.0, 0.0]);
+        let on_table = self.hit.is_some()
+            && (0.0..=TABLE_HALF_LENGTH).contains(&landing[0])
+            && landing[1].abs() <= TABLE_HALF_WIDTH;
+        let values = [
+            self.min_distance,
+            f64::from(u8::from(self.hit.is_some())),
+            landing[0],
+            landing[1],
+            f64::from(u8::from(on_table)),
+            self.hit.map_or(0.0, |h| h.time),
+        ];
+        Outcome::new(reward, NAMES, &values)
+    }
+}
+
+/// The ball's velocity after it meets a racket moving at `vr` with unit
+/// normal `n`: the normal part of the relative velocity reversed and scaled
+/// by `restitution`, the in-plane part scaled by `1 − grip`.
+#[inline]
+#[must_use]
+pub(crate) fn reflect(vb: &[f64; 3], vr: &[f64; 3], n: &[f64; 3], restitution: f64, grip: f64) -> [f64; 3] {
+    let rel = sub3(vb, vr);
+    let normal_speed = dot3(&rel, n);
+    let keep = 1.0 - grip;
+    let mut out = [0.0; 3];
+    for i in 0..3 {
+        let tangential = rel[i] - normal_speed * n[i];
+        out[i] = vr[i] - restitution * normal_speed * n[i] + keep * tangential;
+    }
+    out
 }
 
 /// The moment the ball met the racket.
@@ -426,14 +500,7 @@ impl TableTennis {
                 if gap <= cfg.racket_radius {
                     let vb = lerp3(&ball.v, &next.v, f);
                     let vr = lerp3(&rv0, &rv1, f);
-                    let rel = sub3(&vb, &vr);
-                    let normal_speed = dot3(&rel, &n);
-                    let keep = 1.0 - cfg.racket_grip;
-                    let mut out = [0.0; 3];
-                    for i in 0..3 {
-                        let tangential = rel[i] - normal_speed * n[i];
-                        out[i] = vr[i] - cfg.racket_restitution * normal_speed * n[i] + keep * tangential;
-                    }
+                    let out = reflect(&vb, &vr, &n, cfg.racket_restitution, cfg.racket_grip);
                     hit = Some((
                         Hit {
                             time: (step as f64 + f) * dt,
@@ -453,33 +520,14 @@ impl TableTennis {
         let Some((hit, rest)) = hit else {
             return Rally { min_distance, hit: None, landing: None };
         };
-        let mut b = self.physics.fly(&Ball { p: hit.position, v: hit.velocity_out }, rest);
-        let mut left = cfg.return_time_limit;
-        let landing = loop {
-            let next = self.physics.fly(&b, dt);
-            if b.p[2] >= 0.0 && next.p[2] < 0.0 {
-                let c = self.physics.fly(&b, self.physics.time_to_plane(&b, dt));
-                break [c.p[0], c.p[1]];
-            }
-            b = next;
-            left -= dt;
-            if left <= 0.0 {
-                break [b.p[0], b.p[1]];
-            }
-        };
+        let landing = self.physics.landing(&hit, rest, dt, cfg.return_time_limit);
         Rally { min_distance, hit: Some(hit), landing: Some(landing) }
     }
 
     /// Eq. 5.4 for a rally: `−min_distance + I_hit (c − ‖landing − target‖)`.
     #[must_use]
     pub fn reward(&self, rally: &Rally) -> f64 {
-        match rally.landing {
-            Some(l) if rally.hit.is_some() => {
-                let (dx, dy) = (l[0] - self.config.target[0], l[1] - self.config.target[1]);
-                -rally.min_distance + self.config.hit_bonus - (dx * dx + dy * dy).sqrt()
-            }
-            _ => -rally.min_distance,
-        }
+        rally.reward(self.config.target, self.config.hit_bonus)
     }
 }
 
@@ -513,20 +561,7 @@ impl Env for TableTennis {
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         check_inputs(self, context, action)?;
         let rally = self.simulate(&[context[0], context[1]], &[action[0], action[1], action[2]]);
-        let reward = self.reward(&rally);
-        let landing = rally.landing.unwrap_or([0.0, 0.0]);
-        let on_table = rally.hit.is_some()
-            && (0.0..=TABLE_HALF_LENGTH).contains(&landing[0])
-            && landing[1].abs() <= TABLE_HALF_WIDTH;
-        let values = [
-            rally.min_distance,
-            f64::from(u8::from(rally.hit.is_some())),
-            landing[0],
-            landing[1],
-            f64::from(u8::from(on_table)),
-            rally.hit.map_or(0.0, |h| h.time),
-        ];
-        Ok(Outcome::new(reward, NAMES, &values))
+        Ok(rally.outcome(self.reward(&rally)))
     }
 }
 
