@@ -3,7 +3,7 @@
 //!
 //! Everything about the ball (launch, flight with drag, table bounce, the
 //! context box of launch velocities), the racket's rubber (restitution 0.8,
-//! grip 0.2), its radius (0.1 m), the return's landing and the reward (eq.
+//! grip 0.2), the return's landing and the reward (eq.
 //! 5.4, target `(0.9, 0)`, `c = 1.2` m) is the `table-tennis` task's: see
 //! [`super::table_tennis`], whose frame this module shares (metres, origin at
 //! the centre of the table surface, `x` towards the launcher, `z` up). What
@@ -32,7 +32,10 @@
 //! upright on a stand, as in a lab; the shoulder height puts the table's end
 //! within the reach of a forehand.
 //!
-//! **Racket.** Fixed to the flange: its centre [`TOOL_OFFSET`] = 0.3 m along
+//! **Racket.** A disc the size of a typical blade ([`RACKET_RADIUS`] =
+//! 0.075 m; the `table-tennis` task's is larger, 0.1 m, because its racket
+//! has only three degrees of freedom to find the ball with), fixed to the
+//! flange: its centre [`TOOL_OFFSET`] = 0.3 m along
 //! the flange's `z` axis (handle and adaptor), its face normal the flange's
 //! `x` axis. Position *and orientation* come from the forward kinematics of
 //! the nine degrees of freedom (two rails, seven joints), so the direction
@@ -98,6 +101,9 @@ pub const RAIL_HIGH: [f64; 2] = [-1.8, 0.6];
 pub const BASE_HEIGHT: f64 = 0.5;
 /// Distance of the racket's centre from the flange along its `z` axis (m).
 pub const TOOL_OFFSET: f64 = 0.3;
+
+/// Radius of the racket's face (m): a typical blade, about 15 cm across.
+pub const RACKET_RADIUS: f64 = 0.075;
 
 /// Degrees of freedom: two rails, then seven joints.
 pub const DOF: usize = 9;
@@ -279,7 +285,7 @@ impl TableTennisArm {
                 min_distance = min_distance.min(gap);
                 let m = lerp3(&pose.normal, &next_pose.normal, f);
                 let len = norm(&m);
-                if gap <= cfg.racket_radius && len > 0.0 {
+                if gap <= RACKET_RADIUS && len > 0.0 {
                     let n = [m[0] / len, m[1] / len, m[2] / len];
                     let vb = lerp3(&ball.v, &next.v, f);
                     let d = sub3(&next_pose.centre, &pose.centre);
