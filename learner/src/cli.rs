@@ -120,6 +120,29 @@ enum Command {
         #[arg(long, default_value = "comparison.png")]
         out: PathBuf,
     },
+    /// Draw what a run's policy does: the reward over the context box and,
+    /// for table tennis and reaching, the episodes themselves.
+    ///
+    /// Plays the mean action of one trial's policy from the run's last
+    /// checkpoint on the task (built-in tasks, REPS runs) and writes
+    /// plots/reward_map.png, and plots/paths.png (table tennis: ball and
+    /// racket seen from above and from the side) or plots/poses.png
+    /// (reaching: the arm's final pose).
+    Show {
+        /// The run directory.
+        dir: PathBuf,
+        /// The trial whose policy is shown.
+        #[arg(long, default_value_t = 0)]
+        trial: u32,
+        /// A context of an episode to draw, e.g. --context=-6.2,0.3 (repeat
+        /// for several) [default: the box's centre and four points near its
+        /// corners].
+        #[arg(long = "context", value_name = "X,Y", allow_hyphen_values = true)]
+        contexts: Vec<String>,
+        /// Grid points per context dimension of the reward map.
+        #[arg(long, default_value_t = 41, value_parser = clap::value_parser!(u32).range(2..=400))]
+        grid: u32,
+    },
 }
 
 /// Where episodes run.
@@ -481,6 +504,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Plot { dirs, out } => {
             plot::overlay(&dirs, &out)?;
             say!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Show { dir, trial, contexts, grid } => {
+            let contexts = contexts
+                .iter()
+                .map(|c| {
+                    c.split(',')
+                        .map(|x| x.trim().parse::<f64>().ok().filter(|v| v.is_finite()))
+                        .collect::<Option<Vec<f64>>>()
+                        .with_context(|| format!("--context {c:?}: give finite numbers separated by commas"))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let options = crate::show::ShowOptions { trial, contexts, grid: grid as usize };
+            for path in crate::show::show(&dir, &options)? {
+                say!("wrote {}", path.display());
+            }
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -12,3 +12,4 @@ pub mod core;
 pub mod experiment;
 pub mod plot;
 pub mod run;
+pub mod show;

@@ -49,7 +49,7 @@ const FONT_CANDIDATES: &[&str] = &[
 ];
 
 /// Registers a font once; `true` if text can be drawn.
-fn font_available() -> bool {
+pub(crate) fn font_available() -> bool {
     static LOADED: OnceLock<bool> = OnceLock::new();
     *LOADED.get_or_init(|| {
         let from_env = std::env::var_os("CURIO_FONT").map(PathBuf::from);
@@ -132,7 +132,7 @@ fn axis_range(values: impl IntoIterator<Item = f64>, pad: f64) -> Option<std::op
 
 /// A tick label: plain for moderate magnitudes, scientific beyond them (an
 /// axis near 1e300 would otherwise be labelled with 300 digits).
-fn tick_label(v: &f64) -> String {
+pub(crate) fn tick_label(v: &f64) -> String {
     let a = v.abs();
     if a != 0.0 && !(1e-3..1e6).contains(&a) {
         format!("{v:.3e}")

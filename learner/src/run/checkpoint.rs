@@ -154,3 +154,13 @@ pub(crate) fn read(dir: &Path) -> Result<Checkpoint, RunError> {
     let bytes = std::fs::read(&path).map_err(io_error(&path))?;
     Ok(decode(&bytes, &path)?)
 }
+
+/// What a run's checkpoint holds for looking at its policies: the
+/// experiment file it runs and each trial's state.
+///
+/// # Errors
+/// [`RunError`] if `dir` has no readable, intact checkpoint.
+pub fn latest(dir: &Path) -> Result<(String, Vec<TrialState>), RunError> {
+    let ck = read(dir)?;
+    Ok((ck.config, ck.trials))
+}

@@ -13,7 +13,7 @@
 //! iteration, written atomically), `summary.json`, `plots/` and `lock`, which
 //! the learner holds locked for as long as it runs (see `rundir`).
 
-mod checkpoint;
+pub mod checkpoint;
 pub mod dispatch;
 pub mod lease;
 #[cfg(feature = "zenoh")]
