@@ -9,6 +9,8 @@
 //!   where the policy fails;
 //! - `plots/paths.png` for the table-tennis tasks: the ball's and the
 //!   racket's paths of a few episodes seen from above and from the side;
+//! - `plots/demonstration.png` for `table-tennis-arm`: the forehand its
+//!   DMPs were imitated from, joint by joint, with the DMPs' replay;
 //! - `plots/poses.png` for reaching: the arm's final pose for a few goals.
 //!
 //! The episodes are the task's own simulation, run here in process: the
@@ -176,6 +178,11 @@ pub fn show(dir: &Path, options: &ShowOptions) -> Result<Vec<PathBuf>, ShowError
             let path = plots.join("paths.png");
             draw_paths(&path, &title, &episodes)?;
             written.push(path);
+            if file.task.id == "table-tennis-arm" {
+                let path = plots.join("demonstration.png");
+                draw_arm_demonstration(&path)?;
+                written.push(path);
+            }
         }
         "reaching" | "reaching-1d" => {
             let reaching = if file.task.id == "reaching" { Reaching::planar() } else { Reaching::fixed_x() };
@@ -337,6 +344,83 @@ fn draw_paths(path: &Path, title: &str, episodes: &[Paths]) -> Result<(), PlotEr
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| err(&e))?;
+        }
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// The `table-tennis-arm` demonstration: each degree of freedom over time
+/// (lines) and the DMPs' replay of it with the demonstrated goal (dots),
+/// the rails in metres and the joints in radians.
+fn draw_arm_demonstration(path: &Path) -> Result<(), PlotError> {
+    let err = draw_err(path);
+    let labels = font_available();
+    let arm = TableTennisArm::new();
+    let replay = arm.trajectory(&arm.demo_goal());
+    let dt = 0.01;
+    let demo: Vec<[f64; table_tennis_arm::DOF]> =
+        (0..replay.len()).map(|n| table_tennis_arm::demo_stroke(n as f64 * dt)).collect();
+    let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let root = if labels {
+        root.titled(
+            "table-tennis-arm: the demonstrated forehand (lines) and its DMP replay (dots)",
+            ("sans-serif", 20),
+        )
+        .map_err(|e| err(&e))?
+    } else {
+        root
+    };
+    let (rails, joints) = root.split_horizontally(400);
+    let names = ["rail x", "rail y", "q1", "q2", "q3", "q4", "q5", "q6", "q7"];
+    let t_end = (replay.len() - 1) as f64 * dt;
+    for (area, dofs, y_range, y_desc) in
+        [(&rails, 0..2, -2.3..0.2, "rail position (m)"), (&joints, 2..9, -3.0..3.0, "joint angle (rad)")]
+    {
+        let mut chart = ChartBuilder::on(area)
+            .margin(15)
+            .x_label_area_size(if labels { 35 } else { 5 })
+            .y_label_area_size(if labels { 55 } else { 5 })
+            .build_cartesian_2d(0.0..t_end, y_range)
+            .map_err(|e| err(&e))?;
+        let mut mesh = chart.configure_mesh();
+        if labels {
+            mesh.x_desc("time (s)").y_desc(y_desc);
+        } else {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| err(&e))?;
+        for (k, dof) in dofs.enumerate() {
+            let colour = Palette99::pick(k).to_rgba();
+            let line: Vec<(f64, f64)> =
+                demo.iter().enumerate().map(|(n, q)| (n as f64 * dt, q[dof])).collect();
+            let series =
+                chart.draw_series(LineSeries::new(line, colour.stroke_width(2))).map_err(|e| err(&e))?;
+            if labels {
+                series.label(names[dof]).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            }
+            chart
+                .draw_series(
+                    replay
+                        .iter()
+                        .enumerate()
+                        .step_by(4)
+                        .map(|(n, q)| Circle::new((n as f64 * dt, q[dof]), 2, colour.filled())),
+                )
+                .map_err(|e| err(&e))?;
+        }
+        if labels {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 14))

@@ -46,7 +46,10 @@ fn assert_drawn(path: &Path) {
 fn a_finished_table_tennis_arm_run_shows_its_reward_map_and_paths() {
     let dir = tiny_run("table-tennis-arm-reps", "arm-finished", 3, None);
     let written = show(&dir, &ShowOptions { grid: 11, ..ShowOptions::default() }).unwrap();
-    assert_eq!(written, [dir.join("plots/reward_map.png"), dir.join("plots/paths.png")]);
+    assert_eq!(
+        written,
+        [dir.join("plots/reward_map.png"), dir.join("plots/paths.png"), dir.join("plots/demonstration.png")]
+    );
     for p in &written {
         assert_drawn(p);
     }
