@@ -33,7 +33,10 @@ run() {
 }
 
 presets=(reaching-reps reaching-localreps reaching-1d-reps reaching-1d-localreps reaching-localreps-active
-         table-tennis-reps table-tennis-active table-tennis-sagg-riac table-tennis-active-explore)
+         reaching-1d-localreps-linear reaching-1d-localreps-linear-active
+         reaching-localreps-eps04 reaching-localreps-active-eps04
+         table-tennis-reps table-tennis-active table-tennis-sagg-riac table-tennis-active-explore
+         table-tennis-arm-reps table-tennis-arm-active table-tennis-arm-sagg-riac table-tennis-arm-active-explore)
 for p in "${presets[@]}"; do run "$p"; done
 
 "$curio" plot "$out/reaching-reps" "$out/reaching-localreps" --out "$out/reaching-2d.png"
@@ -41,6 +44,11 @@ for p in "${presets[@]}"; do run "$p"; done
 "$curio" plot "$out/reaching-localreps" "$out/reaching-localreps-active" --out "$out/reaching-active.png"
 "$curio" plot "$out/table-tennis-reps" "$out/table-tennis-active" "$out/table-tennis-active-explore" \
     "$out/table-tennis-sagg-riac" --out "$out/table-tennis.png"
+"$curio" plot "$out/reaching-1d-localreps-linear" "$out/reaching-1d-localreps-linear-active" \
+    --out "$out/reaching-1d-linear.png"
+"$curio" plot "$out/reaching-localreps-eps04" "$out/reaching-localreps-active-eps04" --out "$out/reaching-eps04.png"
+"$curio" plot "$out/table-tennis-arm-reps" "$out/table-tennis-arm-sagg-riac" "$out/table-tennis-arm-active" \
+    "$out/table-tennis-arm-active-explore" --out "$out/table-tennis-arm.png"
 
 python3 - "$out" "${presets[@]}" <<'PY' > "$out/results.md"
 import json, sys, tomllib

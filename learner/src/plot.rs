@@ -261,9 +261,27 @@ fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(
     Ok(())
 }
 
-/// Contexts coloured by iteration (dark purple early, yellow late); 1-D
-/// contexts are drawn against the iteration.
-fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
+/// Names of a task's context axes, for the pictures.
+pub(crate) fn context_names(task: &str, dim: usize) -> Vec<String> {
+    match task {
+        "reaching" => vec!["goal x".into(), "goal y".into()],
+        "reaching-1d" => vec!["goal y".into()],
+        "table-tennis" | "table-tennis-arm" => vec!["ball vx (m/s)".into(), "ball vy (m/s)".into()],
+        _ => (0..dim).map(|d| format!("context {d}")).collect(),
+    }
+}
+
+/// The colour of iteration fraction `t ∈ [0, 1]` in the context scatter
+/// (dark purple early, yellow late).
+fn iteration_colour(t: f64) -> RGBColor {
+    let t = t.clamp(0.0, 1.0);
+    RGBColor((68.0 + 185.0 * t) as u8, (1.0 + 230.0 * t) as u8, (84.0 - 48.0 * t) as u8)
+}
+
+/// Contexts coloured by iteration (dark purple early, yellow late, with a
+/// colour bar), axes named after the task's context; 1-D contexts are drawn
+/// against the iteration.
+fn draw_contexts(path: &Path, contexts: &Table, task: &str) -> Result<(), PlotError> {
     let draw_err =
         |e: &dyn std::fmt::Display| PlotError::Draw { path: path.to_owned(), message: e.to_string() };
     let labels = font_available();
@@ -290,9 +308,11 @@ fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
     let x_range = axis_range(pts.iter().map(|p| p.0), 0.03).ok_or_else(no_contexts)?;
     let y_range = axis_range(pts.iter().map(|p| p.1), 0.03).ok_or_else(no_contexts)?;
     let it_max = pts.iter().map(|p| p.2).fold(1.0, f64::max);
-    let root = BitMapBackend::new(path, (800, 720)).into_drawing_area();
+    let names = context_names(task, if c1.is_some() { 2 } else { 1 });
+    let root = BitMapBackend::new(path, (900, 720)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw_err(&e))?;
-    let mut builder = ChartBuilder::on(&root);
+    let (main, bar) = root.split_horizontally(780);
+    let mut builder = ChartBuilder::on(&main);
     builder.margin(20).x_label_area_size(if labels { 40 } else { 5 }).y_label_area_size(if labels {
         60
     } else {
@@ -304,34 +324,61 @@ fn draw_contexts(path: &Path, contexts: &Table) -> Result<(), PlotError> {
     let mut chart = builder.build_cartesian_2d(x_range, y_range).map_err(|e| draw_err(&e))?;
     let mut mesh = chart.configure_mesh();
     if labels {
-        mesh.x_desc(if c1.is_some() { "context_0" } else { "iteration" })
-            .y_desc(if c1.is_some() { "context_1" } else { "context_0" })
-            .x_label_formatter(&tick_label)
-            .y_label_formatter(&tick_label);
+        let (x_desc, y_desc) = if c1.is_some() {
+            (names[0].clone(), names.get(1).cloned().unwrap_or_else(|| "context 1".into()))
+        } else {
+            ("iteration".to_owned(), names[0].clone())
+        };
+        mesh.x_desc(x_desc).y_desc(y_desc).x_label_formatter(&tick_label).y_label_formatter(&tick_label);
     } else {
         mesh.disable_x_axis().disable_y_axis();
     }
     mesh.draw().map_err(|e| draw_err(&e))?;
     chart
-        .draw_series(pts.iter().map(|&(x, y, i)| {
-            let t = (i / it_max).clamp(0.0, 1.0);
-            let colour = RGBColor((68.0 + 185.0 * t) as u8, (1.0 + 230.0 * t) as u8, (84.0 - 48.0 * t) as u8);
-            Circle::new((x, y), 2, colour.filled())
+        .draw_series(
+            pts.iter().map(|&(x, y, i)| Circle::new((x, y), 2, iteration_colour(i / it_max).filled())),
+        )
+        .map_err(|e| draw_err(&e))?;
+    // The colour bar: iterations from 0 (bottom) to the last.
+    let mut bar_chart = ChartBuilder::on(&bar)
+        .margin_top(60)
+        .margin_bottom(60)
+        .margin_right(10)
+        .right_y_label_area_size(if labels { 60 } else { 5 })
+        .build_cartesian_2d(0.0..1.0, 0.0..it_max)
+        .map_err(|e| draw_err(&e))?;
+    let mut mesh = bar_chart.configure_mesh();
+    mesh.disable_x_axis()
+        .disable_mesh()
+        .y_label_style(("sans-serif", 14))
+        .y_label_formatter(&|v| format!("{v:.0}"));
+    if labels {
+        mesh.y_desc("iteration").axis_desc_style(("sans-serif", 14));
+    } else {
+        mesh.disable_y_axis();
+    }
+    mesh.draw().map_err(|e| draw_err(&e))?;
+    let steps = 100;
+    bar_chart
+        .draw_series((0..steps).map(|k| {
+            let (a, z) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+            Rectangle::new([(0.0, a * it_max), (1.0, z * it_max)], iteration_colour(a).filled())
         }))
         .map_err(|e| draw_err(&e))?;
     root.present().map_err(|e| draw_err(&e))?;
     Ok(())
 }
 
-fn run_name(dir: &Path) -> String {
+fn run_file(dir: &Path) -> Option<crate::experiment::ExperimentFile> {
     std::fs::read_to_string(dir.join("config.toml"))
         .ok()
         .and_then(|t| crate::experiment::ExperimentFile::from_toml(&t).ok())
-        .map(|f| f.name)
-        .filter(|n| !n.is_empty())
-        .unwrap_or_else(|| {
-            dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned())
-        })
+}
+
+fn run_name(dir: &Path) -> String {
+    run_file(dir).map(|f| f.name).filter(|n| !n.is_empty()).unwrap_or_else(|| {
+        dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned())
+    })
 }
 
 /// Writes `plots/learning_curve.png` and `plots/contexts.png` of a run.
@@ -348,7 +395,8 @@ pub fn run_plots(dir: &Path) -> Result<(), PlotError> {
         ("train (sampled contexts)".to_owned(), curve(&metrics, "train_reward_mean")),
     ];
     draw_curves(&plots.join("learning_curve.png"), &run_name(dir), &curves)?;
-    draw_contexts(&plots.join("contexts.png"), &Table::read(&dir.join("contexts.csv"))?)
+    let task = run_file(dir).map(|f| f.task.id).unwrap_or_default();
+    draw_contexts(&plots.join("contexts.png"), &Table::read(&dir.join("contexts.csv"))?, &task)
 }
 
 /// Overlays the eval learning curves of several runs in `out`.

@@ -27,7 +27,7 @@ use curio_worker::sampling::Sampler;
 use plotters::prelude::*;
 
 use crate::experiment::{ExperimentFile, PolicyLearner};
-use crate::plot::{PlotError, font_available};
+use crate::plot::{PlotError, context_names, font_available};
 
 /// What to draw.
 #[derive(Clone, Debug, PartialEq)]
@@ -500,7 +500,7 @@ fn draw_reward_map(
     let b = env.context_bounds();
     let root = BitMapBackend::new(path, (900, 760)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let (main, bar) = root.split_horizontally(800);
+    let (main, bar) = root.split_horizontally(780);
     let mut builder = ChartBuilder::on(&main);
     builder.margin(20).x_label_area_size(if labels { 40 } else { 5 }).y_label_area_size(if labels {
         60
@@ -551,7 +551,7 @@ fn draw_reward_map(
         .margin_top(60)
         .margin_bottom(60)
         .margin_right(10)
-        .y_label_area_size(if labels { 50 } else { 5 })
+        .right_y_label_area_size(if labels { 60 } else { 5 })
         .build_cartesian_2d(0.0..1.0, lo..(lo + span))
         .map_err(|e| err(&e))?;
     let mut mesh = bar_chart.configure_mesh();
@@ -572,16 +572,6 @@ fn draw_reward_map(
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
-}
-
-/// Names of a task's context axes, for the pictures.
-fn context_names(task: &str, dim: usize) -> Vec<String> {
-    match task {
-        "reaching" => vec!["goal x".into(), "goal y".into()],
-        "reaching-1d" => vec!["goal y".into()],
-        "table-tennis" | "table-tennis-arm" => vec!["ball vx (m/s)".into(), "ball vy (m/s)".into()],
-        _ => (0..dim).map(|d| format!("context {d}")).collect(),
-    }
 }
 
 /// A viridis-like colour for `t ∈ [0, 1]` (dark blue to yellow).
