@@ -49,6 +49,8 @@ for p in "${presets[@]}"; do run "$p"; done
 "$curio" plot "$out/reaching-localreps-eps04" "$out/reaching-localreps-active-eps04" --out "$out/reaching-eps04.png"
 "$curio" plot "$out/table-tennis-arm-reps" "$out/table-tennis-arm-sagg-riac" "$out/table-tennis-arm-active" \
     "$out/table-tennis-arm-active-explore" --out "$out/table-tennis-arm.png"
+"$curio" plot --train "$out/table-tennis-arm-reps" "$out/table-tennis-arm-sagg-riac" "$out/table-tennis-arm-active" \
+    "$out/table-tennis-arm-active-explore" --out "$out/table-tennis-arm-train.png"
 
 python3 - "$out" "${presets[@]}" <<'PY' > "$out/results.md"
 import json, sys, tomllib

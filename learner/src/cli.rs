@@ -119,6 +119,10 @@ enum Command {
         /// The image to write.
         #[arg(long, default_value = "comparison.png")]
         out: PathBuf,
+        /// Overlay the train curves instead (the reward on the contexts each
+        /// run sampled).
+        #[arg(long)]
+        train: bool,
     },
     /// Draw what a run's policy does: the reward over the context box and,
     /// for table tennis and reaching, the episodes themselves.
@@ -142,6 +146,11 @@ enum Command {
         /// Grid points per context dimension of the reward map.
         #[arg(long, default_value_t = 41, value_parser = clap::value_parser!(u32).range(2..=400))]
         grid: u32,
+        /// Show the policy after this iteration [default: the last finished
+        /// one]: the run is replayed from its seed to there (bit-identical)
+        /// and the pictures go to plots/iteration-N/.
+        #[arg(long, value_name = "N")]
+        iteration: Option<u32>,
     },
 }
 
@@ -501,12 +510,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Status { connect, run_id, zenoh_config, json } => {
             status(connect, run_id, zenoh_config, json)
         }
-        Command::Plot { dirs, out } => {
-            plot::overlay(&dirs, &out)?;
+        Command::Plot { dirs, out, train } => {
+            plot::overlay_column(&dirs, &out, train)?;
             say!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Show { dir, trial, contexts, grid } => {
+        Command::Show { dir, trial, contexts, grid, iteration } => {
             let contexts = contexts
                 .iter()
                 .map(|c| {
@@ -516,7 +525,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         .with_context(|| format!("--context {c:?}: give finite numbers separated by commas"))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            let options = crate::show::ShowOptions { trial, contexts, grid: grid as usize };
+            let options = crate::show::ShowOptions { trial, contexts, grid: grid as usize, iteration };
             for path in crate::show::show(&dir, &options)? {
                 say!("wrote {}", path.display());
             }

@@ -404,10 +404,25 @@ pub fn run_plots(dir: &Path) -> Result<(), PlotError> {
 /// # Errors
 /// [`PlotError`].
 pub fn overlay(dirs: &[PathBuf], out: &Path) -> Result<(), PlotError> {
+    overlay_column(dirs, out, false)
+}
+
+/// Overlays the eval learning curves of several runs in `out`, or with
+/// `train` their train curves (the reward on the contexts each run
+/// sampled: the thesis' Fig. 5.1c).
+///
+/// # Errors
+/// [`PlotError`].
+pub fn overlay_column(dirs: &[PathBuf], out: &Path, train: bool) -> Result<(), PlotError> {
+    let (column, title) = if train {
+        ("train_reward_mean", "train reward on the sampled contexts (mean ± std over trials)")
+    } else {
+        ("eval_reward_mean", "eval reward (mean ± std over trials)")
+    };
     let mut curves = Vec::new();
     for dir in dirs {
         let metrics = Table::read(&dir.join("metrics.csv"))?;
-        curves.push((run_name(dir), curve(&metrics, "eval_reward_mean")));
+        curves.push((run_name(dir), curve(&metrics, column)));
     }
-    draw_curves(out, "eval reward (mean ± std over trials)", &curves)
+    draw_curves(out, title, &curves)
 }

@@ -1,6 +1,8 @@
 //! `curio show`: pictures of what a run's policy does.
 //!
-//! From the run directory's checkpoint (the last finished iteration) it
+//! From the run directory's checkpoint (the last finished iteration), or
+//! from a replay of the run to an earlier iteration (runs are bit-identical
+//! given their seed, so the replay has the policy the run had then), it
 //! takes one trial's global policy and plays its deterministic action (the
 //! policy's mean, within the action bounds) on the run's task:
 //!
@@ -40,11 +42,16 @@ pub struct ShowOptions {
     pub contexts: Vec<Vec<f64>>,
     /// Grid points per context dimension of `reward_map.png`, at least 2.
     pub grid: usize,
+    /// Show the policy after this iteration instead of the checkpoint's:
+    /// the run is replayed from its seed to there in a scratch directory
+    /// (runs are bit-identical, so this is the policy the run had then) and
+    /// the pictures go to `plots/iteration-N/`.
+    pub iteration: Option<u32>,
 }
 
 impl Default for ShowOptions {
     fn default() -> Self {
-        Self { trial: 0, contexts: Vec::new(), grid: 41 }
+        Self { trial: 0, contexts: Vec::new(), grid: 41, iteration: None }
     }
 }
 
@@ -91,6 +98,44 @@ pub fn show(dir: &Path, options: &ShowOptions) -> Result<Vec<PathBuf>, ShowError
     let (config, trials) = crate::run::checkpoint::latest(dir)?;
     let file = ExperimentFile::from_toml(&config)
         .map_err(|e| ShowError::Option(format!("{}: the checkpoint's experiment: {e}", dir.display())))?;
+    let reached = trials.iter().map(|t| t.next_iteration).min().unwrap_or(0);
+    match options.iteration {
+        Some(n) if n == 0 || n > reached => Err(ShowError::Option(format!(
+            "--iteration {n}: the run has finished iterations 1 to {reached}; choose one of them (`curio resume` \
+             it to go further)"
+        ))),
+        Some(n) if n < reached => {
+            if make_env(&file.task.id).is_err() {
+                return Err(ShowError::Task(file.task.id.clone()));
+            }
+            // Replay trials 0 ..= trial for n iterations: the same seed gives
+            // the same policies, whatever else the run did since.
+            let scratch = dir.join("plots").join(format!(".replay-{n}"));
+            let _ = std::fs::remove_dir_all(&scratch);
+            let mut replay = file.clone();
+            replay.iterations = n;
+            replay.trials = replay.trials.min(options.trial + 1);
+            let threads = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+            let run_options = crate::run::RunOptions { threads, ..crate::run::RunOptions::default() };
+            let replayed = crate::run::start(&replay, &scratch, run_options)
+                .map_err(ShowError::Run)
+                .and_then(|_| crate::run::checkpoint::latest(&scratch).map_err(ShowError::Run));
+            let _ = std::fs::remove_dir_all(&scratch);
+            let (_, trials) = replayed?;
+            let out = dir.join("plots").join(format!("iteration-{n}"));
+            draw_all(&file, &trials, options, &out)
+        }
+        _ => draw_all(&file, &trials, options, &dir.join("plots")),
+    }
+}
+
+/// The pictures of `trials`' policy `options.trial` into `plots`.
+fn draw_all(
+    file: &ExperimentFile,
+    trials: &[crate::run::trial::TrialState],
+    options: &ShowOptions,
+    plots: &Path,
+) -> Result<Vec<PathBuf>, ShowError> {
     let env = make_env(&file.task.id).map_err(|_| ShowError::Task(file.task.id.clone()))?;
     let exp = file.resolve().map_err(|e| ShowError::Option(format!("the checkpoint's experiment: {e}")))?;
     if matches!(exp.learner, PolicyLearner::LocalReps(_)) {
@@ -135,9 +180,8 @@ pub fn show(dir: &Path, options: &ShowOptions) -> Result<Vec<PathBuf>, ShowError
         }
         options.contexts.clone()
     };
-    let plots = dir.join("plots");
-    std::fs::create_dir_all(&plots)
-        .map_err(|e| PlotError::Draw { path: plots.clone(), message: e.to_string() })?;
+    std::fs::create_dir_all(plots)
+        .map_err(|e| PlotError::Draw { path: plots.to_owned(), message: e.to_string() })?;
     let title = format!("{}, trial {}, after iteration {}", file.name, options.trial, state.next_iteration);
     let mut written = Vec::new();
 

@@ -61,6 +61,29 @@ fn assert_png(path: &Path) {
 }
 
 #[test]
+fn curio_plot_overlays_train_curves_on_request() {
+    let root = scratch("train");
+    let a = run_dir(&root, "a", &[(0, 0, "1", "2"), (0, 1, "3", "4")]);
+    let out = root.join("train.png");
+    let output = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["plot", "--train", a.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_png(&out);
+    // A train column of nothing but NaN has nothing to draw, and says so.
+    let b = run_dir(&root, "b", &[(0, 0, "nan", "2")]);
+    let output = curio_plot(&[&b], &root.join("eval.png"));
+    assert!(output.status.success(), "eval is drawn: {}", String::from_utf8_lossy(&output.stderr));
+    let output = Command::new(env!("CARGO_BIN_EXE_curio"))
+        .args(["plot", "--train", b.to_str().unwrap(), "--out", root.join("none.png").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("no finite values"));
+}
+
+#[test]
 fn curio_plot_returns_and_draws_for_huge_infinite_nan_single_and_equal_values() {
     let root = scratch("odd-values");
     let cases: Vec<(&str, Vec<Row>)> = vec![

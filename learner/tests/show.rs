@@ -76,6 +76,33 @@ fn an_interrupted_reaching_run_shows_its_checkpoint() {
 }
 
 #[test]
+fn an_earlier_iteration_is_shown_from_a_bit_identical_replay() {
+    // The policy after iteration 2 of a 4-iteration run is the final policy
+    // of the same run stopped at 2: the same pixels.
+    let long = tiny_run("table-tennis-reps", "replay-long", 4, None);
+    let short = tiny_run("table-tennis-reps", "replay-short", 2, None);
+    let opts = ShowOptions { grid: 7, ..ShowOptions::default() };
+    let replayed = show(&long, &ShowOptions { iteration: Some(2), ..opts.clone() }).unwrap();
+    assert_eq!(replayed[0], long.join("plots/iteration-2/reward_map.png"));
+    let direct = show(&short, &opts).unwrap();
+    for (a, b) in replayed.iter().zip(&direct) {
+        assert_eq!(
+            std::fs::read(a).unwrap(),
+            std::fs::read(b).unwrap(),
+            "{} differs from {}",
+            a.display(),
+            b.display()
+        );
+    }
+    // And not those of the final policy, or the comparison shows nothing.
+    let last = show(&long, &opts).unwrap();
+    assert_ne!(std::fs::read(&last[0]).unwrap(), std::fs::read(&direct[0]).unwrap());
+    assert!(!long.join("plots/.replay-2").exists(), "the replay's scratch directory is removed");
+    let e = show(&long, &ShowOptions { iteration: Some(5), ..opts }).unwrap_err();
+    assert!(e.to_string().contains("iterations 1 to 4"), "{e}");
+}
+
+#[test]
 fn bad_requests_are_refused_with_what_to_do() {
     let dir = tiny_run("table-tennis-reps", "refusals", 2, None);
     let e = show(&dir, &ShowOptions { trial: 7, ..ShowOptions::default() }).unwrap_err();
