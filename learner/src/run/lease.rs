@@ -87,6 +87,30 @@
 //! A slow but live worker loses nothing but time: it is heard from with its
 //! late results or its next heartbeat, and those results still count.
 //!
+//! **Hardware workers.** A worker whose hello says `hardware: true` runs
+//! episodes that cost physical work (a robot's seconds, its wear), so its
+//! leases are never handed to another worker while it lives. Its lease is
+//! due after its declared `episode_ms` × the lease's episodes plus
+//! [`LeaseSettings::hardware_margin_ms`]
+//! ([`LeaseSettings::hardware_episode_ms`] per episode when it declared
+//! none), never after the adaptive deadline, and every message from it
+//! ([`LeasePool::alive`], heartbeats included, paused or not) pushes that
+//! allowance forward from the moment it arrived. It loses its leases as
+//! any worker does when it leaves, when the transport finds it gone, or
+//! when it falls silent for a whole allowance. Only leased episodes are
+//! protected: episodes still queued go to whichever worker asks, simulator
+//! or robot, so a mixed pool is never slowed to the robot's pace for the
+//! episodes it has not taken. A hardware lease's duration is not added to
+//! those the adaptive deadline is computed from.
+//!
+//! **Paused workers.** A heartbeat with `paused: Some(reason)` (an operator
+//! paused the worker, or its program asks for the operator) pauses the
+//! worker ([`LeasePool::heartbeat`]): it is granted nothing, keeps its
+//! leases, which its heartbeats keep alive as a hardware worker's (a paused
+//! simulator's for [`LeaseSettings::lease_deadline_ms`] after each), and is
+//! neither gone nor a suspect; the round waits for it. When a paused
+//! simulator resumes, its leases start their clocks again.
+//!
 //! **Where policies travel.** By default a lease carries the snapshots its
 //! episodes name, each once ([`LeasePolicy::Inline`]). Leases cover one
 //! trial's iteration, so a REPS lease carries one snapshot whatever its
@@ -179,6 +203,16 @@ pub struct LeaseSettings {
     /// first round. Default 0: start at once (a round waits for workers
     /// anyway). Read by the driver, not the pool.
     pub min_workers: u16,
+    /// What a hardware worker's lease allows beyond its episodes' declared
+    /// time, in milliseconds, at least 1. Default 10 000: five of a worker's
+    /// two-second heartbeats, so a live worker is never cut off by a late
+    /// frame (module docs, "Hardware workers").
+    pub hardware_margin_ms: u64,
+    /// The time a hardware worker's episode is allowed when its hello
+    /// declares none (`episode_ms` 0), in milliseconds, at least 1. Default
+    /// 60 000: a robot's episode takes seconds; a worker that lives keeps
+    /// its lease with its heartbeats anyway.
+    pub hardware_episode_ms: u64,
 }
 
 impl Default for LeaseSettings {
@@ -193,6 +227,8 @@ impl Default for LeaseSettings {
             bad_results_before_quarantine: 3,
             publish_policies: false,
             min_workers: 0,
+            hardware_margin_ms: 10_000,
+            hardware_episode_ms: 60_000,
         }
     }
 }
@@ -214,6 +250,8 @@ impl LeaseSettings {
         within("lease_deadline_ms", self.lease_deadline_ms, 1, u64::MAX)?;
         within("min_lease_deadline_ms", self.min_lease_deadline_ms, 1, u64::MAX)?;
         within("deadline_multiple", self.deadline_multiple.into(), 1, 1000)?;
+        within("hardware_margin_ms", self.hardware_margin_ms, 1, u64::MAX)?;
+        within("hardware_episode_ms", self.hardware_episode_ms, 1, u64::MAX)?;
         within("max_episodes_per_lease", self.max_episodes_per_lease.into(), 1, MAX_EPISODES as u64)
     }
 }
@@ -418,6 +456,8 @@ pub struct PoolProgress {
     /// Workers suspected of hanging: they let a lease pass its deadline
     /// and have not been heard from since.
     pub suspected: usize,
+    /// Workers that said they are paused (they keep their leases).
+    pub paused: usize,
     /// Leases granted.
     pub leases_granted: u64,
     /// Leases that passed their deadline with unfinished episodes.
@@ -454,6 +494,22 @@ struct Worker {
     /// Let a lease pass its deadline and sent nothing since: granted
     /// nothing until it does.
     suspect: bool,
+    /// Its episodes are precious: its leases are never taken back while it
+    /// lives (module docs, "Hardware workers").
+    hardware: bool,
+    /// The longest one of its episodes may take, as its hello declared (0:
+    /// not declared).
+    episode_ms: u64,
+    /// Why it is paused and since when, while it is.
+    paused: Option<(String, u64)>,
+}
+
+impl Worker {
+    /// Whether its leases are kept alive by what arrives from it rather than
+    /// by the adaptive deadline: it runs hardware or it is paused.
+    fn protected(&self) -> bool {
+        self.hardware || self.paused.is_some()
+    }
 }
 
 #[derive(Debug)]
@@ -467,14 +523,35 @@ struct LeaseRecord {
     /// re-queued). Empty once the lease is closed.
     pending: BTreeSet<usize>,
     /// `Some(deadline)` while the lease is active: the one the lease was
-    /// granted with (an adaptive deadline that shrinks later applies too).
+    /// granted with (an adaptive deadline that shrinks later applies too,
+    /// unless its worker is protected), or later if its worker was heard
+    /// from while protected.
     deadline_at: Option<u64>,
-    /// When it was granted.
+    /// When it was granted (or its worker resumed from a pause).
     granted_at: u64,
+    /// The deadline it was granted with, in milliseconds after the grant.
+    granted_ms: u64,
     /// Positions its worker has reported (accepted or duplicate).
     reported: BTreeSet<usize>,
     /// Whether its duration has been recorded.
     observed: bool,
+}
+
+/// What a heartbeat changed, as [`LeasePool::heartbeat`] reports it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PauseChange {
+    /// The worker paused (or paused for another reason).
+    Paused {
+        /// Why, as the worker says it.
+        reason: String,
+    },
+    /// The worker resumed.
+    Resumed {
+        /// Why it was paused.
+        reason: String,
+        /// How long it was paused, in the pool's milliseconds.
+        paused_ms: u64,
+    },
 }
 
 /// A lease that passed its deadline, as [`LeasePool::expire`] reports it.
@@ -797,6 +874,9 @@ impl LeasePool {
                 bad: 0,
                 state: WorkerState::Active,
                 suspect: false,
+                hardware: hello.hardware,
+                episode_ms: hello.episode_ms,
+                paused: None,
             },
         );
         Ok(Welcome {
@@ -851,7 +931,10 @@ impl LeasePool {
     /// and iteration, each due `lease_deadline_ms` after `now_ms`. Empty
     /// when the queue is, or the worker is unknown, gone or quarantined.
     pub fn request(&mut self, worker: WorkerId, max_episodes: u32, now_ms: u64) -> Vec<Lease> {
-        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active && !w.suspect)
+        let Some(w) = self
+            .workers
+            .get(&worker)
+            .filter(|w| w.state == WorkerState::Active && !w.suspect && w.paused.is_none())
         else {
             return Vec::new();
         };
@@ -877,7 +960,10 @@ impl LeasePool {
     fn grant(&mut self, worker: WorkerId, trial: u32, iteration: u32, keys: &[Key], now_ms: u64) -> Lease {
         let lease_id = LeaseId(self.next_lease);
         self.next_lease += 1;
-        let deadline_ms = self.lease_deadline_ms();
+        let deadline_ms = match self.workers.get(&worker) {
+            Some(w) if w.hardware => self.hardware_budget_ms(w, keys.len()),
+            _ => self.lease_deadline_ms(),
+        };
         self.counters.leases_granted += 1;
         let round = &mut self.round;
         let mut policy_of: Vec<(u32, u32)> = Vec::new();
@@ -918,6 +1004,7 @@ impl LeasePool {
                 pending,
                 deadline_at: Some(now_ms.saturating_add(deadline_ms)),
                 granted_at: now_ms,
+                granted_ms: deadline_ms,
                 reported: BTreeSet::new(),
                 observed: false,
             },
@@ -961,13 +1048,19 @@ impl LeasePool {
     /// (module docs). Returns the expired leases, in id order.
     pub fn expire(&mut self, now_ms: u64) -> Vec<Expired> {
         let current = self.lease_deadline_ms();
+        let workers = &self.workers;
         let due: Vec<(LeaseId, WorkerId, u64)> = self
             .round
             .leases
             .iter()
             .filter_map(|(id, l)| {
-                let granted = l.deadline_at?.saturating_sub(l.granted_at);
-                let deadline = granted.min(current);
+                let at = l.deadline_at?;
+                if workers.get(&l.worker).is_some_and(Worker::protected) {
+                    // Kept alive by what arrives from its worker: due when
+                    // the worker has been silent for the lease's allowance.
+                    return (at <= now_ms).then_some((*id, l.worker, at.saturating_sub(l.granted_at)));
+                }
+                let deadline = l.granted_ms.min(current);
                 (l.granted_at.saturating_add(deadline) <= now_ms).then_some((*id, l.worker, deadline))
             })
             .collect();
@@ -1106,11 +1199,17 @@ impl LeasePool {
     /// Records the duration of `lease` once `worker`, its holder, has
     /// reported every one of its episodes.
     fn observe(&mut self, worker: WorkerId, lease: LeaseId, now_ms: u64) {
+        let hardware = self.workers.get(&worker).is_some_and(|w| w.hardware);
         let Some(l) = self.round.leases.get_mut(&lease) else { return };
         if l.worker != worker || l.observed || l.reported.len() < l.members.len() {
             return;
         }
         l.observed = true;
+        if hardware {
+            // A robot's seconds say nothing about how long a simulator's
+            // lease may take.
+            return;
+        }
         if self.durations.len() == DURATION_WINDOW {
             self.durations.pop_front();
         }
@@ -1184,10 +1283,111 @@ impl LeasePool {
     }
 
     /// Whether `worker` may be granted work: welcomed, neither gone nor
-    /// quarantined, and not a suspect.
+    /// quarantined, not a suspect and not paused.
     #[must_use]
     pub fn is_active(&self, worker: WorkerId) -> bool {
-        self.workers.get(&worker).is_some_and(|w| w.state == WorkerState::Active && !w.suspect)
+        self.workers
+            .get(&worker)
+            .is_some_and(|w| w.state == WorkerState::Active && !w.suspect && w.paused.is_none())
+    }
+
+    /// Why `worker` is paused, if it is (and neither gone nor quarantined).
+    #[must_use]
+    pub fn paused_reason(&self, worker: WorkerId) -> Option<&str> {
+        let w = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active)?;
+        w.paused.as_ref().map(|(why, _)| why.as_str())
+    }
+
+    /// Whether `worker` said its episodes run on hardware.
+    #[must_use]
+    pub fn is_hardware(&self, worker: WorkerId) -> bool {
+        self.workers.get(&worker).is_some_and(|w| w.hardware)
+    }
+
+    /// What a hardware worker's lease of `episodes` episodes is allowed,
+    /// in milliseconds: its declared episode time (or
+    /// [`LeaseSettings::hardware_episode_ms`] if it declared none) per
+    /// episode plus [`LeaseSettings::hardware_margin_ms`].
+    fn hardware_budget_ms(&self, w: &Worker, episodes: usize) -> u64 {
+        let per = if w.episode_ms > 0 { w.episode_ms } else { self.settings.hardware_episode_ms };
+        per.saturating_mul(episodes as u64).saturating_add(self.settings.hardware_margin_ms)
+    }
+
+    /// Something arrived from `worker` at `now_ms` (any message with this
+    /// learner's token): if it is protected (hardware or paused), each of
+    /// its active leases is due no sooner than its allowance after now: a
+    /// hardware worker's [`hardware_budget_ms`](Self::hardware_budget_ms)
+    /// of the episodes it still holds, a paused simulator's
+    /// [`LeaseSettings::lease_deadline_ms`]. A worker that lives so keeps
+    /// its leases; one that falls silent loses them after that allowance,
+    /// or sooner when the link says it departed.
+    pub fn alive(&mut self, worker: WorkerId, now_ms: u64) {
+        let Some(w) = self.workers.get(&worker).filter(|w| w.state == WorkerState::Active && w.protected())
+        else {
+            return;
+        };
+        let hardware = w.hardware;
+        let allowances: Vec<(LeaseId, u64)> = self
+            .round
+            .leases
+            .iter()
+            .filter(|(_, l)| l.worker == worker && l.deadline_at.is_some())
+            .map(|(id, l)| {
+                let allowance = if hardware {
+                    self.hardware_budget_ms(w, l.pending.len())
+                } else {
+                    self.settings.lease_deadline_ms
+                };
+                (*id, allowance)
+            })
+            .collect();
+        for (id, allowance) in allowances {
+            if let Some(l) = self.round.leases.get_mut(&id)
+                && let Some(at) = l.deadline_at.as_mut()
+            {
+                *at = (*at).max(now_ms.saturating_add(allowance));
+            }
+        }
+    }
+
+    /// A heartbeat from `worker` at `now_ms` says it is paused (`Some`
+    /// reason) or runs (`None`); returns what changed, for the log.
+    ///
+    /// A paused worker is granted nothing, keeps its leases (they are kept
+    /// alive by its heartbeats, see [`alive`](Self::alive)) and is neither
+    /// gone nor a suspect. When a simulator resumes, each of its leases
+    /// starts its clock again with the deadline it was granted with, so the
+    /// pause is not counted against it. A changed reason while paused is
+    /// reported as a new pause.
+    pub fn heartbeat(&mut self, worker: WorkerId, paused: Option<&str>, now_ms: u64) -> Option<PauseChange> {
+        let w = self.workers.get_mut(&worker).filter(|w| w.state == WorkerState::Active)?;
+        let change = match (paused, w.paused.take()) {
+            (None, None) => None,
+            (Some(why), None) => {
+                let why = truncated(why, MAX_TEXT_LEN);
+                w.paused = Some((why.clone(), now_ms));
+                Some(PauseChange::Paused { reason: why })
+            }
+            (Some(why), Some((old, since))) => {
+                let same = old == truncated(why, MAX_TEXT_LEN);
+                w.paused = Some((truncated(why, MAX_TEXT_LEN), since));
+                (!same).then(|| PauseChange::Paused { reason: truncated(why, MAX_TEXT_LEN) })
+            }
+            (None, Some((reason, since))) => {
+                if !w.hardware {
+                    for l in self.round.leases.values_mut().filter(|l| l.worker == worker) {
+                        if l.deadline_at.is_some() {
+                            l.granted_at = now_ms;
+                            l.deadline_at = Some(now_ms.saturating_add(l.granted_ms));
+                        }
+                    }
+                }
+                Some(PauseChange::Resumed { reason, paused_ms: now_ms.saturating_sub(since) })
+            }
+        };
+        self.alive(worker, now_ms);
+        self.debug_check();
+        change
     }
 
     /// Whether every episode of the round has its result.
@@ -1215,7 +1415,16 @@ impl LeasePool {
             queued: round.queue.len(),
             leased: active.clone().map(|l| l.pending.len()).sum(),
             active_leases: active.count(),
-            workers: self.workers.values().filter(|w| w.state == WorkerState::Active && !w.suspect).count(),
+            workers: self
+                .workers
+                .values()
+                .filter(|w| w.state == WorkerState::Active && !w.suspect && w.paused.is_none())
+                .count(),
+            paused: self
+                .workers
+                .values()
+                .filter(|w| w.state == WorkerState::Active && w.paused.is_some())
+                .count(),
             suspected: self.workers.values().filter(|w| w.state == WorkerState::Active && w.suspect).count(),
             quarantined: self
                 .workers

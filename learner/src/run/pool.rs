@@ -80,7 +80,7 @@ use curio_proto::{
 };
 
 use super::dispatch::{Dispatch, DispatchError, ordered};
-use super::lease::{LeasePool, LeaseSettings, TaskShape};
+use super::lease::{LeasePool, LeaseSettings, PauseChange, TaskShape};
 
 pub mod status;
 
@@ -321,7 +321,15 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 episodes_done: self.ran.get(w).map_or(0, |(_, n)| *n),
                 results_rejected: j.rejected,
                 last_seen_ms_ago: now.saturating_duration_since(j.last_seen).as_millis() as u64,
-                state: if self.pool.is_suspect(*w) { WorkerState::Suspect } else { WorkerState::Active },
+                state: if self.pool.paused_reason(*w).is_some() {
+                    WorkerState::Paused
+                } else if self.pool.is_suspect(*w) {
+                    WorkerState::Suspect
+                } else {
+                    WorkerState::Active
+                },
+                paused: self.pool.paused_reason(*w).map(str::to_owned),
+                hardware: self.pool.is_hardware(*w),
             })
             .collect();
         let recent: u64 = self
@@ -534,6 +542,10 @@ impl<L: LearnerLink> PoolDispatch<L> {
         if let Some(j) = known.and_then(|w| self.joined.get_mut(&w)) {
             j.last_seen = Instant::now();
         }
+        if let Some(w) = known {
+            let now = self.now_ms();
+            self.pool.alive(w, now);
+        }
         if let Some(w) = known
             && self.pool.heard_from(w)
         {
@@ -563,13 +575,34 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 }
             }
             (Message::Results(r), Some(w)) => self.results(w, &r),
-            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {}
+            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {
+                self.heartbeat(w, h.paused.as_deref());
+            }
             (Message::PolicyRequest(r), Some(w)) if r.worker_id == w => self.policy_request(w, &r),
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }
             // Nobody expects this message from its sender.
             _ => {}
+        }
+    }
+
+    /// Logs a worker's pause and resumption (module docs).
+    fn heartbeat(&mut self, w: WorkerId, paused: Option<&str>) {
+        let now = self.now_ms();
+        let Some(change) = self.pool.heartbeat(w, paused, now) else { return };
+        let name = self.name(w).to_owned();
+        match change {
+            PauseChange::Paused { reason } => tracing::warn!(
+                "worker {} ({name}) paused: {reason}; it keeps its {} leased episode(s) and gets no new work until it resumes",
+                w.0,
+                self.pool.held(w)
+            ),
+            PauseChange::Resumed { reason, paused_ms } => tracing::info!(
+                "worker {} ({name}) resumed after {:.1} s paused ({reason}); it gets work again",
+                w.0,
+                paused_ms as f64 / 1000.0
+            ),
         }
     }
 
@@ -585,8 +618,18 @@ impl<L: LearnerLink> PoolDispatch<L> {
                     self.forget(from);
                     return;
                 }
+                let hardware = if hello.hardware {
+                    let per = if hello.episode_ms > 0 {
+                        format!("{} ms per episode", hello.episode_ms)
+                    } else {
+                        "no episode time declared".to_owned()
+                    };
+                    format!(", hardware ({per}): its leases stay with it while it lives")
+                } else {
+                    String::new()
+                };
                 tracing::info!(
-                    "worker {} ({}) joined with capacity {capacity} from {} on {} {from}",
+                    "worker {} ({}) joined with capacity {capacity} from {} on {} {from}{hardware}",
                     id.0,
                     hello.worker_name,
                     hello.host,
@@ -801,7 +844,24 @@ impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
                 return Err(self.all_exited());
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
-                tracing::warn!("no workers: {}", self.waiting_hint);
+                let paused: Vec<String> = self
+                    .joined
+                    .keys()
+                    .filter_map(|w| {
+                        self.pool
+                            .paused_reason(*w)
+                            .map(|why| format!("worker {} ({}): {why}", w.0, self.name(*w)))
+                    })
+                    .collect();
+                if paused.is_empty() {
+                    tracing::warn!("no workers: {}", self.waiting_hint);
+                } else {
+                    tracing::warn!(
+                        "the round waits for paused workers ({} episode(s) to go): {}",
+                        self.pool.progress().episodes - self.pool.progress().complete,
+                        paused.join("; ")
+                    );
+                }
             }
         }
         let results = self.pool.take_results().map_err(|e| DispatchError::Transport(e.to_string()))?;
@@ -1243,6 +1303,44 @@ mod tests {
         assert_eq!(first.queued_episodes, 20);
         let text = status.render_text();
         assert!(text.contains("sim-a") && text.contains("peer 8"), "{text}");
+    }
+
+    #[test]
+    fn a_paused_worker_gets_no_leases_and_the_status_says_why() {
+        let link = MemoryLink::new(&[(7, "arm"), (8, "sim")]);
+        let mut driver = new_driver(link, LeaseSettings::default());
+        driver.run(batch(4)).unwrap();
+        let (worker_id, learner_token) = driver.link.welcome_of(7);
+        let beat = |paused: Option<&str>| {
+            Ok(Message::Heartbeat(curio_proto::Heartbeat {
+                worker_id,
+                sequence: 1,
+                learner_token,
+                paused: paused.map(str::to_owned),
+            }))
+        };
+        driver.handle(7, beat(Some("needs the operator: reset the ball")));
+        let status = driver.status();
+        let arm = &status.workers[0];
+        assert_eq!(arm.state, WorkerState::Paused);
+        assert_eq!(arm.paused.as_deref(), Some("needs the operator: reset the ball"));
+        assert!(status.render_text().contains("paused: needs the operator: reset the ball"));
+        assert_eq!(driver.active_workers(), 1);
+        let before = driver.link.sent.len();
+        let b = batch(12);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        assert!(
+            driver.link.sent[before..].iter().all(|(p, m)| *p == 8 || !matches!(m, Message::Lease(_))),
+            "no lease for the paused worker"
+        );
+        driver.handle(7, beat(None));
+        let status = driver.status();
+        assert_eq!(
+            (status.workers[0].state, status.workers[0].paused.as_deref()),
+            (WorkerState::Active, None)
+        );
+        assert_eq!(driver.active_workers(), 2);
     }
 
     #[test]

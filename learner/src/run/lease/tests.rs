@@ -796,3 +796,149 @@ fn a_round_publishes_one_update_per_trial_iteration_in_batch_order() {
     pool.start_round(batch(1, 2)).unwrap();
     assert!(pool.policy_updates().is_empty());
 }
+
+fn hardware_hello(capacity: u32, episode_ms: u64) -> Hello {
+    Hello { hardware: true, episode_ms, worker_name: "arm".into(), ..hello(capacity) }
+}
+
+fn keys(lease: &Lease) -> Vec<u64> {
+    lease.episodes.iter().map(|e| e.episode).collect()
+}
+
+#[test]
+fn a_paused_worker_is_granted_nothing_keeps_its_leases_and_is_neither_gone_nor_suspect() {
+    let b = batch(1, 8);
+    let reference = reference(&b);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 100, ..LeaseSettings::default() });
+    let w = join(&mut pool, 2);
+    let other = join(&mut pool, 2);
+    let held = pool.request(w, 2, 0).remove(0);
+    // A heartbeat without a reason from a running worker changes nothing.
+    assert_eq!(pool.heartbeat(w, None, 10), None);
+    // It pauses: nothing more for it, it keeps what it holds.
+    let why = "needs the operator: reset the ball";
+    assert_eq!(pool.heartbeat(w, Some(why), 20), Some(PauseChange::Paused { reason: why.into() }));
+    assert_eq!(pool.paused_reason(w), Some(why));
+    assert!(!pool.is_active(w) && !pool.is_suspect(w));
+    assert!(pool.request(w, 2, 21).is_empty());
+    let progress = pool.progress();
+    assert_eq!((progress.workers, progress.paused, progress.suspected), (1, 1, 0));
+    assert_eq!(pool.held(w), 2);
+    // The same reason again is no news; heartbeats keep its lease alive
+    // far past the deadline it was granted with.
+    let mut now = 20;
+    for _ in 0..10 {
+        now += 90;
+        assert_eq!(pool.heartbeat(w, Some(why), now), None);
+        assert!(pool.expire(now).is_empty(), "at {now}");
+    }
+    assert_eq!(pool.held(w), 2);
+    // The other worker takes the queued episodes, not the held ones.
+    let taken = pool.request(other, 8, now).remove(0);
+    assert_eq!(keys(&taken), [2, 3]);
+    assert_eq!(pool.results(other, &msg(other, &taken, correct(&reference, &taken)), now).accepted, 2);
+    // Another reason is news.
+    let other_why = "operator pause (SIGUSR1)";
+    assert_eq!(
+        pool.heartbeat(w, Some(other_why), now),
+        Some(PauseChange::Paused { reason: other_why.into() })
+    );
+    // It resumes: its lease's clock starts again, so the pause is not
+    // counted against it.
+    now += 50;
+    assert_eq!(
+        pool.heartbeat(w, None, now),
+        Some(PauseChange::Resumed { reason: other_why.into(), paused_ms: now - 20 })
+    );
+    assert!(pool.is_active(w) && pool.paused_reason(w).is_none());
+    assert!(pool.expire(now + 99).is_empty(), "due 100 ms after the resumption");
+    assert_eq!(pool.results(w, &msg(w, &held, correct(&reference, &held)), now + 99).accepted, 2);
+    assert!(!pool.request(w, 2, now + 100).is_empty(), "it gets work again");
+    assert_eq!(pool.progress().paused, 0);
+}
+
+#[test]
+fn a_paused_worker_that_falls_silent_or_dies_gives_its_leases_back() {
+    let b = batch(1, 4);
+    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 100, ..LeaseSettings::default() });
+    let silent = join(&mut pool, 2);
+    let dies = join(&mut pool, 2);
+    let l1 = pool.request(silent, 2, 0).remove(0);
+    let l2 = pool.request(dies, 2, 0).remove(0);
+    pool.heartbeat(silent, Some("paused"), 50);
+    pool.heartbeat(dies, Some("paused"), 50);
+    // Silent for the whole allowance after its last heartbeat: it expires.
+    assert!(pool.expire(149).is_empty());
+    let expired = pool.expire(150);
+    assert_eq!(expired.iter().map(|e| e.lease).collect::<Vec<_>>(), [l1.lease_id, l2.lease_id]);
+    assert_eq!(pool.queued(), 4);
+
+    let mut pool = self::pool(&b, LeaseSettings::default());
+    let w = join(&mut pool, 2);
+    let l = pool.request(w, 2, 0).remove(0);
+    pool.heartbeat(w, Some("paused"), 5);
+    assert_eq!(pool.dead(w), [l.lease_id], "a paused worker that dies loses its leases");
+    assert_eq!((pool.queued(), pool.progress().paused), (4, 0));
+    assert_eq!(pool.heartbeat(w, None, 6), None, "a gone worker's heartbeat changes nothing");
+}
+
+#[test]
+fn a_hardware_lease_is_due_after_its_declared_episodes_and_kept_alive_by_heartbeats() {
+    let b = batch(1, 8);
+    let reference = reference(&b);
+    let settings = LeaseSettings {
+        lease_deadline_ms: 100,
+        min_lease_deadline_ms: 10,
+        hardware_margin_ms: 1000,
+        ..LeaseSettings::default()
+    };
+    let mut pool = pool(&b, settings);
+    let robot = pool.hello(&hardware_hello(2, 3000), &shape()).unwrap().worker_id;
+    let sim = join(&mut pool, 2);
+    assert!(pool.is_hardware(robot) && !pool.is_hardware(sim));
+    let lease = pool.request(robot, 2, 0).remove(0);
+    assert_eq!(lease.deadline_ms, 2 * 3000 + 1000, "episode_ms × episodes + margin");
+    // Simulator leases are quick: the adaptive deadline shrinks to 10 ms,
+    // which does not apply to the robot's lease.
+    for _ in 0..2 {
+        let l = pool.request(sim, 2, 0).remove(0);
+        pool.results(sim, &msg(sim, &l, correct(&reference, &l)), 1);
+    }
+    assert_eq!(pool.lease_deadline_ms(), 10);
+    assert!(pool.expire(6999).is_empty());
+    // Its heartbeats push the allowance forward: the robot keeps its lease
+    // for as long as it lives, paused or not.
+    pool.alive(robot, 6000);
+    pool.heartbeat(robot, Some("operator pause"), 12_000);
+    pool.heartbeat(robot, None, 18_000);
+    assert!(pool.expire(24_999).is_empty());
+    assert_eq!(pool.held(robot), 2);
+    // It reports one episode: the allowance is for what it still holds.
+    let parts = correct(&reference, &lease);
+    pool.results(robot, &msg(robot, &lease, parts[..1].to_vec()), 20_000);
+    pool.alive(robot, 20_000);
+    assert!(pool.expire(24_999).is_empty(), "the earlier allowance stands");
+    pool.results(robot, &msg(robot, &lease, parts[1..].to_vec()), 21_000);
+    assert_eq!(pool.lease_deadline_ms(), 10, "a robot's lease does not teach the simulators' deadline");
+    // Silent for a whole allowance: its lease expires like any other.
+    let next = pool.request(robot, 2, 30_000).remove(0);
+    let expired = pool.expire(30_000 + 7000);
+    assert_eq!(expired.len(), 1);
+    assert_eq!((expired[0].lease, expired[0].worker, expired[0].deadline_ms), (next.lease_id, robot, 7000));
+}
+
+#[test]
+fn a_hardware_worker_without_an_episode_time_gets_the_default_and_loses_its_leases_when_gone() {
+    let b = batch(1, 6);
+    let mut pool = pool(&b, LeaseSettings::default());
+    let robot = pool.hello(&hardware_hello(2, 0), &shape()).unwrap().worker_id;
+    let sim = join(&mut pool, 6);
+    let lease = pool.request(robot, 2, 0).remove(0);
+    assert_eq!(lease.deadline_ms, 2 * 60_000 + 10_000);
+    // Queued episodes are not protected: the simulator takes them.
+    let taken = pool.request(sim, 4, 0).remove(0);
+    assert_eq!(keys(&taken), [2, 3, 4, 5]);
+    assert!(pool.request(sim, 6, 1).is_empty(), "the robot's episodes stay with it");
+    assert_eq!(pool.leave(robot), [lease.lease_id]);
+    assert_eq!(keys(&pool.request(sim, 6, 2).remove(0)), [0, 1], "gone, its episodes go to others");
+}

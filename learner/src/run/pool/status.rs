@@ -52,6 +52,12 @@ pub struct WorkerStatus {
     pub last_seen_ms_ago: u64,
     /// Whether it is leased work.
     pub state: WorkerState,
+    /// Why it is paused, while it is.
+    #[serde(default)]
+    pub paused: Option<String>,
+    /// Whether its episodes run on hardware (its leases stay with it).
+    #[serde(default)]
+    pub hardware: bool,
 }
 
 /// Whether a worker is leased work.
@@ -62,6 +68,9 @@ pub enum WorkerState {
     Active,
     /// It let a lease pass its deadline and has not been heard from since.
     Suspect,
+    /// It said it is paused (`paused` says why): it keeps its leases and
+    /// gets no new work until it resumes.
+    Paused,
 }
 
 /// A trial of the round.
@@ -111,11 +120,18 @@ impl PoolStatus {
                     w.episodes_done.to_string(),
                     w.results_rejected.to_string(),
                     format!("{:.1} s ago", w.last_seen_ms_ago as f64 / 1000.0),
-                    match w.state {
-                        WorkerState::Active => "active",
-                        WorkerState::Suspect => "suspect",
-                    }
-                    .to_owned(),
+                    {
+                        let state = match w.state {
+                            WorkerState::Active => "active",
+                            WorkerState::Suspect => "suspect",
+                            WorkerState::Paused => "paused",
+                        };
+                        let state = if w.hardware { format!("{state}, hardware") } else { state.to_owned() };
+                        match &w.paused {
+                            Some(why) => format!("{state}: {why}"),
+                            None => state,
+                        }
+                    },
                 ]
             })
             .collect();
@@ -157,6 +173,8 @@ mod tests {
                     results_rejected: 0,
                     last_seen_ms_ago: 250,
                     state: WorkerState::Active,
+                    paused: None,
+                    hardware: false,
                 },
                 WorkerStatus {
                     id: 2,
@@ -168,6 +186,21 @@ mod tests {
                     results_rejected: 2,
                     last_seen_ms_ago: 12_000,
                     state: WorkerState::Suspect,
+                    paused: None,
+                    hardware: false,
+                },
+                WorkerStatus {
+                    id: 3,
+                    name: "arm".into(),
+                    host: "lab-3".into(),
+                    peer: "mailbox 9".into(),
+                    capacity: 1,
+                    episodes_done: 7,
+                    results_rejected: 0,
+                    last_seen_ms_ago: 900,
+                    state: WorkerState::Paused,
+                    paused: Some("needs the operator: reset the ball".into()),
+                    hardware: true,
                 },
             ],
             open_leases: 2,
@@ -182,6 +215,12 @@ mod tests {
         let s = example();
         let json = serde_json::to_string(&s).unwrap();
         assert!(json.contains("\"state\":\"suspect\"") && json.contains("\"state\":\"active\""), "{json}");
+        assert!(
+            json.contains(
+                "\"state\":\"paused\",\"paused\":\"needs the operator: reset the ball\",\"hardware\":true"
+            ),
+            "{json}"
+        );
         assert!(json.contains("\"episodes_per_s_10s\":12.5"), "{json}");
         assert_eq!(serde_json::from_str::<PoolStatus>(&json).unwrap(), s);
     }
@@ -190,8 +229,8 @@ mod tests {
     fn the_text_view_is_a_table_with_a_row_per_worker() {
         let text = example().render_text();
         let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(lines.len(), 5, "{text}");
-        assert!(lines[0].contains("run r1") && lines[0].contains("2 worker(s)"), "{text}");
+        assert_eq!(lines.len(), 6, "{text}");
+        assert!(lines[0].contains("run r1") && lines[0].contains("3 worker(s)"), "{text}");
         assert!(lines[1].ends_with("0@4 1@5"), "{text}");
         assert!(lines[2].starts_with("id  name "), "{text}");
         // Columns line up: every row has its host where the header has it.
@@ -199,5 +238,6 @@ mod tests {
         assert_eq!(&lines[3][at..at + 5], "lab-1", "{text}");
         assert_eq!(&lines[4][at..at + 5], "lab-2", "{text}");
         assert!(lines[4].contains("suspect") && lines[4].contains("12.0 s ago"), "{text}");
+        assert!(lines[5].ends_with("paused, hardware: needs the operator: reset the ball"), "{text}");
     }
 }
