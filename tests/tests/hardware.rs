@@ -65,3 +65,129 @@ fn a_hardware_lease_outlives_the_adaptive_deadline_and_is_never_leased_again() {
     assert!(learner.log.matching(&["deadline"]).is_empty(), "no lease expired:\n{text}");
     assert_eq!(learner.log.matching(&["ran 16 episodes"]).len(), 1, "each episode ran once:\n{text}");
 }
+
+/// The complete lines of the run's episode journal.
+fn journal(dir: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap_or_default();
+    text.split_inclusive('\n')
+        .filter(|l| l.ends_with('\n'))
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect()
+}
+
+/// An entry's key: trial, iteration, round, episode.
+fn key(entry: &serde_json::Value) -> (u64, u64, String, u64) {
+    (
+        entry["trial"].as_u64().unwrap(),
+        entry["iteration"].as_u64().unwrap(),
+        entry["round"].as_str().unwrap().to_owned(),
+        entry["episode"].as_u64().unwrap(),
+    )
+}
+
+/// Learner arguments for a run with one hardware worker whose episodes take
+/// 100 ms each.
+fn hardware_args(run_id: &str) -> Vec<String> {
+    [
+        "--transport",
+        "shm",
+        "--workers",
+        "1",
+        "--run-id",
+        run_id,
+        "--worker-arg=--hardware",
+        "--worker-arg=--sleep-us=100000",
+        "--worker-arg=--episodes-per-thread=1",
+    ]
+    .map(str::to_owned)
+    .to_vec()
+}
+
+#[test]
+fn a_learner_killed_during_a_hardware_run_resumes_from_the_journal_without_running_an_episode_twice() {
+    let scratch = Scratch::new("hw-journal");
+    // 3 iterations of 6 training and 2 evaluation episodes.
+    let experiment = small_toy(&scratch, "hw-journal", 3);
+    let expected = reference_of(&scratch, &experiment);
+    let out = scratch.path("hw");
+    let args = hardware_args(&scratch.run_id("first"));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut learner = learner_of(&experiment, &out, &args);
+    // Two training episodes into the second iteration.
+    let deadline = Instant::now() + PATIENCE;
+    while journal(&out).len() < 10 {
+        assert!(learner.child.try_wait().unwrap().is_none(), "the learner ended early:\n{}", learner.text());
+        assert!(Instant::now() < deadline, "no 10 journal lines:\n{}", learner.text());
+        thread::sleep(Duration::from_millis(5));
+    }
+    learner.signal("KILL");
+    learner.wait();
+    let before = journal(&out);
+    let first = &before[0];
+    assert_eq!(
+        (first["round"].as_str(), first["worker"].as_str()),
+        (Some("train"), Some("local-0")),
+        "{first}"
+    );
+    assert!(first["reward"].is_f64() && first["failure"].is_null() && first["wall_time"].is_f64(), "{first}");
+    assert_eq!(first["context"].as_array().map(Vec::len), Some(2));
+    assert_eq!(first["policy_digest"].as_str().map(str::len), Some(64));
+
+    let args = hardware_args(&scratch.run_id("resumed"));
+    let mut all = vec!["resume", out.to_str().unwrap(), "--quiet"];
+    all.extend(args.iter().map(String::as_str));
+    let mut resumed = Proc::start(CURIO, &all);
+    resumed.success();
+    let text = resumed.text();
+    assert_eq!(
+        resumed.log.matching(&["from episodes.jsonl instead of running them again"]).len(),
+        1,
+        "{text}"
+    );
+    assert_same_run(&expected, &out);
+    let after = journal(&out);
+    assert_eq!(after.len(), 24, "every episode journaled:\n{text}");
+    let mut keys: Vec<_> = after.iter().map(key).collect();
+    keys.sort();
+    keys.dedup();
+    assert_eq!(keys.len(), 24, "no episode journaled twice, so none ran twice");
+    assert_eq!(after[..before.len()], before[..], "the journal was only appended to");
+}
+
+#[test]
+fn a_journal_line_that_does_not_belong_to_the_run_is_not_used_and_said_so() {
+    let scratch = Scratch::new("hw-foreign");
+    let experiment = small_toy(&scratch, "hw-foreign", 2);
+    let expected = reference_of(&scratch, &experiment);
+    let out = scratch.path("hw");
+    let args = hardware_args(&scratch.run_id("first"));
+    let mut first: Vec<&str> = args.iter().map(String::as_str).collect();
+    first.push("--iterations");
+    first.push("1");
+    learner_of(&experiment, &out, &first).success();
+    // Entries of the next iteration: a training one copied from this one
+    // (another context) and an evaluation one (the same fixed context, but
+    // the policy has changed since).
+    let lines = journal(&out);
+    assert_eq!(lines.len(), 8);
+    let mut forged = Vec::new();
+    for round in ["train", "eval"] {
+        let mut e = lines.iter().find(|l| l["round"] == round).unwrap().clone();
+        e["iteration"] = (e["iteration"].as_u64().unwrap() + 1).into();
+        forged.push(e.to_string());
+    }
+    let path = out.join("episodes.jsonl");
+    let mut text = std::fs::read_to_string(&path).unwrap();
+    text.push_str(&(forged.join("\n") + "\n"));
+    std::fs::write(&path, text).unwrap();
+    let mut all = vec!["resume", out.to_str().unwrap(), "--quiet", "--iterations", "2"];
+    all.extend(args.iter().map(String::as_str));
+    let mut resumed = Proc::start(CURIO, &all);
+    resumed.success();
+    let text = resumed.text();
+    let warned = resumed.log.matching(&["does not belong to this run", "the episode runs again"]);
+    assert_eq!(warned.len(), 2, "{text}");
+    assert!(warned[0].contains("context") && warned[1].contains("policy_digest"), "{warned:?}");
+    assert_same_run(&expected, &out);
+    assert_eq!(journal(&out).len(), 8 + 2 + 8);
+}

@@ -46,6 +46,20 @@ pub trait Dispatch {
     /// [`DispatchError`] when the batch could not be completed.
     fn run(&mut self, batch: EpisodeBatch) -> Result<Vec<EpisodeResult>, DispatchError>;
 
+    /// From now on, append every result a hardware worker sends to
+    /// `journal`, fsynced before [`run`](Self::run) returns it (see
+    /// `journal`). The default drops it: in-process threads run no
+    /// hardware.
+    fn attach_journal(&mut self, journal: super::journal::Writer) {
+        let _ = journal;
+    }
+
+    /// The kind of round the next [`run`](Self::run) calls run, as the
+    /// journal records it. The default does nothing.
+    fn round_kind(&mut self, kind: super::journal::RoundKind) {
+        let _ = kind;
+    }
+
     /// Called once when the loop stops: `finished` when the run is complete,
     /// not when it stops early (to be resumed). Transports tell their workers
     /// here; the default does nothing.

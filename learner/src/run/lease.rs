@@ -148,8 +148,9 @@ use curio_proto::bounds::BoxBounds;
 use curio_proto::codec::limits::{MAX_DIAGNOSTICS, MAX_EPISODES, MAX_NAME_LEN, MAX_TEXT_LEN};
 use curio_proto::wire::version::{MIN_SUPPORTED, PROTOCOL_VERSION};
 use curio_proto::{
-    EpisodeBatch, EpisodeFailure, EpisodeResult, Hello, Lease, LeaseId, LeasePolicy, LeasedEpisode, PolicyId,
-    PolicyUpdate, Refusal, RefusalReason, Results, TaskSpec, Welcome, WorkerId,
+    EpisodeBatch, EpisodeFailure, EpisodeResult, EpisodeSpec, Hello, Lease, LeaseId, LeasePolicy,
+    LeasedEpisode, PolicyId, PolicySnapshot, PolicyUpdate, Refusal, RefusalReason, Results, TaskSpec,
+    Welcome, WorkerId,
 };
 use curio_worker::Env;
 
@@ -1263,6 +1264,19 @@ impl LeasePool {
             WorkerState::Quarantined(why) => Some(why),
             _ => None,
         }
+    }
+
+    /// The current round's episode `(trial, episode)`: its spec, the batch
+    /// policy it names (if the batch has it) and its result, if it has one.
+    #[must_use]
+    pub fn episode(
+        &self,
+        trial: u32,
+        episode: u64,
+    ) -> Option<(&EpisodeSpec, Option<&PolicySnapshot>, Option<&EpisodeResult>)> {
+        let pos = *self.round.index.get(&(trial, episode))?;
+        let spec = &self.round.batch.episodes[pos];
+        Some((spec, self.round.batch.policies.get(spec.policy as usize), self.round.results[pos].as_ref()))
     }
 
     /// Episodes of the round waiting in the queue.

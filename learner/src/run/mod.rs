@@ -15,6 +15,7 @@
 
 mod checkpoint;
 pub mod dispatch;
+pub mod journal;
 pub mod lease;
 #[cfg(feature = "zenoh")]
 pub mod net;
@@ -249,6 +250,39 @@ fn merge(seed: u64, prepared: &[Prepared]) -> EpisodeBatch {
     batch
 }
 
+/// Runs one round: the episodes `journal` holds (a resumed hardware run)
+/// are taken from it, the others go to `dispatch`; results come back
+/// ordered by `(trial, episode)`.
+fn run_round(
+    dispatch: &mut dyn Dispatch,
+    journal: &journal::Index,
+    mut batch: EpisodeBatch,
+    kind: journal::RoundKind,
+    action_dim: usize,
+) -> Result<Vec<EpisodeResult>, DispatchError> {
+    dispatch.round_kind(kind);
+    if journal.is_empty() {
+        return dispatch.run(batch);
+    }
+    let filled = journal.fill(kind, &batch.episodes, &batch.policies, action_dim);
+    if filled.results.is_empty() {
+        return dispatch.run(batch);
+    }
+    tracing::info!(
+        "took {} {kind} episode(s) from {} instead of running them again",
+        filled.results.len(),
+        journal::JOURNAL
+    );
+    let episodes = std::mem::take(&mut batch.episodes);
+    batch.episodes = filled.to_run.iter().map(|&pos| episodes[pos].clone()).collect();
+    let mut results = filled.results;
+    if !batch.episodes.is_empty() {
+        results.extend(dispatch.run(batch)?);
+    }
+    results.sort_by_key(|r| (r.trial, r.episode));
+    Ok(results)
+}
+
 /// Splits results ordered by `(trial, episode)` back into per-trial lists.
 fn split(results: Vec<EpisodeResult>, trials: &[TrialState]) -> Vec<Vec<EpisodeResult>> {
     let mut out: Vec<Vec<EpisodeResult>> = trials.iter().map(|_| Vec::new()).collect();
@@ -269,6 +303,8 @@ struct Run<'a> {
     dispatch: &'a mut dyn Dispatch,
     options: RunOptions,
     elapsed_before: f64,
+    /// The episode journal as the run found it (empty for a new run).
+    journal: journal::Index,
     /// Held for the life of the run.
     _lock: rundir::RunLock,
 }
@@ -335,6 +371,7 @@ fn start_locked(
     output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
     let outputs = output::Outputs::create(dir, exp.context_dim())?;
+    dispatch.attach_journal(journal::Writer::new(dir));
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -343,6 +380,7 @@ fn start_locked(
         dispatch,
         options,
         elapsed_before: 0.0,
+        journal: journal::Index::default(),
         _lock: lock,
     };
     run.go()
@@ -414,7 +452,9 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         ck.config = file.to_toml();
         checkpoint::write(dir, &ck)?;
     }
+    let journal = journal::Index::read(dir).map_err(|(path, error)| RunError::Io { path, error })?;
     let mut dispatch = open_dispatch(&exp.task, &options)?;
+    dispatch.attach_journal(journal::Writer::new(dir));
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -423,6 +463,7 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
+        journal,
         _lock: lock,
     };
     run.go()
@@ -478,7 +519,11 @@ impl Run<'_> {
                 for_trials(&mut self.trials, threads, |_, t| t.prepare_training(exp))
                     .into_iter()
                     .collect::<Result<_, _>>()?;
-            let results = split(self.dispatch.run(merge(seed, &prepared))?, &self.trials);
+            let action_dim = exp.task.action_dim as usize;
+            let batch = merge(seed, &prepared);
+            let results =
+                run_round(self.dispatch, &self.journal, batch, journal::RoundKind::Train, action_dim)?;
+            let results = split(results, &self.trials);
             let mut reports = for_trials(&mut self.trials, threads, |i, t| {
                 t.absorb_training(exp, &prepared[i], &results[i])
             })
@@ -488,7 +533,10 @@ impl Run<'_> {
                 for_trials(&mut self.trials, threads, |_, t| t.prepare_evaluation(exp))
                     .into_iter()
                     .collect::<Result<_, _>>()?;
-            let eval_results = split(self.dispatch.run(merge(seed, &eval_prepared))?, &self.trials);
+            let batch = merge(seed, &eval_prepared);
+            let eval_results =
+                run_round(self.dispatch, &self.journal, batch, journal::RoundKind::Eval, action_dim)?;
+            let eval_results = split(eval_results, &self.trials);
             for (((t, p), r), report) in
                 self.trials.iter_mut().zip(eval_prepared).zip(eval_results).zip(reports.iter_mut())
             {

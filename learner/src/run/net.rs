@@ -150,6 +150,14 @@ impl Dispatch for NetDispatch {
         self.driver.run(batch)
     }
 
+    fn attach_journal(&mut self, journal: super::journal::Writer) {
+        self.driver.attach_journal(journal);
+    }
+
+    fn round_kind(&mut self, kind: super::journal::RoundKind) {
+        self.driver.round_kind(kind);
+    }
+
     fn finish(&mut self, finished: bool) {
         self.driver.finish(finished);
     }

@@ -80,6 +80,7 @@ use curio_proto::{
 };
 
 use super::dispatch::{Dispatch, DispatchError, ordered};
+use super::journal::{self, RoundKind};
 use super::lease::{LeasePool, LeaseSettings, PauseChange, TaskShape};
 
 pub mod status;
@@ -224,6 +225,14 @@ pub struct PoolDispatch<L: LearnerLink> {
     /// [`RATE_WINDOW`].
     accepted: VecDeque<(Instant, u64)>,
     last_status: Option<Instant>,
+    /// Where hardware workers' results are journaled, if anywhere.
+    journal: Option<journal::Writer>,
+    /// The kind of the current round, for the journal.
+    round_kind: RoundKind,
+    /// The episodes of the round journaled so far, `(trial, episode)`.
+    journaled: std::collections::BTreeSet<(u32, u64)>,
+    /// Why the journal could not be written: the round fails with it.
+    journal_error: Option<String>,
 }
 
 impl<L: LearnerLink> std::fmt::Debug for PoolDispatch<L> {
@@ -280,6 +289,10 @@ impl<L: LearnerLink> PoolDispatch<L> {
             started: false,
             accepted: VecDeque::new(),
             last_status: None,
+            journal: None,
+            round_kind: RoundKind::Train,
+            journaled: std::collections::BTreeSet::new(),
+            journal_error: None,
         })
     }
 
@@ -673,9 +686,38 @@ impl<L: LearnerLink> PoolDispatch<L> {
         }
     }
 
+    /// Appends the results of `msg` that the pool just accepted from
+    /// hardware worker `worker` to the journal, fsynced.
+    fn journal_results(&mut self, worker: WorkerId, msg: &Results) {
+        let Some(writer) = self.journal.as_mut() else { return };
+        let name = self.ran.get(&worker).map_or("?", |(name, _)| name.as_str());
+        let host = self.joined.get(&worker).map_or("?", |j| j.host.as_str());
+        let mut entries = Vec::new();
+        for r in &msg.results {
+            if self.journaled.contains(&(r.trial, r.episode)) {
+                continue;
+            }
+            if let Some((spec, Some(policy), Some(recorded))) = self.pool.episode(r.trial, r.episode)
+                && recorded == r
+                && spec.iteration == r.iteration
+            {
+                entries.push(journal::Entry::new(self.round_kind, spec, policy, r, name, host));
+            }
+        }
+        match writer.append(&entries) {
+            Ok(()) => self.journaled.extend(entries.iter().map(|e| (e.trial, e.episode))),
+            Err(e) => {
+                self.journal_error.get_or_insert_with(|| format!("{}: {e}", writer.path().display()));
+            }
+        }
+    }
+
     fn results(&mut self, worker: WorkerId, msg: &Results) {
         let now = self.now_ms();
         let outcome = self.pool.results(worker, msg, now);
+        if outcome.accepted > 0 && self.pool.is_hardware(worker) {
+            self.journal_results(worker, msg);
+        }
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
         }
@@ -833,9 +875,18 @@ impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
             self.started = true;
         }
         self.pool.start_round(batch).map_err(|e| DispatchError::Transport(e.to_string()))?;
+        self.journaled.clear();
         self.publish_policies()?;
         let mut waiting_since = Instant::now();
-        while !self.pool.is_complete() {
+        loop {
+            if let Some(e) = self.journal_error.take() {
+                return Err(DispatchError::Transport(format!(
+                    "cannot write the episode journal {e}; the run stops so that no hardware episode is                      lost: fix the cause (free space, permissions) and continue with `curio resume`"
+                )));
+            }
+            if self.pool.is_complete() {
+                break;
+            }
             self.serve_once()?;
             self.publish_status();
             if self.active_workers() > 0 {
@@ -866,6 +917,14 @@ impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
         }
         let results = self.pool.take_results().map_err(|e| DispatchError::Transport(e.to_string()))?;
         ordered(results, n)
+    }
+
+    fn attach_journal(&mut self, journal: journal::Writer) {
+        self.journal = Some(journal);
+    }
+
+    fn round_kind(&mut self, kind: RoundKind) {
+        self.round_kind = kind;
     }
 
     fn finish(&mut self, finished: bool) {

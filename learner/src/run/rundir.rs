@@ -20,8 +20,9 @@ pub(crate) const LOCK: &str = "lock";
 /// What a run writes into its directory. Any of them marks the directory
 /// as holding a run; `--overwrite` removes them. The `.tmp` names are the
 /// temporaries of the atomic writes.
-pub(crate) const OUTPUTS: [&str; 9] = [
+pub(crate) const OUTPUTS: [&str; 10] = [
     "config.toml",
+    super::journal::JOURNAL,
     "metrics.csv",
     "contexts.csv",
     "summary.json",
