@@ -449,6 +449,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             file.seed = seed.unwrap_or(file.seed);
             file.trials = trials.unwrap_or(file.trials);
             file.iterations = iterations.unwrap_or(file.iterations);
+            // The task's program is found from the experiment file's
+            // directory, and from anywhere once in config.toml.
+            let base = match experiment.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p.to_owned(),
+                _ => PathBuf::from("."),
+            };
+            let base = std::path::absolute(&base)
+                .with_context(|| format!("cannot resolve the directory of {}", experiment.display()))?;
+            file.task.exec = file.task.exec_resolved(&base);
             let dir = out.unwrap_or_else(|| free_run_dir(&PathBuf::from("runs"), &stem));
             let mut options = exec.options(&dir, &file.task.id)?;
             options.overwrite = overwrite;

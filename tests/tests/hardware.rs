@@ -191,3 +191,25 @@ fn a_journal_line_that_does_not_belong_to_the_run_is_not_used_and_said_so() {
     assert_same_run(&expected, &out);
     assert_eq!(journal(&out).len(), 8 + 2 + 8);
 }
+
+#[test]
+fn an_external_task_in_process_is_refused_with_what_to_run_instead() {
+    let scratch = Scratch::new("hw-external");
+    let path = scratch.path("arm.toml");
+    std::fs::write(
+        &path,
+        "iterations = 1\nepisodes = 4\n[task]\nid = \"arm\"\ncontext_low = [0.0]\ncontext_high = [1.0]\n\
+         action_dim = 2\ninitial_mean = [0.0, 0.0]\ninitial_std = [1.0]\nexec = [\"python3\", \"arm.py\"]\n\
+         [policy]\nlearner = \"reps\"\nepsilon = 1.0\nfeatures = { kind = \"linear\" }\n",
+    )
+    .unwrap();
+    let mut learner = learner_of(&path, &scratch.path("out"), &[]);
+    let status = learner.wait();
+    let text = learner.text();
+    assert!(!status.success() && status.code().is_some(), "{status}: {text}");
+    assert!(
+        text.contains("task \"arm\" is not built in") && text.contains("--transport shm --workers 1"),
+        "{text}"
+    );
+    assert!(!text.contains("panicked"), "{text}");
+}

@@ -53,11 +53,104 @@ pub struct ExperimentFile {
 }
 
 /// `[task]`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+///
+/// A built-in task (`toy`, `reaching`, `reaching-1d`, `table-tennis`) is
+/// named by its id alone: its description comes with curio, and a file
+/// that describes it again is refused (a second description could only
+/// drift from the real one). Any other id is an external task, run by a
+/// program of its own (`curio-worker --env-exec`), and the file describes
+/// it: `context_low`, `context_high`, `action_dim`, `initial_mean` and
+/// `initial_std` are required, `action_low` with `action_high`,
+/// `diagnostics` and `exec` optional. Workers must announce exactly this
+/// description (the boxes bit for bit) or are refused.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TaskSection {
-    /// Task id: `toy`, `reaching`, `reaching-1d` or `table-tennis`.
+    /// Task id: `toy`, `reaching`, `reaching-1d`, `table-tennis`, or the id
+    /// of an external task (letters, digits, `-`, `_`, `.`).
     pub id: String,
+    /// External task: the context box's low corner (its length is the
+    /// context dimension).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub context_low: Vec<f64>,
+    /// External task: the context box's high corner.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub context_high: Vec<f64>,
+    /// External task: the action dimension.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_dim: Option<u32>,
+    /// External task: the action bounds' low corner, optional (with
+    /// `action_high`); samplers clip actions to the bounds and workers
+    /// refuse or clip actions outside them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_low: Vec<f64>,
+    /// External task: the action bounds' high corner.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_high: Vec<f64>,
+    /// External task: the initial policy's mean, one entry per action
+    /// dimension (inside the action bounds).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub initial_mean: Vec<f64>,
+    /// External task: the initial policy's standard deviation, one value
+    /// or one per action dimension, each > 0.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub initial_std: Vec<f64>,
+    /// External task: the names of the diagnostics each episode reports,
+    /// in order (default none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub diagnostics: Vec<String>,
+    /// The program that runs the task's episodes, with its arguments, e.g.
+    /// `["python3", "../../worker/python/examples/toy.py"]`: with
+    /// `--transport shm --workers N` the learner starts N workers
+    /// `curio-worker --shm --run RUN --task ID --env-exec PROGRAM ARGS…`.
+    /// An entry with a `/` that is not absolute and does not start with `-`
+    /// is a path relative to the experiment file's directory; `curio run`
+    /// writes it into the run's `config.toml` as an absolute path, so that
+    /// `curio resume` finds it from anywhere. Other entries (such as
+    /// `python3`) are passed as they are and looked up as usual.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub exec: Vec<String>,
+}
+
+impl TaskSection {
+    /// Whether the section describes a task (any field but `id` and
+    /// `exec`).
+    #[must_use]
+    pub fn describes(&self) -> bool {
+        !self.context_low.is_empty()
+            || !self.context_high.is_empty()
+            || self.action_dim.is_some()
+            || !self.action_low.is_empty()
+            || !self.action_high.is_empty()
+            || !self.initial_mean.is_empty()
+            || !self.initial_std.is_empty()
+            || !self.diagnostics.is_empty()
+    }
+
+    /// Whether the task is built into curio.
+    #[must_use]
+    pub fn is_built_in(&self) -> bool {
+        curio_worker::task_spec(&self.id).is_ok()
+    }
+
+    /// `exec` with its relative paths made absolute against `base`, the
+    /// directory of the experiment file (see [`exec`](Self::exec)).
+    #[must_use]
+    pub fn exec_resolved(&self, base: &std::path::Path) -> Vec<String> {
+        self.exec
+            .iter()
+            .enumerate()
+            .map(|(i, arg)| {
+                let path = std::path::Path::new(arg);
+                let is_path = arg.contains('/') && !arg.starts_with('-') && path.is_relative();
+                if is_path || (i == 0 && arg.contains('/') && path.is_relative()) {
+                    base.join(path).display().to_string()
+                } else {
+                    arg.clone()
+                }
+            })
+            .collect()
+    }
 }
 
 /// A feature map as written in a file.

@@ -1,10 +1,11 @@
 //! Validation of an [`ExperimentFile`] into an [`Experiment`].
 
-use curio_proto::TaskSpec;
+use curio_proto::bounds::BoxBounds;
+use curio_proto::{TaskSpec, TaskSpecError};
 
 use super::{
     ActiveMode, Bandwidth, ExperimentFile, FeatureKind, FeaturesSection, LearnerKind, LocalFitKind,
-    ModelKind, RetentionKind, SamplerKind, SolverKind,
+    ModelKind, RetentionKind, SamplerKind, SolverKind, TaskSection,
 };
 use crate::core::features::FeatureMap;
 use crate::core::kde::CV_FOLDS;
@@ -240,6 +241,120 @@ fn feature_map(
     }
 }
 
+/// The task `[task]` names: a built-in one's own description, or the
+/// external task the section describes (see [`TaskSection`]).
+fn task_spec(task: &TaskSection) -> Result<TaskSpec, ConfigError> {
+    const REQUIRED: &str = "context_low, context_high, action_dim, initial_mean and initial_std (action_low and action_high, \
+         diagnostics and exec are optional)";
+    if let Ok(spec) = curio_worker::task_spec(&task.id) {
+        if task.describes() {
+            let key = [
+                ("context_low", task.context_low.is_empty()),
+                ("context_high", task.context_high.is_empty()),
+                ("action_dim", task.action_dim.is_none()),
+                ("action_low", task.action_low.is_empty()),
+                ("action_high", task.action_high.is_empty()),
+                ("initial_mean", task.initial_mean.is_empty()),
+                ("initial_std", task.initial_std.is_empty()),
+            ]
+            .into_iter()
+            .find(|(_, absent)| !absent)
+            .map_or("diagnostics", |(k, _)| k);
+            return Err(invalid(
+                &format!("task.{key}"),
+                format!(
+                    "{:?} is a built-in task, whose description comes with curio; remove the description \
+                     from [task] (to change the initial policy use policy.init_mean and policy.init_std), or \
+                     give your own task another id",
+                    task.id
+                ),
+            ));
+        }
+        return Ok(spec);
+    }
+    if !task.describes() {
+        return Err(invalid(
+            "task.id",
+            format!(
+                "{:?} is not a built-in task (toy, reaching, reaching-1d, table-tennis); for a task of your own, \
+                 describe it in [task]: {REQUIRED}",
+                task.id
+            ),
+        ));
+    }
+    let missing = |key: &str| {
+        invalid(
+            &format!("task.{key}"),
+            format!("is required for the external task {:?}; give {REQUIRED}", task.id),
+        )
+    };
+    for (key, absent) in [
+        ("context_low", task.context_low.is_empty()),
+        ("context_high", task.context_high.is_empty()),
+        ("action_dim", task.action_dim.is_none()),
+        ("initial_mean", task.initial_mean.is_empty()),
+        ("initial_std", task.initial_std.is_empty()),
+    ] {
+        if absent {
+            return Err(missing(key));
+        }
+    }
+    let context_box = BoxBounds::new(task.context_low.clone(), task.context_high.clone())
+        .map_err(|e| invalid("task.context_high", format!("with task.context_low: {e}")))?;
+    let action_bounds = match (task.action_low.is_empty(), task.action_high.is_empty()) {
+        (true, true) => None,
+        (false, false) => Some(
+            BoxBounds::new(task.action_low.clone(), task.action_high.clone())
+                .map_err(|e| invalid("task.action_high", format!("with task.action_low: {e}")))?,
+        ),
+        (low, _) => {
+            let (given, other) =
+                if low { ("action_high", "action_low") } else { ("action_low", "action_high") };
+            return Err(invalid(
+                &format!("task.{other}"),
+                format!("is needed with task.{given}; give both or neither"),
+            ));
+        }
+    };
+    let action_dim = task.action_dim.unwrap_or(0);
+    // One value stands for each entry (of an action dimension that can be
+    // valid: a huge one is refused below, not allocated).
+    let initial_std = match task.initial_std.as_slice() {
+        [one] if (1..=curio_proto::codec::limits::MAX_DIM).contains(&(action_dim as usize)) => {
+            vec![*one; action_dim as usize]
+        }
+        all => all.to_vec(),
+    };
+    let spec = TaskSpec {
+        task_id: task.id.clone(),
+        context_box,
+        action_dim,
+        action_bounds,
+        initial_mean: task.initial_mean.clone(),
+        initial_std,
+        diagnostics: task.diagnostics.clone(),
+    };
+    spec.validate().map_err(|e| {
+        let key = match &e {
+            TaskSpecError::TaskId(_) => "task.id",
+            TaskSpecError::Dim { field: "context dimension", .. } => "task.context_low",
+            TaskSpecError::Dim { .. } => "task.action_dim",
+            TaskSpecError::Bounds { field: "context box", .. } => "task.context_high",
+            TaskSpecError::Bounds { .. } | TaskSpecError::Length { field: "action bounds", .. } => {
+                "task.action_low"
+            }
+            TaskSpecError::Length { field: "initial mean", .. } => "task.initial_mean",
+            TaskSpecError::Length { .. } => "task.initial_std",
+            TaskSpecError::InitialPolicy { reason, .. } if reason.contains("mean") => "task.initial_mean",
+            TaskSpecError::InitialPolicy { .. } => "task.initial_std",
+            TaskSpecError::Diagnostics(_) => "task.diagnostics",
+            _ => "task.id",
+        };
+        invalid(key, e.to_string())
+    })?;
+    Ok(spec)
+}
+
 /// The largest relative-entropy bound accepted for `policy.epsilon` and
 /// `contexts.epsilon`. The relative entropy of weights over `N` samples
 /// with respect to a base `q` is at most `ln(1 / min q)`: `ln N ≤ ln 10⁶ ≈
@@ -277,7 +392,7 @@ impl ExperimentFile {
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first offending key.
     pub fn resolve(&self) -> Result<Experiment, ConfigError> {
-        let spec = curio_worker::task_spec(&self.task.id).map_err(|e| invalid("task.id", e.to_string()))?;
+        let spec = task_spec(&self.task)?;
         self.resolve_for(&spec)
     }
 
@@ -951,5 +1066,143 @@ activation_bound = 5.0
     fn the_fuzz_base_is_valid() {
         let text = BASE.replace("@per_dim@", "[3, 3]");
         ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
+    }
+}
+
+#[cfg(test)]
+mod external {
+    use super::super::ExperimentFile;
+
+    /// An external task described in full.
+    const ARM: &str = r#"
+iterations = 2
+episodes = 6
+[task]
+id = "mujoco-arm"
+context_low = [-0.5, 0.1]
+context_high = [0.5, 0.6]
+action_dim = 3
+action_low = [-1.0, -1.0, -1.0]
+action_high = [1.0, 1.0, 1.0]
+initial_mean = [0.0, 0.1, 0.0]
+initial_std = [0.3]
+diagnostics = ["distance", "effort"]
+exec = ["python3", "../../worker/python/examples/arm.py", "--model=./arm.xml", "--quick"]
+[policy]
+learner = "reps"
+epsilon = 1.0
+features = { kind = "linear" }
+"#;
+
+    fn error(text: &str) -> String {
+        ExperimentFile::from_toml(text).and_then(|f| f.resolve()).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn an_external_task_is_described_in_the_file_and_survives_config_toml() {
+        let file = ExperimentFile::from_toml(ARM).unwrap();
+        let exp = file.resolve().unwrap();
+        let spec = &exp.task;
+        assert_eq!(spec.task_id, "mujoco-arm");
+        assert_eq!((spec.context_box.low(), spec.context_box.high()), (&[-0.5, 0.1][..], &[0.5, 0.6][..]));
+        assert_eq!(spec.action_dim, 3);
+        assert_eq!(spec.action_bounds.as_ref().unwrap().high(), [1.0; 3]);
+        assert_eq!(spec.initial_std, [0.3; 3], "one value stands for every action dimension");
+        assert_eq!(spec.diagnostics, ["distance", "effort"]);
+        assert_eq!((exp.context_low.len(), exp.action_dim), (2, 3));
+        assert!(!file.task.is_built_in() && file.task.describes());
+        let again = ExperimentFile::from_toml(&file.to_toml()).unwrap();
+        assert_eq!(again, file, "config.toml holds the description");
+        // Without bounds and diagnostics.
+        let bare = ARM
+            .lines()
+            .filter(|l| !l.starts_with("action_") || l.starts_with("action_dim") || l.starts_with("diag"))
+            .filter(|l| !l.starts_with("diag"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        let exp = ExperimentFile::from_toml(&bare).unwrap().resolve().unwrap();
+        assert!(exp.task.action_bounds.is_none() && exp.task.diagnostics.is_empty());
+    }
+
+    #[test]
+    fn exec_paths_are_resolved_against_the_experiment_s_directory() {
+        let file = ExperimentFile::from_toml(ARM).unwrap();
+        let exec = file.task.exec_resolved(std::path::Path::new("/lab/deploy/experiments"));
+        assert_eq!(
+            exec,
+            [
+                "python3",
+                "/lab/deploy/experiments/../../worker/python/examples/arm.py",
+                "--model=./arm.xml",
+                "--quick"
+            ]
+        );
+        let own = ARM.replace("\"python3\", ", "").replace("../../worker", "./worker");
+        let exec = ExperimentFile::from_toml(&own).unwrap().task.exec_resolved(std::path::Path::new("/x"));
+        assert_eq!(exec[0], "/x/./worker/python/examples/arm.py", "the program itself too");
+    }
+
+    #[test]
+    fn a_bad_or_missing_description_names_the_field() {
+        let cases = [
+            (ARM.replace("action_dim = 3\n", ""), "task.action_dim", "is required"),
+            (ARM.replace("context_low = [-0.5, 0.1]\n", ""), "task.context_low", "is required"),
+            (ARM.replace("initial_mean = [0.0, 0.1, 0.0]\n", ""), "task.initial_mean", "is required"),
+            (ARM.replace("initial_std = [0.3]\n", ""), "task.initial_std", "is required"),
+            (ARM.replace("[0.5, 0.6]", "[0.5, 0.0]"), "task.context_high", "context_low"),
+            (ARM.replace("[0.5, 0.6]", "[0.5]"), "task.context_high", "length"),
+            (ARM.replace("action_dim = 3", "action_dim = 0"), "task.action_dim", "action dimension"),
+            (ARM.replace("action_dim = 3", "action_dim = 4"), "task.action_low", "action bounds"),
+            (ARM.replace("action_high = [1.0, 1.0, 1.0]\n", ""), "task.action_high", "give both or neither"),
+            (
+                ARM.replace("[0.0, 0.1, 0.0]", "[0.0, 1.5, 0.0]"),
+                "task.initial_mean",
+                "outside the action bounds",
+            ),
+            (ARM.replace("[0.0, 0.1, 0.0]", "[0.0, 0.1]"), "task.initial_mean", "2 entries"),
+            (ARM.replace("initial_std = [0.3]", "initial_std = [0.3, 0.0, 0.3]"), "task.initial_std", "> 0"),
+            (ARM.replace("initial_std = [0.3]", "initial_std = [0.3, 0.3]"), "task.initial_std", "2 entries"),
+            (ARM.replace("\"effort\"", "\"\""), "task.diagnostics", "name 1"),
+            (ARM.replace("\"mujoco-arm\"", "\"my arm\""), "task.id", "task id"),
+            (ARM.replace("[task]", "[task]\nrobot = \"arm\""), "robot", "unknown field"),
+        ];
+        for (text, key, what) in cases {
+            let e = error(&text);
+            assert!(e.contains(key) && e.contains(what), "{key} / {what}: {e}");
+        }
+        let e = error(
+            &ARM.lines()
+                .filter(|l| !l.contains(" = [") && !l.contains("action_dim"))
+                .collect::<Vec<_>>()
+                .join("\n"),
+        );
+        assert!(
+            e.contains("`task.id`") && e.contains("not a built-in task") && e.contains("context_low"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_built_in_task_described_again_is_refused_and_may_have_an_exec() {
+        let toy = ARM.replace("\"mujoco-arm\"", "\"toy\"");
+        let e = error(&toy);
+        assert!(
+            e.contains("`task.context_low`") && e.contains("built-in task") && e.contains("another id"),
+            "{e}"
+        );
+        let e =
+            error(&toy.replace("context_low = [-0.5, 0.1]\n", "").replace("context_high = [0.5, 0.6]\n", ""));
+        assert!(e.contains("`task.action_dim`"), "the first field given is named: {e}");
+        let only_exec: String = toy
+            .lines()
+            .filter(|l| !(l.contains(" = [") && !l.starts_with("exec")) && !l.starts_with("action_dim"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        let exp = ExperimentFile::from_toml(&only_exec).unwrap().resolve().unwrap();
+        assert_eq!(
+            exp.task,
+            curio_worker::task_spec("toy").unwrap(),
+            "a port of a built-in task runs with exec"
+        );
     }
 }

@@ -124,6 +124,14 @@ pub enum RunError {
         /// Asked for.
         asked: u32,
     },
+    /// The transport cannot run the experiment's external task.
+    #[error("task {task:?} is not built in: {advice}")]
+    ExternalTask {
+        /// The task id.
+        task: String,
+        /// What to run instead.
+        advice: String,
+    },
     /// The directory to resume holds no run.
     #[error("{0} is not a run directory (it has no config.toml)")]
     NotARun(String),
@@ -309,20 +317,60 @@ struct Run<'a> {
     _lock: rundir::RunLock,
 }
 
-/// The dispatcher `options` ask for.
-fn open_dispatch(task: &curio_proto::TaskSpec, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+/// The dispatcher `options` ask for. An external task (not built in) is
+/// refused in process, and with worker processes to start but no `exec`
+/// to start them with.
+fn open_dispatch(exp: &Experiment, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+    let task = &exp.task;
+    let section = &exp.file.task;
+    let external = !section.is_built_in();
+    let external_error = |advice: String| RunError::ExternalTask { task: task.task_id.clone(), advice };
+    #[cfg(feature = "shm")]
+    let exec: Vec<std::ffi::OsString> = section.exec.iter().map(Into::into).collect();
+    #[cfg(feature = "shm")]
+    let check_local = |workers: usize| {
+        if external && workers > 0 && section.exec.is_empty() {
+            return Err(external_error(format!(
+                "the learner cannot start workers for it without its program: add exec = [\"PROGRAM\", \
+                 \"ARG\", …] to [task], or pass --workers 0 and start workers yourself with `curio-worker \
+                 --shm --run RUN_ID --task {} --env-exec PROGRAM ARG…`",
+                task.task_id
+            )));
+        }
+        Ok(())
+    };
     Ok(match &options.transport {
+        Transport::InProcess if external => {
+            let advice = if section.exec.is_empty() {
+                format!(
+                    "in-process threads cannot run it; add `--transport shm --workers 0` and start workers with \
+                     `curio-worker --shm --run RUN_ID --task {} --env-exec PROGRAM ARG…`, or add exec = \
+                     [\"PROGRAM\", …] to [task] and run with `--transport shm --workers 1`",
+                    task.task_id
+                )
+            } else {
+                "in-process threads cannot run its program; add `--transport shm --workers 1` (the learner \
+                 starts workers that run the task's exec), or `--listen tcp/0.0.0.0:7447` for workers on \
+                 other hosts"
+                    .to_owned()
+            };
+            return Err(external_error(advice));
+        }
         Transport::InProcess => Box::new(InProcess::new(&task.task_id, options.threads)?),
         #[cfg(feature = "shm")]
         Transport::Shm(settings) => {
+            check_local(settings.workers)?;
             let mut settings = settings.clone();
             settings.task_id.clone_from(&task.task_id);
+            settings.env_exec = exec;
             Box::new(shm::ShmDispatch::open(settings, task)?)
         }
         #[cfg(feature = "zenoh")]
         Transport::Net(settings) => {
+            check_local(settings.local.workers)?;
             let mut settings = settings.clone();
             settings.task_id.clone_from(&task.task_id);
+            settings.local.env_exec = exec;
             Box::new(net::NetDispatch::open(settings, task)?)
         }
     })
@@ -342,7 +390,7 @@ pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<S
     exp.check_resources(options.threads, &Machine::this())?;
     // Before any worker is started for it.
     let lock = rundir::claim_fresh(dir, options.overwrite)?;
-    let mut dispatch = open_dispatch(&exp.task, &options)?;
+    let mut dispatch = open_dispatch(&exp, &options)?;
     start_locked(exp, dir, options, dispatch.as_mut(), lock)
 }
 
@@ -453,7 +501,7 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         checkpoint::write(dir, &ck)?;
     }
     let journal = journal::Index::read(dir).map_err(|(path, error)| RunError::Io { path, error })?;
-    let mut dispatch = open_dispatch(&exp.task, &options)?;
+    let mut dispatch = open_dispatch(&exp, &options)?;
     dispatch.attach_journal(journal::Writer::new(dir));
     let mut run = Run {
         exp,
@@ -587,6 +635,44 @@ impl Run<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An external task with a program, or without (`exec`).
+    fn external(exec: &str) -> ExperimentFile {
+        ExperimentFile::from_toml(&format!(
+            "iterations = 1\nepisodes = 4\n[task]\nid = \"arm\"\ncontext_low = [0.0]\ncontext_high = [1.0]\n\
+             action_dim = 2\ninitial_mean = [0.0, 0.0]\ninitial_std = [1.0]\n{exec}\n[policy]\nlearner = \"reps\"\n\
+             epsilon = 1.0\nfeatures = {{ kind = \"linear\" }}\n"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn an_external_task_is_refused_in_process_and_without_a_program_to_start() {
+        let dir = std::env::temp_dir().join(format!("curio-external-{}", std::process::id()));
+        for (exec, advice) in [
+            ("exec = [\"python3\", \"arm.py\"]", "add `--transport shm --workers 1`"),
+            (
+                "",
+                "`--transport shm --workers 0` and start workers with `curio-worker --shm --run RUN_ID --task arm --env-exec",
+            ),
+        ] {
+            let e = start(&external(exec), &dir, RunOptions { overwrite: true, ..RunOptions::default() })
+                .unwrap_err()
+                .to_string();
+            assert!(e.starts_with("task \"arm\" is not built in: in-process threads cannot run"), "{e}");
+            assert!(e.contains(advice), "{e}");
+        }
+        #[cfg(feature = "shm")]
+        {
+            let mut settings = shm::ShmSettings::new(&format!("test-external-{}", std::process::id()), "arm");
+            settings.workers = 1;
+            let options =
+                RunOptions { transport: Transport::Shm(settings), overwrite: true, ..RunOptions::default() };
+            let e = start(&external(""), &dir, options).unwrap_err().to_string();
+            assert!(e.contains("cannot start workers for it without its program: add exec"), "{e}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn a_panicking_trial_step_is_an_error_naming_the_trial_and_the_message() {

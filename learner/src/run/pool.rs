@@ -143,6 +143,13 @@ impl LocalWorkers {
     fn all_exited(&self) -> bool {
         self.started && self.children.is_empty()
     }
+
+    /// Reaps, then says whether every worker process has exited.
+    #[cfg(test)]
+    pub(crate) fn reap_and_all_exited(&mut self) -> bool {
+        self.reap();
+        self.all_exited()
+    }
 }
 
 /// What a worker process's exit status says (the codes of

@@ -77,6 +77,10 @@ pub struct ShmSettings {
     pub command: Option<WorkerCommand>,
     /// Extra arguments for every started worker (e.g. `--sleep-us 500`).
     pub worker_args: Vec<OsString>,
+    /// The program (and its arguments) every started worker runs the
+    /// task's episodes with, `--env-exec PROGRAM ARG…` last on its command
+    /// line; empty for a built-in task.
+    pub env_exec: Vec<OsString>,
     /// Lease deadlines, sizes and quarantine; `run_id` is set from above.
     pub lease: LeaseSettings,
 }
@@ -92,6 +96,7 @@ impl ShmSettings {
             worker_threads: 1,
             command: None,
             worker_args: Vec::new(),
+            env_exec: Vec::new(),
             lease: LeaseSettings::default(),
         }
     }
@@ -209,6 +214,8 @@ pub(crate) fn start_workers(settings: &ShmSettings, local: &mut LocalWorkers) ->
             .arg(&name)
             .args(["--join-timeout", "60"])
             .args(&settings.worker_args)
+            .args(if settings.env_exec.is_empty() { None } else { Some("--env-exec") })
+            .args(&settings.env_exec)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             // Its own process group: a Ctrl-C meant for the learner does
@@ -307,6 +314,36 @@ mod tests {
         assert!(names(&again.path, &again._file) && !names(&path, &stale));
         drop(again);
         assert!(!path.exists());
+    }
+
+    #[test]
+    fn started_workers_run_the_task_s_program_last_on_their_command_line() {
+        let out = std::env::temp_dir().join(format!("curio-argv-{}", std::process::id()));
+        let mut settings = ShmSettings::new("argv-run", "arm");
+        settings.workers = 1;
+        // A "worker" that writes its arguments, one a line.
+        settings.command = Some(WorkerCommand {
+            program: "/bin/sh".into(),
+            args: vec!["-c".into(), format!("printf '%s\\n' \"$@\" > {}", out.display()).into(), "sh".into()],
+        });
+        settings.worker_args = vec!["--hardware".into()];
+        settings.env_exec = vec!["python3".into(), "/lab/arm.py".into(), "--fast".into()];
+        let mut local = LocalWorkers::default();
+        start_workers(&settings, &mut local).unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while !local.reap_and_all_exited() {
+            assert!(std::time::Instant::now() < deadline, "the fake worker did not exit");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let args = std::fs::read_to_string(&out).unwrap();
+        let _ = std::fs::remove_file(&out);
+        let args: Vec<&str> = args.lines().collect();
+        assert_eq!(&args[..5], ["--shm", "--quiet", "--run", "argv-run", "--task"], "{args:?}");
+        assert_eq!(
+            args[args.len() - 5..],
+            ["--hardware", "--env-exec", "python3", "/lab/arm.py", "--fast"],
+            "{args:?}"
+        );
     }
 
     #[test]
