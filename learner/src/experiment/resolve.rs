@@ -1195,7 +1195,7 @@ features = { kind = "linear" }
         assert!(e.contains("`task.action_dim`"), "the first field given is named: {e}");
         let only_exec: String = toy
             .lines()
-            .filter(|l| !(l.contains(" = [") && !l.starts_with("exec")) && !l.starts_with("action_dim"))
+            .filter(|l| l.starts_with("exec") || !(l.contains(" = [") || l.starts_with("action_dim")))
             .collect::<Vec<_>>()
             .join("\n");
         let exp = ExperimentFile::from_toml(&only_exec).unwrap().resolve().unwrap();

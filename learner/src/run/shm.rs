@@ -253,8 +253,16 @@ impl ShmDispatch {
         // learner first is a race: claim the run id with a lock instead.
         let claim = claim_run_id(&run)?;
         let link = ShmLearnerLink::open(&run).map_err(shm)?;
-        let hint =
-            format!("start one with `curio-worker --shm --run {} --task {}`", run.as_str(), settings.task_id);
+        let program = if settings.env_exec.is_empty() && curio_worker::task_spec(&task.task_id).is_err() {
+            " --env-exec PROGRAM ARG…"
+        } else {
+            ""
+        };
+        let hint = format!(
+            "start one with `curio-worker --shm --run {} --task {}{program}`",
+            run.as_str(),
+            settings.task_id
+        );
         let mut driver = PoolDispatch::new(link, TaskShape::from(task), lease, hint)?;
         start_workers(&settings, driver.local_workers())?;
         Ok(Self { _claim: claim, driver })

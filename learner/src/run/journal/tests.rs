@@ -43,7 +43,7 @@ fn entries_read_back_bit_for_bit_and_fill_only_matching_episodes() {
         ..result(1, 0.0)
     };
     let entries = [
-        Entry::new(RoundKind::Train, &specs[0], &p, &result(0, -2.718_281_828_459_045), "arm", "lab"),
+        Entry::new(RoundKind::Train, &specs[0], &p, &result(0, -0.1 - 0.2), "arm", "lab"),
         Entry::new(RoundKind::Train, &specs[1], &p, &failed, "arm", "lab"),
         // Run with another policy than the batch's.
         Entry::new(RoundKind::Train, &specs[2], &policy(1.0), &result(2, 1.0), "arm", "lab"),
@@ -52,7 +52,7 @@ fn entries_read_back_bit_for_bit_and_fill_only_matching_episodes() {
     let index = Index::read(&dir).unwrap();
     assert_eq!(index.len(), 3);
     let filled = index.fill(RoundKind::Train, &specs, std::slice::from_ref(&p), 2);
-    assert_eq!(filled.results, [result(0, -2.718_281_828_459_045), failed], "bit for bit");
+    assert_eq!(filled.results, [result(0, -0.1 - 0.2), failed], "bit for bit");
     assert_eq!(filled.to_run, [2], "the entry of another policy is not used");
     // Another round kind, or a context that differs in one bit (-0.0 and
     // 0.0 compare equal), is another episode.
