@@ -1410,6 +1410,46 @@ mod tests {
     }
 
     #[test]
+    fn results_of_hardware_workers_are_journaled_once_and_a_journal_that_cannot_be_written_stops_the_round() {
+        let env = make_env("toy").unwrap();
+        let mut link = MemoryLink::new(&[(8, "sim")]);
+        let robot = curio_worker::runtime::hello(env.as_ref(), "robot", 4, true);
+        link.inbox.push_back((7, codec::encode(&Message::Hello(robot))));
+        let dir = std::env::temp_dir().join(format!("curio-pool-journal-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut driver = new_driver(link, LeaseSettings::default());
+        driver.attach_journal(journal::Writer::new(&dir));
+        driver.round_kind(RoundKind::Eval);
+        let b = trials_batch(2, 12);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        let robot_leases: usize = driver
+            .link
+            .sent
+            .iter()
+            .filter_map(|(p, m)| match m {
+                Message::Lease(l) if *p == 7 => Some(l.episodes.len()),
+                _ => None,
+            })
+            .sum();
+        assert!(robot_leases > 0, "the robot ran episodes");
+        let text = std::fs::read_to_string(dir.join(journal::JOURNAL)).unwrap();
+        let entries: Vec<journal::Entry> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(entries.len(), robot_leases, "every episode the robot ran, and only those");
+        assert!(entries.iter().all(|e| e.worker == "robot" && e.round == RoundKind::Eval));
+        for e in &entries {
+            let r = want.iter().find(|r| (r.trial, r.episode) == (e.trial, e.episode)).unwrap();
+            assert_eq!(&e.result().unwrap(), r, "the entry holds the result");
+        }
+        // A journal that cannot be written stops the round.
+        driver.attach_journal(journal::Writer::new(&dir.join("gone")));
+        let e = driver.run(trials_batch(2, 12)).unwrap_err().to_string();
+        assert!(e.contains("cannot write the episode journal") && e.contains("curio resume"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn a_pair_of_links_serves_workers_of_both_and_routes_by_peer() {
         let mut shm = MemoryLink::new(&[(1, "local")]);
         shm.inbox.push_back((1, b"garbage".to_vec()));
