@@ -213,3 +213,77 @@ fn an_external_task_in_process_is_refused_with_what_to_run_instead() {
     );
     assert!(!text.contains("panicked"), "{text}");
 }
+
+#[test]
+fn a_paused_worker_gets_no_work_and_the_run_waits_for_it() {
+    use curio_proto::shm::{Mailbox, Route, RunId, ShmNode};
+    use curio_proto::{Heartbeat, Message, WorkRequest, codec};
+
+    let scratch = Scratch::new("hw-pause");
+    let experiment = small_toy(&scratch, "hw-pause", 8);
+    let expected = reference_of(&scratch, &experiment);
+    let out = scratch.path("shm");
+    let run_id = scratch.run_id("pause");
+    let mut learner =
+        learner_of(&experiment, &out, &["--transport", "shm", "--workers", "0", "--run-id", &run_id]);
+    // The operator's worker, by hand: it joins, pauses and asks for work.
+    let run = RunId::new(&run_id).unwrap();
+    let me = Mailbox(0xa2);
+    let node = ShmNode::open(&run, &curio_proto::shm::worker_node_name(&run, me)).unwrap();
+    let inbox = node.receiver(Route::ToWorker(me)).unwrap();
+    let tx = node.sender(Route::ToLearner, me).unwrap();
+    let hello = curio_worker::runtime::hello(curio_worker::make_env("toy").unwrap().as_ref(), "arm", 8, true);
+    let send = |m: &Message| tx.send(&codec::encode(m)).unwrap();
+    let deadline = Instant::now() + PATIENCE;
+    let welcome = 'joined: loop {
+        assert!(Instant::now() < deadline, "no welcome:\n{}", learner.text());
+        send(&Message::Hello(hello.clone()));
+        for (_, frame) in inbox.recv_timeout(Duration::from_millis(200)).unwrap() {
+            if let Ok(Message::Welcome(w)) = codec::decode_datagram(&frame) {
+                break 'joined w;
+            }
+        }
+    };
+    let (worker_id, learner_token) = (welcome.worker_id, welcome.learner_token);
+    let why = "needs the operator: reset the ball";
+    let beat = |sequence, paused: Option<&str>| {
+        Message::Heartbeat(Heartbeat {
+            worker_id,
+            sequence,
+            learner_token,
+            paused: paused.map(str::to_owned),
+        })
+    };
+    send(&beat(1, Some(why)));
+    send(&Message::WorkRequest(WorkRequest { worker_id, max_episodes: 8, learner_token }));
+    learner.log.wait_for(&[&format!("(arm) paused: {why}")], 1);
+    // Nothing is leased to it; the round waits. A worker that runs joins
+    // and does the work.
+    let mut helper = worker(&run_id, "toy", &["--sleep-us=20000", "--name", "sim"]);
+    let mut sequence = 1;
+    let mut leased = 0;
+    let deadline = Instant::now() + PATIENCE;
+    while metric_rows(&out) < 2 {
+        assert!(Instant::now() < deadline, "no two iterations:\n{}", learner.text());
+        for (_, frame) in inbox.recv_timeout(Duration::from_millis(100)).unwrap() {
+            leased += usize::from(matches!(codec::decode_datagram(&frame), Ok(Message::Lease(_))));
+        }
+        sequence += 1;
+        send(&beat(sequence, Some(why)));
+    }
+    assert_eq!(leased, 0, "a paused worker is leased nothing:\n{}", learner.text());
+    // It resumes, asking for nothing, well before the run ends (six
+    // iterations of 160 ms are left): the log says so.
+    send(&Message::WorkRequest(WorkRequest { worker_id, max_episodes: 0, learner_token }));
+    send(&beat(sequence + 1, None));
+    learner.success();
+    helper.wait();
+    assert_same_run(&expected, &out);
+    let resumed = learner.log.matching(&["(arm) resumed after", why]);
+    assert_eq!(resumed.len(), 1, "{}", learner.text());
+    assert!(
+        learner.log.matching(&["(arm)", "gone"]).is_empty(),
+        "a paused worker is not gone:\n{}",
+        learner.text()
+    );
+}
