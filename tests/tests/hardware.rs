@@ -1,5 +1,6 @@
 //! Process tests of hardware workers: leases that stay with a robot while
-//! it lives, the episode journal and resuming from it. The robot is a
+//! it lives, paused workers, the episode journal and resuming from it, and
+//! external tasks refused in process. The robot is a
 //! built-in task declared precious (`curio-worker --hardware`) whose
 //! episodes sleep, as a robot's take time.
 
@@ -139,11 +140,10 @@ fn a_learner_killed_during_a_hardware_run_resumes_from_the_journal_without_runni
     let mut resumed = Proc::start(CURIO, &all);
     resumed.success();
     let text = resumed.text();
-    assert_eq!(
-        resumed.log.matching(&["from episodes.jsonl instead of running them again"]).len(),
-        1,
-        "{text}"
-    );
+    // Killed within an iteration (8 episodes each), the resumed run fills
+    // that iteration's journaled episodes.
+    let took = resumed.log.matching(&["from episodes.jsonl instead of running them again"]);
+    assert!(before.len() % 8 == 0 || !took.is_empty(), "{} lines before:\n{text}", before.len());
     assert_same_run(&expected, &out);
     let after = journal(&out);
     assert_eq!(after.len(), 24, "every episode journaled:\n{text}");
