@@ -132,6 +132,15 @@ pub enum RunError {
         /// What to run instead.
         advice: String,
     },
+    /// A built-in task with a program of its own, asked to run in process.
+    #[error(
+        "[task] names a program (exec) for task {task:?}, which only worker processes run; add `--transport shm \
+         --workers 1` to run the program, or remove exec to run the built-in {task} in process"
+    )]
+    ExecInProcess {
+        /// The task id.
+        task: String,
+    },
     /// The directory to resume holds no run.
     #[error("{0} is not a run directory (it has no config.toml)")]
     NotARun(String),
@@ -317,9 +326,10 @@ struct Run<'a> {
     _lock: rundir::RunLock,
 }
 
-/// The dispatcher `options` ask for. An external task (not built in) is
-/// refused in process, and with worker processes to start but no `exec`
-/// to start them with.
+/// The dispatcher `options` ask for. An external task (not built in), or
+/// any task with an `exec`, is refused in process (the built-in simulator
+/// would silently stand in for the program); an external task is refused
+/// with worker processes to start but no `exec` to start them with.
 fn open_dispatch(exp: &Experiment, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
     let task = &exp.task;
     let section = &exp.file.task;
@@ -340,6 +350,9 @@ fn open_dispatch(exp: &Experiment, options: &RunOptions) -> Result<Box<dyn Dispa
         Ok(())
     };
     Ok(match &options.transport {
+        Transport::InProcess if !external && !section.exec.is_empty() => {
+            return Err(RunError::ExecInProcess { task: task.task_id.clone() });
+        }
         Transport::InProcess if external => {
             let advice = if section.exec.is_empty() {
                 format!(
@@ -671,6 +684,13 @@ mod tests {
             let e = start(&external(""), &dir, options).unwrap_err().to_string();
             assert!(e.contains("cannot start workers for it without its program: add exec"), "{e}");
         }
+        let mut port = external("exec = [\"python3\", \"toy.py\"]");
+        port.task =
+            crate::experiment::TaskSection { id: "toy".into(), exec: port.task.exec, ..Default::default() };
+        let e = start(&port, &dir, RunOptions { overwrite: true, ..RunOptions::default() })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("only worker processes run") && e.contains("remove exec"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
