@@ -107,7 +107,8 @@
 //! paused the worker, or its program asks for the operator) pauses the
 //! worker ([`LeasePool::heartbeat`]): it is granted nothing, keeps its
 //! leases, which its heartbeats keep alive as a hardware worker's (a paused
-//! simulator's for [`LeaseSettings::lease_deadline_ms`] after each), and is
+//! simulator's for [`LeaseSettings::lease_deadline_ms`] or
+//! [`LeaseSettings::hardware_margin_ms`] after each, whichever is longer), and is
 //! neither gone nor a suspect; the round waits for it. When a paused
 //! simulator resumes, its leases start their clocks again.
 //!
@@ -1332,7 +1333,9 @@ impl LeasePool {
     /// its active leases is due no sooner than its allowance after now: a
     /// hardware worker's [`hardware_budget_ms`](Self::hardware_budget_ms)
     /// of the episodes it still holds, a paused simulator's
-    /// [`LeaseSettings::lease_deadline_ms`]. A worker that lives so keeps
+    /// [`LeaseSettings::lease_deadline_ms`] or
+    /// [`LeaseSettings::hardware_margin_ms`], whichever is longer (a short
+    /// deadline must not fall between two heartbeats). A worker that lives so keeps
     /// its leases; one that falls silent loses them after that allowance,
     /// or sooner when the link says it departed.
     pub fn alive(&mut self, worker: WorkerId, now_ms: u64) {
@@ -1350,7 +1353,7 @@ impl LeasePool {
                 let allowance = if hardware {
                     self.hardware_budget_ms(w, l.pending.len())
                 } else {
-                    self.settings.lease_deadline_ms
+                    self.settings.lease_deadline_ms.max(self.settings.hardware_margin_ms)
                 };
                 (*id, allowance)
             })
@@ -1383,9 +1386,10 @@ impl LeasePool {
                 Some(PauseChange::Paused { reason: why })
             }
             (Some(why), Some((old, since))) => {
-                let same = old == truncated(why, MAX_TEXT_LEN);
-                w.paused = Some((truncated(why, MAX_TEXT_LEN), since));
-                (!same).then(|| PauseChange::Paused { reason: truncated(why, MAX_TEXT_LEN) })
+                let why = truncated(why, MAX_TEXT_LEN);
+                let change = (why != old).then(|| PauseChange::Paused { reason: why.clone() });
+                w.paused = Some((why, since));
+                change
             }
             (None, Some((reason, since))) => {
                 if !w.hardware {

@@ -824,11 +824,13 @@ fn a_paused_worker_is_granted_nothing_keeps_its_leases_and_is_neither_gone_nor_s
     let progress = pool.progress();
     assert_eq!((progress.workers, progress.paused, progress.suspected), (1, 1, 0));
     assert_eq!(pool.held(w), 2);
-    // The same reason again is no news; heartbeats keep its lease alive
-    // far past the deadline it was granted with.
+    // The same reason again is no news; heartbeats, five seconds apart,
+    // keep its lease alive far past the 100 ms it was granted with (for the
+    // 10 s hardware margin after each: a short deadline must not fall
+    // between two heartbeats).
     let mut now = 20;
     for _ in 0..10 {
-        now += 90;
+        now += 5000;
         assert_eq!(pool.heartbeat(w, Some(why), now), None);
         assert!(pool.expire(now).is_empty(), "at {now}");
     }
@@ -860,7 +862,9 @@ fn a_paused_worker_is_granted_nothing_keeps_its_leases_and_is_neither_gone_nor_s
 #[test]
 fn a_paused_worker_that_falls_silent_or_dies_gives_its_leases_back() {
     let b = batch(1, 4);
-    let mut pool = pool(&b, LeaseSettings { lease_deadline_ms: 100, ..LeaseSettings::default() });
+    let settings =
+        LeaseSettings { lease_deadline_ms: 100, hardware_margin_ms: 60, ..LeaseSettings::default() };
+    let mut pool = pool(&b, settings);
     let silent = join(&mut pool, 2);
     let dies = join(&mut pool, 2);
     let l1 = pool.request(silent, 2, 0).remove(0);
