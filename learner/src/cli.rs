@@ -193,7 +193,9 @@ struct TransportArgs {
     zenoh_config: Option<PathBuf>,
     /// The longest a worker has to report a lease, in milliseconds, before
     /// its episodes go to another worker (deadlines adapt to observed lease
-    /// times below this); raise it for slow simulators or hardware.
+    /// times below this); raise it for slow simulators. A hardware worker's
+    /// leases follow the episode time it declares instead and stay with it
+    /// while it lives.
     #[arg(long, default_value_t = 30_000)]
     lease_deadline_ms: u64,
 }

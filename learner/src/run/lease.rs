@@ -168,8 +168,9 @@ pub struct LeaseSettings {
     /// episodes go to another worker, in milliseconds, at least 1. Default
     /// 30 000: a built-in episode takes microseconds (BENCHMARKS.md), so
     /// even a full lease on a loaded host finishes far sooner and is not
-    /// mistaken for a lost one; raise it for hardware, where one episode
-    /// takes seconds. Once leases have been reported, the deadline adapts
+    /// mistaken for a lost one; raise it for slow simulators (a hardware
+    /// worker's leases follow its declared episode time instead, module
+    /// docs, "Hardware workers"). Once leases have been reported, the deadline adapts
     /// to them and is usually far shorter (module docs, "Stalled workers").
     pub lease_deadline_ms: u64,
     /// The shortest adaptive deadline, in milliseconds, at least 1.
