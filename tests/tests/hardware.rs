@@ -143,7 +143,7 @@ fn a_learner_killed_during_a_hardware_run_resumes_from_the_journal_without_runni
     // Killed within an iteration (8 episodes each), the resumed run fills
     // that iteration's journaled episodes.
     let took = resumed.log.matching(&["from episodes.jsonl instead of running them again"]);
-    assert!(before.len() % 8 == 0 || !took.is_empty(), "{} lines before:\n{text}", before.len());
+    assert!(before.len().is_multiple_of(8) || !took.is_empty(), "{} lines before:\n{text}", before.len());
     assert_same_run(&expected, &out);
     let after = journal(&out);
     assert_eq!(after.len(), 24, "every episode journaled:\n{text}");
