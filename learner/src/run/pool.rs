@@ -145,7 +145,7 @@ impl LocalWorkers {
     }
 
     /// Reaps, then says whether every worker process has exited.
-    #[cfg(test)]
+    #[cfg(all(test, feature = "shm"))]
     pub(crate) fn reap_and_all_exited(&mut self) -> bool {
         self.reap();
         self.all_exited()
