@@ -15,6 +15,7 @@
 
 pub mod checkpoint;
 pub mod dispatch;
+pub mod journal;
 pub mod lease;
 #[cfg(feature = "zenoh")]
 pub mod net;
@@ -122,6 +123,23 @@ pub enum RunError {
         done: u32,
         /// Asked for.
         asked: u32,
+    },
+    /// The transport cannot run the experiment's external task.
+    #[error("task {task:?} is not built in: {advice}")]
+    ExternalTask {
+        /// The task id.
+        task: String,
+        /// What to run instead.
+        advice: String,
+    },
+    /// A built-in task with a program of its own, asked to run in process.
+    #[error(
+        "[task] names a program (exec) for task {task:?}, which only worker processes run; add `--transport shm \
+         --workers 1` to run the program, or remove exec to run the built-in {task} in process"
+    )]
+    ExecInProcess {
+        /// The task id.
+        task: String,
     },
     /// The directory to resume holds no run.
     #[error("{0} is not a run directory (it has no config.toml)")]
@@ -249,6 +267,39 @@ fn merge(seed: u64, prepared: &[Prepared]) -> EpisodeBatch {
     batch
 }
 
+/// Runs one round: the episodes `journal` holds (a resumed hardware run)
+/// are taken from it, the others go to `dispatch`; results come back
+/// ordered by `(trial, episode)`.
+fn run_round(
+    dispatch: &mut dyn Dispatch,
+    journal: &journal::Index,
+    mut batch: EpisodeBatch,
+    kind: journal::RoundKind,
+    action_dim: usize,
+) -> Result<Vec<EpisodeResult>, DispatchError> {
+    dispatch.round_kind(kind);
+    if journal.is_empty() {
+        return dispatch.run(batch);
+    }
+    let filled = journal.fill(kind, &batch.episodes, &batch.policies, action_dim);
+    if filled.results.is_empty() {
+        return dispatch.run(batch);
+    }
+    tracing::info!(
+        "took {} {kind} episode(s) from {} instead of running them again",
+        filled.results.len(),
+        journal::JOURNAL
+    );
+    let episodes = std::mem::take(&mut batch.episodes);
+    batch.episodes = filled.to_run.iter().map(|&pos| episodes[pos].clone()).collect();
+    let mut results = filled.results;
+    if !batch.episodes.is_empty() {
+        results.extend(dispatch.run(batch)?);
+    }
+    results.sort_by_key(|r| (r.trial, r.episode));
+    Ok(results)
+}
+
 /// Splits results ordered by `(trial, episode)` back into per-trial lists.
 fn split(results: Vec<EpisodeResult>, trials: &[TrialState]) -> Vec<Vec<EpisodeResult>> {
     let mut out: Vec<Vec<EpisodeResult>> = trials.iter().map(|_| Vec::new()).collect();
@@ -269,24 +320,70 @@ struct Run<'a> {
     dispatch: &'a mut dyn Dispatch,
     options: RunOptions,
     elapsed_before: f64,
+    /// The episode journal as the run found it (empty for a new run).
+    journal: journal::Index,
     /// Held for the life of the run.
     _lock: rundir::RunLock,
 }
 
-/// The dispatcher `options` ask for.
-fn open_dispatch(task: &curio_proto::TaskSpec, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+/// The dispatcher `options` ask for. An external task (not built in), or
+/// any task with an `exec`, is refused in process (the built-in simulator
+/// would silently stand in for the program); an external task is refused
+/// with worker processes to start but no `exec` to start them with.
+fn open_dispatch(exp: &Experiment, options: &RunOptions) -> Result<Box<dyn Dispatch>, RunError> {
+    let task = &exp.task;
+    let section = &exp.file.task;
+    let external = !section.is_built_in();
+    let external_error = |advice: String| RunError::ExternalTask { task: task.task_id.clone(), advice };
+    #[cfg(feature = "shm")]
+    let exec: Vec<std::ffi::OsString> = section.exec.iter().map(Into::into).collect();
+    #[cfg(feature = "shm")]
+    let check_local = |workers: usize| {
+        if external && workers > 0 && section.exec.is_empty() {
+            return Err(external_error(format!(
+                "the learner cannot start workers for it without its program: add exec = [\"PROGRAM\", \
+                 \"ARG\", …] to [task], or pass --workers 0 and start workers yourself with `curio-worker \
+                 --shm --run RUN_ID --task {} --env-exec PROGRAM ARG…`",
+                task.task_id
+            )));
+        }
+        Ok(())
+    };
     Ok(match &options.transport {
+        Transport::InProcess if !external && !section.exec.is_empty() => {
+            return Err(RunError::ExecInProcess { task: task.task_id.clone() });
+        }
+        Transport::InProcess if external => {
+            let advice = if section.exec.is_empty() {
+                format!(
+                    "in-process threads cannot run it; add `--transport shm --workers 0` and start workers with \
+                     `curio-worker --shm --run RUN_ID --task {} --env-exec PROGRAM ARG…`, or add exec = \
+                     [\"PROGRAM\", …] to [task] and run with `--transport shm --workers 1`",
+                    task.task_id
+                )
+            } else {
+                "in-process threads cannot run its program; add `--transport shm --workers 1` (the learner \
+                 starts workers that run the task's exec), or `--listen tcp/0.0.0.0:7447` for workers on \
+                 other hosts"
+                    .to_owned()
+            };
+            return Err(external_error(advice));
+        }
         Transport::InProcess => Box::new(InProcess::new(&task.task_id, options.threads)?),
         #[cfg(feature = "shm")]
         Transport::Shm(settings) => {
+            check_local(settings.workers)?;
             let mut settings = settings.clone();
             settings.task_id.clone_from(&task.task_id);
+            settings.env_exec = exec;
             Box::new(shm::ShmDispatch::open(settings, task)?)
         }
         #[cfg(feature = "zenoh")]
         Transport::Net(settings) => {
+            check_local(settings.local.workers)?;
             let mut settings = settings.clone();
             settings.task_id.clone_from(&task.task_id);
+            settings.local.env_exec = exec;
             Box::new(net::NetDispatch::open(settings, task)?)
         }
     })
@@ -306,7 +403,7 @@ pub fn start(file: &ExperimentFile, dir: &Path, options: RunOptions) -> Result<S
     exp.check_resources(options.threads, &Machine::this())?;
     // Before any worker is started for it.
     let lock = rundir::claim_fresh(dir, options.overwrite)?;
-    let mut dispatch = open_dispatch(&exp.task, &options)?;
+    let mut dispatch = open_dispatch(&exp, &options)?;
     start_locked(exp, dir, options, dispatch.as_mut(), lock)
 }
 
@@ -335,6 +432,7 @@ fn start_locked(
     output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
     let outputs = output::Outputs::create(dir, exp.context_dim())?;
+    dispatch.attach_journal(journal::Writer::new(dir));
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -343,6 +441,7 @@ fn start_locked(
         dispatch,
         options,
         elapsed_before: 0.0,
+        journal: journal::Index::default(),
         _lock: lock,
     };
     run.go()
@@ -414,7 +513,9 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         ck.config = file.to_toml();
         checkpoint::write(dir, &ck)?;
     }
-    let mut dispatch = open_dispatch(&exp.task, &options)?;
+    let journal = journal::Index::read(dir).map_err(|(path, error)| RunError::Io { path, error })?;
+    let mut dispatch = open_dispatch(&exp, &options)?;
+    dispatch.attach_journal(journal::Writer::new(dir));
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
@@ -423,6 +524,7 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
+        journal,
         _lock: lock,
     };
     run.go()
@@ -478,7 +580,11 @@ impl Run<'_> {
                 for_trials(&mut self.trials, threads, |_, t| t.prepare_training(exp))
                     .into_iter()
                     .collect::<Result<_, _>>()?;
-            let results = split(self.dispatch.run(merge(seed, &prepared))?, &self.trials);
+            let action_dim = exp.task.action_dim as usize;
+            let batch = merge(seed, &prepared);
+            let results =
+                run_round(self.dispatch, &self.journal, batch, journal::RoundKind::Train, action_dim)?;
+            let results = split(results, &self.trials);
             let mut reports = for_trials(&mut self.trials, threads, |i, t| {
                 t.absorb_training(exp, &prepared[i], &results[i])
             })
@@ -488,7 +594,10 @@ impl Run<'_> {
                 for_trials(&mut self.trials, threads, |_, t| t.prepare_evaluation(exp))
                     .into_iter()
                     .collect::<Result<_, _>>()?;
-            let eval_results = split(self.dispatch.run(merge(seed, &eval_prepared))?, &self.trials);
+            let batch = merge(seed, &eval_prepared);
+            let eval_results =
+                run_round(self.dispatch, &self.journal, batch, journal::RoundKind::Eval, action_dim)?;
+            let eval_results = split(eval_results, &self.trials);
             for (((t, p), r), report) in
                 self.trials.iter_mut().zip(eval_prepared).zip(eval_results).zip(reports.iter_mut())
             {
@@ -539,6 +648,51 @@ impl Run<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An external task with a program, or without (`exec`).
+    fn external(exec: &str) -> ExperimentFile {
+        ExperimentFile::from_toml(&format!(
+            "iterations = 1\nepisodes = 4\n[task]\nid = \"arm\"\ncontext_low = [0.0]\ncontext_high = [1.0]\n\
+             action_dim = 2\ninitial_mean = [0.0, 0.0]\ninitial_std = [1.0]\n{exec}\n[policy]\nlearner = \"reps\"\n\
+             epsilon = 1.0\nfeatures = {{ kind = \"linear\" }}\n"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn an_external_task_is_refused_in_process_and_without_a_program_to_start() {
+        let dir = std::env::temp_dir().join(format!("curio-external-{}", std::process::id()));
+        for (exec, advice) in [
+            ("exec = [\"python3\", \"arm.py\"]", "add `--transport shm --workers 1`"),
+            (
+                "",
+                "`--transport shm --workers 0` and start workers with `curio-worker --shm --run RUN_ID --task arm --env-exec",
+            ),
+        ] {
+            let e = start(&external(exec), &dir, RunOptions { overwrite: true, ..RunOptions::default() })
+                .unwrap_err()
+                .to_string();
+            assert!(e.starts_with("task \"arm\" is not built in: in-process threads cannot run"), "{e}");
+            assert!(e.contains(advice), "{e}");
+        }
+        #[cfg(feature = "shm")]
+        {
+            let mut settings = shm::ShmSettings::new(&format!("test-external-{}", std::process::id()), "arm");
+            settings.workers = 1;
+            let options =
+                RunOptions { transport: Transport::Shm(settings), overwrite: true, ..RunOptions::default() };
+            let e = start(&external(""), &dir, options).unwrap_err().to_string();
+            assert!(e.contains("cannot start workers for it without its program: add exec"), "{e}");
+        }
+        let mut port = external("exec = [\"python3\", \"toy.py\"]");
+        port.task =
+            crate::experiment::TaskSection { id: "toy".into(), exec: port.task.exec, ..Default::default() };
+        let e = start(&port, &dir, RunOptions { overwrite: true, ..RunOptions::default() })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("only worker processes run") && e.contains("remove exec"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn a_panicking_trial_step_is_an_error_naming_the_trial_and_the_message() {

@@ -80,7 +80,8 @@ use curio_proto::{
 };
 
 use super::dispatch::{Dispatch, DispatchError, ordered};
-use super::lease::{LeasePool, LeaseSettings, TaskShape};
+use super::journal::{self, RoundKind};
+use super::lease::{LeasePool, LeaseSettings, PauseChange, TaskShape};
 
 pub mod status;
 
@@ -141,6 +142,13 @@ impl LocalWorkers {
     /// Workers were started and every one has exited.
     fn all_exited(&self) -> bool {
         self.started && self.children.is_empty()
+    }
+
+    /// Reaps, then says whether every worker process has exited.
+    #[cfg(all(test, feature = "shm"))]
+    pub(crate) fn reap_and_all_exited(&mut self) -> bool {
+        self.reap();
+        self.all_exited()
     }
 }
 
@@ -224,6 +232,14 @@ pub struct PoolDispatch<L: LearnerLink> {
     /// [`RATE_WINDOW`].
     accepted: VecDeque<(Instant, u64)>,
     last_status: Option<Instant>,
+    /// Where hardware workers' results are journaled, if anywhere.
+    journal: Option<journal::Writer>,
+    /// The kind of the current round, for the journal.
+    round_kind: RoundKind,
+    /// The episodes of the round journaled so far, `(trial, episode)`.
+    journaled: std::collections::BTreeSet<(u32, u64)>,
+    /// Why the journal could not be written: the round fails with it.
+    journal_error: Option<String>,
 }
 
 impl<L: LearnerLink> std::fmt::Debug for PoolDispatch<L> {
@@ -280,6 +296,10 @@ impl<L: LearnerLink> PoolDispatch<L> {
             started: false,
             accepted: VecDeque::new(),
             last_status: None,
+            journal: None,
+            round_kind: RoundKind::Train,
+            journaled: std::collections::BTreeSet::new(),
+            journal_error: None,
         })
     }
 
@@ -321,7 +341,15 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 episodes_done: self.ran.get(w).map_or(0, |(_, n)| *n),
                 results_rejected: j.rejected,
                 last_seen_ms_ago: now.saturating_duration_since(j.last_seen).as_millis() as u64,
-                state: if self.pool.is_suspect(*w) { WorkerState::Suspect } else { WorkerState::Active },
+                state: if self.pool.paused_reason(*w).is_some() {
+                    WorkerState::Paused
+                } else if self.pool.is_suspect(*w) {
+                    WorkerState::Suspect
+                } else {
+                    WorkerState::Active
+                },
+                paused: self.pool.paused_reason(*w).map(str::to_owned),
+                hardware: self.pool.is_hardware(*w),
             })
             .collect();
         let recent: u64 = self
@@ -534,6 +562,10 @@ impl<L: LearnerLink> PoolDispatch<L> {
         if let Some(j) = known.and_then(|w| self.joined.get_mut(&w)) {
             j.last_seen = Instant::now();
         }
+        if let Some(w) = known {
+            let now = self.now_ms();
+            self.pool.alive(w, now);
+        }
         if let Some(w) = known
             && self.pool.heard_from(w)
         {
@@ -563,13 +595,34 @@ impl<L: LearnerLink> PoolDispatch<L> {
                 }
             }
             (Message::Results(r), Some(w)) => self.results(w, &r),
-            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {}
+            (Message::Heartbeat(h), Some(w)) if h.worker_id == w && h.learner_token == self.token() => {
+                self.heartbeat(w, h.paused.as_deref());
+            }
             (Message::PolicyRequest(r), Some(w)) if r.worker_id == w => self.policy_request(w, &r),
             (Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }), Some(w)) => {
                 self.retire(w, false);
             }
             // Nobody expects this message from its sender.
             _ => {}
+        }
+    }
+
+    /// Logs a worker's pause and resumption (module docs).
+    fn heartbeat(&mut self, w: WorkerId, paused: Option<&str>) {
+        let now = self.now_ms();
+        let Some(change) = self.pool.heartbeat(w, paused, now) else { return };
+        let name = self.name(w).to_owned();
+        match change {
+            PauseChange::Paused { reason } => tracing::warn!(
+                "worker {} ({name}) paused: {reason}; it keeps its {} leased episode(s) and gets no new work until it resumes",
+                w.0,
+                self.pool.held(w)
+            ),
+            PauseChange::Resumed { reason, paused_ms } => tracing::info!(
+                "worker {} ({name}) resumed after {:.1} s paused ({reason}); it gets work again",
+                w.0,
+                paused_ms as f64 / 1000.0
+            ),
         }
     }
 
@@ -585,8 +638,18 @@ impl<L: LearnerLink> PoolDispatch<L> {
                     self.forget(from);
                     return;
                 }
+                let hardware = if hello.hardware {
+                    let per = if hello.episode_ms > 0 {
+                        format!("{} ms per episode", hello.episode_ms)
+                    } else {
+                        "no episode time declared".to_owned()
+                    };
+                    format!(", hardware ({per}): its leases stay with it while it lives")
+                } else {
+                    String::new()
+                };
                 tracing::info!(
-                    "worker {} ({}) joined with capacity {capacity} from {} on {} {from}",
+                    "worker {} ({}) joined with capacity {capacity} from {} on {} {from}{hardware}",
                     id.0,
                     hello.worker_name,
                     hello.host,
@@ -630,9 +693,38 @@ impl<L: LearnerLink> PoolDispatch<L> {
         }
     }
 
+    /// Appends the results of `msg` that the pool just accepted from
+    /// hardware worker `worker` to the journal, fsynced.
+    fn journal_results(&mut self, worker: WorkerId, msg: &Results) {
+        let Some(writer) = self.journal.as_mut() else { return };
+        let name = self.ran.get(&worker).map_or("?", |(name, _)| name.as_str());
+        let host = self.joined.get(&worker).map_or("?", |j| j.host.as_str());
+        let mut entries = Vec::new();
+        for r in &msg.results {
+            if self.journaled.contains(&(r.trial, r.episode)) {
+                continue;
+            }
+            if let Some((spec, Some(policy), Some(recorded))) = self.pool.episode(r.trial, r.episode)
+                && recorded == r
+                && spec.iteration == r.iteration
+            {
+                entries.push(journal::Entry::new(self.round_kind, spec, policy, r, name, host));
+            }
+        }
+        match writer.append(&entries) {
+            Ok(()) => self.journaled.extend(entries.iter().map(|e| (e.trial, e.episode))),
+            Err(e) => {
+                self.journal_error.get_or_insert_with(|| format!("{}: {e}", writer.path().display()));
+            }
+        }
+    }
+
     fn results(&mut self, worker: WorkerId, msg: &Results) {
         let now = self.now_ms();
         let outcome = self.pool.results(worker, msg, now);
+        if outcome.accepted > 0 && self.pool.is_hardware(worker) {
+            self.journal_results(worker, msg);
+        }
         if let Some((_, n)) = self.ran.get_mut(&worker) {
             *n += outcome.accepted as u64;
         }
@@ -790,9 +882,18 @@ impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
             self.started = true;
         }
         self.pool.start_round(batch).map_err(|e| DispatchError::Transport(e.to_string()))?;
+        self.journaled.clear();
         self.publish_policies()?;
         let mut waiting_since = Instant::now();
-        while !self.pool.is_complete() {
+        loop {
+            if let Some(e) = self.journal_error.take() {
+                return Err(DispatchError::Transport(format!(
+                    "cannot write the episode journal {e}; the run stops so that no hardware episode is                      lost: fix the cause (free space, permissions) and continue with `curio resume`"
+                )));
+            }
+            if self.pool.is_complete() {
+                break;
+            }
             self.serve_once()?;
             self.publish_status();
             if self.active_workers() > 0 {
@@ -801,11 +902,36 @@ impl<L: LearnerLink> Dispatch for PoolDispatch<L> {
                 return Err(self.all_exited());
             } else if waiting_since.elapsed() >= WAITING_EVERY {
                 waiting_since = Instant::now();
-                tracing::warn!("no workers: {}", self.waiting_hint);
+                let paused: Vec<String> = self
+                    .joined
+                    .keys()
+                    .filter_map(|w| {
+                        self.pool
+                            .paused_reason(*w)
+                            .map(|why| format!("worker {} ({}): {why}", w.0, self.name(*w)))
+                    })
+                    .collect();
+                if paused.is_empty() {
+                    tracing::warn!("no workers: {}", self.waiting_hint);
+                } else {
+                    tracing::warn!(
+                        "the round waits for paused workers ({} episode(s) to go): {}",
+                        self.pool.progress().episodes - self.pool.progress().complete,
+                        paused.join("; ")
+                    );
+                }
             }
         }
         let results = self.pool.take_results().map_err(|e| DispatchError::Transport(e.to_string()))?;
         ordered(results, n)
+    }
+
+    fn attach_journal(&mut self, journal: journal::Writer) {
+        self.journal = Some(journal);
+    }
+
+    fn round_kind(&mut self, kind: RoundKind) {
+        self.round_kind = kind;
     }
 
     fn finish(&mut self, finished: bool) {
@@ -1243,6 +1369,84 @@ mod tests {
         assert_eq!(first.queued_episodes, 20);
         let text = status.render_text();
         assert!(text.contains("sim-a") && text.contains("peer 8"), "{text}");
+    }
+
+    #[test]
+    fn a_paused_worker_gets_no_leases_and_the_status_says_why() {
+        let link = MemoryLink::new(&[(7, "arm"), (8, "sim")]);
+        let mut driver = new_driver(link, LeaseSettings::default());
+        driver.run(batch(4)).unwrap();
+        let (worker_id, learner_token) = driver.link.welcome_of(7);
+        let beat = |paused: Option<&str>| {
+            Ok(Message::Heartbeat(curio_proto::Heartbeat {
+                worker_id,
+                sequence: 1,
+                learner_token,
+                paused: paused.map(str::to_owned),
+            }))
+        };
+        driver.handle(7, beat(Some("needs the operator: reset the ball")));
+        let status = driver.status();
+        let arm = &status.workers[0];
+        assert_eq!(arm.state, WorkerState::Paused);
+        assert_eq!(arm.paused.as_deref(), Some("needs the operator: reset the ball"));
+        assert!(status.render_text().contains("paused: needs the operator: reset the ball"));
+        assert_eq!(driver.active_workers(), 1);
+        let before = driver.link.sent.len();
+        let b = batch(12);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        assert!(
+            driver.link.sent[before..].iter().all(|(p, m)| *p == 8 || !matches!(m, Message::Lease(_))),
+            "no lease for the paused worker"
+        );
+        driver.handle(7, beat(None));
+        let status = driver.status();
+        assert_eq!(
+            (status.workers[0].state, status.workers[0].paused.as_deref()),
+            (WorkerState::Active, None)
+        );
+        assert_eq!(driver.active_workers(), 2);
+    }
+
+    #[test]
+    fn results_of_hardware_workers_are_journaled_once_and_a_journal_that_cannot_be_written_stops_the_round() {
+        let env = make_env("toy").unwrap();
+        let mut link = MemoryLink::new(&[(8, "sim")]);
+        let robot = curio_worker::runtime::hello(env.as_ref(), "robot", 4, true);
+        link.inbox.push_back((7, codec::encode(&Message::Hello(robot))));
+        let dir = std::env::temp_dir().join(format!("curio-pool-journal-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut driver = new_driver(link, LeaseSettings::default());
+        driver.attach_journal(journal::Writer::new(&dir));
+        driver.round_kind(RoundKind::Eval);
+        let b = trials_batch(2, 12);
+        let want = in_process(&b);
+        assert_eq!(driver.run(b).unwrap(), want);
+        let robot_leases: usize = driver
+            .link
+            .sent
+            .iter()
+            .filter_map(|(p, m)| match m {
+                Message::Lease(l) if *p == 7 => Some(l.episodes.len()),
+                _ => None,
+            })
+            .sum();
+        assert!(robot_leases > 0, "the robot ran episodes");
+        let text = std::fs::read_to_string(dir.join(journal::JOURNAL)).unwrap();
+        let entries: Vec<journal::Entry> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(entries.len(), robot_leases, "every episode the robot ran, and only those");
+        assert!(entries.iter().all(|e| e.worker == "robot" && e.round == RoundKind::Eval));
+        for e in &entries {
+            let r = want.iter().find(|r| (r.trial, r.episode) == (e.trial, e.episode)).unwrap();
+            assert_eq!(&e.result().unwrap(), r, "the entry holds the result");
+        }
+        // A journal that cannot be written stops the round.
+        driver.attach_journal(journal::Writer::new(&dir.join("gone")));
+        let e = driver.run(trials_batch(2, 12)).unwrap_err().to_string();
+        assert!(e.contains("cannot write the episode journal") && e.contains("curio resume"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
