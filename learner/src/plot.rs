@@ -248,17 +248,66 @@ fn draw_curves(path: &Path, title: &str, curves: &[(String, Curve)]) -> Result<(
         }
     }
     if labels {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .draw()
-            .map_err(|e| draw_err(&e))?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight, 16).map_err(|e| draw_err(&e))?;
     }
     root.present().map_err(|e| draw_err(&e))?;
     Ok(())
+}
+
+/// A vertical colour bar over `range` in `area`, `colour` mapping `[0, 1]`
+/// to the bar's colours, labelled on its right with `format` and `desc`.
+pub(crate) fn colour_bar<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    range: std::ops::Range<f64>,
+    desc: &str,
+    format: &dyn Fn(&f64) -> String,
+    colour: &dyn Fn(f64) -> RGBColor,
+) -> Result<(), String> {
+    let labels = font_available();
+    let (lo, hi) = (range.start, range.end);
+    let mut chart = ChartBuilder::on(area)
+        .margin_top(60)
+        .margin_bottom(60)
+        .margin_right(10)
+        .right_y_label_area_size(if labels { 60 } else { 5 })
+        .build_cartesian_2d(0.0..1.0, range)
+        .map_err(|e| e.to_string())?;
+    let mut mesh = chart.configure_mesh();
+    mesh.disable_x_axis().disable_mesh().y_label_style(("sans-serif", 14)).y_label_formatter(format);
+    if labels {
+        mesh.y_desc(desc).axis_desc_style(("sans-serif", 14));
+    } else {
+        mesh.disable_y_axis();
+    }
+    mesh.draw().map_err(|e| e.to_string())?;
+    let steps = 100;
+    chart
+        .draw_series((0..steps).map(|k| {
+            let (a, z) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+            Rectangle::new([(0.0, lo + a * (hi - lo)), (1.0, lo + z * (hi - lo))], colour(a).filled())
+        }))
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+/// Draws the series labels of `chart` in a white box at `position`.
+pub(crate) fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    position: SeriesLabelPosition,
+    size: u32,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", size))
+        .draw()
+        .map_err(|e| e.to_string())
 }
 
 /// Names of a task's context axes, for the pictures.
@@ -340,30 +389,7 @@ fn draw_contexts(path: &Path, contexts: &Table, task: &str) -> Result<(), PlotEr
         )
         .map_err(|e| draw_err(&e))?;
     // The colour bar: iterations from 0 (bottom) to the last.
-    let mut bar_chart = ChartBuilder::on(&bar)
-        .margin_top(60)
-        .margin_bottom(60)
-        .margin_right(10)
-        .right_y_label_area_size(if labels { 60 } else { 5 })
-        .build_cartesian_2d(0.0..1.0, 0.0..it_max)
-        .map_err(|e| draw_err(&e))?;
-    let mut mesh = bar_chart.configure_mesh();
-    mesh.disable_x_axis()
-        .disable_mesh()
-        .y_label_style(("sans-serif", 14))
-        .y_label_formatter(&|v| format!("{v:.0}"));
-    if labels {
-        mesh.y_desc("iteration").axis_desc_style(("sans-serif", 14));
-    } else {
-        mesh.disable_y_axis();
-    }
-    mesh.draw().map_err(|e| draw_err(&e))?;
-    let steps = 100;
-    bar_chart
-        .draw_series((0..steps).map(|k| {
-            let (a, z) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
-            Rectangle::new([(0.0, a * it_max), (1.0, z * it_max)], iteration_colour(a).filled())
-        }))
+    colour_bar(&bar, 0.0..it_max, "iteration", &|v| format!("{v:.0}"), &iteration_colour)
         .map_err(|e| draw_err(&e))?;
     root.present().map_err(|e| draw_err(&e))?;
     Ok(())

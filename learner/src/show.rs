@@ -29,7 +29,7 @@ use curio_worker::sampling::Sampler;
 use plotters::prelude::*;
 
 use crate::experiment::{ExperimentFile, PolicyLearner};
-use crate::plot::{PlotError, context_names, font_available};
+use crate::plot::{PlotError, colour_bar, context_names, font_available, legend};
 
 /// What to draw.
 #[derive(Clone, Debug, PartialEq)]
@@ -385,14 +385,7 @@ fn draw_paths(path: &Path, title: &str, episodes: &[Paths]) -> Result<(), PlotEr
                 .map_err(|e| err(&e))?;
         }
         if labels && vertical == 1 {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| err(&e))?;
+            legend(&mut chart, SeriesLabelPosition::UpperRight, 14).map_err(|e| err(&e))?;
         }
     }
     root.present().map_err(|e| err(&e))?;
@@ -462,14 +455,7 @@ fn draw_arm_demonstration(path: &Path) -> Result<(), PlotError> {
                 .map_err(|e| err(&e))?;
         }
         if labels {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| err(&e))?;
+            legend(&mut chart, SeriesLabelPosition::LowerRight, 14).map_err(|e| err(&e))?;
         }
     }
     root.present().map_err(|e| err(&e))?;
@@ -591,29 +577,9 @@ fn draw_reward_map(
             .map_err(|e| err(&e))?;
     }
     // The colour bar (or, for a curve, the reward range) on the right.
-    let mut bar_chart = ChartBuilder::on(&bar)
-        .margin_top(60)
-        .margin_bottom(60)
-        .margin_right(10)
-        .right_y_label_area_size(if labels { 60 } else { 5 })
-        .build_cartesian_2d(0.0..1.0, lo..(lo + span))
-        .map_err(|e| err(&e))?;
-    let mut mesh = bar_chart.configure_mesh();
-    mesh.disable_x_axis()
-        .disable_mesh()
-        .y_label_style(("sans-serif", 14))
-        .y_label_formatter(&crate::plot::tick_label);
-    if !labels {
-        mesh.disable_y_axis();
-    }
-    mesh.draw().map_err(|e| err(&e))?;
-    let steps = 100;
-    bar_chart
-        .draw_series((0..steps).map(|k| {
-            let (a, z) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
-            Rectangle::new([(0.0, lo + a * span), (1.0, lo + z * span)], viridis(a).filled())
-        }))
-        .map_err(|e| err(&e))?;
+    // Ticks a rounding error away from 0 are 0.
+    let tick = |v: &f64| crate::plot::tick_label(&if v.abs() < 1e-9 * span { 0.0 } else { *v });
+    colour_bar(&bar, lo..(lo + span), "reward", &tick, &viridis).map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
