@@ -71,7 +71,7 @@ pub fn serve_net(options: &Options, net: &NetSettings, stop: &AtomicBool) -> Res
     let mut options = options.clone();
     options.rejoin = true;
     // Check the task before anything touches the network.
-    drop(Session::new(&options)?);
+    let mut session = Session::new(&options)?;
     if options.run_id.is_empty() {
         match find_run(net, &options, stop)? {
             Ok(run) => {
@@ -79,6 +79,7 @@ pub fn serve_net(options: &Options, net: &NetSettings, stop: &AtomicBool) -> Res
                     &options,
                     &format!("joining run {run}, the only run of the learner"),
                 );
+                session.set_run_id(&run);
                 options.run_id = run;
             }
             Err(exit) => return Ok(exit),
@@ -93,5 +94,5 @@ pub fn serve_net(options: &Options, net: &NetSettings, stop: &AtomicBool) -> Res
         }
         Err(e) => return Err(ServeError::Net(e)),
     };
-    Session::new(&options)?.run(link, stop)
+    session.run(link, stop)
 }

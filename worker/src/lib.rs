@@ -11,6 +11,10 @@
 //!   `table-tennis` (thesis §5).
 //! - [`dmp`]: discrete dynamic movement primitives (eqs. 5.1–5.3) with a
 //!   tabulated basis and imitation by ridge regression.
+//! - [`exec`]: external environments: any program speaking the exec
+//!   protocol (worker/PROTOCOL.md) on its stdin and stdout runs the
+//!   episodes ([`exec::ExecEnv`]), behind the worker's safety envelope; and
+//!   the worker's pause state ([`exec::Control`]).
 //! - [`runtime`]: [`EpisodeRunner`], which runs the episodes of a batch on
 //!   one environment; every transport's worker calls it.
 //! - [`sampling`]: actions and policy means from a
@@ -39,6 +43,7 @@ pub mod cli;
 pub mod connect;
 pub mod dmp;
 pub mod env;
+pub mod exec;
 pub mod runtime;
 pub mod sampling;
 #[cfg(feature = "shm")]

@@ -15,7 +15,7 @@ use curio_proto::{
     PolicyId, PolicySnapshot, Purpose, StreamKey,
 };
 
-use crate::env::Env;
+use crate::env::{Env, EpisodeInput, Outcome};
 
 /// The hello a worker sends for `env`: its task id and dimensions, the
 /// protocol version, how many episodes it runs at once, and the host it
@@ -77,13 +77,15 @@ use crate::sampling::Sampler;
 pub struct EpisodeRunner {
     env: Box<dyn Env>,
     samplers: Vec<Option<Result<Sampler, String>>>,
+    /// The run of the lease being run (empty for a batch).
+    run_id: String,
 }
 
 impl EpisodeRunner {
     /// A runner on `env`.
     #[must_use]
     pub fn new(env: Box<dyn Env>) -> Self {
-        Self { env, samplers: Vec::new() }
+        Self { env, samplers: Vec::new(), run_id: String::new() }
     }
 
     /// The environment.
@@ -94,11 +96,52 @@ impl EpisodeRunner {
 
     /// Runs `specs` (episodes of `batch`) in order. Call [`reset`](Self::reset)
     /// before using a new batch.
+    ///
+    /// Every action is drawn first; the episodes that have one then go to
+    /// the environment together ([`Env::rollout_batch`]), which may run
+    /// them one by one or pipeline them.
     pub fn run(&mut self, batch: &EpisodeBatch, specs: &[EpisodeSpec]) -> Vec<EpisodeResult> {
         if self.samplers.len() != batch.policies.len() {
             self.samplers = vec![None; batch.policies.len()];
         }
-        specs.iter().map(|spec| self.run_one(batch, spec)).collect()
+        let mut results: Vec<Option<EpisodeResult>> = Vec::with_capacity(specs.len());
+        let mut drawn: Vec<(usize, Vec<f64>)> = Vec::with_capacity(specs.len());
+        for (i, spec) in specs.iter().enumerate() {
+            match self.draw(batch, spec) {
+                Ok(action) => {
+                    drawn.push((i, action));
+                    results.push(None);
+                }
+                Err(failure) => results.push(Some(EpisodeResult {
+                    trial: spec.trial,
+                    iteration: spec.iteration,
+                    episode: spec.episode,
+                    action: Vec::new(),
+                    outcome: Err(failure),
+                })),
+            }
+        }
+        let outcomes = {
+            let mut inputs: Vec<EpisodeInput<'_>> = drawn
+                .iter_mut()
+                .map(|(i, action)| {
+                    let spec = &specs[*i];
+                    EpisodeInput {
+                        run_id: &self.run_id,
+                        trial: spec.trial,
+                        iteration: spec.iteration,
+                        episode: spec.episode,
+                        context: &spec.context,
+                        action,
+                    }
+                })
+                .collect();
+            self.env.rollout_batch(&mut inputs)
+        };
+        for ((i, action), outcome) in drawn.into_iter().zip(outcomes) {
+            results[i] = Some(finish(&specs[i], action, outcome));
+        }
+        results.into_iter().map(|r| r.expect("every episode has a result")).collect()
     }
 
     /// Runs every episode of a lease. Inline policies travel with the lease;
@@ -167,6 +210,7 @@ impl EpisodeRunner {
             .collect();
         let batch = EpisodeBatch { seed: lease.seed, policies, episodes };
         self.reset();
+        lease.run_id.clone_into(&mut self.run_id);
         let mut results = self.run(&batch, &batch.episodes);
         for ((r, spec), leased) in results.iter_mut().zip(&batch.episodes).zip(part) {
             if !known[spec.policy as usize] {
@@ -182,24 +226,18 @@ impl EpisodeRunner {
         self.samplers.clear();
     }
 
-    fn run_one(&mut self, batch: &EpisodeBatch, spec: &EpisodeSpec) -> EpisodeResult {
-        let result = |action: Vec<f64>, outcome| EpisodeResult {
-            trial: spec.trial,
-            iteration: spec.iteration,
-            episode: spec.episode,
-            action,
-            outcome,
-        };
+    /// The action of `spec`, or why none could be drawn.
+    fn draw(&mut self, batch: &EpisodeBatch, spec: &EpisodeSpec) -> Result<Vec<f64>, EpisodeFailure> {
         let index = spec.policy as usize;
         let Some(policy) = batch.policies.get(index) else {
-            return result(Vec::new(), Err(EpisodeFailure::UnknownPolicy(spec.policy)));
+            return Err(EpisodeFailure::UnknownPolicy(spec.policy));
         };
         let env = self.env.as_ref();
         let sampler = self.samplers[index]
             .get_or_insert_with(|| Sampler::for_env(policy.clone(), env).map_err(|e| e.to_string()));
         let sampler = match sampler {
             Ok(s) => s,
-            Err(e) => return result(Vec::new(), Err(EpisodeFailure::Sampling(e.clone()))),
+            Err(e) => return Err(EpisodeFailure::Sampling(e.clone())),
         };
         let action = match spec.mode {
             ActionMode::Mean => sampler.mean(&spec.context),
@@ -209,21 +247,24 @@ impl EpisodeRunner {
                 sampler.sample(&spec.context, &mut key.stream())
             }
         };
-        let action = match action {
-            Ok(a) => a,
-            Err(e) => return result(Vec::new(), Err(EpisodeFailure::Sampling(e.to_string()))),
-        };
-        match self.env.rollout(&spec.context, &action) {
-            Ok(outcome) => match non_finite(&outcome) {
-                Some(what) => result(action, Err(EpisodeFailure::NonFinite(what))),
-                None => {
-                    let diagnostics = outcome.values().to_vec();
-                    result(action, Ok(EpisodeOutcome { reward: outcome.reward, diagnostics }))
-                }
-            },
-            Err(e) => result(action, Err(EpisodeFailure::Environment(e.to_string()))),
-        }
+        action.map_err(|e| EpisodeFailure::Sampling(e.to_string()))
     }
+}
+
+/// The result of an episode that ran (or was refused) with `action`.
+fn finish(
+    spec: &EpisodeSpec,
+    action: Vec<f64>,
+    outcome: Result<Outcome, crate::env::EnvError>,
+) -> EpisodeResult {
+    let outcome = match outcome {
+        Ok(outcome) => match non_finite(&outcome) {
+            Some(what) => Err(EpisodeFailure::NonFinite(what)),
+            None => Ok(EpisodeOutcome { reward: outcome.reward, diagnostics: outcome.values().to_vec() }),
+        },
+        Err(e) => Err(EpisodeFailure::Environment(e.to_string())),
+    };
+    EpisodeResult { trial: spec.trial, iteration: spec.iteration, episode: spec.episode, action, outcome }
 }
 
 /// Which number of `outcome` is NaN or infinite, if any: the reward first,
@@ -235,7 +276,7 @@ impl EpisodeRunner {
 /// [`EpisodeFailure::NonFinite`] from here and the learner keeps the episode
 /// out of the update; a result carrying the number itself would be a
 /// malformed message.
-fn non_finite(outcome: &crate::env::Outcome) -> Option<String> {
+fn non_finite(outcome: &Outcome) -> Option<String> {
     if !outcome.reward.is_finite() {
         return Some(format!("reward is {}", outcome.reward));
     }

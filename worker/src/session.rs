@@ -70,6 +70,7 @@ use curio_proto::{
 };
 
 use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
+use crate::exec::{Control, Pausable};
 use crate::runtime::{EpisodeRunner, hello, split_evenly};
 
 /// What an episode costs on top of its simulation: for benchmarks, and for
@@ -121,6 +122,29 @@ pub struct Options {
     /// The longest one episode may take, in milliseconds
     /// ([`Hello::episode_ms`]); 0 (the default) says nothing.
     pub episode_ms: u64,
+    /// Facts about the worker for its hello (robot name, firmware).
+    pub facts: Vec<(String, String)>,
+    /// The worker's pause state: read into every heartbeat
+    /// ([`Heartbeat::paused`]), a heartbeat is sent at once when it changes,
+    /// and while it says paused no episode starts. Its
+    /// [`failure`](Control::failure) ends the session with
+    /// [`Exit::ProgramFailed`]. `None`: never paused.
+    pub control: Option<Arc<Control>>,
+    /// Environments built already, one per thread (external programs,
+    /// started before the session); `None`: built from
+    /// [`task_id`](Self::task_id). [`Session::new`] takes them out.
+    pub envs: Option<PrebuiltEnvs>,
+}
+
+/// Environments handed to [`Session::new`] through [`Options::envs`].
+#[derive(Clone, Default)]
+pub struct PrebuiltEnvs(pub Arc<Mutex<Vec<Box<dyn Env>>>>);
+
+impl std::fmt::Debug for PrebuiltEnvs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = self.0.lock().map_or(0, |v| v.len());
+        write!(f, "PrebuiltEnvs({n})")
+    }
 }
 
 impl Options {
@@ -140,6 +164,9 @@ impl Options {
             rejoin: false,
             hardware: false,
             episode_ms: 0,
+            facts: Vec::new(),
+            control: None,
+            envs: None,
         }
     }
 
@@ -170,12 +197,16 @@ pub enum Exit {
     /// The learner serves several runs and the worker was not told which
     /// to join.
     ChooseRun(Vec<String>),
+    /// The worker gave up on its environment program (it failed too often,
+    /// or a restart said another hello).
+    ProgramFailed(String),
 }
 
 impl Exit {
     /// The process exit code: 0 for a normal end, 1 when the learner was
     /// lost or never came, 2 for a usage error (of the command line, or no
-    /// run chosen among several), 3 for a refusal and 4 for a quarantine.
+    /// run chosen among several), 3 for a refusal, 4 for a quarantine and 5
+    /// when the environment program failed for good.
     #[must_use]
     pub fn code(&self) -> u8 {
         match self {
@@ -184,6 +215,7 @@ impl Exit {
             Exit::ChooseRun(_) => 2,
             Exit::Refused(_) => 3,
             Exit::Quarantined(_) => 4,
+            Exit::ProgramFailed(_) => 5,
         }
     }
 }
@@ -209,6 +241,7 @@ impl std::fmt::Display for Exit {
             Exit::ChooseRun(runs) => {
                 write!(f, "the learner serves several runs ({}); choose one with --run", runs.join(", "))
             }
+            Exit::ProgramFailed(why) => write!(f, "{why}"),
             Exit::NoLearner(t) => {
                 write!(f, "no learner welcomed this worker within {} s; is the run id right?", t.as_secs())
             }
@@ -290,12 +323,44 @@ impl Session {
         if options.threads == 0 || options.episodes_per_thread == 0 {
             return Err(ServeError::Options("threads and episodes per thread must be at least 1".into()));
         }
-        let envs = (0..options.threads)
-            .map(|_| make_env(&options.task_id).map(|env| with_cost(env, options.cost)))
-            .collect::<Result<Vec<_>, _>>()?;
+        let envs = match &options.envs {
+            Some(prebuilt) => {
+                let envs = std::mem::take(
+                    &mut *prebuilt.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner),
+                );
+                if envs.len() != options.threads {
+                    return Err(ServeError::Options(format!(
+                        "{} environments were built for {} threads (a session takes them once)",
+                        envs.len(),
+                        options.threads
+                    )));
+                }
+                envs
+            }
+            None => (0..options.threads)
+                .map(|_| {
+                    make_env(&options.task_id).map(|env| {
+                        let env = with_cost(env, options.cost);
+                        match &options.control {
+                            Some(control) => Box::new(Pausable { inner: env, control: Arc::clone(control) })
+                                as Box<dyn Env>,
+                            None => env,
+                        }
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?,
+        };
         let mut hello = hello(envs[0].as_ref(), &options.name, options.capacity(), options.hardware);
         hello.episode_ms = options.episode_ms;
-        Ok(Self { options: options.clone(), envs, hello })
+        hello.facts.clone_from(&options.facts);
+        let mut options = options.clone();
+        options.envs = None;
+        Ok(Self { options, envs, hello })
+    }
+
+    /// Sets the run to join (a network worker learns it from the learner).
+    pub fn set_run_id(&mut self, run_id: &str) {
+        run_id.clone_into(&mut self.options.run_id);
     }
 
     /// Runs the session over `link` until it ends (see the module docs);
@@ -325,6 +390,7 @@ impl Session {
                 unheard_request: Arc::clone(&unheard_request),
                 capacity,
                 failed: failed_tx.clone(),
+                control: options.control.clone(),
             };
             thread::Builder::new()
                 .name(format!("episodes-{i}"))
@@ -345,6 +411,8 @@ impl Session {
         let mut last_liveness = Instant::now();
         let mut last_heartbeat = Instant::now();
         let mut heartbeats = 0u64;
+        let mut pause_version = options.control.as_ref().map_or(0, |c| c.version());
+        let mut was_paused: Option<String> = None;
         // A lease goes to the threads with its published snapshots put in
         // (it has them all): a later update that replaces them cannot take
         // them from under a queued part.
@@ -370,6 +438,31 @@ impl Session {
             }
             if let Ok(e) = failed.try_recv() {
                 return Err(e.into());
+            }
+            let mut beat_now = false;
+            if let Some(control) = &options.control {
+                if let Some(why) = control.failure() {
+                    if worker.is_some() {
+                        let _ = send(
+                            &outbox,
+                            &Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }),
+                        );
+                    }
+                    return Ok(Exit::ProgramFailed(why));
+                }
+                let v = control.version();
+                if v != pause_version {
+                    pause_version = v;
+                    let paused = control.paused();
+                    if paused != was_paused {
+                        match &paused {
+                            Some(why) => log_line(options, &format!("paused: {why}; no new episode starts")),
+                            None => log_line(options, "resumed"),
+                        }
+                        was_paused = paused;
+                        beat_now = true;
+                    }
+                }
             }
             let now = Instant::now();
             let current = link.epoch();
@@ -412,14 +505,14 @@ impl Session {
                             lost = true;
                         }
                     }
-                    if !lost && now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY {
+                    if !lost && (beat_now || now.duration_since(last_heartbeat) >= HEARTBEAT_EVERY) {
                         last_heartbeat = now;
                         heartbeats += 1;
                         let beat = Heartbeat {
                             worker_id: id,
                             sequence: heartbeats,
                             learner_token: token,
-                            paused: None,
+                            paused: options.control.as_ref().and_then(|c| c.paused()),
                         };
                         send(&outbox, &Message::Heartbeat(beat))?;
                         // Free room is offered again with every heartbeat: a
@@ -689,6 +782,9 @@ struct Runner<S> {
     unheard_request: Arc<AtomicBool>,
     capacity: u32,
     failed: mpsc::Sender<LinkError>,
+    /// Results of episodes cut short because the worker is leaving or gave
+    /// up on its program are not sent (the learner leases them again).
+    control: Option<Arc<Control>>,
 }
 
 impl<S: FrameSender> Runner<S> {
@@ -704,6 +800,9 @@ impl<S: FrameSender> Runner<S> {
                 published.read().unwrap_or_else(std::sync::PoisonError::into_inner).get(id).cloned()
             };
             let results = self.runner.run_lease_part(&job.lease, job.range, &lookup);
+            if self.control.as_ref().is_some_and(|c| c.halted()) {
+                return;
+            }
             let n = results.len() as u32;
             let msg = Message::Results(Results {
                 worker_id: job.worker,

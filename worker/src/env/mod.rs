@@ -27,7 +27,7 @@ use curio_proto::TaskSpec;
 
 pub use reaching::Reaching;
 pub use table_tennis::{TableTennis, TableTennisConfig};
-pub use toy::{Toy, ToyNonFinite};
+pub use toy::{Toy, ToyNonFinite, ToyPoly};
 
 /// The ids [`make_env`] knows, in the order they are listed to users.
 pub const KNOWN_TASKS: [&str; 4] = ["toy", "reaching", "reaching-1d", "table-tennis"];
@@ -86,17 +86,45 @@ pub trait Env: Send + Sync + fmt::Debug {
     /// non-finite entry, or lies outside its box.
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError>;
 
+    /// Runs several episodes, in order, one outcome per input. The default
+    /// runs them one by one with [`rollout`](Self::rollout); an environment
+    /// that gains from having several at once (an external program, which
+    /// is sent the next episode before it answers the last) overrides it.
+    /// An override may clip an input's action into the action bounds; the
+    /// caller reports the action as it is after the call.
+    fn rollout_batch(&self, episodes: &mut [EpisodeInput<'_>]) -> Vec<Result<Outcome, EnvError>> {
+        episodes.iter().map(|e| self.rollout(e.context, e.action)).collect()
+    }
+
     /// Context dimension.
     fn context_dim(&self) -> usize {
         self.context_bounds().dim()
     }
 }
 
+/// One episode for [`Env::rollout_batch`]: its key, context and action.
+#[derive(Debug)]
+pub struct EpisodeInput<'a> {
+    /// The run it belongs to (empty when it is not known).
+    pub run_id: &'a str,
+    /// Trial within the run.
+    pub trial: u32,
+    /// Learner iteration.
+    pub iteration: u32,
+    /// Episode index within the trial's iteration.
+    pub episode: u64,
+    /// The context.
+    pub context: &'a [f64],
+    /// The action; an environment may clip it into its bounds.
+    pub action: &'a mut [f64],
+}
+
 /// Builds the task with the given id.
 ///
 /// # Errors
 /// [`EnvError::UnknownTask`] (listing [`KNOWN_TASKS`]) for any other id
-/// than those and `toy-non-finite`, a task for tests ([`ToyNonFinite`]).
+/// than those, `toy-non-finite`, a task for tests ([`ToyNonFinite`]), and
+/// `toy-poly`, toy with polynomials for sines ([`ToyPoly`]).
 pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
     match task_id {
         "toy" => Ok(Box::new(Toy::new())),
@@ -104,6 +132,7 @@ pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
         "reaching-1d" => Ok(Box::new(Reaching::fixed_x())),
         "table-tennis" => Ok(Box::new(TableTennis::new())),
         "toy-non-finite" => Ok(Box::new(ToyNonFinite::new())),
+        "toy-poly" => Ok(Box::new(ToyPoly::new())),
         other => Err(EnvError::UnknownTask { given: other.to_owned() }),
     }
 }
@@ -152,6 +181,11 @@ pub enum EnvError {
         /// The offending value.
         value: f64,
     },
+    /// An external program could not run the episode: it answered with an
+    /// error, broke the protocol, crashed or hung (the text says which,
+    /// with its last stderr lines), or the worker gave up on it.
+    #[error("{0}")]
+    Program(String),
     /// An input entry lies outside its box.
     #[error("{input} entry {index} is {value}, keep it within [{low}, {high}]")]
     OutOfBounds {

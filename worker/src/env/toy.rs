@@ -132,6 +132,80 @@ impl Env for ToyNonFinite {
     }
 }
 
+/// `toy-poly`: [`Toy`] with polynomials in place of its sines and cosines,
+///
+/// ```text
+/// u     = (s₁ + s₂)/2
+/// a*(s) = (s₁(3 − s₁²)/2,  1 − 2 s₂²,  u(3 − u²)/4)
+/// ```
+///
+/// and the same difficulty, reward and diagnostics. Its arithmetic is
+/// `+ − × ÷ √` only, which IEEE 754 rounds correctly on every platform and
+/// in every language: a port of it to another language that performs the
+/// same operations in the same order gives the same bits, which `toy`'s
+/// `sin` and `cos` do not promise (`libm` here, the C library in Python).
+/// The exec tests run its Python port (worker/python/examples/toy.py)
+/// through `--env-exec` and compare policy digests with this task.
+#[derive(Clone, Debug)]
+pub struct ToyPoly {
+    context: BoxBounds,
+}
+
+impl Default for ToyPoly {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ToyPoly {
+    /// The task.
+    #[must_use]
+    pub fn new() -> Self {
+        Self { context: BoxBounds::new(vec![-1.0; 2], vec![1.0; 2]).expect("constant bounds are valid") }
+    }
+
+    /// The optimal action `a*(s)`.
+    #[must_use]
+    pub fn optimal_action(s: &[f64; 2]) -> [f64; 3] {
+        let u = 0.5 * (s[0] + s[1]);
+        [s[0] * (3.0 - s[0] * s[0]) / 2.0, 1.0 - 2.0 * s[1] * s[1], u * (3.0 - u * u) / 4.0]
+    }
+}
+
+impl Env for ToyPoly {
+    fn task_id(&self) -> &str {
+        "toy-poly"
+    }
+
+    fn context_bounds(&self) -> &BoxBounds {
+        &self.context
+    }
+
+    fn action_dim(&self) -> usize {
+        3
+    }
+
+    fn diagnostic_names(&self) -> &'static [&'static str] {
+        NAMES
+    }
+
+    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![0.0; 3], vec![1.0; 3])
+    }
+
+    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        check_inputs(self, context, action)?;
+        let s = [context[0], context[1]];
+        let best = Self::optimal_action(&s);
+        let mut sq = 0.0;
+        for (b, a) in best.iter().zip(action) {
+            sq += (a - b) * (a - b);
+        }
+        let c = Toy::difficulty(&s);
+        Ok(Outcome::new(-c * sq, NAMES, &[sq.sqrt(), c]))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -166,6 +240,18 @@ mod tests {
         assert!((o.reward + 3.03125 * 0.05).abs() < 1e-14, "{o:?}");
         assert_eq!(o.get("difficulty"), Some(3.03125));
         assert!((o.get("distance").unwrap() - 0.05f64.sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn the_polynomial_toy_scores_zero_at_its_optimum_and_follows_its_formula() {
+        let env = ToyPoly::new();
+        let s = [0.5, -0.25];
+        let best = ToyPoly::optimal_action(&s);
+        assert_eq!(best, [0.6875, 0.875, 0.125 * (3.0 - 0.015625) / 4.0]);
+        assert_eq!(env.rollout(&s, &best).unwrap().reward, 0.0);
+        let o = env.rollout(&s, &[best[0] + 0.5, best[1], best[2]]).unwrap();
+        assert_eq!(o.reward, -3.03125 * 0.25);
+        assert_eq!(o.get("distance"), Some(0.5));
     }
 
     #[test]
