@@ -124,7 +124,7 @@ class Env:
         if not wait:
             return
         while True:
-            msg = self._read()
+            msg = self._read_line()
             if msg is None:
                 raise Stop("the worker closed the pipe")
             kind = msg.get("type")
@@ -172,6 +172,9 @@ class Env:
     def _read(self):
         if self._backlog:
             return self._backlog.pop(0)
+        return self._read_line()
+
+    def _read_line(self):
         while True:
             line = self._in.readline()
             if not line:

@@ -151,6 +151,10 @@ struct PauseState {
     signal: Option<String>,
     file: Option<String>,
     program: Option<String>,
+    /// How often an operator's pause began, and how often a pause ended:
+    /// the program is told of each even when it was short.
+    operator_pauses: u64,
+    resumes: u64,
 }
 
 impl PauseState {
@@ -160,6 +164,17 @@ impl PauseState {
 
     fn operator(&self) -> bool {
         self.signal.is_some() || self.file.is_some()
+    }
+
+    /// Counts the transitions from `before` (paused, by the operator).
+    fn count(&mut self, before: (bool, bool)) {
+        let after = (self.reason().is_some(), self.operator());
+        if after.1 && !before.1 {
+            self.operator_pauses += 1;
+        }
+        if before.0 && !after.0 {
+            self.resumes += 1;
+        }
     }
 }
 
@@ -207,6 +222,7 @@ impl Control {
     /// Sets (`Some`) or clears (`None`) the pause of one source.
     pub fn set(&self, source: PauseSource, reason: Option<String>) {
         let mut s = self.state();
+        let before = (s.reason().is_some(), s.operator());
         let slot = match source {
             PauseSource::Signal => &mut s.signal,
             PauseSource::File => &mut s.file,
@@ -214,6 +230,7 @@ impl Control {
         };
         if *slot != reason {
             *slot = reason;
+            s.count(before);
             self.version.fetch_add(1, Ordering::SeqCst);
             self.changed.notify_all();
         }
@@ -225,8 +242,10 @@ impl Control {
     pub fn resume_operator(&self) {
         let mut s = self.state();
         if s.signal.is_some() || s.program.is_some() {
+            let before = (s.reason().is_some(), s.operator());
             s.signal = None;
             s.program = None;
+            s.count(before);
             self.version.fetch_add(1, Ordering::SeqCst);
             self.changed.notify_all();
         }
@@ -800,9 +819,8 @@ impl ExecEnv {
             }
             let backoff = FIRST_BACKOFF.saturating_mul(1 << (recent - 1).min(10)).min(MAX_BACKOFF);
             shared.log(&format!(
-                "restarting the environment program in {} ms (failure {recent} of at most {} within {} s)",
+                "restarting the environment program in {} ms (failure {recent} within {} s; the worker gives up at {MAX_FAILURES})",
                 backoff.as_millis(),
-                MAX_FAILURES - 1,
                 FAILURE_WINDOW.as_secs()
             ));
             let until = Instant::now() + backoff;
@@ -845,23 +863,24 @@ impl ExecEnv {
 /// ends, until the worker stops.
 fn forward_pauses(shared: &Shared) {
     let control = &shared.control;
-    let (mut operator, mut paused) = (false, false);
+    let (mut pauses, mut resumes) = (0, 0);
     loop {
         if control.halted() {
             return;
         }
         let v = control.version();
-        let (now_operator, now_paused) = (control.paused_by_operator(), control.paused().is_some());
-        if now_operator
-            && !operator
-            && let Some(reason) = control.paused()
-        {
+        let (now_pauses, now_resumes, reason) = {
+            let s = control.state();
+            (s.operator_pauses, s.resumes, s.reason())
+        };
+        if now_pauses > pauses {
+            let reason = reason.unwrap_or_else(|| "paused by the operator".into());
             shared.write(&ToProgram::Pause { reason: &reason });
         }
-        if paused && !now_paused {
+        if now_resumes > resumes {
             shared.write(&ToProgram::Resume);
         }
-        (operator, paused) = (now_operator, now_paused);
+        (pauses, resumes) = (now_pauses, now_resumes);
         control.wait_change(v, Duration::from_millis(500));
     }
 }
@@ -1049,7 +1068,9 @@ impl Env for ExecEnv {
                     break;
                 }
                 shared.log(&format!("episode failed: {what}"));
-                out[head.index] = Some(Err(self.program_error(&what)));
+                let error = self.program_error(&what);
+                let what = error.to_string();
+                out[head.index] = Some(Err(error));
                 // The others in flight were never answered: send them again
                 // to the restarted program.
                 for f in flight.drain(..).rev() {
