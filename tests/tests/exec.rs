@@ -275,3 +275,24 @@ fn out_of_bounds_actions_never_reach_the_fake_robot() {
     assert!(log.contains("hardware: one episode at a time") && log.contains("are refused"), "{log}");
     assert!(ran(&count).len() >= 3 * 20, "{}", ran(&count).len());
 }
+
+#[test]
+fn the_mujoco_arm_runs_a_reaching_experiment_end_to_end() {
+    let scratch = Scratch::new("exec-mujoco");
+    let out = scratch.path("exec");
+    let run_id = scratch.run_id("mujoco");
+    let mut learner = learner(
+        "reaching-reps",
+        &out,
+        &["--transport", "shm", "--workers", "0", "--run-id", &run_id, "--iterations", "3", "--trials", "1"],
+    );
+    let mut worker = exec_worker(&run_id, &[], &[&example("mujoco_arm.py"), "--task-id", "reaching"]);
+    learner.success();
+    worker.success();
+    let rows = rewards(&out);
+    assert_eq!(rows.len(), 3 * 20);
+    assert!(rows.iter().all(|(_, r)| r.is_finite() && *r < 0.0), "{rows:?}");
+    // Physics, not the kinematic task: the rewards differ from the built-in's.
+    let expected = reference(&scratch, "reaching-reps", &["--iterations", "1", "--trials", "1"]);
+    assert_ne!(rewards(&expected)[0].1, rows[0].1);
+}
