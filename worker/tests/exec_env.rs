@@ -99,7 +99,7 @@ fn the_python_toy_port_gives_the_built_in_bits_through_the_pipeline() {
     // Actions with awkward bits: subnormals, -0.0, huge and tiny numbers.
     let mut actions: Vec<Vec<f64>> = numbers(3 * n, 2).chunks(3).map(<[f64]>::to_vec).collect();
     actions[0] = vec![5e-324, -0.0, 1e150];
-    actions[1] = vec![2.2250738585072009e-308, 1e-300, -1e100];
+    actions[1] = vec![f64::from_bits(0x000F_FFFF_FFFF_FFFF), 1e-300, -1e100];
     actions[2] = vec![0.1, 1.0 / 3.0, f64::MAX.sqrt()];
     let got = run_batch(&env, &contexts, &mut actions);
     for ((c, a), o) in contexts.iter().zip(&actions).zip(got) {

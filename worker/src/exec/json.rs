@@ -325,7 +325,7 @@ mod tests {
             f64::MIN_POSITIVE,
             5e-324,
             -5e-324,
-            2.2250738585072009e-308, // the largest subnormal
+            f64::from_bits(0x000F_FFFF_FFFF_FFFF), // the largest subnormal
             9007199254740993.0,
             123456789012345680.0,
             std::f64::consts::PI,
