@@ -355,6 +355,8 @@ struct Shared {
     control: Arc<Control>,
     live: Mutex<Option<Live>>,
     stderr: Arc<Mutex<VecDeque<String>>>,
+    /// False once the current program's stderr reached its end.
+    stderr_open: Mutex<Arc<AtomicBool>>,
 }
 
 impl Shared {
@@ -375,6 +377,17 @@ impl Shared {
         let mut live = self.live();
         let Some(stdin) = live.as_mut().and_then(|l| l.stdin.as_mut()) else { return false };
         stdin.write_all(line.as_bytes()).and_then(|()| stdin.flush()).is_ok()
+    }
+
+    /// Waits (briefly) until the stderr of a program that has ended is read
+    /// to its end: stdout and stderr are separate pipes, so what the
+    /// program wrote on stderr before it failed may still be in flight.
+    fn drain_stderr(&self) {
+        let open = Arc::clone(&self.stderr_open.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+        let deadline = Instant::now() + Duration::from_millis(500);
+        while open.load(Ordering::SeqCst) && Instant::now() < deadline {
+            thread::sleep(Duration::from_millis(2));
+        }
     }
 
     /// The program's last stderr lines, for a failure message.
@@ -469,27 +482,36 @@ fn spawn(shared: &Arc<Shared>) -> Result<(Receiver<Event>, ProgramHello), String
         .spawn(move || read_stdout(stdout, &tx, &control, log))
         .map_err(|e| format!("cannot start a thread: {e}"))?;
     let ring = Arc::clone(&shared.stderr);
+    let open = Arc::new(AtomicBool::new(true));
+    *shared.stderr_open.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::clone(&open);
     thread::Builder::new()
         .name("program-stderr".into())
-        .spawn(move || read_stderr(stderr, &ring, log))
+        .spawn(move || {
+            read_stderr(stderr, &ring, log);
+            open.store(false, Ordering::SeqCst);
+        })
         .map_err(|e| format!("cannot start a thread: {e}"))?;
 
     match rx.recv_timeout(HELLO_TIMEOUT) {
         Ok(Event::Line(Ok(FromProgram::Hello(h)))) => Ok((rx, h)),
         Ok(Event::Line(Ok(_))) => {
             let how = shared.kill();
+            shared.drain_stderr();
             Err(format!("the program's first line was not its hello; {how}; {}", shared.tail()))
         }
         Ok(Event::Line(Err(e))) => {
             let how = shared.kill();
+            shared.drain_stderr();
             Err(format!("the program's hello is invalid: {e}; {how}; {}", shared.tail()))
         }
         Ok(Event::Eof) | Err(RecvTimeoutError::Disconnected) => {
             let how = shared.ended();
+            shared.drain_stderr();
             Err(format!("the program ended before its hello: {how}; {}", shared.tail()))
         }
         Err(RecvTimeoutError::Timeout) => {
             let how = shared.kill();
+            shared.drain_stderr();
             Err(format!(
                 "the program said no hello within {} s; {how}; {}",
                 HELLO_TIMEOUT.as_secs(),
@@ -682,6 +704,7 @@ impl ExecEnv {
             control,
             live: Mutex::new(None),
             stderr: Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_LINES))),
+            stderr_open: Mutex::new(Arc::new(AtomicBool::new(false))),
         });
         let (events, hello) = spawn(&shared).map_err(ExecError::Start)?;
         let config = &shared.config;
@@ -1068,6 +1091,8 @@ impl Env for ExecEnv {
                     break;
                 }
                 shared.log(&format!("episode failed: {what}"));
+                shared.kill();
+                shared.drain_stderr();
                 let error = self.program_error(&what);
                 let what = error.to_string();
                 out[head.index] = Some(Err(error));
