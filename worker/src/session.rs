@@ -1217,6 +1217,53 @@ mod tests {
     }
 
     #[test]
+    fn a_pause_is_reported_at_once_and_no_episode_runs_until_it_ends() {
+        use crate::exec::PauseSource;
+        let control = Control::new();
+        let mut o = options(false);
+        o.control = Some(Arc::clone(&control));
+        let mut learner = Learner::start(o);
+        learner.welcome(5, 99);
+        let asked = Instant::now();
+        control.set(PauseSource::Signal, Some("paused by the operator".into()));
+        let beat = learner
+            .expect("a paused heartbeat", |m| matches!(m, Message::Heartbeat(h) if h.paused.is_some()));
+        // At once, not with the next regular heartbeat (every 2 s).
+        assert!(asked.elapsed() < Duration::from_secs(1), "{:?}", asked.elapsed());
+        let Message::Heartbeat(beat) = beat else { unreachable!() };
+        assert_eq!(beat.paused.as_deref(), Some("paused by the operator"));
+        // A lease granted while paused waits: nothing comes back for a while
+        // (a bounded look: an absence has no event to wait for).
+        learner.send(Message::Lease(lease(1)));
+        thread::sleep(Duration::from_millis(400));
+        while let Ok(m) = learner.from_worker.try_recv() {
+            assert!(!matches!(m, Message::Results(_)), "an episode ran while paused: {m:?}");
+            learner.seen.push(m);
+        }
+        control.resume_operator();
+        learner.expect("an unpaused heartbeat", |m| matches!(m, Message::Heartbeat(h) if h.paused.is_none()));
+        assert_eq!(learner.results(1).results.len(), lease(1).episodes.len());
+        assert_eq!(learner.finish(ShutdownReason::RunFinished), Exit::RunFinished);
+    }
+
+    #[test]
+    fn a_program_given_up_on_ends_the_session_with_exit_code_5() {
+        let control = Control::new();
+        let mut o = options(false);
+        o.control = Some(Arc::clone(&control));
+        let mut learner = Learner::start(o);
+        learner.welcome(5, 99);
+        control.fail("the environment program failed 5 times within 60 s, giving up".into());
+        learner.expect(
+            "the worker leaving",
+            |m| matches!(m, Message::Shutdown(s) if s.reason == ShutdownReason::WorkerLeaving),
+        );
+        let exit = learner.session.take().unwrap().join().unwrap().unwrap();
+        assert_eq!(exit.code(), 5);
+        assert!(exit.to_string().contains("failed 5 times"), "{exit}");
+    }
+
+    #[test]
     fn a_published_lease_waits_for_its_update_and_gives_the_inline_results() {
         let mut learner = Learner::start(options(false));
         learner.welcome(5, 99);
