@@ -232,8 +232,16 @@ fn sigusr1_pauses_the_worker_sigusr2_resumes_it_and_the_run_waits() {
     worker.log.wait_for_or(&["paused: paused by the operator (SIGUSR1"], 1, &[&learner]);
     // The episodes in flight finish; then nothing starts (a bounded look:
     // an absence has no event to wait for).
-    thread::sleep(Duration::from_millis(300));
-    let settled = ran(&count).len();
+    let mut settled = ran(&count).len();
+    wait_until(
+        "the episodes in flight to finish",
+        || {
+            thread::sleep(Duration::from_millis(200));
+            let now = ran(&count).len();
+            std::mem::replace(&mut settled, now) == now
+        },
+        &[&learner, &worker],
+    );
     thread::sleep(Duration::from_millis(700));
     assert_eq!(ran(&count).len(), settled, "an episode started while paused");
     assert!(learner.child.try_wait().unwrap().is_none(), "the run waits: {}", learner.text());

@@ -354,3 +354,29 @@ fn no_episode_starts_while_paused_and_a_call_for_the_operator_pauses() {
     assert!(got.iter().all(Result::is_ok), "every episode ran: {got:?}");
     assert_eq!(ran(&count).len(), 3);
 }
+
+#[test]
+fn a_restarted_program_that_says_another_hello_ends_the_worker() {
+    let flag = count_file("rehello");
+    // Task "a" at the first start, "b" after; it crashes on every episode.
+    let code = format!(
+        r#"
+import os, sys
+first = not os.path.exists({flag:?})
+open({flag:?}, "w").close()
+task = "a" if first else "b"
+print('{{"type":"hello","protocol":1,"task":"%s","context_box":{{"low":[0],"high":[1]}},"action_dim":1}}' % task, flush=True)
+sys.stdin.readline()
+sys.exit(1)
+"#,
+        flag = flag.to_str().unwrap()
+    );
+    let control = Control::new();
+    let env = ExecEnv::start(quiet(python(&["-c", &code])), Arc::clone(&control)).unwrap();
+    assert_eq!(env.task_id(), "a");
+    let got = run_batch(&env, &[vec![0.5], vec![0.5]], &mut [vec![0.0], vec![0.0]]);
+    assert!(got.iter().all(Result::is_err));
+    let why = control.failure().expect("the worker gave up");
+    assert!(why.contains("different hello") && why.contains("restart the worker"), "{why}");
+    let _ = std::fs::remove_file(&flag);
+}
