@@ -364,7 +364,7 @@ impl Shared {
         self.live.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    fn log(&self, line: &str) {
+    fn say(&self, line: &str) {
         if self.config.log {
             let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
         }
@@ -664,13 +664,13 @@ impl ExecHandle {
                 let Some(l) = live.as_mut() else { return };
                 if let Ok(Some(status)) = l.child.try_wait() {
                     *live = None;
-                    shared.log(&format!("the program stopped ({status})"));
+                    shared.say(&format!("the program stopped ({status})"));
                     return;
                 }
             }
             if Instant::now() >= deadline {
                 let how = shared.kill();
-                shared.log(&format!(
+                shared.say(&format!(
                     "the program did not stop within {} s of being told to; {how}",
                     shared.config.stop_grace.as_secs_f64()
                 ));
@@ -836,12 +836,12 @@ impl ExecEnv {
                     "the environment program failed {recent} times within {} s, giving up; the last failure: {what}",
                     FAILURE_WINDOW.as_secs()
                 );
-                shared.log(&msg);
+                shared.say(&msg);
                 shared.control.fail(msg);
                 return false;
             }
             let backoff = FIRST_BACKOFF.saturating_mul(1 << (recent - 1).min(10)).min(MAX_BACKOFF);
-            shared.log(&format!(
+            shared.say(&format!(
                 "restarting the environment program in {} ms (failure {recent} within {} s; the worker gives up at {MAX_FAILURES})",
                 backoff.as_millis(),
                 FAILURE_WINDOW.as_secs()
@@ -856,7 +856,7 @@ impl ExecEnv {
             match spawn(shared) {
                 Ok((events, hello)) if hello == self.hello => {
                     driver.events = Some(events);
-                    shared.log("the environment program is running again");
+                    shared.say("the environment program is running again");
                     return true;
                 }
                 Ok((_, hello)) => {
@@ -866,12 +866,12 @@ impl ExecEnv {
                          a worker keeps one task for its life, restart the worker",
                         self.hello
                     );
-                    shared.log(&msg);
+                    shared.say(&msg);
                     shared.control.fail(msg);
                     return false;
                 }
                 Err(e) => {
-                    shared.log(&e);
+                    shared.say(&e);
                 }
             }
         }
@@ -1090,7 +1090,7 @@ impl Env for ExecEnv {
                 if control.halted() {
                     break;
                 }
-                shared.log(&format!("episode failed: {what}"));
+                shared.say(&format!("episode failed: {what}"));
                 shared.kill();
                 shared.drain_stderr();
                 let error = self.program_error(&what);
