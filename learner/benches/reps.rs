@@ -76,5 +76,83 @@ fn em(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, dual, em);
+/// The single-core f64 matmul rate of faer on the shapes of one EM
+/// iteration at N = 420, K = 10, D = 27 (throughput in flops, so criterion
+/// prints flop/s): the stacked whitening `(K D × D) · (D × N)` of the
+/// E-step, one component's Gram `(D × N) · (N × D)` of the M-step, and one
+/// component's triangular solve `L⁻¹ (D × N)`.
+fn peak(c: &mut Criterion) {
+    use criterion::Throughput;
+    use faer::linalg::matmul::matmul;
+    use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+    use faer::{Accum, Par};
+    let (n, k, d) = (420usize, 10usize, 27usize);
+    let mut s = StreamKey::new(4, 0, 0, Purpose::TEST, 0).stream();
+    let a = Mat::from_fn(k * d, d, |_, _| s.standard_normal());
+    let x = Mat::from_fn(d, n, |_, _| s.standard_normal());
+    let l = Mat::from_fn(d, d, |i, j| {
+        if i == j {
+            2.0
+        } else if j < i {
+            0.1 * s.standard_normal()
+        } else {
+            0.0
+        }
+    });
+    let mut group = c.benchmark_group("f64_peak");
+    group.throughput(Throughput::Elements((2 * k * d * d * n) as u64));
+    let mut out = Mat::<f64>::zeros(k * d, n);
+    group.bench_function("matmul_270x27x420", |b| {
+        b.iter(|| matmul(&mut out, Accum::Replace, a.as_ref(), black_box(x.as_ref()), 1.0, Par::Seq))
+    });
+    group.throughput(Throughput::Elements((2 * d * d * n) as u64));
+    let w = Mat::from_fn(d, d, |i, j| if j <= i { a[(i, j)] } else { 0.0 });
+    let mut y = Mat::<f64>::zeros(d, n);
+    group.bench_function("matmul_27x27x420", |b| {
+        b.iter(|| matmul(&mut y, Accum::Replace, w.as_ref(), black_box(x.as_ref()), 1.0, Par::Seq))
+    });
+    group.bench_function("matmul_27x27x420_alloc", |b| {
+        b.iter(|| {
+            let mut y = Mat::<f64>::zeros(d, n);
+            matmul(&mut y, Accum::Replace, w.as_ref(), black_box(x.as_ref()), 1.0, Par::Seq);
+            y
+        })
+    });
+    group.bench_function("trmm_27x27x420", |b| {
+        use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
+        b.iter(|| {
+            tri_matmul(
+                &mut y,
+                BlockStructure::Rectangular,
+                Accum::Replace,
+                w.as_ref(),
+                BlockStructure::TriangularLower,
+                black_box(x.as_ref()),
+                BlockStructure::Rectangular,
+                1.0,
+                Par::Seq,
+            )
+        })
+    });
+    let xr = x.transpose().to_owned();
+    let mut yr = Mat::<f64>::zeros(n, d);
+    group.bench_function("matmul_420x27x27", |b| {
+        b.iter(|| matmul(&mut yr, Accum::Replace, black_box(xr.as_ref()), w.transpose(), 1.0, Par::Seq))
+    });
+    let mut g = Mat::<f64>::zeros(d, d);
+    group.bench_function("gram_27x420x27", |b| {
+        b.iter(|| matmul(&mut g, Accum::Replace, black_box(x.as_ref()), x.transpose(), 1.0, Par::Seq))
+    });
+    group.throughput(Throughput::Elements((d * d * n) as u64));
+    let mut z = x.clone();
+    group.bench_function("trsm_27x27x420", |b| {
+        b.iter(|| {
+            z.copy_from(&x);
+            solve_lower_triangular_in_place(l.as_ref(), z.as_mut(), Par::Seq)
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, dual, em, peak);
 criterion_main!(benches);

@@ -8,10 +8,13 @@
 //! the change) and say so in its commit message; otherwise a mismatch is a
 //! regression.
 //!
-//! Every digest was recorded at commit 4b7b1e5 with
-//! `curio run FILE --out DIR`, FILE being the preset with the budget that
-//! [`tiny`] sets (`trials = 2`, `iterations = 3`), and compared with the
-//! in-process run's. `policy_digest` is defined in `learner/src/run/output.rs`
+//! Every digest was recorded with `curio run FILE --out DIR`, FILE being
+//! the preset with the budget that [`tiny`] sets (`trials = 2`,
+//! `iterations = 3`), and compared with the in-process run's: the ActiveREPS
+//! table-tennis digests at commit 4b7b1e5, the two mixture presets' on the
+//! commit that moved the mixture fit to the batched kernels (their products
+//! and sums round in another order, so every mixture fit changed in its
+//! last bits; the ActiveREPS one fits no mixture and kept its digests). `policy_digest` is defined in `learner/src/run/output.rs`
 //! (the canonical encoding of `curio_proto::policy`).
 
 use std::path::{Path, PathBuf};
@@ -53,8 +56,8 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-reps", &file),
         [
-            "95775fd9954aaa1c2e85204282c13d81129d28cc00093ddf84e81010e753730e",
-            "1ad960be8fe526bdb9b2117ad36307757f72b8df060bc44ad85db4d7b84b7f6a",
+            "ed0099b86cedfdda7e12c5e2fbab9744647efbbea4f6c66bf643277dd751dec8",
+            "2052a44c2e0baeb6615a1d4d6d6ac12ff7d74fbb1c8558ff38ceb59e8ce4b2f1",
         ]
     );
 }
@@ -70,8 +73,8 @@ fn warm_started_local_reps_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-localreps-active", &file),
         [
-            "a1f61a28f7b0ea9aed424f6e04a872d7d70a1ee6078b13db50f33421b3afeee2",
-            "016a4ed425f378e4a706f12c71e3a1d67d8a29cda593336713e655289af797c0",
+            "588bca0071cf1808ddd347183357a3390608290f71d58411c14677387e8eae3b",
+            "b470ff00ace41fa58616c35807073db04f956d68395cdfabeb93c1fa98e6e1da",
         ]
     );
 }

@@ -1,5 +1,5 @@
-//! LocalREPS' mixture fit per query: the thesis' independent fit is
-//! bit-identical to the runs made before the warm-started fit existed, and
+//! LocalREPS' mixture fit per query: the thesis' independent fit gives its
+//! recorded digests, and
 //! the warm-started fit is deterministic across thread counts.
 
 use std::path::{Path, PathBuf};
@@ -32,27 +32,28 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// Golden digests of the independent fit on these settings. The first
 /// ones were recorded with `curio run` before the warm-started fit was added
 /// (commit 3240725) and still held at edbb6fe; the digest then moved to the
-/// canonical encoding of the policies, and these are the same runs' new
-/// digests, recorded at 4b7b1e5 with
+/// canonical encoding of the policies (recorded at 4b7b1e5), and again when
+/// the mixture fit moved to the batched kernels, which round in another
+/// order: these are the same runs' digests on that commit, recorded with
 /// `curio run FILE --out DIR --threads 2`, FILE being the preset with
 /// `trials = 2`, `iterations = 4` and `local_fit = "independent"`. A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
 #[test]
-fn the_independent_fit_gives_the_digests_recorded_before_the_warm_start() {
+fn the_independent_fit_gives_the_recorded_digests() {
     let cases = [
         (
             "reaching-localreps-active",
             [
-                "52e43f78b07d33c59811051341025fcf50260015addfd7b77b239c91266b6664",
-                "05ab69257da6aa84cb8ae7a4d42f5374977d0693f83540e5f2db38edaf70ca14",
+                "2e0d9666763f14a1125bcc53b006e313c7492afbe4e5407e92c036b86c04c2ef",
+                "a639f48dcf5feea79b7b2d5483cad56aa02b69e17d57d247da8faa90d7e5a9d2",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "91042d47139e85a785a94f7cad7237da9146c75679a75f521acf075187640d2e",
-                "02d9a342f91f6920794c32873b98f7c5ba01c518477d4f8eb3f6022152cd8169",
+                "7b8898e8d93c6aa2df1606e75fc2962cf2e9ab7321dfc41dd24b1a90a0dcff7f",
+                "5d771df2519002f5fc14871b924239bf7b6c0dd89a8829d581335a3307ece33b",
             ],
         ),
     ];

@@ -5,6 +5,7 @@
 
 pub mod active_reps;
 pub mod context_box;
+pub mod exec;
 pub mod features;
 pub mod gp;
 pub mod kde;

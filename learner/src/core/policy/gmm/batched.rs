@@ -1,31 +1,78 @@
-//! The batched EM kernels: the shared fit over every sample and the
-//! warm-started local refits that start from it.
+//! The EM kernels: each component's M-step and E-step as a few large
+//! matrix products, the fit they make ([`GmmParams::fit`]), the shared fit
+//! over every sample and the warm-started local refits that start from it.
+//!
+//! Layout: the samples are the columns of a `D × N` matrix, shifted by their
+//! weighted mean (so that the products below subtract nothing large), and
+//! the responsibilities an `N × K` matrix with a column per component. One
+//! EM iteration is, per component `k` (independent of the others):
+//!
+//! - M-step: `N_k = Σ_i w_i r_ik`, the mean `X v / N_k` and the scatter as
+//!   one Gram product `B Bᵀ`, `B = (X − μ_k 1ᵀ) diag(√v)` over the samples
+//!   the component is responsible for (`v_i = w_i r_ik`), then its Cholesky
+//!   factor `L_k` and `L_k⁻¹`;
+//! - E-step: the whitened samples `L_k⁻¹ X` as one product, from which
+//!   `‖L_k⁻¹ (x_i − μ_k)‖² = ‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²`;
+//!
+//! then, per sample, a log-sum-exp over the components. The components run
+//! as tasks of an [`Executor`]; their outputs are reduced in component order,
+//! so the fit is the same bits on any number of threads.
 
 use curio_proto::Stream;
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
-use faer::{Mat, MatRef, Par};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
 
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
-use crate::core::linalg::{cholesky_log_det, cholesky_small, gram};
+use crate::core::exec::{Executor, Sequential, map};
+use crate::core::linalg::{cholesky_small, lower_inverse};
 
 impl GmmParams {
+    /// Weighted EM as [`fit`](Self::fit) describes it, with the components'
+    /// updates run by `exec`: the same bits whatever `exec` is.
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_with(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+    ) -> Result<GmmFit, PolicyError> {
+        let (centred, w, mut components) = self.start(data, weights, stream)?;
+        let lambda = self.covariance_regulariser;
+        let mut e = e_step(&components, &centred.samples, exec);
+        let mut objective = Vec::with_capacity(self.n_iterations + 1);
+        objective.push(e.objective(&w, lambda));
+        for _ in 0..self.n_iterations {
+            (components, e) = em_iteration(&centred.samples, &w, &e.resp, lambda, exec)?;
+            objective.push(e.objective(&w, lambda));
+        }
+        Ok(GmmFit { model: centred.model(&components), objective })
+    }
+
+    /// The checked weights, the centred samples and the initial components.
+    fn start(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+    ) -> Result<(Centred, Vec<f64>, Vec<Component>), PolicyError> {
+        check_finite("data", data)?;
+        let w = normalised_weights(weights, data.nrows())?;
+        let centred = Centred::new(data, &w);
+        let components = self.initial_components(&centred.samples, &w, stream)?;
+        Ok((centred, w, components))
+    }
+
     /// The shared start of warm-started local fits: EM as in
     /// [`fit`](Self::fit) (same initialisation, at most the same iterations)
-    /// on all rows of `data` with weights `weights`, by the batched kernels
-    /// below, and the final model's responsibilities and per-sample log
-    /// densities, which do not depend on any weights. EM stops early once an
-    /// iteration gains less than 1 % of what it has gained since the
-    /// initialisation: the queries refine the model anyway.
-    ///
-    /// The kernels compute what `fit` computes in another order: every
-    /// component's Mahalanobis distances by one triangular solve against all
-    /// samples, the scatter by a lower-triangular Gram product over the
-    /// samples the component is responsible for. A sample–component pair
-    /// whose weight `w_i r_ik` is below `1e-12 N_k` is left out of the
-    /// M-step; it moves no moment by more than `N · 1e-12` relative, and as
-    /// the M-step is a stationary point of its objective, the objective by
-    /// the square of that.
+    /// on all rows of `data` with weights `weights`, and the final model's
+    /// responsibilities and per-sample log densities, which do not depend on
+    /// any weights. EM stops early once an iteration gains less than 1 % of
+    /// what it has gained since the initialisation: the queries refine the
+    /// model anyway.
     ///
     /// # Errors
     /// As [`fit`](Self::fit).
@@ -35,18 +82,28 @@ impl GmmParams {
         weights: &[f64],
         stream: &mut Stream,
     ) -> Result<SharedFit, PolicyError> {
-        let n = data.nrows();
-        check_finite("data", data)?;
-        let w = normalised_weights(weights, n)?;
+        self.fit_shared_with(data, weights, stream, &Sequential)
+    }
+
+    /// [`fit_shared`](Self::fit_shared) with the components' updates run by
+    /// `exec` (the same bits whatever `exec` is).
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_shared_with(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+    ) -> Result<SharedFit, PolicyError> {
+        let (centred, w, mut components) = self.start(data, weights, stream)?;
         let lambda = self.covariance_regulariser;
-        let xt = data.transpose().to_owned();
-        let mut model = self.initial_model(xt.as_ref(), &w, stream)?;
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
-        let mut e = batched_e_step(&model, &xt);
+        let mut e = e_step(&components, &centred.samples, exec);
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
-            model = batched_m_step(&xt, &w, &e.resp, lambda)?;
-            e = batched_e_step(&model, &xt);
+            (components, e) = em_iteration(&centred.samples, &w, &e.resp, lambda, exec)?;
             let (first, last) = (objective[0], objective[objective.len() - 1]);
             let value = e.objective(&w, lambda);
             objective.push(value);
@@ -54,7 +111,7 @@ impl GmmParams {
                 break;
             }
         }
-        Ok(SharedFit { fit: GmmFit { model, objective }, xt, e_step: e })
+        Ok(SharedFit { fit: GmmFit { model: centred.model(&components), objective }, centred, e_step: e })
     }
 
     /// A warm-started local fit: weighted EM on the rows `rows` of the data
@@ -80,26 +137,26 @@ impl GmmParams {
         if iterations == 0 {
             return Err(PolicyError::Param { name: "local_em_iterations", reason: "must be at least 1" });
         }
-        let n_all = shared.xt.ncols();
+        let n_all = shared.centred.samples.len();
         if let Some(&bad) = rows.iter().find(|&&i| i >= n_all) {
             return Err(PolicyError::Shape { what: "rows", expected: n_all, got: bad + 1 });
         }
         let w = normalised_weights(weights, rows.len())?;
         let lambda = self.covariance_regulariser;
-        let dim = shared.xt.nrows();
-        let mut xt = Mat::<f64>::zeros(dim, rows.len());
-        let k = shared.e_step.resp.nrows();
-        let mut resp = Mat::<f64>::zeros(k, rows.len());
-        for (col, &i) in rows.iter().enumerate() {
-            xt.col_as_slice_mut(col).copy_from_slice(shared.xt.col_as_slice(i));
-            resp.col_as_slice_mut(col).copy_from_slice(shared.e_step.resp.col_as_slice(i));
-        }
-        let mut model = batched_m_step(&xt, &w, &resp, lambda)?;
+        let samples = shared.centred.samples.rows(rows);
+        let all = &shared.e_step.resp;
+        let resp = Mat::from_fn(rows.len(), all.ncols(), |r, c| all[(rows[r], c)]);
+        let mut components = m_step(&samples, &w, &resp, lambda, &Sequential)?;
         for _ in 1..iterations {
-            let e = batched_e_step(&model, &xt);
-            model = batched_m_step(&xt, &w, &e.resp, lambda)?;
+            (components, _) = em_iteration(
+                &samples,
+                &w,
+                &e_step(&components, &samples, &Sequential).resp,
+                lambda,
+                &Sequential,
+            )?;
         }
-        Ok(model)
+        Ok(shared.centred.model(&components))
     }
 
     /// The penalised weighted log-likelihood `Σ_i w_i log p(x_i) −
@@ -118,8 +175,50 @@ impl GmmParams {
             });
         }
         let w = normalised_weights(weights, data.nrows())?;
-        let xt = data.transpose().to_owned();
-        Ok(batched_e_step(model, &xt).objective(&w, self.covariance_regulariser))
+        let centred = Centred::new(data, &w);
+        let components = centred.components(model);
+        Ok(e_step(&components, &centred.samples, &Sequential).objective(&w, self.covariance_regulariser))
+    }
+
+    /// The starting components of [`fit`](Self::fit): `k` centres by
+    /// weighted k-means++ seeding drawn from `stream`, every covariance the
+    /// weighted data covariance, equal mixing weights. `w` is normalised and
+    /// `xt` centred.
+    fn initial_components(
+        &self,
+        samples: &Samples,
+        w: &[f64],
+        stream: &mut Stream,
+    ) -> Result<Vec<Component>, PolicyError> {
+        let xt = &samples.xt;
+        let (dim, n) = (xt.nrows(), xt.ncols());
+        let positive = w.iter().filter(|w| **w > 0.0).count();
+        let k = self.n_components.min(positive);
+        let mut centres: Vec<usize> = Vec::with_capacity(k);
+        let mut dist2 = vec![f64::INFINITY; n];
+        let mut scores = vec![0.0; n];
+        for _ in 0..k {
+            if centres.is_empty() {
+                scores.copy_from_slice(w);
+            } else {
+                scores.iter_mut().zip(w.iter().zip(&dist2)).for_each(|(s, (w, d))| *s = w * d);
+            }
+            let pick =
+                stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
+            centres.push(pick);
+            let centre = xt.col_as_slice(pick);
+            for i in 0..n {
+                let x = xt.col_as_slice(i);
+                let d: f64 = (0..dim).map(|j| (x[j] - centre[j]) * (x[j] - centre[j])).sum();
+                dist2[i] = dist2[i].min(d);
+            }
+        }
+        let all =
+            Component::moments(samples, w, self.covariance_regulariser)?.ok_or(PolicyError::NoWeight)?;
+        Ok(centres
+            .iter()
+            .map(|&c| Component { mass: 1.0 / k as f64, mean: xt.col_as_slice(c).to_vec(), ..all.clone() })
+            .collect())
     }
 }
 
@@ -135,23 +234,226 @@ const SHARED_FIT_TOLERANCE: f64 = 1e-2;
 pub struct SharedFit {
     /// The shared mixture and its objective per iteration.
     pub fit: GmmFit,
-    xt: Mat<f64>,
-    e_step: BatchedEStep,
+    centred: Centred,
+    e_step: EStep,
+}
+
+/// The samples in both layouts the kernels read: `xt` with a column per
+/// sample (`D × N`, for the M-step's gathers) and `x` with a row per sample
+/// (`N × D`, for the E-step's products).
+#[derive(Clone, Debug)]
+pub(super) struct Samples {
+    pub(super) xt: Mat<f64>,
+    pub(super) x: Mat<f64>,
+}
+
+impl Samples {
+    /// The samples of `xt` (a column each).
+    pub(super) fn new(xt: Mat<f64>) -> Self {
+        let x = xt.transpose().to_owned();
+        Self { xt, x }
+    }
+
+    /// The number of samples.
+    pub(super) fn len(&self) -> usize {
+        self.xt.ncols()
+    }
+
+    /// The samples `rows`, in that order.
+    fn rows(&self, rows: &[usize]) -> Self {
+        let mut xt = Mat::<f64>::zeros(self.xt.nrows(), rows.len());
+        for (col, &i) in rows.iter().enumerate() {
+            xt.col_as_slice_mut(col).copy_from_slice(self.xt.col_as_slice(i));
+        }
+        Self::new(xt)
+    }
+}
+
+/// The samples as the kernels read them, less their weighted mean `shift`.
+#[derive(Clone, Debug)]
+pub(super) struct Centred {
+    pub(super) samples: Samples,
+    shift: Vec<f64>,
+}
+
+impl Centred {
+    /// The rows of `data` (`N × D`) as columns, less their mean under the
+    /// normalised weights `w`.
+    pub(super) fn new(data: MatRef<'_, f64>, w: &[f64]) -> Self {
+        let (n, dim) = (data.nrows(), data.ncols());
+        let shift: Vec<f64> = (0..dim)
+            .map(|j| {
+                let col = data.col(j);
+                (0..n).map(|i| w[i] * col[i]).sum()
+            })
+            .collect();
+        Self { samples: Samples::new(Mat::from_fn(dim, n, |j, i| data[(i, j)] - shift[j])), shift }
+    }
+
+    /// The mixture of `components` in the data's coordinates, its weights
+    /// normalised.
+    pub(super) fn model(&self, components: &[Component]) -> Gmm {
+        let total: f64 = components.iter().map(|c| c.mass).sum();
+        Gmm {
+            weights: components.iter().map(|c| c.mass / total).collect(),
+            means: components
+                .iter()
+                .map(|c| c.mean.iter().zip(&self.shift).map(|(m, s)| m + s).collect())
+                .collect(),
+            covs: components.iter().map(|c| c.cov.clone()).collect(),
+            chols: components.iter().map(|c| c.chol.clone()).collect(),
+        }
+    }
+
+    /// The components of `model` in these coordinates.
+    pub(super) fn components(&self, model: &Gmm) -> Vec<Component> {
+        (0..model.n_components())
+            .map(|c| {
+                let chol = model.chols[c].clone();
+                Component {
+                    mass: model.weights[c],
+                    mean: model.means[c].iter().zip(&self.shift).map(|(m, s)| m - s).collect(),
+                    cov: model.covs[c].clone(),
+                    whitener: lower_inverse(chol.as_ref()),
+                    log_det: crate::core::linalg::cholesky_log_det(chol.as_ref()),
+                    chol,
+                }
+            })
+            .collect()
+    }
+}
+
+/// One mixture component in the kernels' coordinates, with what its E-step
+/// needs.
+#[derive(Clone, Debug)]
+pub(super) struct Component {
+    /// `N_k`, the weight before normalisation.
+    pub(super) mass: f64,
+    /// `μ_k` (centred).
+    pub(super) mean: Vec<f64>,
+    pub(super) cov: Mat<f64>,
+    pub(super) chol: Mat<f64>,
+    /// `L_k⁻¹`.
+    pub(super) whitener: Mat<f64>,
+    /// `log det Σ_k`.
+    pub(super) log_det: f64,
+}
+
+/// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
+/// M-step: such a pair moves no moment by more than `N · 10⁻¹²` relative,
+/// and as the M-step is a stationary point of its objective, the objective
+/// by the square of that.
+pub(super) const PAIR_CUTOFF: f64 = 1e-12;
+
+impl Component {
+    /// The M-step of one component from its sample weights `v_i = w_i r_ik`,
+    /// with the covariance `(Σ_i v_i (x_i − μ)(x_i − μ)ᵀ + λ I) / N_k` and
+    /// the weight `N_k`; `None` if `Σ_i v_i ≤ 10⁻¹²`. Pairs below
+    /// [`PAIR_CUTOFF`] are left out.
+    pub(super) fn moments(samples: &Samples, v: &[f64], lambda: f64) -> Result<Option<Self>, PolicyError> {
+        let xt = &samples.xt;
+        let dim = xt.nrows();
+        let total: f64 = v.iter().sum();
+        if !(total > 1e-12) {
+            return Ok(None);
+        }
+        let cutoff = PAIR_CUTOFF * total;
+        let kept: Vec<usize> = (0..v.len()).filter(|&i| v[i] > 0.0 && v[i] >= cutoff).collect();
+        let nk: f64 = kept.iter().map(|&i| v[i]).sum();
+        let mut mean = vec![0.0; dim];
+        for &i in &kept {
+            let vi = v[i];
+            for (m, x) in mean.iter_mut().zip(xt.col_as_slice(i)) {
+                *m += vi * x;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= nk);
+        // B = diag(√v) (X − 1 μᵀ) over the kept samples, a row each.
+        let root: Vec<f64> = kept.iter().map(|&i| v[i].sqrt()).collect();
+        let mut b = Mat::<f64>::zeros(kept.len(), dim);
+        for j in 0..dim {
+            let (src, m) = (samples.x.col_as_slice(j), mean[j]);
+            for ((dst, &i), r) in b.col_as_slice_mut(j).iter_mut().zip(&kept).zip(&root) {
+                *dst = r * (src[i] - m);
+            }
+        }
+        let mut cov = Mat::<f64>::zeros(dim, dim);
+        matmul(&mut cov, Accum::Replace, b.transpose(), b.as_ref(), 1.0, Par::Seq);
+        for j in 0..dim {
+            cov[(j, j)] += lambda;
+            cov.col_as_slice_mut(j).iter_mut().for_each(|x| *x /= nk);
+        }
+        for j in 0..dim {
+            for i in 0..j {
+                // The product is symmetric up to rounding; the lower half is kept.
+                cov[(i, j)] = cov[(j, i)];
+            }
+        }
+        let chol =
+            cholesky_small(cov.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
+        let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
+        let whitener = lower_inverse_by_columns(chol.as_ref());
+        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, log_det }))
+    }
+
+    /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`.
+    fn trace_precision(&self) -> f64 {
+        self.whitener.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
+    }
+
+    /// `log N(x_i; μ_k, Σ_k)` for every sample into `out`: one product
+    /// `X L_k⁻ᵀ` (a row per sample), then `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` summed
+    /// over the dimensions in order, all samples at once.
+    pub(super) fn log_density(&self, samples: &Samples, out: &mut [f64]) {
+        let (n, dim) = (samples.x.nrows(), samples.x.ncols());
+        let mut y = Mat::<f64>::zeros(n, dim);
+        matmul(&mut y, Accum::Replace, samples.x.as_ref(), self.whitener.transpose(), 1.0, Par::Seq);
+        let base = -0.5 * self.log_det - 0.5 * dim as f64 * LOG_TAU;
+        let out = &mut out[..n];
+        out.iter_mut().for_each(|o| *o = 0.0);
+        for a in 0..dim {
+            let wm: f64 = (0..=a).map(|b| self.whitener[(a, b)] * self.mean[b]).sum();
+            for (o, y) in out.iter_mut().zip(y.col_as_slice(a)) {
+                *o += (y - wm) * (y - wm);
+            }
+        }
+        out.iter_mut().for_each(|o| *o = base - 0.5 * *o);
+    }
+}
+
+/// The inverse of a lower-triangular matrix by forward substitution on the
+/// columns of the identity, each an update of contiguous column slices.
+fn lower_inverse_by_columns(l: MatRef<'_, f64>) -> Mat<f64> {
+    let n = l.nrows();
+    let l = l.to_owned();
+    let mut inv = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        let col = inv.col_as_slice_mut(j);
+        col[j] = 1.0;
+        for k in j..n {
+            let z = col[k] / l[(k, k)];
+            col[k] = z;
+            for (c, lk) in col[k + 1..].iter_mut().zip(&l.col_as_slice(k)[k + 1..]) {
+                *c -= lk * z;
+            }
+        }
+    }
+    inv
 }
 
 /// What an E-step yields apart from any weights.
 #[derive(Clone, Debug)]
-struct BatchedEStep {
-    /// Responsibilities `r_ik`, `k × N` (a column per sample).
-    resp: Mat<f64>,
+pub(super) struct EStep {
+    /// Responsibilities `r_ik`, `N × K` (a column per component).
+    pub(super) resp: Mat<f64>,
     /// `log p(x_i)` per sample.
-    log_density: Vec<f64>,
+    pub(super) log_density: Vec<f64>,
     /// `Σ_k tr(Σ_k⁻¹)`.
-    trace_precision: f64,
+    pub(super) trace_precision: f64,
 }
 
-impl BatchedEStep {
-    fn objective(&self, w: &[f64], lambda: f64) -> f64 {
+impl EStep {
+    pub(super) fn objective(&self, w: &[f64], lambda: f64) -> f64 {
         let loglik: f64 =
             w.iter().zip(&self.log_density).filter(|(w, _)| **w > 0.0).map(|(w, l)| w * l).sum();
         loglik - 0.5 * lambda * self.trace_precision
@@ -162,112 +464,123 @@ impl BatchedEStep {
 /// skipped, not exponentiated: each is below `e⁻⁴⁰ ≈ 4·10⁻¹⁸` of the
 /// largest, under a fiftieth of the rounding of their sum, and a
 /// responsibility that small moves no moment by more than that relative.
-const NEGLIGIBLE_LOG: f64 = -40.0;
+pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
-/// The E-step of `model` on the columns of `xt` (`D × N`): per component one
-/// triangular solve `L_k⁻¹ (X − μ_k)` for all samples, then a log-sum-exp
-/// per sample.
-fn batched_e_step(model: &Gmm, xt: &Mat<f64>) -> BatchedEStep {
-    let (dim, n) = (xt.nrows(), xt.ncols());
-    let k = model.weights.len();
-    let mut logr = Mat::<f64>::zeros(k, n);
-    let mut z = Mat::<f64>::zeros(dim, n);
-    let mut trace_precision = 0.0;
-    for c in 0..k {
-        let l = model.chols[c].as_ref();
-        let mu = &model.means[c];
-        for i in 0..n {
-            let (src, dst) = (xt.col_as_slice(i), z.col_as_slice_mut(i));
-            for j in 0..dim {
-                dst[j] = src[j] - mu[j];
-            }
-        }
-        solve_lower_triangular_in_place(l, z.as_mut(), Par::Seq);
-        let base = libm::log(model.weights[c]) - 0.5 * cholesky_log_det(l) - 0.5 * dim as f64 * LOG_TAU;
-        for i in 0..n {
-            let q: f64 = z.col_as_slice(i).iter().map(|v| v * v).sum();
-            logr[(c, i)] = base - 0.5 * q;
-        }
-        let mut inv = Mat::<f64>::identity(dim, dim);
-        solve_lower_triangular_in_place(l, inv.as_mut(), Par::Seq);
-        trace_precision +=
-            (0..dim).map(|j| inv.col_as_slice(j).iter().map(|v| v * v).sum::<f64>()).sum::<f64>();
-    }
-    let mut log_density = Vec::with_capacity(n);
-    for i in 0..n {
-        let col = logr.col_as_slice_mut(i);
-        let m = col.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let s: f64 = col.iter().filter(|&&v| v - m > NEGLIGIBLE_LOG).map(|&v| libm::exp(v - m)).sum();
-        let lse = m + libm::log(s);
-        for v in col.iter_mut() {
-            let d = *v - lse;
-            *v = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
-        }
-        log_density.push(lse);
-    }
-    BatchedEStep { resp: logr, log_density, trace_precision }
+/// The E-step of `components`: each component's log densities (a task of
+/// `exec` each), then per sample the log-sum-exp in component order.
+pub(super) fn e_step(components: &[Component], samples: &Samples, exec: &dyn Executor) -> EStep {
+    let n = samples.len();
+    let rows = map(exec, components.len(), &|c| {
+        let mut row = vec![0.0; n];
+        components[c].log_density(samples, &mut row);
+        row
+    });
+    join(components, rows)
 }
 
-/// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
-/// M-step (see [`GmmParams::fit_shared`]).
-const PAIR_CUTOFF: f64 = 1e-12;
-
-/// The M-step of [`m_step`](super::em::m_step) over the samples each component is responsible
-/// for, the scatter by a lower-triangular Gram product.
-fn batched_m_step(xt: &Mat<f64>, w: &[f64], resp: &Mat<f64>, lambda: f64) -> Result<Gmm, PolicyError> {
-    let (dim, n) = (xt.nrows(), xt.ncols());
-    let mut model = Gmm { weights: Vec::new(), means: Vec::new(), covs: Vec::new(), chols: Vec::new() };
-    let mut pairs: Vec<(usize, f64)> = Vec::with_capacity(n);
-    for c in 0..resp.nrows() {
-        pairs.clear();
-        pairs.extend((0..n).map(|i| (i, w[i] * resp[(c, i)])).filter(|(_, v)| *v > 0.0));
-        let total: f64 = pairs.iter().map(|p| p.1).sum();
-        if !(total > 1e-12) {
-            continue;
+/// The responsibilities and log densities from each component's log
+/// densities `rows[k][i]` (overwritten).
+fn join(components: &[Component], mut rows: Vec<Vec<f64>>) -> EStep {
+    let k = components.len();
+    let n = rows.first().map_or(0, Vec::len);
+    let total: f64 = components.iter().map(|c| c.mass).sum();
+    let mut top = vec![f64::NEG_INFINITY; n];
+    for (c, row) in rows.iter_mut().enumerate() {
+        let log_weight = libm::log(components[c].mass / total);
+        for (t, r) in top.iter_mut().zip(row.iter_mut()) {
+            *r += log_weight;
+            *t = t.max(*r);
         }
-        pairs.retain(|p| p.1 >= PAIR_CUTOFF * total);
-        let nk: f64 = pairs.iter().map(|p| p.1).sum();
-        let mut mean = vec![0.0; dim];
-        for &(i, v) in &pairs {
-            for (m, x) in mean.iter_mut().zip(xt.col_as_slice(i)) {
-                *m += v * x;
-            }
-        }
-        mean.iter_mut().for_each(|m| *m /= nk);
-        let mut b = Mat::<f64>::zeros(dim, pairs.len());
-        for (col, &(i, v)) in pairs.iter().enumerate() {
-            let sv = v.sqrt();
-            for ((dst, x), m) in b.col_as_slice_mut(col).iter_mut().zip(xt.col_as_slice(i)).zip(&mean) {
-                *dst = sv * (x - m);
-            }
-        }
-        let mut cov = gram(b.transpose());
-        for a in 0..dim {
-            cov[(a, a)] += lambda;
-        }
-        for j in 0..dim {
-            cov.col_as_slice_mut(j).iter_mut().for_each(|x| *x /= nk);
-        }
-        let chol =
-            cholesky_small(cov.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
-        model.weights.push(nk);
-        model.means.push(mean);
-        model.covs.push(cov);
-        model.chols.push(chol);
     }
-    if model.weights.is_empty() {
+    let mut sum = vec![0.0; n];
+    for row in &mut rows {
+        for ((s, r), m) in sum.iter_mut().zip(row.iter_mut()).zip(&top) {
+            let d = *r - m;
+            *r = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
+            *s += *r;
+        }
+    }
+    let mut resp = Mat::<f64>::zeros(n, k);
+    for (c, row) in rows.iter().enumerate() {
+        for ((r, e), s) in resp.col_as_slice_mut(c).iter_mut().zip(row).zip(&sum) {
+            *r = e / s;
+        }
+    }
+    let log_density = top.iter().zip(&sum).map(|(m, s)| m + libm::log(*s)).collect();
+    let trace_precision = components.iter().map(Component::trace_precision).sum();
+    EStep { resp, log_density, trace_precision }
+}
+
+/// `v_i = w_i r_ik` of component `k`.
+fn pair_weights(w: &[f64], resp: &Mat<f64>, k: usize) -> Vec<f64> {
+    w.iter().zip(resp.col_as_slice(k)).map(|(w, r)| w * r).collect()
+}
+
+/// The M-step of every component (a task of `exec` each) from the
+/// responsibilities `resp` (`N × K`); components whose weight is at most
+/// `10⁻¹²` are removed.
+///
+/// # Errors
+/// [`PolicyError::NoWeight`] if every component is removed, or a covariance
+/// that is not positive definite.
+pub(super) fn m_step(
+    samples: &Samples,
+    w: &[f64],
+    resp: &Mat<f64>,
+    lambda: f64,
+    exec: &dyn Executor,
+) -> Result<Vec<Component>, PolicyError> {
+    let parts = map(exec, resp.ncols(), &|c| Component::moments(samples, &pair_weights(w, resp, c), lambda));
+    let components: Vec<Component> =
+        parts.into_iter().filter_map(Result::transpose).collect::<Result<_, _>>()?;
+    if components.is_empty() {
         return Err(PolicyError::NoWeight);
     }
-    let total: f64 = model.weights.iter().sum();
-    model.weights.iter_mut().for_each(|p| *p /= total);
-    Ok(model)
+    Ok(components)
+}
+
+/// One EM iteration from the responsibilities `resp`: every component's
+/// M-step and then its log densities in one task of `exec`, then the
+/// per-sample join.
+fn em_iteration(
+    samples: &Samples,
+    w: &[f64],
+    resp: &Mat<f64>,
+    lambda: f64,
+    exec: &dyn Executor,
+) -> Result<(Vec<Component>, EStep), PolicyError> {
+    let n = samples.len();
+    let parts = map(exec, resp.ncols(), &|c| {
+        Component::moments(samples, &pair_weights(w, resp, c), lambda).map(|part| {
+            part.map(|component| {
+                let mut row = vec![0.0; n];
+                component.log_density(samples, &mut row);
+                (component, row)
+            })
+        })
+    });
+    let mut components = Vec::with_capacity(parts.len());
+    let mut rows = Vec::with_capacity(parts.len());
+    for part in parts {
+        if let Some((component, row)) = part? {
+            components.push(component);
+            rows.push(row);
+        }
+    }
+    if components.is_empty() {
+        return Err(PolicyError::NoWeight);
+    }
+    let e = join(&components, rows);
+    Ok((components, e))
 }
 
 #[cfg(test)]
 mod tests {
     use curio_proto::Stream;
 
-    use super::super::em::{e_step, m_step};
+    use proptest::prelude::*;
+
+    use super::super::em::{e_step as plain_e_step, m_step};
     use super::super::stream;
     use super::*;
     use crate::core::linalg::lower_inverse;
@@ -385,7 +698,7 @@ mod tests {
         let d = 2 + (case % 5) as usize;
         let k = 1 + (case % 4) as usize;
         let kappa = [1.0, 1e2, 1e4, 1e6][(case / 4 % 4) as usize];
-        let n = 30 + 13 * case as usize;
+        let n = 30 + 13 * (case % 24) as usize;
         let weights: Vec<f64> = (0..k).map(|_| 0.1 + s.uniform()).collect();
         let means: Vec<Vec<f64>> =
             (0..k).map(|_| (0..d).map(|_| 3.0 * s.standard_normal()).collect()).collect();
@@ -420,85 +733,125 @@ mod tests {
         n as f64 * U / (1.0 - n as f64 * U)
     }
 
-    /// The batched E-step agrees with the plain one (and with the per-sample
-    /// [`Gmm::log_density`]) within bounds derived from its two differences
-    /// and the conditioning of the covariances:
+    /// `|A| v` for a lower-triangular `A`.
+    fn abs_lower_times(a: &Mat<f64>, v: &[f64]) -> Vec<f64> {
+        (0..v.len()).map(|r| (0..=r).map(|c| a[(r, c)].abs() * v[c]).sum()).collect()
+    }
+
+    /// The kernels' E-step agrees with the plain one (and with the
+    /// per-sample [`Gmm::log_density`]) within bounds derived from their
+    /// differences and the conditioning of the covariances.
     ///
-    /// - responsibilities: the batched step leaves out terms below `e⁻⁴⁰`
-    ///   of a sample's largest, which moves its log-sum-exp by at most
-    ///   `K e⁻⁴⁰`, and rounds `log p(x_i)` once more (`2u |log p(x_i)|`);
-    ///   a responsibility it sets to zero is below `e⁻⁴⁰`. The Mahalanobis
-    ///   terms are the same triangular solve in both.
-    /// - the penalty `Σ_k tr(Σ_k⁻¹) = Σ_k ‖L_k⁻¹‖²_F`: the batched step
-    ///   solves against the identity, the plain one inverts by columns; the
-    ///   forward error of either is `≤ d u κ(L_k) ‖L_k⁻¹‖` (Higham §8.1,
-    ///   §14.2), `κ(L_k) = √κ(Σ_k)`, so the squared norms differ relatively
-    ///   by at most `4 d u √κ(Σ_k)` (two methods, squared).
-    /// - `log p(x_i)` against [`Gmm::log_density`], whose triangular solve
-    ///   is another loop: each solve's `z = L⁻¹(x − μ)` has relative error
-    ///   `≤ γ_d κ(L)`, so `½‖z‖²` differs by at most `2 γ_d κ(L) ‖z‖²`, and
-    ///   the log-sum-exp by the responsibility-weighted sum of those.
+    /// The Mahalanobis terms: the plain step solves `L z = x − μ`; the
+    /// kernels centre (`x̃ = x − s`, `μ̃ = μ − s`, each rounded once:
+    /// `e = u(|x̃| + |μ̃|)`), invert `L` by forward substitution
+    /// (`|W − L⁻¹| ≤ γ_d |L⁻¹||L||L⁻¹|`, Higham §14.2) and form `W x̃ − W μ̃`
+    /// (`γ_d |W|(|x̃| + |μ̃|)`). With the solve's own forward error
+    /// `γ_d |L⁻¹||L||z|` (Higham §8.1) the two `z` differ elementwise by at
+    /// most `Δz = |L⁻¹| e + 2 γ_d |L⁻¹||L||L⁻¹||x − μ| + γ_d |L⁻¹|(|x̃| + |μ̃|)
+    /// + u|z|`, so `q = ‖z‖²` by `Δq = 2‖z‖‖Δz‖ + ‖Δz‖² + 2γ_d q` and the
+    /// log term `ℓ_ik` by `Δq/2`.
+    ///
+    /// Then a sample's log-sum-exp moves by at most `Σ_k r_ik Δℓ_ik` plus
+    /// the terms below `e⁻⁴⁰` left out (`K e⁻⁴⁰`) and its own rounding
+    /// (`2u(|log p| + 1)`); a responsibility by `r_ik (Δℓ_ik + Δlse)` plus
+    /// the rounding of `e/s` (`2u r_ik`), or `e⁻⁴⁰` if it was left out.
+    /// The penalty `Σ_k ‖L_k⁻¹‖²_F`, by two inversions of forward error
+    /// `≤ d u κ(L_k) ‖L_k⁻¹‖`, `κ(L_k) = √κ(Σ_k)`, differs relatively by
+    /// at most `4 d u √κ(Σ_k)`.
     ///
     /// Every bound carries a factor 4 of headroom for the second-order
     /// terms the first-order bounds leave out.
-    #[test]
-    fn the_batched_e_step_agrees_with_the_plain_one_within_its_rounding_bounds() {
+    fn check_e_step(case: u64) -> Result<(), TestCaseError> {
         let lambda = 1e-6;
         let negligible = libm::exp(NEGLIGIBLE_LOG);
-        for case in 0..24 {
-            let (model, xt, w) = differential_case(case);
-            let (d, n, k) = (xt.nrows(), xt.ncols(), model.n_components());
-            let (plain_objective, plain_resp) = e_step(&model, xt.as_ref(), &w, lambda);
-            let batched = batched_e_step(&model, &xt);
-            let sqrt_kappa: Vec<f64> = model.covs.iter().map(|c| condition(c).0.sqrt()).collect();
-            let mut loglik_bound = 0.0;
-            for i in 0..n {
-                let x = xt.col_as_slice(i);
-                let lse = batched.log_density[i];
-                let lse_bound = k as f64 * negligible + 2.0 * U * (lse.abs() + 1.0);
-                for c in 0..k {
-                    let (p, b) = (plain_resp[(c, i)], batched.resp[(c, i)]);
-                    let tol = 4.0 * (negligible + p * lse_bound);
-                    assert!((p - b).abs() <= tol, "case {case}: r[{c},{i}] {p} vs {b}, tolerance {tol}");
-                }
-                let mut solve_bound = 0.0;
-                for c in 0..k {
-                    let li = lower_inverse(model.chols[c].as_ref());
-                    let q: f64 = (0..d)
-                        .map(|a| (0..=a).map(|b| li[(a, b)] * (x[b] - model.means[c][b])).sum::<f64>())
-                        .map(|z| z * z)
-                        .sum();
-                    solve_bound += plain_resp[(c, i)] * 2.0 * gamma(d) * sqrt_kappa[c] * q;
-                }
-                let reference = model.log_density(x);
-                let tol = 4.0 * (solve_bound + lse_bound + gamma(k) * reference.abs());
-                assert!(
-                    (reference - lse).abs() <= tol,
-                    "case {case}: log p(x_{i}) {reference} vs {lse}, tolerance {tol}"
-                );
-                if w[i] > 0.0 {
-                    loglik_bound += w[i] * (lse_bound + gamma(n) * lse.abs());
-                }
+        let (model, xt, w) = differential_case(case);
+        let (d, n, k) = (xt.nrows(), xt.ncols(), model.n_components());
+        let (plain_objective, plain_resp) = plain_e_step(&model, xt.as_ref(), &w, lambda);
+        let centred = Centred::new(xt.transpose(), &w);
+        let batched = e_step(&centred.components(&model), &centred.samples, &Sequential);
+        let sqrt_kappa: Vec<f64> = model.covs.iter().map(|c| condition(c).0.sqrt()).collect();
+        let inverses: Vec<Mat<f64>> = model.chols.iter().map(|l| lower_inverse(l.as_ref())).collect();
+        let mut loglik_bound = 0.0;
+        for i in 0..n {
+            let x = xt.col_as_slice(i);
+            let xs: Vec<f64> = x.iter().zip(&centred.shift).map(|(x, s)| (x - s).abs()).collect();
+            let lse = batched.log_density[i];
+            // Per component: ℓ_ik's bound Δℓ_ik and q_ik.
+            let (mut dl, mut qs) = (vec![0.0; k], vec![0.0; k]);
+            for c in 0..k {
+                let (l, li, mu) = (&model.chols[c], &inverses[c], &model.means[c]);
+                let diff: Vec<f64> = (0..d).map(|a| x[a] - mu[a]).collect();
+                let z: Vec<f64> = (0..d).map(|a| (0..=a).map(|b| li[(a, b)] * diff[b]).sum()).collect();
+                let ms: Vec<f64> = mu.iter().zip(&centred.shift).map(|(m, s)| (m - s).abs()).collect();
+                let e: Vec<f64> = xs.iter().zip(&ms).map(|(x, m)| U * (x + m)).collect();
+                let t1 = abs_lower_times(li, &e);
+                let abs_diff: Vec<f64> = diff.iter().map(|v| v.abs()).collect();
+                let t2 = abs_lower_times(li, &abs_lower_times(l, &abs_lower_times(li, &abs_diff)));
+                let both: Vec<f64> = xs.iter().zip(&ms).map(|(x, m)| x + m).collect();
+                let t3 = abs_lower_times(li, &both);
+                let dz: Vec<f64> = (0..d)
+                    .map(|a| t1[a] + 2.0 * gamma(d) * t2[a] + gamma(d) * t3[a] + U * z[a].abs())
+                    .collect();
+                let q: f64 = z.iter().map(|v| v * v).sum();
+                let norm_dz = dz.iter().map(|v| v * v).sum::<f64>().sqrt();
+                dl[c] = 0.5 * (2.0 * q.sqrt() * norm_dz + norm_dz * norm_dz + 2.0 * gamma(d) * q);
+                qs[c] = q;
             }
-            let traces: Vec<f64> = model
-                .chols
-                .iter()
-                .map(|l| {
-                    lower_inverse(l.as_ref()).col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
-                })
-                .collect();
-            let trace_bound: f64 = traces
-                .iter()
-                .zip(&sqrt_kappa)
-                .map(|(t, sk)| (4.0 * d as f64 * U * sk + gamma(d * d)) * t)
-                .sum::<f64>()
-                + gamma(k) * traces.iter().sum::<f64>();
-            let tol = 4.0 * (loglik_bound + 0.5 * lambda * trace_bound);
-            let objective = batched.objective(&w, lambda);
-            assert!(
-                (objective - plain_objective).abs() <= tol,
-                "case {case}: objective {plain_objective} vs {objective}, tolerance {tol}"
+            let moved: f64 = (0..k).map(|c| plain_resp[(c, i)] * dl[c]).sum();
+            let lse_bound = moved + k as f64 * negligible + 2.0 * U * (lse.abs() + 1.0);
+            for c in 0..k {
+                let (p, b) = (plain_resp[(c, i)], batched.resp[(i, c)]);
+                let tol = 4.0 * (negligible + p * (dl[c] + lse_bound + 2.0 * U));
+                prop_assert!((p - b).abs() <= tol, "case {case}: r[{c},{i}] {p} vs {b}, tolerance {tol}");
+            }
+            // Against the per-sample density, whose solve is a third loop.
+            let solve_bound: f64 =
+                (0..k).map(|c| plain_resp[(c, i)] * 2.0 * gamma(d) * sqrt_kappa[c] * qs[c]).sum();
+            let reference = model.log_density(x);
+            let tol = 4.0 * (solve_bound + lse_bound + gamma(k) * reference.abs());
+            prop_assert!(
+                (reference - lse).abs() <= tol,
+                "case {case}: log p(x_{i}) {reference} vs {lse}, tolerance {tol}"
             );
+            if w[i] > 0.0 {
+                loglik_bound += w[i] * (lse_bound + gamma(n) * lse.abs());
+            }
+        }
+        let traces: Vec<f64> = inverses
+            .iter()
+            .map(|li| li.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum())
+            .collect();
+        let trace_bound: f64 = traces
+            .iter()
+            .zip(&sqrt_kappa)
+            .map(|(t, sk)| (4.0 * d as f64 * U * sk + gamma(d * d)) * t)
+            .sum::<f64>()
+            + gamma(k) * traces.iter().sum::<f64>();
+        let tol = 4.0 * (loglik_bound + 0.5 * lambda * trace_bound);
+        let objective = batched.objective(&w, lambda);
+        prop_assert!(
+            (objective - plain_objective).abs() <= tol,
+            "case {case}: objective {plain_objective} vs {objective}, tolerance {tol}"
+        );
+        Ok(())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// The kernels' E-step against the plain one on random mixtures
+        /// (see [`check_e_step`] for the bounds).
+        #[test]
+        fn the_kernels_e_step_agrees_with_the_plain_one_within_its_rounding_bounds(case in 0u64..1_000_000) {
+            check_e_step(case)?;
+        }
+
+        /// The kernels' M-step against the plain one on random mixtures
+        /// (see [`check_m_step`] for the bounds).
+        #[test]
+        fn the_kernels_m_step_agrees_with_the_plain_one_within_its_rounding_bounds(case in 0u64..1_000_000) {
+            check_m_step(case)?;
         }
     }
 
@@ -521,16 +874,18 @@ mod tests {
     ///   counted as a perturbation.
     ///
     /// Every bound carries a factor 4 of headroom.
-    #[test]
-    fn the_batched_m_step_agrees_with_the_plain_one_within_its_rounding_bounds() {
+    fn check_m_step(case: u64) -> Result<(), TestCaseError> {
         let lambda = 1e-6;
-        for case in 0..24 {
+        {
             let (model, xt, w) = differential_case(case);
             let (d, n) = (xt.nrows(), xt.ncols());
-            let (_, resp) = e_step(&model, xt.as_ref(), &w, lambda);
+            let (_, resp) = plain_e_step(&model, xt.as_ref(), &w, lambda);
             let plain = m_step(xt.as_ref(), &w, &resp, lambda).unwrap();
-            let batched = batched_m_step(&xt, &w, &resp, lambda).unwrap();
-            assert_eq!(plain.n_components(), batched.n_components(), "case {case}");
+            let centred = Centred::new(xt.transpose(), &w);
+            let kernel_resp = resp.transpose().to_owned();
+            let batched = centred
+                .model(&super::m_step(&centred.samples, &w, &kernel_resp, lambda, &Sequential).unwrap());
+            prop_assert_eq!(plain.n_components(), batched.n_components(), "case {}", case);
             // Per component: the samples with weight, N_k, the pairs the
             // batched step leaves out by its rule, and their share δ.
             let parts: Vec<(Vec<usize>, f64, Vec<usize>, f64)> = (0..resp.nrows())
@@ -543,21 +898,30 @@ mod tests {
                     (members, nk, dropped, mass / (nk - mass))
                 })
                 .collect();
-            assert_eq!(parts.len(), plain.n_components(), "case {case}: a component has no weight");
+            prop_assert_eq!(parts.len(), plain.n_components(), "case {}: a component has no weight", case);
             let max_drop = parts.iter().map(|p| p.3).fold(0.0, f64::max);
             for (c, (members, nk, dropped, drop)) in parts.into_iter().enumerate() {
                 let (mu_p, mu_b) = (&plain.means[c], &batched.means[c]);
                 let (pi_p, pi_b) = (plain.weights[c], batched.weights[c]);
                 let tol = 4.0 * (2.0 * max_drop + 2.0 * gamma(n)) * pi_p;
-                assert!((pi_p - pi_b).abs() <= tol, "case {case}: π_{c} {pi_p} vs {pi_b}");
+                prop_assert!((pi_p - pi_b).abs() <= tol, "case {case}: π_{c} {pi_p} vs {pi_b}");
                 let reach: Vec<f64> = (0..d)
                     .map(|a| dropped.iter().map(|&i| (xt[(a, i)] - mu_p[a]).abs()).fold(0.0, f64::max))
                     .collect();
                 for a in 0..d {
                     let abs_sum: f64 =
                         members.iter().map(|&i| w[i] * resp[(c, i)] * xt[(a, i)].abs()).sum::<f64>() / nk;
-                    let tol = 4.0 * (drop * reach[a] + 2.0 * gamma(n) * abs_sum + U * mu_p[a].abs());
-                    assert!(
+                    // Centred: the sum runs over |x − s| and the shift back rounds once more.
+                    let centred_sum: f64 = members
+                        .iter()
+                        .map(|&i| w[i] * resp[(c, i)] * (xt[(a, i)] - centred.shift[a]).abs())
+                        .sum::<f64>()
+                        / nk;
+                    let tol = 4.0
+                        * (drop * reach[a]
+                            + 2.0 * gamma(n) * (abs_sum + centred_sum)
+                            + 2.0 * U * (mu_p[a].abs() + centred.shift[a].abs()));
+                    prop_assert!(
                         (mu_p[a] - mu_b[a]).abs() <= tol,
                         "case {case}: μ_{c}[{a}] {} vs {}, tolerance {tol}",
                         mu_p[a],
@@ -565,15 +929,29 @@ mod tests {
                     );
                 }
                 let (cov_p, cov_b) = (&plain.covs[c], &batched.covs[c]);
+                // Centring rounds x̃ and μ̃ once each: (x − μ)_a moves by at
+                // most u(|x̃_a| + |μ̃_a|), a product term by that times |x − μ|_b.
+                let centring = |a: usize, b: usize| -> f64 {
+                    let m = (mu_p[a] - centred.shift[a]).abs();
+                    members
+                        .iter()
+                        .map(|&i| {
+                            let v = w[i] * resp[(c, i)];
+                            v * U * ((xt[(a, i)] - centred.shift[a]).abs() + m) * (xt[(b, i)] - mu_p[b]).abs()
+                        })
+                        .sum::<f64>()
+                        / nk
+                };
                 let mut delta_f = 0.0;
                 for a in 0..d {
                     for b in 0..d {
                         let scatter = (cov_p[(a, a)] * cov_p[(b, b)]).sqrt();
                         let tol = 4.0
                             * (2.0 * drop * (reach[a] * reach[b] + cov_p[(a, b)].abs())
-                                + (2.0 * gamma(n) + 2.0 * U) * (scatter + cov_p[(a, b)].abs()));
+                                + (2.0 * gamma(n) + 2.0 * U) * (scatter + cov_p[(a, b)].abs())
+                                + 2.0 * (centring(a, b) + centring(b, a)));
                         let diff = (cov_p[(a, b)] - cov_b[(a, b)]).abs();
-                        assert!(
+                        prop_assert!(
                             diff <= tol,
                             "case {case}: Σ_{c}[{a},{b}] {} vs {}, tolerance {tol}",
                             cov_p[(a, b)],
@@ -591,8 +969,12 @@ mod tests {
                     .map(|(a, b)| (l_p[(a, b)] - l_b[(a, b)]) * (l_p[(a, b)] - l_b[(a, b)]))
                     .sum::<f64>()
                     .sqrt();
-                assert!(diff_f <= tol, "case {case}: ‖ΔL_{c}‖_F {diff_f}, tolerance {tol} (κ {kappa:.1e})");
+                prop_assert!(
+                    diff_f <= tol,
+                    "case {case}: ‖ΔL_{c}‖_F {diff_f}, tolerance {tol} (κ {kappa:.1e})"
+                );
             }
         }
+        Ok(())
     }
 }

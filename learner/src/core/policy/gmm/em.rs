@@ -1,13 +1,22 @@
-//! The thesis' weighted EM: k-means++ initialisation, then plain E- and
-//! M-steps per component.
+//! The thesis' weighted EM: its hyperparameters, the fit (run by the
+//! kernels of [`batched`](super::batched)) and the plain E- and M-steps,
+//! sample by sample, that the kernels are tested against.
 
 use curio_proto::Stream;
+use faer::MatRef;
+#[cfg(test)]
 use faer::linalg::matmul::matmul;
+#[cfg(test)]
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
-use faer::{Accum, Mat, MatRef, Par};
+#[cfg(test)]
+use faer::{Accum, Mat, Par};
 
-use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
+#[cfg(test)]
+use super::super::LOG_TAU;
+use super::super::PolicyError;
 use super::Gmm;
+use crate::core::exec::Sequential;
+#[cfg(test)]
 use crate::core::linalg::{cholesky, cholesky_log_det, lower_inverse};
 
 /// Hyperparameters of the weighted EM fit.
@@ -77,6 +86,13 @@ impl GmmParams {
     /// after every iteration in [`GmmFit::objective`]. A component whose
     /// weight `N_k` falls below `1e-12` is removed.
     ///
+    /// The updates run as [`batched`](super::batched) describes: a few large
+    /// matrix products per component. A sample–component pair whose weight
+    /// `w_i r_ik` is below `10⁻¹² N_k` is left out of the M-step (it moves
+    /// no moment by more than `N · 10⁻¹²` relative), and a log-domain term
+    /// more than 40 below a sample's largest is not exponentiated (it is
+    /// below a fiftieth of the rounding of their sum).
+    ///
     /// # Errors
     /// Shapes, weights, non-finite data, or a covariance that is not
     /// positive definite (increase the regulariser).
@@ -86,73 +102,11 @@ impl GmmParams {
         weights: &[f64],
         stream: &mut Stream,
     ) -> Result<GmmFit, PolicyError> {
-        let n = data.nrows();
-        check_finite("data", data)?;
-        let w = normalised_weights(weights, n)?;
-        let lambda = self.covariance_regulariser;
-        let xt = data.transpose().to_owned(); // D × N
-        let mut model = self.initial_model(xt.as_ref(), &w, stream)?;
-
-        let mut objective = Vec::with_capacity(self.n_iterations + 1);
-        for iteration in 0..=self.n_iterations {
-            let (value, resp) = e_step(&model, xt.as_ref(), &w, lambda);
-            objective.push(value);
-            if iteration == self.n_iterations {
-                break;
-            }
-            model = m_step(xt.as_ref(), &w, &resp, lambda)?;
-        }
-        Ok(GmmFit { model, objective })
-    }
-
-    /// The starting mixture of [`fit`](Self::fit): `k` centres by weighted
-    /// k-means++ seeding drawn from `stream`, every covariance the weighted
-    /// data covariance, equal mixing weights. `w` is normalised.
-    pub(super) fn initial_model(
-        &self,
-        xt: MatRef<'_, f64>,
-        w: &[f64],
-        stream: &mut Stream,
-    ) -> Result<Gmm, PolicyError> {
-        let (dim, n) = (xt.nrows(), xt.ncols());
-        let lambda = self.covariance_regulariser;
-        let positive = w.iter().filter(|w| **w > 0.0).count();
-        let k = self.n_components.min(positive);
-
-        // Weighted k-means++ seeding.
-        let mut centres: Vec<usize> = Vec::with_capacity(k);
-        let mut dist2 = vec![f64::INFINITY; n];
-        for _ in 0..k {
-            let scores: Vec<f64> = if centres.is_empty() {
-                w.to_vec()
-            } else {
-                w.iter().zip(&dist2).map(|(w, d)| w * d).collect()
-            };
-            let pick =
-                stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
-            centres.push(pick);
-            for i in 0..n {
-                let d: f64 = (0..dim).map(|j| (xt[(j, i)] - xt[(j, pick)]).powi(2)).sum();
-                dist2[i] = dist2[i].min(d);
-            }
-        }
-        let global_mean: Vec<f64> = (0..dim).map(|j| (0..n).map(|i| w[i] * xt[(j, i)]).sum()).collect();
-        let global_cov = weighted_scatter(xt, w, &global_mean, lambda);
-        let mut model = Gmm {
-            weights: vec![1.0 / k as f64; k],
-            means: centres.iter().map(|&c| (0..dim).map(|j| xt[(j, c)]).collect()).collect(),
-            chols: Vec::new(),
-            covs: vec![global_cov; k],
-        };
-        model.chols = model
-            .covs
-            .iter()
-            .map(|c| cholesky(c.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component")))
-            .collect::<Result<_, _>>()?;
-        Ok(model)
+        self.fit_with(data, weights, stream, &Sequential)
     }
 }
 
+#[cfg(test)]
 fn weighted_scatter(xt: MatRef<'_, f64>, w: &[f64], mean: &[f64], lambda: f64) -> Mat<f64> {
     let (dim, n) = (xt.nrows(), xt.ncols());
     let b = Mat::from_fn(dim, n, |j, i| w[i].sqrt() * (xt[(j, i)] - mean[j]));
@@ -164,7 +118,9 @@ fn weighted_scatter(xt: MatRef<'_, f64>, w: &[f64], mean: &[f64], lambda: f64) -
     s
 }
 
-/// Responsibilities (`k × N`) and the penalised objective of `model`.
+/// The plain E-step, a reference for the kernels: responsibilities
+/// (`k × N`) and the penalised objective of `model`, sample by sample.
+#[cfg(test)]
 pub(super) fn e_step(model: &Gmm, xt: MatRef<'_, f64>, w: &[f64], lambda: f64) -> (f64, Mat<f64>) {
     let (dim, n) = (xt.nrows(), xt.ncols());
     let k = model.weights.len();
@@ -198,6 +154,8 @@ pub(super) fn e_step(model: &Gmm, xt: MatRef<'_, f64>, w: &[f64], lambda: f64) -
     (loglik - 0.5 * lambda * penalty, logr)
 }
 
+/// The plain M-step, a reference for the kernels.
+#[cfg(test)]
 pub(super) fn m_step(
     xt: MatRef<'_, f64>,
     w: &[f64],

@@ -1,0 +1,44 @@
+//! How the core runs independent pieces of work: through an [`Executor`]
+//! its caller passes in. The core itself starts no threads; an estimator
+//! splits its work into tasks that each write only their own output, in a
+//! split fixed by the problem (components, queries), never by the number
+//! of threads, and reduces the outputs in task order afterwards. So the
+//! result is the same bits whatever executor runs the tasks.
+
+/// Runs a batch of independent tasks, in any order and on any threads, and
+/// returns once every task has run.
+pub trait Executor {
+    /// Runs every task of `tasks` once.
+    fn run<'a>(&self, tasks: Vec<Box<dyn FnOnce() + Send + 'a>>);
+
+    /// How many tasks it runs at once (1 for [`Sequential`]); estimators
+    /// may use it to decide whether splitting pays, never to split
+    /// differently.
+    fn width(&self) -> usize {
+        1
+    }
+}
+
+/// Runs the tasks one after the other on the caller's thread.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Sequential;
+
+impl Executor for Sequential {
+    fn run<'a>(&self, tasks: Vec<Box<dyn FnOnce() + Send + 'a>>) {
+        for task in tasks {
+            task();
+        }
+    }
+}
+
+/// `f(i)` for `i` in `0..n` through `exec`, the results in index order.
+pub fn map<T: Send>(exec: &dyn Executor, n: usize, f: &(dyn Fn(usize) -> T + Sync)) -> Vec<T> {
+    let mut slots: Vec<Option<T>> = (0..n).map(|_| None).collect();
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = slots
+        .iter_mut()
+        .enumerate()
+        .map(|(i, slot)| Box::new(move || *slot = Some(f(i))) as Box<dyn FnOnce() + Send + '_>)
+        .collect();
+    exec.run(tasks);
+    slots.into_iter().map(|s| s.expect("an executor runs every task")).collect()
+}
