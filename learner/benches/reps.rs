@@ -74,6 +74,14 @@ fn em(c: &mut Criterion) {
             params.fit(black_box(data.as_ref()), &weights, &mut stream).unwrap()
         })
     });
+    // The same fit with its components on two threads (the same bits).
+    let two = curio_learner::run::threads::Threads::new(2);
+    c.bench_function("gmm_em_k10_it10_n420_d27_2threads", |b| {
+        b.iter(|| {
+            let mut stream = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 0).stream();
+            params.fit_with(black_box(data.as_ref()), &weights, &mut stream, &two).unwrap()
+        })
+    });
 }
 
 /// The single-core f64 matmul rate of faer on the shapes of one EM

@@ -143,13 +143,24 @@ struct ExecArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Time every iteration's stages (dual, mixture fit, snapshot,
+    /// sampling, episodes, outputs); print them at the end and add them to
+    /// summary.json as `profile`.
+    #[arg(long)]
+    profile: bool,
 }
 
 impl ExecArgs {
     fn options(self, dir: &Path, task_id: &str) -> Result<RunOptions> {
         check_threads(self.threads)?;
         let transport = self.transport.resolve(dir, task_id, self.quiet)?;
-        Ok(RunOptions { transport, threads: self.threads, progress: !self.quiet, ..RunOptions::default() })
+        Ok(RunOptions {
+            transport,
+            threads: self.threads,
+            progress: !self.quiet,
+            profile: self.profile,
+            ..RunOptions::default()
+        })
     }
 }
 
@@ -408,6 +419,9 @@ fn print_summary(dir: &Path, s: &Summary) {
         s.wall_s,
         s.episodes_per_s
     );
+    if let Some(profile) = &s.profile {
+        say!("{}", profile.to_text().trim_end());
+    }
     let mut files = vec!["metrics.csv", "contexts.csv", "summary.json"];
     files.extend(s.plots.iter().map(String::as_str));
     say!("results in {}: {}", dir.display(), files.join(", "));

@@ -14,6 +14,7 @@
 use curio_proto::{FeatureMap, GaussianSnapshot, PolicySnapshot, Stream};
 use faer::{Mat, MatRef};
 
+use crate::core::exec::{Executor, Sequential, map};
 use crate::core::features::feature_matrix;
 use crate::core::linalg::{cholesky_jittered, to_row_major};
 use crate::core::policy::{ConditionalGmm, GmmParams, LinearGaussianParams, PolicyError};
@@ -210,7 +211,30 @@ impl LocalReps {
         returns: &[f64],
         queries: &[Vec<f64>],
         shared_stream: &mut Stream,
-        mut stream_of: impl FnMut(usize) -> Stream,
+        stream_of: impl Fn(usize) -> Stream + Sync,
+    ) -> Result<Vec<LocalSolution>, LocalRepsError> {
+        self.solve_batch_with(contexts, actions, returns, queries, shared_stream, stream_of, &Sequential)
+    }
+
+    /// [`solve_batch`](Self::solve_batch) with the independent work run by
+    /// `exec`: each query's dual, each query's local fit (warm-started or
+    /// independent) and the shared fit's components are tasks, reduced in
+    /// query (component) order, so the result is the same bits whatever
+    /// `exec` is.
+    ///
+    /// # Errors
+    /// As [`solve_batch`](Self::solve_batch); the error of the first query
+    /// that fails.
+    #[allow(clippy::too_many_arguments)]
+    pub fn solve_batch_with(
+        &self,
+        contexts: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        returns: &[f64],
+        queries: &[Vec<f64>],
+        shared_stream: &mut Stream,
+        stream_of: impl Fn(usize) -> Stream + Sync,
+        exec: &dyn Executor,
     ) -> Result<Vec<LocalSolution>, LocalRepsError> {
         self.check()?;
         let n = contexts.nrows();
@@ -220,10 +244,10 @@ impl LocalReps {
         let ds = contexts.ncols();
         match &self.model {
             LocalModel::Gmm { params, fit: LocalFit::WarmStart { iterations } } => {
-                let duals: Vec<(RepsSolution, Vec<usize>)> = queries
-                    .iter()
-                    .map(|q| self.local_dual(contexts, returns, q))
-                    .collect::<Result<_, _>>()?;
+                let duals: Vec<(RepsSolution, Vec<usize>)> =
+                    map(exec, queries.len(), &|k| self.local_dual(contexts, returns, &queries[k]))
+                        .into_iter()
+                        .collect::<Result<_, _>>()?;
                 let mut mean_weight = vec![0.0; n];
                 for (reps, support) in &duals {
                     let total: f64 = reps.weights.iter().sum();
@@ -232,29 +256,32 @@ impl LocalReps {
                     }
                 }
                 let joint = joint_rows(contexts, actions, &(0..n).collect::<Vec<_>>());
-                let shared = params.fit_shared(joint.as_ref(), &mean_weight, shared_stream)?;
+                let shared = params.fit_shared_with(joint.as_ref(), &mean_weight, shared_stream, exec)?;
+                let policies = map(exec, queries.len(), &|k| -> Result<ConditionalGmm, LocalRepsError> {
+                    let (reps, support) = &duals[k];
+                    let model = params.refit(&shared, support, &reps.weights, *iterations)?;
+                    let mut policy = model.conditional_from_factors(ds)?;
+                    // The snapshot is sampled at the query only.
+                    policy.retain_near(&queries[k], NEGLIGIBLE_COMPONENT)?;
+                    Ok(policy)
+                });
                 duals
                     .into_iter()
-                    .zip(queries)
-                    .map(|((reps, support), query)| {
-                        let model = params.refit(&shared, &support, &reps.weights, *iterations)?;
-                        let mut policy = model.conditional_from_factors(ds)?;
-                        // The snapshot is sampled at the query only.
-                        policy.retain_near(query, NEGLIGIBLE_COMPONENT)?;
-                        Ok(LocalSolution { reps, support, policy: LocalPolicy::Mixture(policy) })
+                    .zip(policies)
+                    .map(|((reps, support), policy)| {
+                        Ok(LocalSolution { reps, support, policy: LocalPolicy::Mixture(policy?) })
                     })
                     .collect()
             }
-            _ => queries
-                .iter()
-                .enumerate()
-                .map(|(k, query)| {
-                    let (reps, support) = self.local_dual(contexts, returns, query)?;
-                    let policy =
-                        self.independent_fit(contexts, actions, &reps, &support, query, &mut stream_of(k))?;
-                    Ok(LocalSolution { reps, support, policy })
-                })
-                .collect(),
+            _ => map(exec, queries.len(), &|k| {
+                let query = &queries[k];
+                let (reps, support) = self.local_dual(contexts, returns, query)?;
+                let policy =
+                    self.independent_fit(contexts, actions, &reps, &support, query, &mut stream_of(k))?;
+                Ok(LocalSolution { reps, support, policy })
+            })
+            .into_iter()
+            .collect(),
         }
     }
 

@@ -20,10 +20,12 @@ pub mod lease;
 pub mod net;
 mod output;
 pub mod pool;
+pub mod profile;
 mod progress;
 mod rundir;
 #[cfg(feature = "shm")]
 pub mod shm;
+pub mod threads;
 pub mod trial;
 
 use std::path::{Path, PathBuf};
@@ -157,6 +159,9 @@ pub struct RunOptions {
     pub threads: usize,
     /// Draw a progress bar on stderr.
     pub progress: bool,
+    /// Time the stages of every iteration and report them in the summary
+    /// ([`Summary::profile`]).
+    pub profile: bool,
     /// Stop after this many iterations of this invocation (for tests of
     /// resume); `None` runs to the end.
     pub stop_after: Option<u32>,
@@ -175,6 +180,7 @@ impl Default for RunOptions {
             transport: Transport::InProcess,
             threads: 1,
             progress: false,
+            profile: false,
             stop_after: None,
             overwrite: false,
             stop: Arc::new(AtomicBool::new(false)),
@@ -471,24 +477,74 @@ impl Run<'_> {
         };
         let mut progress = progress::Progress::new(self.options.progress, iterations, self.trials.len());
         let threads = self.options.threads.max(1);
+        // Threads left to each trial's learner step by the trials running
+        // at once; it changes which thread runs a task, never the result.
+        let learner_threads = (threads / self.trials.len().clamp(1, threads)).max(1);
+        let exec = threads::Threads::new(learner_threads);
+        let mut sums = profile::ProfileSums::default();
+        let mut warned = false;
         for iteration in first..last {
             let exp = &self.exp;
             let seed = exp.file.seed;
-            let prepared: Vec<Prepared> =
-                for_trials(&mut self.trials, threads, |_, t| t.prepare_training(exp))
+            let exec = &exec;
+            let step = |f: &dyn Fn(&mut trial::Step<'_>) -> Result<Prepared, TrialError>| {
+                let mut p = trial::StepProfile::default();
+                f(&mut trial::Step { exec, profile: &mut p }).map(|r| (r, p))
+            };
+            let clock = Instant::now();
+            let (prepared, mut stages): (Vec<Prepared>, Vec<trial::StepProfile>) =
+                for_trials(&mut self.trials, threads, |_, t| step(&|s| t.prepare_training_with(exp, s)))
                     .into_iter()
-                    .collect::<Result<_, _>>()?;
+                    .collect::<Result<Vec<_>, _>>()?
+                    .into_iter()
+                    .unzip();
+            let mut learner_s = clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
             let results = split(self.dispatch.run(merge(seed, &prepared))?, &self.trials);
-            let mut reports = for_trials(&mut self.trials, threads, |i, t| {
-                t.absorb_training(exp, &prepared[i], &results[i])
+            let mut episodes_s = clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
+            let absorbed = for_trials(&mut self.trials, threads, |i, t| {
+                let mut p = trial::StepProfile::default();
+                t.absorb_training_with(
+                    exp,
+                    &prepared[i],
+                    &results[i],
+                    &mut trial::Step { exec, profile: &mut p },
+                )
+                .map(|r| (r, p))
             })
             .into_iter()
             .collect::<Result<Vec<_>, _>>()?;
-            let eval_prepared: Vec<Prepared> =
-                for_trials(&mut self.trials, threads, |_, t| t.prepare_evaluation(exp))
+            let mut reports = Vec::with_capacity(absorbed.len());
+            for (i, (report, p)) in absorbed.into_iter().enumerate() {
+                reports.push(report);
+                stages[i].add(&p);
+            }
+            let eval: Vec<(Prepared, trial::StepProfile)> =
+                for_trials(&mut self.trials, threads, |_, t| step(&|s| t.prepare_evaluation_with(exp, s)))
                     .into_iter()
                     .collect::<Result<_, _>>()?;
+            let mut eval_prepared = Vec::with_capacity(eval.len());
+            for (i, (p, profile)) in eval.into_iter().enumerate() {
+                eval_prepared.push(p);
+                stages[i].add(&profile);
+            }
+            learner_s += clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
             let eval_results = split(self.dispatch.run(merge(seed, &eval_prepared))?, &self.trials);
+            episodes_s += clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
+            if !warned && iteration > first && learner_s > profile::LEARNER_DOMINATES * episodes_s {
+                warned = true;
+                tracing::warn!(
+                    iteration,
+                    "the learner step took {:.1} ms, {:.0}x the {:.1} ms of this iteration's episodes: more workers \
+                     will not make this run faster (--threads gives the learner step more cores)",
+                    1e3 * learner_s,
+                    learner_s / episodes_s.max(f64::MIN_POSITIVE),
+                    1e3 * episodes_s
+                );
+            }
             for (((t, p), r), report) in
                 self.trials.iter_mut().zip(eval_prepared).zip(eval_results).zip(reports.iter_mut())
             {
@@ -514,6 +570,11 @@ impl Run<'_> {
                 },
             )?;
             progress.update(iteration, &reports, episodes, wall_s);
+            sums.iterations += 1;
+            stages.iter().for_each(|p| sums.stages.add(p));
+            sums.learner += learner_s;
+            sums.episodes += episodes_s;
+            sums.outputs += clock.elapsed().as_secs_f64();
             if self.options.stop.load(Ordering::SeqCst) {
                 break;
             }
@@ -523,6 +584,9 @@ impl Run<'_> {
         let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
         self.dispatch.finish(done);
         let mut summary = Summary::of(&self.trials, wall_s, done);
+        if self.options.profile {
+            summary.profile = Some(sums.profile(learner_threads));
+        }
         if done {
             output::write_atomic(&self.dir.join("summary.json"), summary.to_json().as_bytes())?;
             match crate::plot::run_plots(&self.dir) {

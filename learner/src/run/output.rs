@@ -199,6 +199,9 @@ pub struct Summary {
     /// empty when the run is not complete or plotting failed.
     #[serde(skip)]
     pub plots: Vec<String>,
+    /// With `--profile`: where the iterations spent their time.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub profile: Option<super::profile::RunProfile>,
 }
 
 /// The digest of a trial: SHA-256 of
@@ -244,6 +247,7 @@ impl Summary {
             iterations: trials.iter().map(|t| t.next_iteration).min().unwrap_or(0),
             finished,
             plots: Vec::new(),
+            profile: None,
         }
     }
 

@@ -1,5 +1,8 @@
 //! One trial of an experiment: its state between iterations and the steps
-//! of an iteration. Pure computation; the runner does the I/O.
+//! of an iteration. Computation only (the clock is read for the step
+//! profile, around calls into the math core); the runner does the I/O.
+
+use std::time::Instant;
 
 use curio_proto::{ActionMode, EpisodeResult, EpisodeSpec, FeatureMap, PolicySnapshot, Purpose, StreamKey};
 use faer::Mat;
@@ -7,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
 use crate::core::context_box::ContextBox;
+use crate::core::exec::{Executor, Sequential};
 use crate::core::features::feature_matrix;
 use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
@@ -18,6 +22,65 @@ use crate::core::sagg_riac::{SaggRiac, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
 use crate::core::stats::{self, mean_std};
 use crate::experiment::{ActiveMode, ContextSampler, Experiment, PolicyLearner, PolicyModel};
+
+/// How a learner step runs: the executor of its independent work (mixture
+/// components, LocalREPS queries) and where its time goes. The executor
+/// decides only which thread runs which task, never what is computed.
+pub struct Step<'a> {
+    /// Runs the step's independent tasks.
+    pub exec: &'a dyn Executor,
+    /// Accumulates the step's wall time by stage.
+    pub profile: &'a mut StepProfile,
+}
+
+impl std::fmt::Debug for Step<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Step").field("width", &self.exec.width()).field("profile", &self.profile).finish()
+    }
+}
+
+impl<'a> Step<'a> {
+    /// Every task on the caller's thread.
+    pub fn sequential(profile: &'a mut StepProfile) -> Self {
+        Self { exec: &Sequential, profile }
+    }
+}
+
+/// Wall time of a trial's learner steps by stage, in seconds. The clock is
+/// read here, around the calls into the math core, never inside it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepProfile {
+    /// The REPS dual (features, problem, solve).
+    pub dual: f64,
+    /// The policy fit (the weighted EM of a mixture).
+    pub fit: f64,
+    /// LocalREPS: every query's dual and local fit.
+    pub local: f64,
+    /// The ActiveREPS context step.
+    pub context_step: f64,
+    /// Policy snapshots for the workers.
+    pub snapshot: f64,
+    /// Drawing the training contexts.
+    pub sampling: f64,
+}
+
+impl StepProfile {
+    /// Adds `other` stage by stage.
+    pub fn add(&mut self, other: &Self) {
+        self.dual += other.dual;
+        self.fit += other.fit;
+        self.local += other.local;
+        self.context_step += other.context_step;
+        self.snapshot += other.snapshot;
+        self.sampling += other.sampling;
+    }
+
+    /// The total.
+    #[must_use]
+    pub fn total(&self) -> f64 {
+        self.dual + self.fit + self.local + self.context_step + self.snapshot + self.sampling
+    }
+}
 
 /// Evaluation episodes get indices from here on, apart from training ones.
 pub(crate) const EVAL_INDEX_BASE: u64 = 1 << 40;
@@ -341,6 +404,7 @@ impl TrialState {
         queries: &[Vec<f64>],
         first_index: u64,
         mode: ActionMode,
+        step: &mut Step<'_>,
     ) -> Result<Prepared, TrialError> {
         let (trial, iteration) = (self.trial, self.next_iteration);
         let spec = |k: usize, context: Vec<f64>, policy: u32| EpisodeSpec {
@@ -359,26 +423,33 @@ impl TrialState {
                 let init = |index| {
                     StreamKey::new(exp.file.seed, trial, iteration, Purpose::GMM_INIT, index).stream()
                 };
+                let started = Instant::now();
                 let solutions = local
-                    .solve_batch(
+                    .solve_batch_with(
                         contexts.as_ref(),
                         actions.as_ref(),
                         &rewards,
                         queries,
                         &mut init(SHARED_FIT_INDEX + first_index),
                         |k| init(first_index + k as u64),
+                        step.exec,
                     )
                     .map_err(|cause| TrialError::LocalReps { trial, iteration, cause })?;
+                step.profile.local += started.elapsed().as_secs_f64();
+                let started = Instant::now();
                 let mut out = Prepared::default();
                 for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
                     out.local_stats.push((sol.reps.eta, sol.reps.kl));
                     out.episodes.push(spec(k, q.clone(), k as u32));
                 }
+                step.profile.snapshot += started.elapsed().as_secs_f64();
                 Ok(out)
             }
             _ => {
+                let started = Instant::now();
                 let snapshot = self.policy.snapshot().map_err(|e| self.policy_error(e))?;
+                step.profile.snapshot += started.elapsed().as_secs_f64();
                 Ok(Prepared {
                     policies: vec![snapshot],
                     episodes: queries.iter().enumerate().map(|(k, q)| spec(k, q.clone(), 0)).collect(),
@@ -394,8 +465,23 @@ impl TrialState {
     /// # Errors
     /// LocalREPS or policy failures.
     pub fn prepare_training(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
+        self.prepare_training_with(exp, &mut Step::sequential(&mut StepProfile::default()))
+    }
+
+    /// [`prepare_training`](Self::prepare_training) with the independent
+    /// work of `step`'s executor and its time recorded in its profile.
+    ///
+    /// # Errors
+    /// LocalREPS or policy failures.
+    pub fn prepare_training_with(
+        &self,
+        exp: &Experiment,
+        step: &mut Step<'_>,
+    ) -> Result<Prepared, TrialError> {
+        let started = Instant::now();
         let contexts = self.training_contexts(exp)?;
-        self.policies_at(exp, &contexts, 0, ActionMode::Sample)
+        step.profile.sampling += started.elapsed().as_secs_f64();
+        self.policies_at(exp, &contexts, 0, ActionMode::Sample, step)
     }
 
     /// A failure of the context sampler (`keys` are the experiment keys
@@ -566,6 +652,21 @@ impl TrialState {
         prepared: &Prepared,
         results: &[EpisodeResult],
     ) -> Result<IterationReport, TrialError> {
+        self.absorb_training_with(exp, prepared, results, &mut Step::sequential(&mut StepProfile::default()))
+    }
+
+    /// [`absorb_training`](Self::absorb_training) with the independent work
+    /// of `step`'s executor and its time recorded in its profile.
+    ///
+    /// # Errors
+    /// REPS or fit failures.
+    pub fn absorb_training_with(
+        &mut self,
+        exp: &Experiment,
+        prepared: &Prepared,
+        results: &[EpisodeResult],
+        step: &mut Step<'_>,
+    ) -> Result<IterationReport, TrialError> {
         let iteration = self.next_iteration;
         let mut batch = Vec::with_capacity(results.len());
         let mut contexts = Vec::with_capacity(results.len());
@@ -613,15 +714,18 @@ impl TrialState {
                 rule.deletions(self.training.contexts().as_ref()).map_err(|e| retention_error(&e))?;
             self.training.remove_positions(&delete);
         }
+        let started = Instant::now();
         let context_step = self.context_step(exp)?;
+        step.profile.context_step += started.elapsed().as_secs_f64();
         let mode_b = matches!(exp.contexts, ContextSampler::ActiveReps { mode: ActiveMode::B, .. });
         let (eta, kl) = match &exp.learner {
             PolicyLearner::Reps { .. } if mode_b && context_step.is_some() => {
                 let (weights, eta, kl) = context_step.expect("checked");
-                self.fit_policy(exp, &weights)?;
+                self.fit_policy(exp, &weights, step)?;
                 (eta, kl)
             }
             PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
+                let started = Instant::now();
                 let s = self.training.contexts();
                 let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
                 let rewards = self.training.rewards();
@@ -631,7 +735,8 @@ impl TrialState {
                     .build()
                     .map_err(reps_error)?;
                 let sol = solver.solve(&problem).map_err(reps_error)?;
-                self.fit_policy(exp, &sol.weights)?;
+                step.profile.dual += started.elapsed().as_secs_f64();
+                self.fit_policy(exp, &sol.weights, step)?;
                 (sol.eta, sol.kl)
             }
             _ if !prepared.local_stats.is_empty() => {
@@ -657,7 +762,13 @@ impl TrialState {
     }
 
     /// Refits the global policy on the training set with `weights`.
-    fn fit_policy(&mut self, exp: &Experiment, weights: &[f64]) -> Result<(), TrialError> {
+    fn fit_policy(
+        &mut self,
+        exp: &Experiment,
+        weights: &[f64],
+        step: &mut Step<'_>,
+    ) -> Result<(), TrialError> {
+        let started = Instant::now();
         let iteration = self.next_iteration;
         let s = self.training.contexts();
         let a = self.training.actions();
@@ -673,11 +784,13 @@ impl TrialState {
                 let mut stream =
                     StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
                         .stream();
-                let fit =
-                    params.fit(joint.as_ref(), weights, &mut stream).map_err(|e| self.policy_error(e))?;
+                let fit = params
+                    .fit_with(joint.as_ref(), weights, &mut stream, step.exec)
+                    .map_err(|e| self.policy_error(e))?;
                 PolicyState::from_gmm(&fit.model, s.ncols())
             }
         };
+        step.profile.fit += started.elapsed().as_secs_f64();
         Ok(())
     }
 
@@ -686,7 +799,20 @@ impl TrialState {
     /// # Errors
     /// LocalREPS or policy failures.
     pub fn prepare_evaluation(&self, exp: &Experiment) -> Result<Prepared, TrialError> {
-        self.policies_at(exp, &eval_contexts(exp, self.trial)?, EVAL_INDEX_BASE, ActionMode::Mean)
+        self.prepare_evaluation_with(exp, &mut Step::sequential(&mut StepProfile::default()))
+    }
+
+    /// [`prepare_evaluation`](Self::prepare_evaluation) with the independent
+    /// work of `step`'s executor and its time recorded in its profile.
+    ///
+    /// # Errors
+    /// LocalREPS or policy failures.
+    pub fn prepare_evaluation_with(
+        &self,
+        exp: &Experiment,
+        step: &mut Step<'_>,
+    ) -> Result<Prepared, TrialError> {
+        self.policies_at(exp, &eval_contexts(exp, self.trial)?, EVAL_INDEX_BASE, ActionMode::Mean, step)
     }
 
     /// Step 4: records the evaluation and ends the iteration.

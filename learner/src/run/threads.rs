@@ -1,0 +1,212 @@
+//! The executor that runs a trial's independent learner work (mixture
+//! components, LocalREPS queries) on several threads.
+//!
+//! The math core splits its work into tasks by the problem (a component, a
+//! query), never by the number of threads, and reduces their outputs in
+//! task order (see `core::exec`), so what a trial computes is the same bits
+//! whichever executor runs it; this one only decides which thread runs
+//! which task.
+
+use std::any::Any;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::thread::JoinHandle;
+
+use crate::core::exec::Executor;
+
+type Task<'a> = Box<dyn FnOnce() + Send + 'a>;
+
+/// One call of [`Executor::run`]: its tasks, the next one to start, how
+/// many have not finished yet, and the first panic.
+struct Batch {
+    tasks: Vec<Mutex<Option<Task<'static>>>>,
+    next: AtomicUsize,
+    unfinished: Mutex<usize>,
+    finished: Condvar,
+    panic: Mutex<Option<Box<dyn Any + Send>>>,
+}
+
+impl Batch {
+    /// Runs tasks not yet started until there are none left.
+    fn work(&self) {
+        loop {
+            let i = self.next.fetch_add(1, Ordering::Relaxed);
+            let Some(slot) = self.tasks.get(i) else { break };
+            let task = slot.lock().unwrap_or_else(PoisonError::into_inner).take();
+            if let Some(task) = task {
+                if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(task)) {
+                    self.panic.lock().unwrap_or_else(PoisonError::into_inner).get_or_insert(payload);
+                }
+                let mut unfinished = self.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
+                *unfinished -= 1;
+                if *unfinished == 0 {
+                    self.finished.notify_all();
+                }
+            }
+        }
+    }
+}
+
+/// Runs tasks on up to `n` threads: the caller's and `n − 1` helper
+/// threads started once and kept for the executor's life (starting a thread
+/// costs about as much as a mixture component's update), each taking the
+/// next task not yet started. A task's panic is raised again in the caller
+/// once every task of its batch has finished.
+#[derive(Debug)]
+pub struct Threads {
+    n: usize,
+    helpers: Vec<(Sender<Arc<Batch>>, JoinHandle<()>)>,
+}
+
+impl std::fmt::Debug for Batch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Batch").field("tasks", &self.tasks.len()).finish()
+    }
+}
+
+impl Threads {
+    /// At most `n` threads at once (`0` counts as 1).
+    #[must_use]
+    pub fn new(n: usize) -> Self {
+        let n = n.max(1);
+        let helpers = (1..n)
+            .filter_map(|i| {
+                let (tx, rx): (Sender<Arc<Batch>>, Receiver<Arc<Batch>>) = channel();
+                let handle = std::thread::Builder::new()
+                    .name(format!("learner-{i}"))
+                    .spawn(move || {
+                        for batch in rx {
+                            batch.work();
+                        }
+                    })
+                    .ok()?;
+                Some((tx, handle))
+            })
+            .collect::<Vec<_>>();
+        // A helper that could not start leaves its tasks to the others.
+        Self { n: helpers.len() + 1, helpers }
+    }
+}
+
+impl Drop for Threads {
+    fn drop(&mut self) {
+        for (tx, handle) in self.helpers.drain(..) {
+            drop(tx);
+            let _ = handle.join();
+        }
+    }
+}
+
+/// Erases the lifetime of a task so that a helper thread that outlives it
+/// can hold it.
+///
+/// # Safety
+/// The caller must not return before the task has run (or been dropped):
+/// [`Threads::run`] waits until every task of its batch has finished, as
+/// `std::thread::scope` waits for its threads.
+#[allow(unsafe_code)]
+unsafe fn erase<'a>(task: Task<'a>) -> Task<'static> {
+    // SAFETY: only the lifetime changes (same layout); the caller keeps
+    // everything the task borrows alive until it has run.
+    unsafe { std::mem::transmute::<Task<'a>, Task<'static>>(task) }
+}
+
+impl Executor for Threads {
+    fn run<'a>(&self, tasks: Vec<Task<'a>>) {
+        let helpers = (self.n - 1).min(tasks.len().saturating_sub(1));
+        if helpers == 0 {
+            tasks.into_iter().for_each(|task| task());
+            return;
+        }
+        let count = tasks.len();
+        let batch = Arc::new(Batch {
+            #[allow(unsafe_code)]
+            // SAFETY: this function returns only after `unfinished` has
+            // dropped to 0, that is after every task has run.
+            tasks: tasks.into_iter().map(|t| Mutex::new(Some(unsafe { erase(t) }))).collect(),
+            next: AtomicUsize::new(0),
+            unfinished: Mutex::new(count),
+            finished: Condvar::new(),
+            panic: Mutex::new(None),
+        });
+        let mut sent = 0;
+        for (tx, _) in self.helpers.iter().take(helpers) {
+            sent += usize::from(tx.send(Arc::clone(&batch)).is_ok());
+        }
+        let _ = sent;
+        batch.work();
+        let mut unfinished = batch.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
+        while *unfinished > 0 {
+            unfinished = batch.finished.wait(unfinished).unwrap_or_else(PoisonError::into_inner);
+        }
+        drop(unfinished);
+        let panic = batch.panic.lock().unwrap_or_else(PoisonError::into_inner).take();
+        if let Some(payload) = panic {
+            std::panic::resume_unwind(payload);
+        }
+    }
+
+    fn width(&self) -> usize {
+        self.n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use curio_proto::{Purpose, StreamKey};
+    use faer::Mat;
+
+    use super::*;
+    use crate::core::exec::{Sequential, map};
+    use crate::core::policy::GmmParams;
+
+    #[test]
+    fn every_task_runs_once_and_results_keep_their_order() {
+        for n in [1, 2, 3, 8] {
+            let threads = Threads::new(n);
+            for round in 0..20 {
+                let out = map(&threads, 50, &|i| i * i + round);
+                assert_eq!(out, (0..50).map(|i| i * i + round).collect::<Vec<_>>(), "{n} threads");
+            }
+        }
+    }
+
+    /// A task's panic reaches the caller after the other tasks have run,
+    /// and the executor keeps working.
+    #[test]
+    fn a_panicking_task_panics_the_caller_after_the_batch() {
+        let threads = Threads::new(2);
+        let ran = AtomicUsize::new(0);
+        let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            map(&threads, 8, &|i| {
+                ran.fetch_add(1, Ordering::SeqCst);
+                assert!(i != 3, "task 3 fails");
+            })
+        }));
+        assert!(caught.is_err());
+        assert_eq!(ran.load(Ordering::SeqCst), 8);
+        assert_eq!(map(&threads, 4, &|i| i), vec![0, 1, 2, 3]);
+    }
+
+    /// The mixture fit gives the same bits on 1, 2 and 3 threads as on the
+    /// caller's thread alone.
+    #[test]
+    fn the_mixture_fit_is_the_same_bits_on_any_number_of_threads() {
+        let mut s = StreamKey::new(5, 0, 0, Purpose::TEST, 0).stream();
+        let (n, d) = (240, 9);
+        let data = Mat::from_fn(n, d, |i, j| (i % 5) as f64 * (j as f64).cos() + s.standard_normal());
+        let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+        let params = GmmParams::new(6).unwrap();
+        let fit = |exec: &dyn Executor| {
+            let mut stream = StreamKey::new(6, 0, 0, Purpose::GMM_INIT, 0).stream();
+            params.fit_with(data.as_ref(), &weights, &mut stream, exec).unwrap()
+        };
+        let reference = fit(&Sequential);
+        for threads in [1, 2, 3] {
+            let other = fit(&Threads::new(threads));
+            assert_eq!(other.model, reference.model, "{threads} threads");
+            assert_eq!(other.objective, reference.objective, "{threads} threads");
+        }
+    }
+}
