@@ -162,5 +162,70 @@ fn peak(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, dual, em, peak);
+/// Reaching-like samples: 2-D contexts on the box, 25-D actions with some
+/// structure, a smooth return with noise.
+fn samples(n: usize) -> (Mat<f64>, Mat<f64>, Vec<f64>) {
+    let mut s = StreamKey::new(7, 0, 0, Purpose::TEST, n as u64).stream();
+    let contexts =
+        Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
+    let actions = Mat::from_fn(n, 25, |i, j| 0.3 * s.standard_normal() + 0.1 * contexts[(i, j % 2)]);
+    let returns = (0..n)
+        .map(|i| -(contexts[(i, 0)] - 1.5).powi(2) - 0.5 * contexts[(i, 1)].abs() + 0.3 * s.standard_normal())
+        .collect();
+    (contexts, actions, returns)
+}
+
+/// How the learner step grows: REPS (the dual on 26 RBF features, then the
+/// 10-component mixture fit over the 27-D joint samples) at N = 400, 2 000
+/// and 10 000 kept samples, and warm-started LocalREPS (420 samples,
+/// bandwidth 1.5, a shared fit and one EM iteration per query) with 20,
+/// 100 and 500 query contexts; each on one thread.
+fn growth(c: &mut Criterion) {
+    use curio_learner::core::local_reps::{LocalFit, LocalModel, LocalReps};
+    use curio_learner::core::reps::Solver;
+    let mut group = c.benchmark_group("learner_step_growth");
+    group.sample_size(10);
+    let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 1.0).unwrap();
+    let params = GmmParams::new(10).unwrap().iterations(10).unwrap();
+    for n in [400, 2000, 10_000] {
+        let (contexts, actions, returns) = samples(n);
+        let joint = Mat::from_fn(n, 27, |i, j| if j < 2 { contexts[(i, j)] } else { actions[(i, j - 2)] });
+        group.bench_with_input(BenchmarkId::new("reps_dual_and_mixture_fit", n), &n, |b, _| {
+            b.iter(|| {
+                let phi = feature_matrix(&map, contexts.as_ref()).unwrap();
+                let problem = RepsProblem::builder(&returns, phi.as_ref()).epsilon(0.8).build().unwrap();
+                let sol = NewtonSettings::default().solve(&problem).unwrap();
+                let mut stream = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 0).stream();
+                params.fit(joint.as_ref(), &sol.weights, &mut stream).unwrap()
+            })
+        });
+    }
+    let (contexts, actions, returns) = samples(420);
+    let local = LocalReps {
+        bandwidth: 1.5,
+        epsilon: 0.8,
+        features: curio_proto::FeatureMap::Quadratic,
+        model: LocalModel::Gmm { params: params.clone(), fit: LocalFit::WarmStart { iterations: 1 } },
+        kernel_cutoff: 1e-6,
+        solver: Solver::default(),
+    };
+    for q in [20, 100, 500] {
+        let mut s = StreamKey::new(8, 0, 0, Purpose::TEST, q as u64).stream();
+        let queries: Vec<Vec<f64>> =
+            (0..q).map(|_| vec![s.uniform_in(0.0, 3.0), s.uniform_in(-3.0, 3.0)]).collect();
+        group.bench_with_input(BenchmarkId::new("localreps_warm_start_queries", q), &q, |b, _| {
+            b.iter(|| {
+                let mut shared = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 1).stream();
+                local
+                    .solve_batch(contexts.as_ref(), actions.as_ref(), &returns, &queries, &mut shared, |k| {
+                        StreamKey::new(3, 0, 0, Purpose::GMM_INIT, k as u64).stream()
+                    })
+                    .unwrap()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, dual, em, peak, growth);
 criterion_main!(benches);
