@@ -10,12 +10,14 @@
 //!
 //! Every digest was recorded with `curio run FILE --out DIR`, FILE being
 //! the preset with the budget that [`tiny`] sets (`trials = 2`,
-//! `iterations = 3`), and compared with the in-process run's: the ActiveREPS
-//! table-tennis digests at commit 4b7b1e5, the two mixture presets' on the
-//! commit that moved the mixture fit to the batched kernels (their products
-//! and sums round in another order, so every mixture fit changed in its
-//! last bits; the ActiveREPS one fits no mixture and kept its digests). `policy_digest` is defined in `learner/src/run/output.rs`
-//! (the canonical encoding of `curio_proto::policy`).
+//! `iterations = 3`), and compared with the in-process run's: the
+//! ActiveREPS table-tennis digests at commit 4b7b1e5, the two mixture
+//! presets' at commit 50bde35, which moved the mixture fit to the batched
+//! kernels (their products and sums round in another order, so every
+//! mixture fit changed in its last bits; the ActiveREPS one fits no
+//! mixture and kept its digests). `policy_digest` is defined in
+//! `learner/src/run/output.rs` (the canonical encoding of
+//! `curio_proto::policy`).
 
 use std::path::{Path, PathBuf};
 

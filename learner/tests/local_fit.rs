@@ -34,8 +34,8 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// (commit 3240725) and still held at edbb6fe; the digest then moved to the
 /// canonical encoding of the policies (recorded at 4b7b1e5), and again when
 /// the mixture fit moved to the batched kernels, which round in another
-/// order: these are the same runs' digests on that commit, recorded with
-/// `curio run FILE --out DIR --threads 2`, FILE being the preset with
+/// order: these are the same runs' digests at that commit (50bde35),
+/// recorded with `curio run FILE --out DIR --threads 2`, FILE being the preset with
 /// `trials = 2`, `iterations = 4` and `local_fit = "independent"`. A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
