@@ -147,9 +147,20 @@ fn every_preset_runs_with_a_tiny_budget() {
         .collect();
     names.sort();
     assert!(names.len() >= 2);
+    let mut external = Vec::new();
     for path in names {
         let mut file = ExperimentFile::from_toml(&std::fs::read_to_string(&path).unwrap())
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        if !file.task.exec.is_empty() {
+            // A task run by a program of its own cannot run in process; it is
+            // refused with what to run instead, and run end to end through
+            // its program by tests/tests/exec.rs.
+            let out = scratch(&format!("preset-{}", path.file_stem().unwrap().to_string_lossy()));
+            let e = run::start(&file, &out, RunOptions::default()).unwrap_err().to_string();
+            assert!(e.contains("--transport shm --workers 1"), "{}: {e}", path.display());
+            external.push(path.file_stem().unwrap().to_string_lossy().into_owned());
+            continue;
+        }
         file.trials = 2;
         file.iterations = 3;
         file.evaluation.contexts = 4;
@@ -163,6 +174,11 @@ fn every_preset_runs_with_a_tiny_budget() {
             s.final_eval_reward
         );
     }
+    assert_eq!(
+        external,
+        ["mujoco-reaching"],
+        "a new external preset needs its end-to-end test in tests/tests/exec.rs"
+    );
 }
 
 #[test]

@@ -285,6 +285,21 @@ fn out_of_bounds_actions_never_reach_the_fake_robot() {
 }
 
 #[test]
+fn the_mujoco_preset_runs_end_to_end_with_the_workers_the_learner_starts() {
+    // The preset names the program (`[task] exec`): `--workers 1` starts a
+    // worker that runs it, and the run learns on MuJoCo's physics.
+    let scratch = Scratch::new("exec-mujoco-preset");
+    let out = scratch.path("run");
+    let run_id = scratch.run_id("mujoco-preset");
+    let args =
+        ["--transport", "shm", "--workers", "1", "--iterations", "2", "--trials", "1", "--run-id", &run_id];
+    learner_of(&preset("mujoco-reaching"), &out, &args).success();
+    let rows = rewards(&out);
+    assert_eq!(rows.len(), 2 * 20);
+    assert!(rows.iter().all(|(_, r)| r.is_finite() && *r < 0.0), "{rows:?}");
+}
+
+#[test]
 fn the_mujoco_arm_runs_a_reaching_experiment_end_to_end() {
     let scratch = Scratch::new("exec-mujoco");
     let out = scratch.path("exec");

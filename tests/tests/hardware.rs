@@ -287,3 +287,75 @@ fn a_paused_worker_gets_no_work_and_the_run_waits_for_it() {
         learner.text()
     );
 }
+
+/// A toy-poly experiment whose episodes a fake robot runs (hardware, one
+/// episode at a time, 30 ms each), counting every episode it answers in
+/// `count`.
+fn fake_robot_experiment(scratch: &Scratch, name: &str, count: &Path) -> PathBuf {
+    let path = scratch.path(&format!("{name}.toml"));
+    let robot = root().join("tests/programs/fake_robot.py");
+    let text = format!(
+        "name = \"{name}\"\nseed = 7\ntrials = 1\niterations = 3\nepisodes = 6\n[task]\nid = \"toy-poly\"\n\
+         exec = [\"python3\", \"{}\", \"--task\", \"toy-poly\", \"--hardware\", \"--delay-ms\", \"30\", \"--count\", \"{}\"]\n\
+         [policy]\nlearner = \"reps\"\nepsilon = 1.0\nfeatures = {{ kind = \"linear\" }}\n[evaluation]\ncontexts = 2\n",
+        robot.display(),
+        count.display()
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The episodes a fake robot answered, one "ran TRIAL ITERATION EPISODE"
+/// line each.
+fn robot_ran(count: &Path) -> Vec<String> {
+    std::fs::read_to_string(count).unwrap_or_default().lines().map(str::to_owned).collect()
+}
+
+#[test]
+fn a_robot_never_runs_a_journaled_episode_again_after_the_learner_is_killed() {
+    let scratch = Scratch::new("hw-robot");
+    // The uninterrupted run, on a robot of its own.
+    let whole_count = scratch.path("whole.count");
+    let whole = scratch.path("whole");
+    let experiment = fake_robot_experiment(&scratch, "whole", &whole_count);
+    let args = ["--transport", "shm", "--workers", "1", "--run-id", &scratch.run_id("whole")];
+    learner_of(&experiment, &whole, &args).success();
+    assert_eq!(robot_ran(&whole_count).len(), 24, "3 iterations of 6 + 2 episodes");
+
+    let count = scratch.path("robot.count");
+    let experiment = fake_robot_experiment(&scratch, "robot", &count);
+    let out = scratch.path("robot");
+    let run_id = scratch.run_id("robot");
+    let args = ["--transport", "shm", "--workers", "1", "--run-id", &run_id];
+    let mut learner = learner_of(&experiment, &out, &args);
+    let deadline = Instant::now() + PATIENCE;
+    while journal(&out).len() < 10 {
+        assert!(learner.child.try_wait().unwrap().is_none(), "the learner ended early:\n{}", learner.text());
+        assert!(Instant::now() < deadline, "no 10 journal lines:\n{}", learner.text());
+        thread::sleep(Duration::from_millis(5));
+    }
+    learner.signal("KILL");
+    learner.wait();
+    let journaled: Vec<String> = journal(&out)
+        .iter()
+        .map(|e| {
+            // The robot counts an evaluation episode under its lease's index.
+            format!("ran {} {} {}", e["trial"], e["iteration"], e["episode"])
+        })
+        .collect();
+    let resumed_args = ["resume", out.to_str().unwrap(), "--quiet", "--transport", "shm", "--workers", "1"];
+    let resumed_id = scratch.run_id("robot-resumed");
+    let mut all = resumed_args.to_vec();
+    all.extend(["--run-id", &resumed_id]);
+    let mut resumed = Proc::start(CURIO, &all);
+    resumed.success();
+    // Every journaled episode was answered by the robot exactly once: the
+    // resumed run took it from the journal. (An episode under way at the
+    // kill was never journaled; it may run again.)
+    let ran = robot_ran(&count);
+    for line in &journaled {
+        assert_eq!(ran.iter().filter(|r| *r == line).count(), 1, "{line} in {ran:?}");
+    }
+    assert!(ran.len() <= 24 + 1, "at most the episode under way ran twice: {ran:?}");
+    assert_same_run(&whole, &out);
+}

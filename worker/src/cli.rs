@@ -69,7 +69,8 @@ pub struct WorkerArgs {
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
     pub threads: u32,
     /// Episodes each thread is leased at once (the worker asks for
-    /// threads × this many).
+    /// threads × this many); a hardware worker takes one per thread, so
+    /// that every result leaves as soon as its episode ends.
     #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=65536))]
     pub episodes_per_thread: u32,
     /// The name the learner logs for this worker [default: curio-worker-PID,

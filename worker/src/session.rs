@@ -170,8 +170,15 @@ impl Options {
         }
     }
 
+    /// `threads × episodes_per_thread`; a hardware worker takes one episode
+    /// per thread, whatever `episodes_per_thread` says, so that each result
+    /// leaves the moment the episode ends: the learner journals it before
+    /// anything else can happen to the robot, and a stop or a crash loses at
+    /// most the episodes under way, never finished ones waiting for the rest
+    /// of their lease.
     fn capacity(&self) -> u32 {
-        let c = (self.threads as u64).saturating_mul(u64::from(self.episodes_per_thread));
+        let per_thread = if self.hardware { 1 } else { self.episodes_per_thread };
+        let c = (self.threads as u64).saturating_mul(u64::from(per_thread));
         c.clamp(1, MAX_EPISODES as u64) as u32
     }
 }
@@ -899,6 +906,16 @@ mod tests {
         assert_eq!(costly.task_id(), "reaching");
         assert_eq!(costly.context_dim(), plain.context_dim());
         assert_eq!(costly.diagnostic_names(), plain.diagnostic_names());
+    }
+
+    #[test]
+    fn a_hardware_worker_takes_one_episode_per_thread() {
+        let mut options = Options::new("run", "toy");
+        options.threads = 3;
+        options.episodes_per_thread = 32;
+        assert_eq!(options.capacity(), 96);
+        options.hardware = true;
+        assert_eq!(options.capacity(), 3, "each result leaves as soon as its episode ends");
     }
 
     #[test]
