@@ -390,3 +390,42 @@ fn a_zenoh_peer_sending_garbage_and_forgeries_changes_nothing_and_another_versio
     assert_eq!(honest.wait().code(), Some(0), "{}", honest.text());
     drop(rogue);
 }
+
+#[test]
+fn python_programs_on_two_hosts_give_the_in_process_result() {
+    // The Python port of toy-poly, behind `curio-worker --connect …
+    // --env-exec`, on two hosts: the run is the in-process run, bit for bit.
+    let cluster = NetCluster::new("exec", 3);
+    let scratch = Scratch::new("net-exec");
+    let text = std::fs::read_to_string(preset("toy")).unwrap().replace("id = \"toy\"", "id = \"toy-poly\"");
+    let experiment = scratch.path("toy-poly.toml");
+    std::fs::write(&experiment, text).unwrap();
+    let args = ["--iterations", "6", "--trials", "2"];
+    let expected = scratch.path("inproc");
+    let mut reference = vec!["--transport", "inproc", "--threads", "1"];
+    reference.extend_from_slice(&args);
+    learner_of(&experiment, &expected, &reference).success();
+    let out = scratch.path("net");
+    let mut all = vec!["--workers", "0", "--min-workers", "2"];
+    all.extend_from_slice(&args);
+    let mut learner = net_learner_of(&cluster, &experiment, &out, &all);
+    let program = root().join("worker/python/examples/toy.py");
+    let connect = endpoint(&cluster);
+    let mut workers: Vec<Proc> = (1..=2)
+        .map(|i| {
+            let name = format!("w{i}");
+            let worker_args = ["--connect", &connect, "--name", &name, "--join-timeout", "120", "--env-exec"];
+            let mut all = worker_args.to_vec();
+            all.extend(["python3", program.to_str().unwrap()]);
+            on_host(&cluster, i, WORKER, &all)
+        })
+        .collect();
+    learner.log.wait_for_or(&["2 worker(s) joined; starting"], 1, &workers.iter().collect::<Vec<_>>());
+    learner.success();
+    assert_same_run(&expected, &out);
+    assert_all_ran(&learner, &["w1", "w2"]);
+    for w in &mut workers {
+        assert_eq!(w.wait().code(), Some(0), "{}", w.text());
+        assert!(w.text().contains("runs task toy-poly"), "{}", w.text());
+    }
+}
