@@ -76,6 +76,20 @@ fn journal(dir: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// Kills `learner` with SIGKILL once the journal in `out` has `lines`
+/// complete lines (failing if it ends first or takes longer than
+/// [`PATIENCE`]).
+fn kill_after_journal_lines(learner: &mut Proc, out: &Path, lines: usize) {
+    let deadline = Instant::now() + PATIENCE;
+    while journal(out).len() < lines {
+        assert!(learner.child.try_wait().unwrap().is_none(), "the learner ended early:\n{}", learner.text());
+        assert!(Instant::now() < deadline, "no {lines} journal lines:\n{}", learner.text());
+        thread::sleep(Duration::from_millis(5));
+    }
+    learner.signal("KILL");
+    learner.wait();
+}
+
 /// An entry's key: trial, iteration, round, episode.
 fn key(entry: &serde_json::Value) -> (u64, u64, String, u64) {
     (
@@ -115,14 +129,7 @@ fn a_learner_killed_during_a_hardware_run_resumes_from_the_journal_without_runni
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut learner = learner_of(&experiment, &out, &args);
     // Two training episodes into the second iteration.
-    let deadline = Instant::now() + PATIENCE;
-    while journal(&out).len() < 10 {
-        assert!(learner.child.try_wait().unwrap().is_none(), "the learner ended early:\n{}", learner.text());
-        assert!(Instant::now() < deadline, "no 10 journal lines:\n{}", learner.text());
-        thread::sleep(Duration::from_millis(5));
-    }
-    learner.signal("KILL");
-    learner.wait();
+    kill_after_journal_lines(&mut learner, &out, 10);
     let before = journal(&out);
     let first = &before[0];
     assert_eq!(
@@ -328,14 +335,7 @@ fn a_robot_never_runs_a_journaled_episode_again_after_the_learner_is_killed() {
     let run_id = scratch.run_id("robot");
     let args = ["--transport", "shm", "--workers", "1", "--run-id", &run_id];
     let mut learner = learner_of(&experiment, &out, &args);
-    let deadline = Instant::now() + PATIENCE;
-    while journal(&out).len() < 10 {
-        assert!(learner.child.try_wait().unwrap().is_none(), "the learner ended early:\n{}", learner.text());
-        assert!(Instant::now() < deadline, "no 10 journal lines:\n{}", learner.text());
-        thread::sleep(Duration::from_millis(5));
-    }
-    learner.signal("KILL");
-    learner.wait();
+    kill_after_journal_lines(&mut learner, &out, 10);
     let journaled: Vec<String> = journal(&out)
         .iter()
         .map(|e| {

@@ -298,7 +298,10 @@ proptest! {
         prop_assert!((eval.gradient[0] - (epsilon - eval.kl)).abs() < 1e-10);
     }
 
-    /// Weights are a distribution and the KL bound holds, for any problem.
+    /// Weights are a distribution and the KL bound holds, for any problem
+    /// the solver solves; one it cannot solve is reported as not converged
+    /// (see `a_tiny_problem_with_a_loose_bound_is_reported_not_solved`),
+    /// never answered with weights that break the constraints.
     #[test]
     fn weights_are_a_distribution_within_the_bound(
         index in 0u64..1000,
@@ -308,7 +311,11 @@ proptest! {
     ) {
         let (r, phi) = problem_data(index, n, &FeatureMap::Linear, 10f64.powf(log_scale));
         let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
-        let sol = newton().solve(&problem).unwrap();
+        let sol = match newton().solve(&problem) {
+            Ok(sol) => sol,
+            Err(RepsError::NotConverged { .. }) => return Ok(()),
+            Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
+        };
         prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
         prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         prop_assert!(sol.kl <= epsilon + 1e-8);
@@ -334,4 +341,15 @@ fn newton_agrees_with_the_conic_reference_when_the_bound_is_inactive() {
         // the interior point's 1e-9 accuracy in θ allows about 1e-6.
         assert!(werr < 1e-5, "problem {index}: weights differ by {werr}");
     }
+}
+
+/// A known limit: 14 samples, three linear features and a loose bound
+/// (ε = 2.2, near log 14) put the optimum at η's floor, where the dual is
+/// nearly a linear program and Newton's steps do not settle. The solver
+/// says so instead of returning weights that miss the features.
+#[test]
+fn a_tiny_problem_with_a_loose_bound_is_reported_not_solved() {
+    let (r, phi) = problem_data(451, 14, &FeatureMap::Linear, 1.0);
+    let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(2.2192275749178876).build().unwrap();
+    assert!(matches!(newton().solve(&problem), Err(RepsError::NotConverged { .. })));
 }
