@@ -357,6 +357,8 @@ struct Shared {
     stderr: Arc<Mutex<VecDeque<String>>>,
     /// False once the current program's stderr reached its end.
     stderr_open: Mutex<Arc<AtomicBool>>,
+    /// How many operator pauses and resumes the program has been told of.
+    told: Mutex<(u64, u64)>,
 }
 
 impl Shared {
@@ -368,6 +370,27 @@ impl Shared {
         if self.config.log {
             let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
         }
+    }
+
+    /// Tells the program of the pauses and resumes it has not heard of
+    /// yet. Called before every episode request as well as by the
+    /// forwarding thread, so a resume always reaches the program before
+    /// the episode that follows it: a late resume must never answer a
+    /// later call for the operator.
+    fn tell_pauses(&self) {
+        let mut told = self.told.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let (pauses, resumes, reason) = {
+            let s = self.control.state();
+            (s.operator_pauses, s.resumes, s.reason())
+        };
+        if pauses > told.0 {
+            let reason = reason.unwrap_or_else(|| "paused by the operator".into());
+            self.write(&ToProgram::Pause { reason: &reason });
+        }
+        if resumes > told.1 {
+            self.write(&ToProgram::Resume);
+        }
+        *told = (pauses, resumes);
     }
 
     /// Writes one line to the program; false if it cannot take it.
@@ -705,6 +728,7 @@ impl ExecEnv {
             live: Mutex::new(None),
             stderr: Arc::new(Mutex::new(VecDeque::with_capacity(STDERR_LINES))),
             stderr_open: Mutex::new(Arc::new(AtomicBool::new(false))),
+            told: Mutex::new((0, 0)),
         });
         let (events, hello) = spawn(&shared).map_err(ExecError::Start)?;
         let config = &shared.config;
@@ -886,24 +910,12 @@ impl ExecEnv {
 /// ends, until the worker stops.
 fn forward_pauses(shared: &Shared) {
     let control = &shared.control;
-    let (mut pauses, mut resumes) = (0, 0);
     loop {
         if control.halted() {
             return;
         }
         let v = control.version();
-        let (now_pauses, now_resumes, reason) = {
-            let s = control.state();
-            (s.operator_pauses, s.resumes, s.reason())
-        };
-        if now_pauses > pauses {
-            let reason = reason.unwrap_or_else(|| "paused by the operator".into());
-            shared.write(&ToProgram::Pause { reason: &reason });
-        }
-        if now_resumes > resumes {
-            shared.write(&ToProgram::Resume);
-        }
-        (pauses, resumes) = (now_pauses, now_resumes);
+        shared.tell_pauses();
         control.wait_change(v, Duration::from_millis(500));
     }
 }
@@ -1006,6 +1018,7 @@ impl Env for ExecEnv {
                     context: input.context,
                     action: input.action,
                 };
+                shared.tell_pauses();
                 if driver.events.is_none() || !shared.write(&msg) {
                     // It died between episodes: start it again and retry.
                     let how = shared.ended();
