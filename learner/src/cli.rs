@@ -605,19 +605,7 @@ pub fn main() -> ExitCode {
     if let Command::Worker(args) = cli.command {
         return curio_worker::cli::run(args);
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            // zenoh's own info lines (its id, its locators) are noise next to
-            // curio's; `CURIO_LOG=…,zenoh=info` still shows them.
-            match std::env::var("CURIO_LOG") {
-                Ok(f) if f.contains("zenoh") => tracing_subscriber::EnvFilter::new(f),
-                Ok(f) => tracing_subscriber::EnvFilter::new(format!("{f},zenoh=warn")),
-                Err(_) => tracing_subscriber::EnvFilter::new("warn"),
-            },
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    curio_worker::logging::init("warn");
     match run(cli) {
         Ok(code) => code,
         Err(e) => {

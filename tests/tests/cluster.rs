@@ -154,6 +154,26 @@ fn a_worker_of_another_task_is_refused_on_both_sides() {
     assert!(learner.log.matching(&["(wrong) joined"]).is_empty());
 }
 
+/// A worker's log goes through `tracing`: each line has its level and
+/// target, and `CURIO_LOG` filters it like the learner's.
+#[test]
+fn a_worker_logs_with_levels_through_the_filter_it_is_given() {
+    let scratch = Scratch::new("worker-log");
+    let ShmRun { expected, out, run_id, mut learner } =
+        shm_run(&scratch, "toy", "0", &["--iterations", "3", "--trials", "1"], &["--min-workers", "2"]);
+    let args = ["--shm", "--run", &run_id, "--task", "toy", "--join-timeout", "120"];
+    let mut chatty = Proc::start_with_log(WORKER, &[&args[..], &["--name", "chatty"]].concat(), "info");
+    let mut terse = Proc::start_with_log(WORKER, &[&args[..], &["--name", "terse"]].concat(), "warn");
+    learner.success();
+    chatty.success();
+    terse.success();
+    assert_same_run(&expected, &out);
+    let joined = chatty.log.matching(&[" INFO curio_worker: joined run"]);
+    assert_eq!(joined.len(), 1, "{}", chatty.text());
+    assert!(joined[0].starts_with("20"), "a timestamp first: {}", joined[0]);
+    assert!(terse.log.matching(&["joined run"]).is_empty(), "{}", terse.text());
+}
+
 #[test]
 fn workers_exit_on_sigterm_and_when_the_learner_dies_and_a_resumed_run_is_unchanged() {
     let scratch = Scratch::new("orphans");

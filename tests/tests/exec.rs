@@ -229,7 +229,8 @@ fn sigusr1_pauses_the_worker_sigusr2_resumes_it_and_the_run_waits() {
     );
     wait_until("the first episodes", || ran(&count).len() >= 5, &[&learner, &worker]);
     worker.signal("USR1");
-    worker.log.wait_for_or(&["paused: paused by the operator (SIGUSR1"], 1, &[&learner]);
+    let paused = worker.log.wait_for_or(&["paused: paused by the operator (SIGUSR1"], 1, &[&learner]);
+    assert!(paused[0].contains(" WARN curio_worker: paused"), "a pause is a warning: {}", paused[0]);
     // The episodes in flight finish; then nothing starts (a bounded look:
     // an absence has no event to wait for).
     let mut settled = ran(&count).len();
@@ -246,13 +247,13 @@ fn sigusr1_pauses_the_worker_sigusr2_resumes_it_and_the_run_waits() {
     assert_eq!(ran(&count).len(), settled, "an episode started while paused");
     assert!(learner.child.try_wait().unwrap().is_none(), "the run waits: {}", learner.text());
     worker.signal("USR2");
-    worker.log.wait_for(&["curio-worker: resumed"], 1);
+    worker.log.wait_for(&["curio_worker: resumed"], 1);
     wait_until("more episodes", || ran(&count).len() > settled, &[&learner, &worker]);
     // The pause file pauses too, until it is removed.
     std::fs::write(&pause_file, "").unwrap();
     worker.log.wait_for(&["paused: paused by the operator (while", "exists)"], 1);
     std::fs::remove_file(&pause_file).unwrap();
-    worker.log.wait_for(&["curio-worker: resumed"], 2);
+    worker.log.wait_for(&["curio_worker: resumed"], 2);
     learner.success();
     worker.success();
     assert_eq!(rewards(&out).len(), 4 * 20);

@@ -119,7 +119,9 @@ pub struct WorkerArgs {
     /// Pause while this file exists: no new episode starts.
     #[arg(long, value_name = "PATH")]
     pub pause_file: Option<std::path::PathBuf>,
-    /// Print nothing but errors.
+    /// Print nothing but errors. Without it the worker logs what it does
+    /// (joins, pauses, its program's stderr) through `CURIO_LOG`'s filter,
+    /// `info` by default.
     #[arg(long, short)]
     pub quiet: bool,
     /// Run the episodes in this program (and its arguments: everything after
@@ -155,6 +157,7 @@ pub fn main() -> ExitCode {
 /// SIGTERM end it cleanly.
 #[must_use]
 pub fn run(args: WorkerArgs) -> ExitCode {
+    crate::logging::init(if args.quiet { "error" } else { "info" });
     let network = !args.connect.is_empty();
     let run_id = match (args.run_id.as_deref(), args.shm, network) {
         (Some(run), true, false) => run.to_owned(),
@@ -328,8 +331,9 @@ fn start_programs(
     options.episode_ms = hello.episode_ms;
     options.facts.clone_from(&hello.facts);
     if !args.quiet {
-        tell!(
-            "curio-worker: the environment program runs task {} ({}; episodes up to {}); actions outside its bounds are {}; episode deadline {} s",
+        tracing::info!(
+            target: "curio_worker",
+            "the environment program runs task {} ({}; episodes up to {}); actions outside its bounds are {}; episode deadline {} s",
             hello.task,
             if hello.hardware { "hardware: one episode at a time" } else { "simulated" },
             if hello.episode_ms == 0 {

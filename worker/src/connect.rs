@@ -48,7 +48,7 @@ fn find_run(
         }
         attempts += 1;
         if options.log && (attempts == 1 || attempts.is_power_of_two()) {
-            crate::session::log_line(
+            crate::session::log_info(
                 options,
                 &format!("{why} at {}; trying again", net.endpoints.join(", ")),
             );
@@ -75,7 +75,7 @@ pub fn serve_net(options: &Options, net: &NetSettings, stop: &AtomicBool) -> Res
     if options.run_id.is_empty() {
         match find_run(net, &options, stop)? {
             Ok(run) => {
-                crate::session::log_line(
+                crate::session::log_info(
                     &options,
                     &format!("joining run {run}, the only run of the learner"),
                 );

@@ -15,6 +15,8 @@
 //!   protocol (worker/PROTOCOL.md) on its stdin and stdout runs the
 //!   episodes ([`exec::ExecEnv`]), behind the worker's safety envelope; and
 //!   the worker's pause state ([`exec::Control`]).
+//! - [`logging`]: the `tracing` subscriber of curio's processes (the
+//!   worker's and the learner's), filtered by `CURIO_LOG`.
 //! - [`runtime`]: [`EpisodeRunner`], which runs the episodes of a batch on
 //!   one environment; every transport's worker calls it.
 //! - [`sampling`]: actions and policy means from a
@@ -44,6 +46,7 @@ pub mod connect;
 pub mod dmp;
 pub mod env;
 pub mod exec;
+pub mod logging;
 pub mod runtime;
 pub mod sampling;
 #[cfg(feature = "shm")]

@@ -54,7 +54,6 @@
 #![allow(clippy::disallowed_methods)] // the clock, for deadlines only (module docs)
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex, RwLock, mpsc};
@@ -439,7 +438,7 @@ impl Session {
                 if let Some(id) = worker {
                     let _ =
                         send(&outbox, &Message::Shutdown(Shutdown { reason: ShutdownReason::WorkerLeaving }));
-                    log_line(options, &format!("worker {} leaves", id.0));
+                    log_info(options, &format!("worker {} leaves", id.0));
                 }
                 return Ok(Exit::Interrupted);
             }
@@ -463,8 +462,8 @@ impl Session {
                     let paused = control.paused();
                     if paused != was_paused {
                         match &paused {
-                            Some(why) => log_line(options, &format!("paused: {why}; no new episode starts")),
-                            None => log_line(options, "resumed"),
+                            Some(why) => log_warn(options, &format!("paused: {why}; no new episode starts")),
+                            None => log_info(options, "resumed"),
                         }
                         was_paused = paused;
                         beat_now = true;
@@ -543,7 +542,7 @@ impl Session {
                 let keep = now.duration_since(p.since) < Duration::from_millis(p.lease.deadline_ms);
                 if !keep {
                     outstanding.fetch_sub(p.lease.episodes.len() as u32, Ordering::Relaxed);
-                    log_line(
+                    log_warn(
                         options,
                         &format!(
                             "dropped lease {}: the policies it names did not arrive within its deadline",
@@ -585,7 +584,7 @@ impl Session {
                         rehello = false;
                         last_liveness = Instant::now();
                         if !again {
-                            log_line(
+                            log_info(
                                 options,
                                 &format!(
                                     "joined run {} as worker {} ({} × {} episodes at once)",
@@ -593,7 +592,7 @@ impl Session {
                                 ),
                             );
                         } else if changed {
-                            log_line(
+                            log_info(
                                 options,
                                 &format!("rejoined run {} as worker {}", w.run_id, w.worker_id.0),
                             );
@@ -671,7 +670,7 @@ impl Session {
                 // Forget the welcome and what this learner published; say
                 // hello until a learner welcomes the worker again. Episodes
                 // running now still report to the old learner.
-                log_line(
+                log_warn(
                     options,
                     &format!("lost the learner of run {}; waiting for it to come back", options.run_id),
                 );
@@ -769,10 +768,18 @@ fn send(outbox: &impl FrameSender, msg: &Message) -> Result<Delivery, LinkError>
     }
 }
 
-pub(crate) fn log_line(options: &Options, line: &str) {
+/// An event of the worker's log (`tracing`, target `curio_worker`), unless
+/// `options.log` is off.
+pub(crate) fn log_info(options: &Options, line: &str) {
     if options.log {
-        // A closed or full stderr loses the line, nothing else.
-        let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
+        tracing::info!(target: "curio_worker", "{line}");
+    }
+}
+
+/// A warning in the worker's log: something an operator should look at.
+pub(crate) fn log_warn(options: &Options, line: &str) {
+    if options.log {
+        tracing::warn!(target: "curio_worker", "{line}");
     }
 }
 

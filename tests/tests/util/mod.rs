@@ -129,9 +129,14 @@ pub struct Proc {
 
 impl Proc {
     pub fn start(program: &str, args: &[&str]) -> Self {
+        Self::start_with_log(program, args, "info")
+    }
+
+    /// [`Proc::start`] with `CURIO_LOG` set to `filter`.
+    pub fn start_with_log(program: &str, args: &[&str], filter: &str) -> Self {
         let mut child = Command::new(program)
             .args(args)
-            .env("CURIO_LOG", "info")
+            .env("CURIO_LOG", filter)
             .env("NO_COLOR", "1")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())

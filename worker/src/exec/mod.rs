@@ -366,9 +366,17 @@ impl Shared {
         self.live.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
+    /// An event of the worker's log (`tracing`), unless logging is off.
     fn say(&self, line: &str) {
         if self.config.log {
-            let _ = writeln!(std::io::stderr().lock(), "curio-worker: {line}");
+            tracing::info!(target: "curio_worker", "{line}");
+        }
+    }
+
+    /// A warning in the worker's log.
+    fn warn(&self, line: &str) {
+        if self.config.log {
+            tracing::warn!(target: "curio_worker", "{line}");
         }
     }
 
@@ -575,16 +583,13 @@ fn read_stdout(stdout: impl Read, tx: &mpsc::Sender<Event>, control: &Control, l
             Ok(FromProgram::NeedsOperator { reason }) => {
                 let reason = format!("needs the operator: {reason}");
                 if log {
-                    let _ = writeln!(std::io::stderr().lock(), "curio-worker: the program {reason}");
+                    tracing::warn!(target: "curio_worker", "the program {reason}");
                 }
                 control.set(PauseSource::Program, Some(reason));
             }
             Ok(FromProgram::OperatorDone) => {
                 if log {
-                    let _ = writeln!(
-                        std::io::stderr().lock(),
-                        "curio-worker: the program says the operator is done"
-                    );
+                    tracing::info!(target: "curio_worker", "the program says the operator is done");
                 }
                 control.set(PauseSource::Program, None);
             }
@@ -609,7 +614,7 @@ fn read_stderr(stderr: impl Read, ring: &Mutex<VecDeque<String>>, log: bool) {
         let text = String::from_utf8_lossy(&buf);
         let mut line = text.trim_end().to_owned();
         if log {
-            let _ = writeln!(std::io::stderr().lock(), "curio-worker: program: {line}");
+            tracing::info!(target: "curio_worker::program", "{line}");
         }
         let mut end = line.len().min(300);
         while !line.is_char_boundary(end) {
@@ -693,7 +698,7 @@ impl ExecHandle {
             }
             if Instant::now() >= deadline {
                 let how = shared.kill();
-                shared.say(&format!(
+                shared.warn(&format!(
                     "the program did not stop within {} s of being told to; {how}",
                     shared.config.stop_grace.as_secs_f64()
                 ));
@@ -860,12 +865,12 @@ impl ExecEnv {
                     "the environment program failed {recent} times within {} s, giving up; the last failure: {what}",
                     FAILURE_WINDOW.as_secs()
                 );
-                shared.say(&msg);
+                shared.warn(&msg);
                 shared.control.fail(msg);
                 return false;
             }
             let backoff = FIRST_BACKOFF.saturating_mul(1 << (recent - 1).min(10)).min(MAX_BACKOFF);
-            shared.say(&format!(
+            shared.warn(&format!(
                 "restarting the environment program in {} ms (failure {recent} within {} s; the worker gives up at {MAX_FAILURES})",
                 backoff.as_millis(),
                 FAILURE_WINDOW.as_secs()
@@ -890,12 +895,12 @@ impl ExecEnv {
                          a worker keeps one task for its life, restart the worker",
                         self.hello
                     );
-                    shared.say(&msg);
+                    shared.warn(&msg);
                     shared.control.fail(msg);
                     return false;
                 }
                 Err(e) => {
-                    shared.say(&e);
+                    shared.warn(&e);
                 }
             }
         }
@@ -1103,7 +1108,7 @@ impl Env for ExecEnv {
                 if control.halted() {
                     break;
                 }
-                shared.say(&format!("episode failed: {what}"));
+                shared.warn(&format!("episode failed: {what}"));
                 shared.kill();
                 shared.drain_stderr();
                 let error = self.program_error(&what);
