@@ -35,10 +35,14 @@ fn small_toy() -> ExperimentFile {
 
 /// metrics.csv without the wall-time column.
 fn metrics_without_time(dir: &Path) -> String {
-    std::fs::read_to_string(dir.join("metrics.csv"))
-        .unwrap()
-        .lines()
-        .map(|l| l.rsplit_once(',').unwrap().0.to_owned() + "\n")
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let wall = text.lines().next().unwrap().split(',').position(|c| c == "wall_s").expect("a wall_s column");
+    text.lines()
+        .map(|l| {
+            let mut cells: Vec<&str> = l.split(',').collect();
+            cells.remove(wall);
+            cells.join(",") + "\n"
+        })
         .collect()
 }
 
@@ -82,7 +86,7 @@ fn resume_continues_to_the_same_digest_and_repairs_rows_after_the_checkpoint() {
     // stray rows that resume must drop.
     use std::io::Write;
     let mut m = std::fs::OpenOptions::new().append(true).open(split.join("metrics.csv")).unwrap();
-    writeln!(m, "0,5,120,-1,-1,0,0,0,0,0.0").unwrap();
+    writeln!(m, "0,5,120,-1,-1,0,0,0,0,0.0,0,0").unwrap();
     let resumed = run::resume(&split, RunOptions { threads: 2, ..RunOptions::default() }).unwrap();
     assert_eq!(resumed.policy_digest, reference.policy_digest);
     assert_eq!(metrics_without_time(&split), metrics_without_time(&whole));
@@ -179,6 +183,46 @@ fn every_preset_runs_with_a_tiny_budget() {
         ["mujoco-reaching"],
         "a new external preset needs its end-to-end test in tests/tests/exec.rs"
     );
+}
+
+/// `metrics.csv` ends with the work of each iteration's duals: a REPS
+/// iteration solves one, a LocalREPS one a dual per query, ActiveREPS its
+/// context step's too; each solve takes a step and evaluates its dual at
+/// least once.
+#[test]
+fn metrics_count_the_work_of_each_iterations_duals() {
+    let column = |text: &str, name: &str| -> Vec<f64> {
+        let mut lines = text.lines();
+        let at = lines.next().unwrap().split(',').position(|c| c == name).unwrap();
+        lines.map(|l| l.split(',').nth(at).unwrap().parse().unwrap()).collect()
+    };
+    for name in ["reaching-reps", "reaching-localreps", "table-tennis-active"] {
+        let mut file = preset(name);
+        file.trials = 1;
+        file.iterations = 3;
+        file.evaluation.contexts = 4;
+        let out = scratch(&format!("dual-count-{name}"));
+        run::start(&file, &out, RunOptions::default()).unwrap();
+        let text = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+        assert!(text.lines().next().unwrap().ends_with(",wall_s,dual_iterations,dual_evaluations"));
+        let (its, evals, kl) =
+            (column(&text, "dual_iterations"), column(&text, "dual_evaluations"), column(&text, "kl"));
+        assert_eq!(its.len(), 3, "{name}");
+        // One dual per episode's query for LocalREPS, at least one otherwise.
+        let solves = if name == "reaching-localreps" { f64::from(file.episodes) } else { 1.0 };
+        let mut solved = 0;
+        for (i, ((it, ev), kl)) in its.iter().zip(&evals).zip(&kl).enumerate() {
+            // KL 0 or NaN: no solve (no training set yet, or fewer samples
+            // than features: the weights stay uniform), and no work counted.
+            if !kl.is_finite() || *kl <= 0.0 {
+                assert!(*it == 0.0 && *ev == 0.0, "{name} iteration {i}: work without a solve");
+                continue;
+            }
+            solved += 1;
+            assert!(*it >= 1.0 && *ev >= solves, "{name} iteration {i}: {it} iterations, {ev} evaluations");
+        }
+        assert!(solved >= 2, "{name}: {text}");
+    }
 }
 
 #[test]
@@ -473,7 +517,7 @@ fn a_damaged_checkpoint_is_refused_naming_the_file() {
     // A checkpoint of the previous format is refused as such.
     std::fs::write(&path, [&[1u8][..], &good[12..]].concat()).unwrap();
     let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
-    assert!(msg.contains("checkpoint.bin has format 1, this curio reads format 2"), "{msg}");
+    assert!(msg.contains("checkpoint.bin has format 1, this curio reads format 3"), "{msg}");
     // The same through the command line: no exit 0.
     let mut bytes = good.clone();
     bytes[good.len() / 3] ^= 0x40;

@@ -17,8 +17,10 @@ use sha2::{Digest, Sha256};
 use super::trial::TrialState;
 use super::{RunError, io_error, output::write_atomic};
 
-/// Format version of `checkpoint.bin`.
-pub(crate) const VERSION: u32 = 2;
+/// Format version of `checkpoint.bin`. Format 3: `metrics.csv` gained the
+/// dual columns, so a run of format 2 is finished by the curio that
+/// started it.
+pub(crate) const VERSION: u32 = 3;
 
 /// The first bytes of `checkpoint.bin` (format 2 on).
 const MAGIC: &[u8; 8] = b"CURIO-CK";

@@ -12,9 +12,12 @@ use super::checkpoint::TableMark;
 use super::trial::{IterationReport, TrialState};
 use super::{RunError, io_error};
 
-/// The header of `metrics.csv`.
-pub const METRICS_HEADER: &str =
-    "trial,iteration,episodes,train_reward_mean,eval_reward_mean,eval_reward_std,eta,kl,samples,wall_s";
+/// The header of `metrics.csv`. `wall_s` is the run's wall time at the end
+/// of the row's iteration; `dual_iterations` and `dual_evaluations` the
+/// work of the iteration's REPS duals ([`DualCount`](super::trial::DualCount)), so a slow iteration
+/// can be told from the outputs.
+pub const METRICS_HEADER: &str = "trial,iteration,episodes,train_reward_mean,eval_reward_mean,eval_reward_std,\
+     eta,kl,samples,wall_s,dual_iterations,dual_evaluations";
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync,
 /// rename over `path`, fsync of the directory. A crash leaves either the old
@@ -154,8 +157,16 @@ impl Outputs {
         wall_s: f64,
     ) -> Result<(), RunError> {
         self.metrics.write(&format!(
-            "{trial},{},{episodes},{},{},{},{},{},{},{wall_s:.3}\n",
-            r.iteration, r.train_reward_mean, r.eval_reward_mean, r.eval_reward_std, r.eta, r.kl, r.samples
+            "{trial},{},{episodes},{},{},{},{},{},{},{wall_s:.3},{},{}\n",
+            r.iteration,
+            r.train_reward_mean,
+            r.eval_reward_mean,
+            r.eval_reward_std,
+            r.eta,
+            r.kl,
+            r.samples,
+            r.dual.iterations,
+            r.dual.evaluations
         ))?;
         let mut rows = String::new();
         for (episode, context, reward) in &r.contexts {

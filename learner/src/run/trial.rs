@@ -16,7 +16,7 @@ use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
-use crate::core::reps::{DualSolver, RepsError, RepsProblem};
+use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution};
 use crate::core::retention::{LocalActivation, RetentionError};
 use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
@@ -320,6 +320,27 @@ pub enum ContextState {
     },
 }
 
+/// The work of an iteration's REPS duals: the policy's, the context
+/// step's and every LocalREPS query's, summed (the same on every host and
+/// thread count).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DualCount {
+    /// Solver iterations (Newton steps, or the conic solver's).
+    pub iterations: usize,
+    /// Evaluations of the dual: values, gradients and Hessians (0 for the
+    /// conic solver, which never evaluates the dual function itself).
+    pub evaluations: usize,
+}
+
+impl DualCount {
+    /// Adds the work behind `sol`.
+    pub fn add(&mut self, sol: &RepsSolution) {
+        let e = sol.evaluations;
+        self.iterations += sol.iterations;
+        self.evaluations += e.cost + e.gradient + e.hessian;
+    }
+}
+
 /// What one iteration of a trial reports.
 #[derive(Clone, Debug, PartialEq)]
 pub struct IterationReport {
@@ -337,6 +358,8 @@ pub struct IterationReport {
     pub kl: f64,
     /// Samples in the training set after the update.
     pub samples: usize,
+    /// The work of this iteration's duals.
+    pub dual: DualCount,
     /// `(episode, context, reward)` of the training episodes (reward NaN if
     /// excluded).
     pub contexts: Vec<(u64, Vec<f64>, f64)>,
@@ -354,6 +377,8 @@ pub struct Prepared {
     pub episodes: Vec<EpisodeSpec>,
     /// `(η, KL)` of the LocalREPS solves behind the policies.
     pub local_stats: Vec<(f64, f64)>,
+    /// The work of those solves.
+    pub local_dual: DualCount,
 }
 
 /// The trial's fixed evaluation contexts: seeded, uniform, the same every
@@ -462,6 +487,7 @@ impl TrialState {
                 for (k, (q, sol)) in queries.iter().zip(solutions).enumerate() {
                     out.policies.push(sol.policy.snapshot().map_err(|e| self.policy_error(e))?);
                     out.local_stats.push((sol.reps.eta, sol.reps.kl));
+                    out.local_dual.add(&sol.reps);
                     out.episodes.push(spec(k, q.clone(), k as u32));
                 }
                 step.profile.snapshot += started.elapsed().as_secs_f64();
@@ -475,6 +501,7 @@ impl TrialState {
                     policies: vec![snapshot],
                     episodes: queries.iter().enumerate().map(|(k, q)| spec(k, q.clone(), 0)).collect(),
                     local_stats: Vec::new(),
+                    local_dual: DualCount::default(),
                 })
             }
         }
@@ -592,7 +619,13 @@ impl TrialState {
     /// the previous iteration's samples, the dual over the training set, the
     /// weighted KDE for the next iteration. Returns the weights over the
     /// training set (mode B fits the policy with them) with `(η, KL)`.
-    fn context_step(&mut self, exp: &Experiment) -> Result<Option<(Vec<f64>, f64, f64)>, TrialError> {
+    /// ActiveREPS' context step: `(weights, η, KL)` and adds the dual's
+    /// work to `dual`; `None` without one.
+    fn context_step(
+        &mut self,
+        exp: &Experiment,
+        dual: &mut DualCount,
+    ) -> Result<Option<(Vec<f64>, f64, f64)>, TrialError> {
         let ContextSampler::ActiveReps { epsilon, kde_bandwidth, fixed_dims, features, .. } = &exp.contexts
         else {
             return Ok(None);
@@ -644,6 +677,7 @@ impl TrialState {
                 self.context_error(keys, e)
             })?;
         let (eta, kl) = (step.reps.eta, step.reps.kl);
+        dual.add(&step.reps);
         if let ContextDistribution::Kde { kde, .. } = &step.distribution {
             let pts = kde.points();
             self.contexts = ContextState::Active {
@@ -730,7 +764,8 @@ impl TrialState {
             self.training.remove_positions(&delete);
         }
         let started = Instant::now();
-        let context_step = self.context_step(exp)?;
+        let mut dual = prepared.local_dual;
+        let context_step = self.context_step(exp, &mut dual)?;
         step.profile.context_step += started.elapsed().as_secs_f64();
         let mode_b = matches!(exp.contexts, ContextSampler::ActiveReps { mode: ActiveMode::B, .. });
         let (eta, kl) = match &exp.learner {
@@ -750,6 +785,7 @@ impl TrialState {
                     .build()
                     .map_err(reps_error)?;
                 let sol = solver.solve(&problem).map_err(reps_error)?;
+                dual.add(&sol);
                 step.profile.dual += started.elapsed().as_secs_f64();
                 self.fit_policy(exp, &sol.weights, step)?;
                 (sol.eta, sol.kl)
@@ -771,6 +807,7 @@ impl TrialState {
             eta,
             kl,
             samples: self.training.len(),
+            dual,
             contexts,
             excluded,
         })

@@ -239,7 +239,17 @@ pub fn digests(dir: &Path) -> Vec<String> {
 /// `metrics.csv` without the wall-clock column, which no two runs share.
 pub fn metrics(dir: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
-    text.lines().map(|l| l.rsplit_once(',').map_or(l, |(head, _)| head).to_owned()).collect()
+    let header = text.lines().next().unwrap_or("");
+    let wall = header.split(',').position(|c| c == "wall_s").expect("metrics.csv has a wall_s column");
+    text.lines()
+        .map(|l| {
+            let mut cells: Vec<&str> = l.split(',').collect();
+            if wall < cells.len() {
+                cells.remove(wall);
+            }
+            cells.join(",")
+        })
+        .collect()
 }
 
 /// `contexts.csv`: one row per training episode with its reward.
