@@ -69,7 +69,7 @@ use curio_proto::{
 };
 
 use crate::env::{BoxBounds, Env, EnvError, Outcome, make_env};
-use crate::exec::{Control, Pausable};
+use crate::exec::Control;
 use crate::runtime::{EpisodeRunner, hello, split_evenly};
 
 /// What an episode costs on top of its simulation: for benchmarks, and for
@@ -345,14 +345,7 @@ impl Session {
             }
             None => (0..options.threads)
                 .map(|_| {
-                    make_env(&options.task_id).map(|env| {
-                        let env = with_cost(env, options.cost);
-                        match &options.control {
-                            Some(control) => Box::new(Pausable { inner: env, control: Arc::clone(control) })
-                                as Box<dyn Env>,
-                            None => env,
-                        }
-                    })
+                    make_env(&options.task_id).map(|env| gated(env, options.control.clone(), options.cost))
                 })
                 .collect::<Result<Vec<_>, _>>()?,
         };
@@ -842,21 +835,26 @@ impl<S: FrameSender> Runner<S> {
     }
 }
 
-fn with_cost(env: Box<dyn Env>, cost: EpisodeCost) -> Box<dyn Env> {
-    match cost {
-        EpisodeCost::None => env,
-        cost => Box::new(Costly { inner: env, cost }),
+/// `env`, its episodes first waiting out the worker's pause (`control`)
+/// and taking `cost`'s extra time; `env` itself when there is neither.
+fn gated(env: Box<dyn Env>, control: Option<Arc<Control>>, cost: EpisodeCost) -> Box<dyn Env> {
+    if control.is_none() && cost == EpisodeCost::None {
+        return env;
     }
+    Box::new(Gated { inner: env, control, cost })
 }
 
-/// An environment whose episodes cost extra time (see [`EpisodeCost`]).
+/// A built-in task behind the worker's gate: no episode starts while the
+/// worker is paused (a drill for a robot run), and each takes the extra
+/// time of [`EpisodeCost`]. Everything else is the task's own.
 #[derive(Debug)]
-struct Costly {
+struct Gated {
     inner: Box<dyn Env>,
+    control: Option<Arc<Control>>,
     cost: EpisodeCost,
 }
 
-impl Env for Costly {
+impl Env for Gated {
     fn task_id(&self) -> &str {
         self.inner.task_id()
     }
@@ -882,6 +880,9 @@ impl Env for Costly {
     }
 
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
+        if let Some(control) = &self.control {
+            control.wait_running();
+        }
         match self.cost {
             EpisodeCost::None => {}
             EpisodeCost::Spin(d) => {
@@ -903,7 +904,7 @@ mod tests {
     #[test]
     fn a_costly_env_gives_the_same_outcomes_and_takes_its_time() {
         let plain = make_env("reaching").unwrap();
-        let costly = with_cost(make_env("reaching").unwrap(), EpisodeCost::Spin(Duration::from_millis(2)));
+        let costly = gated(make_env("reaching").unwrap(), None, EpisodeCost::Spin(Duration::from_millis(2)));
         let (c, a) = ([1.0, 0.5], [0.01; 25]);
         let start = Instant::now();
         let got = costly.rollout(&c, &a).unwrap();

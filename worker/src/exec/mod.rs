@@ -302,41 +302,6 @@ impl Control {
     }
 }
 
-/// A built-in task that waits while the worker is paused: no episode starts
-/// during a pause (a drill for a robot run).
-#[derive(Debug)]
-pub struct Pausable {
-    /// The task.
-    pub inner: Box<dyn Env>,
-    /// The pause state.
-    pub control: Arc<Control>,
-}
-
-impl Env for Pausable {
-    fn task_id(&self) -> &str {
-        self.inner.task_id()
-    }
-    fn context_bounds(&self) -> &BoxBounds {
-        self.inner.context_bounds()
-    }
-    fn action_dim(&self) -> usize {
-        self.inner.action_dim()
-    }
-    fn action_bounds(&self) -> Option<&BoxBounds> {
-        self.inner.action_bounds()
-    }
-    fn diagnostic_names(&self) -> &'static [&'static str] {
-        self.inner.diagnostic_names()
-    }
-    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
-        self.inner.initial_exploration()
-    }
-    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
-        self.control.wait_running();
-        self.inner.rollout(context, action)
-    }
-}
-
 /// What the reader threads tell the episode driver.
 enum Event {
     Line(Result<FromProgram, String>),
