@@ -20,6 +20,7 @@ pub mod lease;
 #[cfg(feature = "zenoh")]
 pub mod net;
 mod output;
+mod persist;
 pub mod pool;
 pub mod profile;
 mod progress;
@@ -322,7 +323,8 @@ struct Run<'a> {
     exp: Experiment,
     dir: PathBuf,
     trials: Vec<TrialState>,
-    outputs: output::Outputs,
+    /// Writes the tables and checkpoints.
+    persister: persist::Persister,
     dispatch: &'a mut dyn Dispatch,
     options: RunOptions,
     elapsed_before: f64,
@@ -443,7 +445,7 @@ fn start_locked(
         exp,
         dir: dir.to_owned(),
         trials,
-        outputs,
+        persister: persist::Persister::start(dir.to_owned(), outputs)?,
         dispatch,
         options,
         elapsed_before: 0.0,
@@ -526,7 +528,7 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
         exp,
         dir: dir.to_owned(),
         trials: ck.trials,
-        outputs,
+        persister: persist::Persister::start(dir.to_owned(), outputs)?,
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
@@ -662,23 +664,18 @@ impl Run<'_> {
             let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
             let episodes: u64 = self.trials.iter().map(|t| t.episodes).sum();
             for (t, report) in self.trials.iter().zip(&reports) {
-                self.outputs.record(t.trial, t.episodes, report, wall_s)?;
                 for (episode, reason) in &report.excluded {
                     tracing::warn!(trial = t.trial, iteration, episode, "episode excluded: {reason}");
                 }
             }
-            let (metrics, contexts) = self.outputs.sync()?;
-            checkpoint::write(
-                &self.dir,
-                &checkpoint::Checkpoint {
-                    config: self.exp.file.to_toml(),
-                    trials: self.trials.clone(),
-                    metrics,
-                    contexts,
-                    elapsed_s: wall_s,
-                },
-            )?;
             progress.update(iteration, &reports, episodes, wall_s);
+            // On disk while the next iteration runs (see `persist`).
+            self.persister.submit(persist::Iteration {
+                rows: self.trials.iter().zip(reports).map(|(t, r)| (t.trial, t.episodes, r)).collect(),
+                wall_s,
+                config: self.exp.file.to_toml(),
+                trials: self.trials.clone(),
+            })?;
             sums.iterations += 1;
             stages.iter().for_each(|p| sums.stages.add(p));
             sums.learner += learner_s;
@@ -689,6 +686,7 @@ impl Run<'_> {
             }
         }
         progress.finish();
+        self.persister.finish()?;
         let wall_s = self.elapsed_before + started.elapsed().as_secs_f64();
         let done = self.trials.iter().all(|t| t.next_iteration >= iterations);
         self.dispatch.finish(done);

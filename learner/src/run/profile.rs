@@ -35,7 +35,9 @@ pub struct RunProfile {
     pub learner_s: f64,
     /// Training and evaluation episodes (dispatch), wall time.
     pub episodes_s: f64,
-    /// Tables, checkpoint and progress, wall time.
+    /// Handing the iteration to the writer (the tables and checkpoint are
+    /// written while the next iteration runs: this is the wait for the
+    /// previous one to reach the disk) and the progress line, wall time.
     pub outputs_s: f64,
 }
 

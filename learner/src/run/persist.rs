@@ -1,0 +1,202 @@
+//! The run's writes off the iteration's critical path: each iteration's
+//! rows, the fsyncs of both tables and the checkpoint are written by a
+//! thread of their own while the next iteration runs.
+//!
+//! Order is what makes a run safe to kill, and it is kept: the rows of
+//! iteration k are appended and both tables fsynced before the checkpoint
+//! that records their lengths and digests is written (atomically, see
+//! [`super::output::write_atomic`]); iteration k+1 is handed over only once
+//! iteration k is on disk (a rendezvous channel), so the durable state is
+//! at most the iteration in progress behind. A kill loses that iteration,
+//! which `curio resume` recomputes bit for bit, as before. The first failed
+//! write ends the thread; the loop gets the error when it hands over the
+//! next iteration or finishes, and the run stops with it.
+
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::thread::{self, JoinHandle};
+
+use super::checkpoint::{self, Checkpoint};
+use super::output::Outputs;
+use super::trial::{IterationReport, TrialState};
+use super::{RunError, io_error};
+
+/// One iteration's output: a row per trial, and the checkpoint after it.
+pub(crate) struct Iteration {
+    /// `(trial, episodes so far, report)` per trial, in trial order.
+    pub rows: Vec<(u32, u64, IterationReport)>,
+    /// The run's wall time at the end of the iteration.
+    pub wall_s: f64,
+    /// The experiment file, as the checkpoint stores it.
+    pub config: String,
+    /// Every trial's state after the iteration.
+    pub trials: Vec<TrialState>,
+}
+
+/// The writer thread and the channel to it.
+pub(crate) struct Persister {
+    dir: PathBuf,
+    tx: Option<mpsc::SyncSender<Iteration>>,
+    thread: Option<JoinHandle<Result<(), RunError>>>,
+}
+
+impl Persister {
+    /// Starts the writer of the run in `dir`, whose tables are `outputs`.
+    ///
+    /// # Errors
+    /// [`RunError::Io`] if the thread cannot be started.
+    pub(crate) fn start(dir: PathBuf, mut outputs: Outputs) -> Result<Self, RunError> {
+        let (tx, rx) = mpsc::sync_channel::<Iteration>(0);
+        let at = dir.clone();
+        let thread = thread::Builder::new()
+            .name("run-writer".into())
+            .spawn(move || {
+                for it in rx {
+                    for (trial, episodes, report) in &it.rows {
+                        outputs.record(*trial, *episodes, report, it.wall_s)?;
+                    }
+                    let (metrics, contexts) = outputs.sync()?;
+                    checkpoint::write(
+                        &dir,
+                        &Checkpoint {
+                            config: it.config,
+                            trials: it.trials,
+                            metrics,
+                            contexts,
+                            elapsed_s: it.wall_s,
+                        },
+                    )?;
+                }
+                Ok(())
+            })
+            .map_err(io_error(&at))?;
+        Ok(Self { dir: at, tx: Some(tx), thread: Some(thread) })
+    }
+
+    /// Hands over an iteration, once the previous one is on disk.
+    ///
+    /// # Errors
+    /// The error that ended the writer, if a write failed.
+    pub(crate) fn submit(&mut self, it: Iteration) -> Result<(), RunError> {
+        let Some(tx) = &self.tx else { return self.finish() };
+        if tx.send(it).is_err() {
+            // The writer ended: a write failed.
+            return self.finish();
+        }
+        Ok(())
+    }
+
+    /// Waits until everything handed over is on disk.
+    ///
+    /// # Errors
+    /// The first write that failed.
+    pub(crate) fn finish(&mut self) -> Result<(), RunError> {
+        drop(self.tx.take());
+        match self.thread.take().map(JoinHandle::join) {
+            None | Some(Ok(Ok(()))) => Ok(()),
+            Some(Ok(Err(e))) => Err(e),
+            Some(Err(_)) => Err(io_error(&self.dir)(std::io::Error::other(
+                "the run's writer thread panicked; the last checkpoint is intact, continue with `curio resume`",
+            ))),
+        }
+    }
+}
+
+impl Drop for Persister {
+    /// A run that ends with another error still leaves its last iteration
+    /// on disk; a write error then is logged, the run's own error returned.
+    fn drop(&mut self) {
+        if self.thread.is_some()
+            && let Err(e) = self.finish()
+        {
+            tracing::error!("writing the run's outputs failed: {e}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::ExperimentFile;
+
+    fn toy() -> (crate::experiment::Experiment, Vec<TrialState>) {
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/experiments/toy.toml"))
+                .unwrap();
+        let exp = ExperimentFile::from_toml(&text).unwrap().resolve().unwrap();
+        let trials = vec![TrialState::new(&exp, 0).unwrap()];
+        (exp, trials)
+    }
+
+    fn report(iteration: u32) -> IterationReport {
+        IterationReport {
+            iteration,
+            train_reward_mean: -1.0,
+            eval_reward_mean: -1.0,
+            eval_reward_std: 0.0,
+            eta: 1.0,
+            kl: 0.5,
+            samples: 4,
+            dual: super::super::trial::DualCount::default(),
+            contexts: vec![(0, vec![0.25, 0.5], -1.0)],
+            excluded: Vec::new(),
+        }
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("curio-persist-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn each_iteration_reaches_the_disk_in_order_with_its_checkpoint() {
+        let (exp, trials) = toy();
+        let dir = scratch("order");
+        let mut p = Persister::start(dir.clone(), Outputs::create(&dir, exp.context_dim()).unwrap()).unwrap();
+        for i in 0..3 {
+            let it = Iteration {
+                rows: vec![(0, 20 * u64::from(i + 1), report(i))],
+                wall_s: f64::from(i),
+                config: exp.file.to_toml(),
+                trials: trials.clone(),
+            };
+            p.submit(it).unwrap();
+        }
+        p.finish().unwrap();
+        let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        let iterations: Vec<&str> = metrics.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
+        assert_eq!(iterations, ["0", "1", "2"]);
+        let ck = checkpoint::read(&dir).unwrap();
+        assert_eq!(ck.metrics.len, metrics.len() as u64, "the checkpoint covers every row");
+        assert_eq!(ck.elapsed_s, 2.0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_failed_write_is_returned_not_lost() {
+        let (exp, trials) = toy();
+        let dir = scratch("fail");
+        // A directory where the checkpoint's temporary file must go.
+        std::fs::create_dir_all(dir.join("checkpoint.tmp")).unwrap();
+        let mut p = Persister::start(dir.clone(), Outputs::create(&dir, exp.context_dim()).unwrap()).unwrap();
+        let it = |i| Iteration {
+            rows: vec![(0, 20, report(i))],
+            wall_s: 0.0,
+            config: exp.file.to_toml(),
+            trials: trials.clone(),
+        };
+        p.submit(it(0)).unwrap();
+        // The writer fails on the first checkpoint: the next hand-over, or
+        // the finish, returns that error.
+        let err = match p.submit(it(1)) {
+            Err(e) => e,
+            Ok(()) => p.finish().unwrap_err(),
+        };
+        assert!(err.to_string().contains("checkpoint.tmp"), "{err}");
+        assert!(!dir.join("checkpoint.bin").exists());
+        drop(p);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
