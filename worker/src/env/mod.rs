@@ -30,7 +30,7 @@ use curio_proto::TaskSpec;
 pub use reaching::Reaching;
 pub use table_tennis::{TableTennis, TableTennisConfig};
 pub use table_tennis_arm::TableTennisArm;
-pub use toy::{Toy, ToyNonFinite, ToyPoly};
+pub use toy::{Toy, ToyNonFinite};
 
 /// The ids [`make_env`] knows, in the order they are listed to users.
 pub const KNOWN_TASKS: [&str; 5] = ["toy", "reaching", "reaching-1d", "table-tennis", "table-tennis-arm"];
@@ -127,7 +127,7 @@ pub struct EpisodeInput<'a> {
 /// # Errors
 /// [`EnvError::UnknownTask`] (listing [`KNOWN_TASKS`]) for any other id
 /// than those, `toy-non-finite`, a task for tests ([`ToyNonFinite`]), and
-/// `toy-poly`, toy with polynomials for sines ([`ToyPoly`]).
+/// `toy-poly`, toy with polynomials for sines ([`Toy::polynomial`]).
 pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
     match task_id {
         "toy" => Ok(Box::new(Toy::new())),
@@ -136,7 +136,7 @@ pub fn make_env(task_id: &str) -> Result<Box<dyn Env>, EnvError> {
         "table-tennis" => Ok(Box::new(TableTennis::new())),
         "table-tennis-arm" => Ok(Box::new(TableTennisArm::new())),
         "toy-non-finite" => Ok(Box::new(ToyNonFinite::new())),
-        "toy-poly" => Ok(Box::new(ToyPoly::new())),
+        "toy-poly" => Ok(Box::new(Toy::polynomial())),
         other => Err(EnvError::UnknownTask { given: other.to_owned() }),
     }
 }

@@ -19,10 +19,12 @@ use super::{BoxBounds, Env, EnvError, Outcome, check_inputs};
 
 const NAMES: &[&str] = &["distance", "difficulty"];
 
-/// The `toy` task. See the module docs.
+/// The `toy` task (see the module docs), or `toy-poly`, the same task with
+/// polynomials in place of its sines and cosines ([`Toy::polynomial`]).
 #[derive(Clone, Debug)]
 pub struct Toy {
     context: BoxBounds,
+    polynomial: bool,
 }
 
 impl Default for Toy {
@@ -32,16 +34,47 @@ impl Default for Toy {
 }
 
 impl Toy {
-    /// The task.
+    /// The task `toy`.
     #[must_use]
     pub fn new() -> Self {
-        Self { context: BoxBounds::new(vec![-1.0; 2], vec![1.0; 2]).expect("constant bounds are valid") }
+        Self {
+            context: BoxBounds::new(vec![-1.0; 2], vec![1.0; 2]).expect("constant bounds are valid"),
+            polynomial: false,
+        }
     }
 
-    /// The optimal action `a*(s)`.
+    /// `toy-poly`: the toy with polynomials in place of its sines and
+    /// cosines,
+    ///
+    /// ```text
+    /// u     = (s₁ + s₂)/2
+    /// a*(s) = (s₁(3 − s₁²)/2,  1 − 2 s₂²,  u(3 − u²)/4)
+    /// ```
+    ///
+    /// and the same difficulty, reward and diagnostics. Its arithmetic is
+    /// `+ − × ÷ √` only, which IEEE 754 rounds correctly on every platform
+    /// and in every language: a port of it to another language that
+    /// performs the same operations in the same order gives the same bits,
+    /// which `toy`'s `sin` and `cos` do not promise (`libm` here, the C
+    /// library in Python). The exec tests run its Python port
+    /// (worker/python/examples/toy.py) through `--env-exec` and compare
+    /// policy digests with this task.
+    #[must_use]
+    pub fn polynomial() -> Self {
+        Self { polynomial: true, ..Self::new() }
+    }
+
+    /// The optimal action `a*(s)` of `toy`.
     #[must_use]
     pub fn optimal_action(s: &[f64; 2]) -> [f64; 3] {
         [libm::sin(PI * s[0]), libm::cos(PI * s[1]), 0.5 * libm::sin(PI * (s[0] + s[1]))]
+    }
+
+    /// The optimal action `a*(s)` of `toy-poly`.
+    #[must_use]
+    pub fn polynomial_optimal_action(s: &[f64; 2]) -> [f64; 3] {
+        let u = 0.5 * (s[0] + s[1]);
+        [s[0] * (3.0 - s[0] * s[0]) / 2.0, 1.0 - 2.0 * s[1] * s[1], u * (3.0 - u * u) / 4.0]
     }
 
     /// The difficulty `c(s)`.
@@ -54,7 +87,7 @@ impl Toy {
 
 impl Env for Toy {
     fn task_id(&self) -> &str {
-        "toy"
+        if self.polynomial { "toy-poly" } else { "toy" }
     }
 
     fn context_bounds(&self) -> &BoxBounds {
@@ -74,11 +107,17 @@ impl Env for Toy {
         (vec![0.0; 3], vec![1.0; 3])
     }
 
+    /// The squared distance is summed in action order from 0, the order
+    /// a port must follow for the same bits.
     fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
         check_inputs(self, context, action)?;
         let s = [context[0], context[1]];
-        let best = Self::optimal_action(&s);
-        let sq: f64 = best.iter().zip(action).map(|(b, a)| (a - b) * (a - b)).sum();
+        let best =
+            if self.polynomial { Self::polynomial_optimal_action(&s) } else { Self::optimal_action(&s) };
+        let mut sq = 0.0;
+        for (b, a) in best.iter().zip(action) {
+            sq += (a - b) * (a - b);
+        }
         let c = Self::difficulty(&s);
         Ok(Outcome::new(-c * sq, NAMES, &[sq.sqrt(), c]))
     }
@@ -132,80 +171,6 @@ impl Env for ToyNonFinite {
     }
 }
 
-/// `toy-poly`: [`Toy`] with polynomials in place of its sines and cosines,
-///
-/// ```text
-/// u     = (s₁ + s₂)/2
-/// a*(s) = (s₁(3 − s₁²)/2,  1 − 2 s₂²,  u(3 − u²)/4)
-/// ```
-///
-/// and the same difficulty, reward and diagnostics. Its arithmetic is
-/// `+ − × ÷ √` only, which IEEE 754 rounds correctly on every platform and
-/// in every language: a port of it to another language that performs the
-/// same operations in the same order gives the same bits, which `toy`'s
-/// `sin` and `cos` do not promise (`libm` here, the C library in Python).
-/// The exec tests run its Python port (worker/python/examples/toy.py)
-/// through `--env-exec` and compare policy digests with this task.
-#[derive(Clone, Debug)]
-pub struct ToyPoly {
-    context: BoxBounds,
-}
-
-impl Default for ToyPoly {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl ToyPoly {
-    /// The task.
-    #[must_use]
-    pub fn new() -> Self {
-        Self { context: BoxBounds::new(vec![-1.0; 2], vec![1.0; 2]).expect("constant bounds are valid") }
-    }
-
-    /// The optimal action `a*(s)`.
-    #[must_use]
-    pub fn optimal_action(s: &[f64; 2]) -> [f64; 3] {
-        let u = 0.5 * (s[0] + s[1]);
-        [s[0] * (3.0 - s[0] * s[0]) / 2.0, 1.0 - 2.0 * s[1] * s[1], u * (3.0 - u * u) / 4.0]
-    }
-}
-
-impl Env for ToyPoly {
-    fn task_id(&self) -> &str {
-        "toy-poly"
-    }
-
-    fn context_bounds(&self) -> &BoxBounds {
-        &self.context
-    }
-
-    fn action_dim(&self) -> usize {
-        3
-    }
-
-    fn diagnostic_names(&self) -> &'static [&'static str] {
-        NAMES
-    }
-
-    fn initial_exploration(&self) -> (Vec<f64>, Vec<f64>) {
-        (vec![0.0; 3], vec![1.0; 3])
-    }
-
-    fn rollout(&self, context: &[f64], action: &[f64]) -> Result<Outcome, EnvError> {
-        check_inputs(self, context, action)?;
-        let s = [context[0], context[1]];
-        let best = Self::optimal_action(&s);
-        let mut sq = 0.0;
-        for (b, a) in best.iter().zip(action) {
-            sq += (a - b) * (a - b);
-        }
-        let c = Toy::difficulty(&s);
-        Ok(Outcome::new(-c * sq, NAMES, &[sq.sqrt(), c]))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -244,9 +209,10 @@ mod tests {
 
     #[test]
     fn the_polynomial_toy_scores_zero_at_its_optimum_and_follows_its_formula() {
-        let env = ToyPoly::new();
+        let env = Toy::polynomial();
+        assert_eq!(env.task_id(), "toy-poly");
         let s = [0.5, -0.25];
-        let best = ToyPoly::optimal_action(&s);
+        let best = Toy::polynomial_optimal_action(&s);
         assert_eq!(best, [0.6875, 0.875, 0.125 * (3.0 - 0.015625) / 4.0]);
         assert_eq!(env.rollout(&s, &best).unwrap().reward, 0.0);
         let o = env.rollout(&s, &[best[0] + 0.5, best[1], best[2]]).unwrap();
