@@ -42,3 +42,27 @@ pub fn map<T: Send>(exec: &dyn Executor, n: usize, f: &(dyn Fn(usize) -> T + Syn
     exec.run(tasks);
     slots.into_iter().map(|s| s.expect("an executor runs every task")).collect()
 }
+
+/// `f(i, &mut items[i])` for every item through `exec`, the results in
+/// index order: each task owns its item (a buffer it reuses, say) for the
+/// time it runs.
+pub fn map_mut<S: Send, T: Send>(
+    exec: &dyn Executor,
+    items: &mut [S],
+    f: &(dyn Fn(usize, &mut S) -> T + Sync),
+) -> Vec<T> {
+    let mut slots: Vec<Option<T>> = (0..items.len()).map(|_| None).collect();
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = slots
+        .iter_mut()
+        .zip(items.iter_mut())
+        .enumerate()
+        .map(|(i, (slot, item))| Box::new(move || *slot = Some(f(i, item))) as Box<dyn FnOnce() + Send + '_>)
+        .collect();
+    exec.run(tasks);
+    slots.into_iter().map(|s| s.expect("an executor runs every task")).collect()
+}
+
+/// `f(i, &mut items[i])` for every item through `exec`.
+pub fn for_each_mut<S: Send>(exec: &dyn Executor, items: &mut [S], f: &(dyn Fn(usize, &mut S) + Sync)) {
+    map_mut(exec, items, f);
+}

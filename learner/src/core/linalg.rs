@@ -50,33 +50,42 @@ pub(crate) fn cholesky(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
 /// For the sizes of a mixture component (tens) it is several times faster
 /// than [`cholesky`], whose blocked factorisation allocates; it rounds
 /// differently, so estimators whose bits are pinned keep [`cholesky`].
-pub(crate) fn cholesky_small(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
+///
+/// It writes the factor in place of a copy of the lower triangle, so that
+/// every update is elementwise on contiguous slices and vectorises without
+/// changing its bits (see `vectorised` in the mixture kernels).
+#[inline(always)]
+pub(crate) fn cholesky_small(a: &Mat<f64>) -> Option<Mat<f64>> {
     let n = a.nrows();
-    // Column-major lower triangle; column j is buf[j n .. (j + 1) n].
-    let mut buf = vec![0.0; n * n];
+    let mut l = Mat::<f64>::zeros(n, n);
     for j in 0..n {
-        for i in j..n {
-            buf[j * n + i] = a[(i, j)];
-        }
+        l.col_as_slice_mut(j)[j..].copy_from_slice(&a.col_as_slice(j)[j..]);
     }
     for j in 0..n {
-        let pivot = buf[j * n + j];
+        let col = l.col_as_slice_mut(j);
+        let pivot = col[j];
         if !(pivot > 0.0 && pivot.is_finite()) {
             return None;
         }
         let d = pivot.sqrt();
-        buf[j * n + j] = d;
-        buf[j * n + j + 1..(j + 1) * n].iter_mut().for_each(|x| *x /= d);
+        col[j] = d;
+        col[j + 1..].iter_mut().for_each(|x| *x /= d);
+        let (left, mut right) = l.as_mut().split_at_col_mut(j + 1);
+        let src = left.col(j).try_as_col_major().expect("an owned matrix has contiguous columns").as_slice();
         for k in j + 1..n {
-            let (left, right) = buf.split_at_mut(k * n);
-            let src = &left[j * n + k..(j + 1) * n];
-            let factor = src[0];
-            for (x, y) in right[k..n].iter_mut().zip(src) {
+            let dst = right
+                .as_mut()
+                .col_mut(k - j - 1)
+                .try_as_col_major_mut()
+                .expect("an owned matrix has contiguous columns")
+                .as_slice_mut();
+            let factor = src[k];
+            for (x, y) in dst[k..].iter_mut().zip(&src[k..]) {
                 *x -= factor * y;
             }
         }
     }
-    Some(Mat::from_fn(n, n, |i, j| if j <= i { buf[j * n + i] } else { 0.0 }))
+    Some(l)
 }
 
 /// Cholesky factor of `a + jitter·I`, raising the jitter from
@@ -170,15 +179,15 @@ mod tests {
         let b =
             Mat::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 11) as f64 - 5.0 + if i == j { 3.0 } else { 0.0 });
         let a = &b * b.transpose() + Mat::<f64>::identity(n, n);
-        let (l, reference) = (cholesky_small(a.as_ref()).unwrap(), cholesky(a.as_ref()).unwrap());
+        let (l, reference) = (cholesky_small(&a).unwrap(), cholesky(a.as_ref()).unwrap());
         let scale = (0..n).map(|i| a[(i, i)]).fold(0.0, f64::max).sqrt();
         for i in 0..n {
             for j in 0..n {
                 assert!((l[(i, j)] - reference[(i, j)]).abs() <= 1e-12 * scale, "({i}, {j})");
             }
         }
-        assert!(cholesky_small(faer::mat![[1.0, 2.0], [2.0, 1.0]].as_ref()).is_none());
-        assert!(cholesky_small(faer::mat![[f64::NAN, 0.0], [0.0, 1.0]].as_ref()).is_none());
+        assert!(cholesky_small(&faer::mat![[1.0, 2.0], [2.0, 1.0]]).is_none());
+        assert!(cholesky_small(&faer::mat![[f64::NAN, 0.0], [0.0, 1.0]]).is_none());
     }
 
     #[test]

@@ -24,7 +24,7 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
-use crate::core::exec::{Executor, Sequential, map};
+use crate::core::exec::{Executor, Sequential, for_each_mut, map_mut};
 use crate::core::linalg::{cholesky_small, lower_inverse};
 
 impl GmmParams {
@@ -40,30 +40,32 @@ impl GmmParams {
         stream: &mut Stream,
         exec: &dyn Executor,
     ) -> Result<GmmFit, PolicyError> {
-        let (centred, w, mut components) = self.start(data, weights, stream)?;
+        let (centred, w, mut ws, mut components) = self.start(data, weights, stream)?;
         let lambda = self.covariance_regulariser;
-        let mut e = e_step(&components, &centred.samples, exec);
+        let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
-            (components, e) = em_iteration(&centred.samples, &w, &e.resp, lambda, exec)?;
+            (components, e) = em_iteration(&centred.samples, &w, e, lambda, exec, &mut ws)?;
             objective.push(e.objective(&w, lambda));
         }
         Ok(GmmFit { model: centred.model(&components), objective })
     }
 
-    /// The checked weights, the centred samples and the initial components.
+    /// The checked weights, the centred samples, the fit's buffers and the
+    /// initial components.
     fn start(
         &self,
         data: MatRef<'_, f64>,
         weights: &[f64],
         stream: &mut Stream,
-    ) -> Result<(Centred, Vec<f64>, Vec<Component>), PolicyError> {
+    ) -> Result<(Centred, Vec<f64>, Workspace, Vec<Component>), PolicyError> {
         check_finite("data", data)?;
         let w = normalised_weights(weights, data.nrows())?;
         let centred = Centred::new(data, &w);
-        let components = self.initial_components(&centred.samples, &w, stream)?;
-        Ok((centred, w, components))
+        let mut ws = Workspace::new(&centred.samples);
+        let components = self.initial_components(&centred.samples, &w, stream, &mut ws)?;
+        Ok((centred, w, ws, components))
     }
 
     /// The shared start of warm-started local fits: EM as in
@@ -97,13 +99,13 @@ impl GmmParams {
         stream: &mut Stream,
         exec: &dyn Executor,
     ) -> Result<SharedFit, PolicyError> {
-        let (centred, w, mut components) = self.start(data, weights, stream)?;
+        let (centred, w, mut ws, mut components) = self.start(data, weights, stream)?;
         let lambda = self.covariance_regulariser;
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
-        let mut e = e_step(&components, &centred.samples, exec);
+        let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
-            (components, e) = em_iteration(&centred.samples, &w, &e.resp, lambda, exec)?;
+            (components, e) = em_iteration(&centred.samples, &w, e, lambda, exec, &mut ws)?;
             let (first, last) = (objective[0], objective[objective.len() - 1]);
             let value = e.objective(&w, lambda);
             objective.push(value);
@@ -145,16 +147,20 @@ impl GmmParams {
         let lambda = self.covariance_regulariser;
         let samples = shared.centred.samples.rows(rows);
         let all = &shared.e_step.resp;
-        let resp = Mat::from_fn(rows.len(), all.ncols(), |r, c| all[(rows[r], c)]);
-        let mut components = m_step(&samples, &w, &resp, lambda, &Sequential)?;
+        let resp: Vec<f64> = all.chunks(n_all).flat_map(|col| rows.iter().map(|&r| col[r])).collect();
+        let mut ws = Workspace::new(&samples);
+        let mut components = m_step_in(&samples, &w, &resp, lambda, &Sequential, &mut ws)?;
+        // The E-step of an iteration's components is the one its join
+        // made: the same operations on the same values.
+        let mut e = None;
         for _ in 1..iterations {
-            (components, _) = em_iteration(
-                &samples,
-                &w,
-                &e_step(&components, &samples, &Sequential).resp,
-                lambda,
-                &Sequential,
-            )?;
+            let current = match e.take() {
+                Some(e) => e,
+                None => e_step_in(&components, &samples, &Sequential, &mut ws, Vec::new(), Vec::new()),
+            };
+            let next;
+            (components, next) = em_iteration(&samples, &w, current, lambda, &Sequential, &mut ws)?;
+            e = Some(next);
         }
         Ok(shared.centred.model(&components))
     }
@@ -189,6 +195,7 @@ impl GmmParams {
         samples: &Samples,
         w: &[f64],
         stream: &mut Stream,
+        ws: &mut Workspace,
     ) -> Result<Vec<Component>, PolicyError> {
         let xt = &samples.xt;
         let (dim, n) = (xt.nrows(), xt.ncols());
@@ -213,8 +220,11 @@ impl GmmParams {
                 dist2[i] = dist2[i].min(d);
             }
         }
-        let all =
-            Component::moments(samples, w, self.covariance_regulariser)?.ok_or(PolicyError::NoWeight)?;
+        let scratch = &mut ws.scratch(1)[0];
+        scratch.v.clear();
+        scratch.v.extend_from_slice(w);
+        let all = Component::moments(samples, scratch, self.covariance_regulariser)?
+            .ok_or(PolicyError::NoWeight)?;
         Ok(centres
             .iter()
             .map(|&c| Component { mass: 1.0 / k as f64, mean: xt.col_as_slice(c).to_vec(), ..all.clone() })
@@ -346,53 +356,90 @@ pub(super) struct Component {
 pub(super) const PAIR_CUTOFF: f64 = 1e-12;
 
 impl Component {
-    /// The M-step of one component from its sample weights `v_i = w_i r_ik`,
-    /// with the covariance `(Σ_i v_i (x_i − μ)(x_i − μ)ᵀ + λ I) / N_k` and
-    /// the weight `N_k`; `None` if `Σ_i v_i ≤ 10⁻¹²`. Pairs below
-    /// [`PAIR_CUTOFF`] are left out.
-    pub(super) fn moments(samples: &Samples, v: &[f64], lambda: f64) -> Result<Option<Self>, PolicyError> {
+    /// The M-step of one component from its sample weights `v_i = w_i r_ik`
+    /// (in `scratch.v`), with the covariance `(Σ_i v_i (x_i − μ)(x_i − μ)ᵀ
+    /// + λ I) / N_k` and the weight `N_k`; `None` if `Σ_i v_i ≤ 10⁻¹²`.
+    /// Pairs below [`PAIR_CUTOFF`] are left out.
+    pub(super) fn moments(
+        samples: &Samples,
+        scratch: &mut Scratch,
+        lambda: f64,
+    ) -> Result<Option<Self>, PolicyError> {
+        struct Kernel<'a>(&'a Samples, &'a mut Scratch, f64);
+        impl pulp::WithSimd for Kernel<'_> {
+            type Output = Result<Option<Component>, PolicyError>;
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) -> Self::Output {
+                Component::moments_kernel(self.0, self.1, self.2)
+            }
+        }
+        vectorised(Kernel(samples, scratch, lambda))
+    }
+
+    #[inline(always)]
+    fn moments_kernel(
+        samples: &Samples,
+        scratch: &mut Scratch,
+        lambda: f64,
+    ) -> Result<Option<Self>, PolicyError> {
         let xt = &samples.xt;
         let dim = xt.nrows();
+        let Scratch { v, kept, b, .. } = scratch;
         let total: f64 = v.iter().sum();
         if !(total > 1e-12) {
             return Ok(None);
         }
         let cutoff = PAIR_CUTOFF * total;
-        let kept: Vec<usize> = (0..v.len()).filter(|&i| v[i] > 0.0 && v[i] >= cutoff).collect();
+        kept.clear();
+        kept.extend((0..v.len()).filter(|&i| v[i] > 0.0 && v[i] >= cutoff));
         let nk: f64 = kept.iter().map(|&i| v[i]).sum();
         let mut mean = vec![0.0; dim];
-        for &i in &kept {
+        for &i in kept.iter() {
             let vi = v[i];
             for (m, x) in mean.iter_mut().zip(xt.col_as_slice(i)) {
                 *m += vi * x;
             }
         }
         mean.iter_mut().for_each(|m| *m /= nk);
-        // B = diag(√v) (X − 1 μᵀ) over the kept samples, a row each.
-        let root: Vec<f64> = kept.iter().map(|&i| v[i].sqrt()).collect();
-        let mut b = Mat::<f64>::zeros(kept.len(), dim);
-        for j in 0..dim {
-            let (src, m) = (samples.x.col_as_slice(j), mean[j]);
-            for ((dst, &i), r) in b.col_as_slice_mut(j).iter_mut().zip(&kept).zip(&root) {
-                *dst = r * (src[i] - m);
+        // B = diag(√v) (X − 1 μᵀ) over the kept samples, a row each: `v`
+        // becomes √v over the kept samples, in place.
+        let m = kept.len();
+        for (p, &i) in kept.iter().enumerate() {
+            v[p] = v[i].sqrt();
+        }
+        let root = &v[..m];
+        b.resize_with(m, dim, |_, _| 0.0);
+        if m == samples.len() {
+            for j in 0..dim {
+                let (src, mj) = (samples.x.col_as_slice(j), mean[j]);
+                for ((dst, x), r) in b.col_as_slice_mut(j).iter_mut().zip(src).zip(root) {
+                    *dst = r * (x - mj);
+                }
+            }
+        } else {
+            for j in 0..dim {
+                let (src, mj) = (samples.x.col_as_slice(j), mean[j]);
+                for ((dst, &i), r) in b.col_as_slice_mut(j).iter_mut().zip(kept.iter()).zip(root) {
+                    *dst = r * (src[i] - mj);
+                }
             }
         }
         let mut cov = Mat::<f64>::zeros(dim, dim);
         matmul(&mut cov, Accum::Replace, b.transpose(), b.as_ref(), 1.0, Par::Seq);
         for j in 0..dim {
-            cov[(j, j)] += lambda;
-            cov.col_as_slice_mut(j).iter_mut().for_each(|x| *x /= nk);
+            let col = &mut cov.col_as_slice_mut(j)[j..];
+            col[0] += lambda;
+            col.iter_mut().for_each(|x| *x /= nk);
         }
+        // The product is symmetric up to rounding; the lower half is kept.
         for j in 0..dim {
             for i in 0..j {
-                // The product is symmetric up to rounding; the lower half is kept.
                 cov[(i, j)] = cov[(j, i)];
             }
         }
-        let chol =
-            cholesky_small(cov.as_ref()).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
+        let chol = cholesky_small(&cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
         let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
-        let whitener = lower_inverse_by_columns(chol.as_ref());
+        let whitener = lower_inverse_by_columns(&chol);
         Ok(Some(Self { mass: nk, mean, cov, chol, whitener, log_det }))
     }
 
@@ -401,51 +448,100 @@ impl Component {
         self.whitener.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
     }
 
-    /// `log N(x_i; μ_k, Σ_k)` for every sample into `out`: one product
-    /// `X L_k⁻ᵀ` (a row per sample), then `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` summed
-    /// over the dimensions in order, all samples at once.
-    pub(super) fn log_density(&self, samples: &Samples, out: &mut [f64]) {
+    /// `log N(x_i; μ_k, Σ_k)` for every sample into `scratch.row`: one
+    /// product `X L_k⁻ᵀ` (a row per sample, into `scratch.y`), then
+    /// `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` summed over the dimensions in order, all
+    /// samples at once.
+    pub(super) fn log_density(&self, samples: &Samples, scratch: &mut Scratch) {
+        struct Kernel<'a>(&'a Component, &'a Samples, &'a mut Scratch);
+        impl pulp::WithSimd for Kernel<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                self.0.log_density_kernel(self.1, self.2);
+            }
+        }
+        vectorised(Kernel(self, samples, scratch));
+    }
+
+    #[inline(always)]
+    fn log_density_kernel(&self, samples: &Samples, scratch: &mut Scratch) {
         let (n, dim) = (samples.x.nrows(), samples.x.ncols());
-        let mut y = Mat::<f64>::zeros(n, dim);
-        matmul(&mut y, Accum::Replace, samples.x.as_ref(), self.whitener.transpose(), 1.0, Par::Seq);
+        let Scratch { y, row, .. } = scratch;
+        matmul(y.as_mut(), Accum::Replace, samples.x.as_ref(), self.whitener.transpose(), 1.0, Par::Seq);
         let base = -0.5 * self.log_det - 0.5 * dim as f64 * LOG_TAU;
-        let out = &mut out[..n];
-        out.iter_mut().for_each(|o| *o = 0.0);
+        row.clear();
+        row.resize(n, 0.0);
         for a in 0..dim {
             let wm: f64 = (0..=a).map(|b| self.whitener[(a, b)] * self.mean[b]).sum();
-            for (o, y) in out.iter_mut().zip(y.col_as_slice(a)) {
+            for (o, y) in row.iter_mut().zip(y.col_as_slice(a)) {
                 *o += (y - wm) * (y - wm);
             }
         }
-        out.iter_mut().for_each(|o| *o = base - 0.5 * *o);
+        row.iter_mut().for_each(|o| *o = base - 0.5 * *o);
     }
 }
 
+/// Runs `kernel` compiled for the widest vector instructions the
+/// processor has (checked at run time; the kernel's body must be inlined
+/// into its `with_simd`). The kernels' loops are elementwise, their sums
+/// run in the same order at any width and nothing fuses a multiply with an
+/// add, so the bits do not depend on the instructions chosen.
+#[inline(always)]
+fn vectorised<K: pulp::WithSimd>(kernel: K) -> K::Output {
+    pulp::Arch::new().dispatch(kernel)
+}
+
 /// The inverse of a lower-triangular matrix by forward substitution on the
-/// columns of the identity, each an update of contiguous column slices.
-fn lower_inverse_by_columns(l: MatRef<'_, f64>) -> Mat<f64> {
+/// columns of the identity, all columns at once: row `k` of the inverse is
+/// divided by `l_kk`, then subtracted (times `l_ik`) from each row `i > k`.
+/// Every entry sees the operations of the column-by-column substitution in
+/// the same order; the rows are the contiguous columns of its transpose,
+/// so each step is one elementwise slice update.
+#[inline(always)]
+fn lower_inverse_by_columns(l: &Mat<f64>) -> Mat<f64> {
     let n = l.nrows();
-    let l = l.to_owned();
-    let mut inv = Mat::<f64>::zeros(n, n);
-    for j in 0..n {
-        let col = inv.col_as_slice_mut(j);
-        col[j] = 1.0;
-        for k in j..n {
-            let z = col[k] / l[(k, k)];
-            col[k] = z;
-            for (c, lk) in col[k + 1..].iter_mut().zip(&l.col_as_slice(k)[k + 1..]) {
-                *c -= lk * z;
+    // `t` is the inverse's transpose: its column `k` is row `k` of the
+    // inverse, of which entries `0..=k` are not zero.
+    let mut t = Mat::<f64>::zeros(n, n);
+    for k in 0..n {
+        t[(k, k)] = 1.0;
+    }
+    for k in 0..n {
+        let lk = l.col_as_slice(k);
+        let (left, mut right) = t.as_mut().split_at_col_mut(k + 1);
+        let mut row = left.col_mut(k);
+        let row = row
+            .as_mut()
+            .try_as_col_major_mut()
+            .expect("an owned matrix has contiguous columns")
+            .as_slice_mut();
+        let row = &mut row[..=k];
+        let d = lk[k];
+        row.iter_mut().for_each(|z| *z /= d);
+        let row = &*row;
+        for i in k + 1..n {
+            let target = right
+                .as_mut()
+                .col_mut(i - k - 1)
+                .try_as_col_major_mut()
+                .expect("an owned matrix has contiguous columns")
+                .as_slice_mut();
+            let lik = lk[i];
+            for (c, z) in target[..=k].iter_mut().zip(row) {
+                *c -= lik * z;
             }
         }
     }
-    inv
+    t.transpose().to_owned()
 }
 
 /// What an E-step yields apart from any weights.
 #[derive(Clone, Debug)]
 pub(super) struct EStep {
-    /// Responsibilities `r_ik`, `N × K` (a column per component).
-    pub(super) resp: Mat<f64>,
+    /// Responsibilities `r_ik`, `N × K` column-major (a column per
+    /// component).
+    resp: Vec<f64>,
     /// `log p(x_i)` per sample.
     pub(super) log_density: Vec<f64>,
     /// `Σ_k tr(Σ_k⁻¹)`.
@@ -458,6 +554,13 @@ impl EStep {
             w.iter().zip(&self.log_density).filter(|(w, _)| **w > 0.0).map(|(w, l)| w * l).sum();
         loglik - 0.5 * lambda * self.trace_precision
     }
+
+    /// The responsibilities, `N × K`.
+    #[cfg(test)]
+    pub(super) fn resp(&self) -> MatRef<'_, f64> {
+        let n = self.log_density.len();
+        MatRef::from_column_major_slice(&self.resp, n, self.resp.len().checked_div(n).unwrap_or(0))
+    }
 }
 
 /// Log-domain terms more than this below the largest of a sample are
@@ -466,54 +569,177 @@ impl EStep {
 /// responsibility that small moves no moment by more than that relative.
 pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
+/// One component's buffers, kept across the iterations of a fit: its pair
+/// weights `v`, the samples it keeps, the gathered block `B`, the whitened
+/// samples and its log densities.
+#[derive(Debug)]
+pub(super) struct Scratch {
+    v: Vec<f64>,
+    kept: Vec<usize>,
+    b: Mat<f64>,
+    y: Mat<f64>,
+    row: Vec<f64>,
+}
+
+impl Scratch {
+    fn new(n: usize, dim: usize) -> Self {
+        let mut b = Mat::<f64>::zeros(0, 0);
+        b.reserve(n, dim);
+        Self {
+            v: Vec::with_capacity(n),
+            kept: Vec::with_capacity(n),
+            b,
+            y: Mat::zeros(n, dim),
+            row: Vec::with_capacity(n),
+        }
+    }
+}
+
+/// The buffers of one fit, reused by each of its iterations: a [`Scratch`]
+/// per component.
+#[derive(Debug)]
+pub(super) struct Workspace {
+    scratch: Vec<Scratch>,
+    n: usize,
+    dim: usize,
+}
+
+impl Workspace {
+    pub(super) fn new(samples: &Samples) -> Self {
+        Self { scratch: Vec::new(), n: samples.len(), dim: samples.x.ncols() }
+    }
+
+    /// The first `k` scratches.
+    fn scratch(&mut self, k: usize) -> &mut [Scratch] {
+        while self.scratch.len() < k {
+            self.scratch.push(Scratch::new(self.n, self.dim));
+        }
+        &mut self.scratch[..k]
+    }
+}
+
 /// The E-step of `components`: each component's log densities (a task of
 /// `exec` each), then per sample the log-sum-exp in component order.
 pub(super) fn e_step(components: &[Component], samples: &Samples, exec: &dyn Executor) -> EStep {
-    let n = samples.len();
-    let rows = map(exec, components.len(), &|c| {
-        let mut row = vec![0.0; n];
-        components[c].log_density(samples, &mut row);
-        row
-    });
-    join(components, rows)
+    let mut ws = Workspace::new(samples);
+    e_step_in(components, samples, exec, &mut ws, Vec::new(), Vec::new())
 }
 
+/// [`e_step`] in `ws`, its outputs written into `resp` and `log_density`.
+fn e_step_in(
+    components: &[Component],
+    samples: &Samples,
+    exec: &dyn Executor,
+    ws: &mut Workspace,
+    resp: Vec<f64>,
+    log_density: Vec<f64>,
+) -> EStep {
+    let scratch = ws.scratch(components.len());
+    for_each_mut(exec, scratch, &|c, s| components[c].log_density(samples, s));
+    join(components, scratch, exec, resp, log_density)
+}
+
+/// Samples per task of the per-sample join.
+const JOIN_BLOCK: usize = 64;
+
 /// The responsibilities and log densities from each component's log
-/// densities `rows[k][i]` (overwritten).
-fn join(components: &[Component], mut rows: Vec<Vec<f64>>) -> EStep {
+/// densities (`scratch[k].row`), a task of `exec` per block of
+/// [`JOIN_BLOCK`] samples.
+fn join(
+    components: &[Component],
+    scratch: &[Scratch],
+    exec: &dyn Executor,
+    mut resp: Vec<f64>,
+    mut log_density: Vec<f64>,
+) -> EStep {
     let k = components.len();
-    let n = rows.first().map_or(0, Vec::len);
+    let n = scratch.first().map_or(0, |s| s.row.len());
     let total: f64 = components.iter().map(|c| c.mass).sum();
-    let mut top = vec![f64::NEG_INFINITY; n];
-    for (c, row) in rows.iter_mut().enumerate() {
-        let log_weight = libm::log(components[c].mass / total);
-        for (t, r) in top.iter_mut().zip(row.iter_mut()) {
-            *r += log_weight;
-            *t = t.max(*r);
+    let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
+    let rows: Vec<&[f64]> = scratch[..k].iter().map(|s| &s.row[..]).collect();
+    resp.clear();
+    resp.resize(n * k, 0.0);
+    log_density.clear();
+    log_density.resize(n, 0.0);
+    let blocks = n.div_ceil(JOIN_BLOCK);
+    let mut pieces: Vec<Vec<&mut [f64]>> = (0..blocks).map(|_| Vec::with_capacity(k)).collect();
+    if n > 0 {
+        for col in resp.chunks_mut(n) {
+            for (piece, part) in pieces.iter_mut().zip(col.chunks_mut(JOIN_BLOCK)) {
+                piece.push(part);
+            }
         }
     }
-    let mut sum = vec![0.0; n];
-    for row in &mut rows {
-        for ((s, r), m) in sum.iter_mut().zip(row.iter_mut()).zip(&top) {
-            let d = *r - m;
-            *r = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
-            *s += *r;
-        }
-    }
-    let mut resp = Mat::<f64>::zeros(n, k);
-    for (c, row) in rows.iter().enumerate() {
-        for ((r, e), s) in resp.col_as_slice_mut(c).iter_mut().zip(row).zip(&sum) {
-            *r = e / s;
-        }
-    }
-    let log_density = top.iter().zip(&sum).map(|(m, s)| m + libm::log(*s)).collect();
+    let (rows, log_weights) = (&rows, &log_weights);
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = pieces
+        .into_iter()
+        .zip(log_density.chunks_mut(JOIN_BLOCK))
+        .enumerate()
+        .map(|(b, (mut cols, out))| {
+            Box::new(move || {
+                vectorised(JoinBlock { start: b * JOIN_BLOCK, rows, log_weights, cols: &mut cols, out })
+            }) as Box<dyn FnOnce() + Send + '_>
+        })
+        .collect();
+    exec.run(tasks);
     let trace_precision = components.iter().map(Component::trace_precision).sum();
     EStep { resp, log_density, trace_precision }
 }
 
-/// `v_i = w_i r_ik` of component `k`.
-fn pair_weights(w: &[f64], resp: &Mat<f64>, k: usize) -> Vec<f64> {
-    w.iter().zip(resp.col_as_slice(k)).map(|(w, r)| w * r).collect()
+/// The join of the samples `start..start + out.len()`: per sample the
+/// largest log term, the sum of the terms' exponentials (in component
+/// order), the responsibilities into `cols` and `log p(x_i)` into `out`.
+struct JoinBlock<'a, 'b> {
+    start: usize,
+    rows: &'a [&'a [f64]],
+    log_weights: &'a [f64],
+    cols: &'a mut [&'b mut [f64]],
+    out: &'a mut [f64],
+}
+
+impl pulp::WithSimd for JoinBlock<'_, '_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { start, rows, log_weights, cols, out } = self;
+        join_block(start, rows, log_weights, cols, out);
+    }
+}
+
+#[inline(always)]
+fn join_block(start: usize, rows: &[&[f64]], log_weights: &[f64], cols: &mut [&mut [f64]], out: &mut [f64]) {
+    let m = out.len();
+    let mut top = [f64::NEG_INFINITY; JOIN_BLOCK];
+    let top = &mut top[..m];
+    for (row, lw) in rows.iter().zip(log_weights) {
+        for (t, r) in top.iter_mut().zip(&row[start..start + m]) {
+            *t = t.max(r + lw);
+        }
+    }
+    let mut sum = [0.0; JOIN_BLOCK];
+    let sum = &mut sum[..m];
+    for ((row, lw), col) in rows.iter().zip(log_weights).zip(cols.iter_mut()) {
+        for (((s, r), t), e) in sum.iter_mut().zip(&row[start..start + m]).zip(&*top).zip(col.iter_mut()) {
+            let d = (r + lw) - t;
+            *e = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
+            *s += *e;
+        }
+    }
+    for col in cols.iter_mut() {
+        for (e, s) in col.iter_mut().zip(&*sum) {
+            *e /= s;
+        }
+    }
+    for ((o, t), s) in out.iter_mut().zip(&*top).zip(&*sum) {
+        *o = t + libm::log(*s);
+    }
+}
+
+/// `v_i = w_i r_ik` of component `k` into `v`.
+fn pair_weights(w: &[f64], resp: &[f64], k: usize, v: &mut Vec<f64>) {
+    let n = w.len();
+    v.clear();
+    v.extend(w.iter().zip(&resp[k * n..(k + 1) * n]).map(|(w, r)| w * r));
 }
 
 /// The M-step of every component (a task of `exec` each) from the
@@ -523,14 +749,34 @@ fn pair_weights(w: &[f64], resp: &Mat<f64>, k: usize) -> Vec<f64> {
 /// # Errors
 /// [`PolicyError::NoWeight`] if every component is removed, or a covariance
 /// that is not positive definite.
+#[cfg(test)]
 pub(super) fn m_step(
     samples: &Samples,
     w: &[f64],
-    resp: &Mat<f64>,
+    resp: MatRef<'_, f64>,
     lambda: f64,
     exec: &dyn Executor,
 ) -> Result<Vec<Component>, PolicyError> {
-    let parts = map(exec, resp.ncols(), &|c| Component::moments(samples, &pair_weights(w, resp, c), lambda));
+    let flat: Vec<f64> = resp.col_iter().flat_map(|c| c.iter().copied().collect::<Vec<_>>()).collect();
+    m_step_in(samples, w, &flat, lambda, exec, &mut Workspace::new(samples))
+}
+
+/// [`m_step`] in `ws`, from the responsibilities `resp` (`N × K`
+/// column-major).
+fn m_step_in(
+    samples: &Samples,
+    w: &[f64],
+    resp: &[f64],
+    lambda: f64,
+    exec: &dyn Executor,
+    ws: &mut Workspace,
+) -> Result<Vec<Component>, PolicyError> {
+    let k = resp.len().checked_div(samples.len()).unwrap_or(0);
+    let scratch = ws.scratch(k);
+    let parts = map_mut(exec, scratch, &|c, s| {
+        pair_weights(w, resp, c, &mut s.v);
+        Component::moments(samples, s, lambda)
+    });
     let components: Vec<Component> =
         parts.into_iter().filter_map(Result::transpose).collect::<Result<_, _>>()?;
     if components.is_empty() {
@@ -539,38 +785,41 @@ pub(super) fn m_step(
     Ok(components)
 }
 
-/// One EM iteration from the responsibilities `resp`: every component's
-/// M-step and then its log densities in one task of `exec`, then the
-/// per-sample join.
+/// One EM iteration from the E-step `e`: every component's M-step and then
+/// its log densities in one task of `exec`, then the per-sample join (a
+/// task per block of samples). The new E-step reuses the buffers of `e`.
 fn em_iteration(
     samples: &Samples,
     w: &[f64],
-    resp: &Mat<f64>,
+    e: EStep,
     lambda: f64,
     exec: &dyn Executor,
+    ws: &mut Workspace,
 ) -> Result<(Vec<Component>, EStep), PolicyError> {
-    let n = samples.len();
-    let parts = map(exec, resp.ncols(), &|c| {
-        Component::moments(samples, &pair_weights(w, resp, c), lambda).map(|part| {
+    let k = e.resp.len().checked_div(samples.len()).unwrap_or(0);
+    let scratch = ws.scratch(k);
+    let parts = map_mut(exec, scratch, &|c, s| {
+        pair_weights(w, &e.resp, c, &mut s.v);
+        Component::moments(samples, s, lambda).map(|part| {
             part.map(|component| {
-                let mut row = vec![0.0; n];
-                component.log_density(samples, &mut row);
-                (component, row)
+                component.log_density(samples, s);
+                component
             })
         })
     });
+    // The surviving components' scratches move to the front, in order.
     let mut components = Vec::with_capacity(parts.len());
-    let mut rows = Vec::with_capacity(parts.len());
-    for part in parts {
-        if let Some((component, row)) = part? {
+    for (c, part) in parts.into_iter().enumerate() {
+        if let Some(component) = part? {
+            ws.scratch.swap(components.len(), c);
             components.push(component);
-            rows.push(row);
         }
     }
     if components.is_empty() {
         return Err(PolicyError::NoWeight);
     }
-    let e = join(&components, rows);
+    let EStep { resp, log_density, .. } = e;
+    let e = join(&components, &ws.scratch[..components.len()], exec, resp, log_density);
     Ok((components, e))
 }
 
@@ -649,6 +898,62 @@ mod tests {
         assert!(params.refit(&shared, &[0, 1], &[1.0], 1).is_err());
         assert!(params.refit(&shared, &[0, 1], &[0.0, 0.0], 1).is_err());
         assert!(params.refit(&shared, &[0, 1], &[1.0, 1.0], 0).is_err());
+    }
+
+    /// FNV-1a over the bits of a mixture and an objective.
+    fn digest(model: &Gmm, objective: &[f64], h: &mut u64) {
+        let mut eat = |x: f64| {
+            for b in x.to_bits().to_le_bytes() {
+                *h = (*h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        objective.iter().for_each(|&x| eat(x));
+        for c in 0..model.n_components() {
+            eat(model.weights[c]);
+            model.means[c].iter().for_each(|&x| eat(x));
+            for m in [&model.covs[c], &model.chols[c]] {
+                m.col_iter().for_each(|col| col.iter().for_each(|&x| eat(x)));
+            }
+        }
+    }
+
+    /// The fits' bits: on the benchmark's shape (420 samples, 2 + 25
+    /// dimensions, 10 components), a larger and a smaller one, the shared
+    /// fit and its warm-started refits, on the caller's thread and on two
+    /// and three threads. A changed digest means the kernels round
+    /// differently: re-record it only on a commit that means to change the
+    /// fit's bits, and re-record the golden run digests with it.
+    #[test]
+    fn the_fits_bits_are_the_recorded_ones_on_any_number_of_threads() {
+        let cases: [(usize, usize, usize); 4] = [(420, 27, 10), (2000, 27, 10), (240, 9, 6), (50, 3, 4)];
+        let mut h = 0xcbf2_9ce4_8422_2325_u64;
+        for (case, &(n, d, k)) in cases.iter().enumerate() {
+            let mut s = stream(900 + case as u64);
+            let data =
+                Mat::from_fn(n, d, |i, j| (i % 7) as f64 * 0.1 * (j as f64).sin() + s.standard_normal());
+            let weights: Vec<f64> = (0..n).map(|i| if i % 11 == 3 { 0.0 } else { s.uniform() }).collect();
+            let params = GmmParams::new(k).unwrap();
+            let mut first = None;
+            for threads in [1, 2, 3] {
+                let exec = crate::run::threads::Threads::new(threads);
+                let mut h1 = 0xcbf2_9ce4_8422_2325_u64;
+                let fit =
+                    params.fit_with(data.as_ref(), &weights, &mut stream(950 + case as u64), &exec).unwrap();
+                digest(&fit.model, &fit.objective, &mut h1);
+                let shared = params
+                    .fit_shared_with(data.as_ref(), &weights, &mut stream(960 + case as u64), &exec)
+                    .unwrap();
+                digest(&shared.fit.model, &shared.fit.objective, &mut h1);
+                let rows: Vec<usize> = (0..n).filter(|i| i % 3 != 1).collect();
+                let local: Vec<f64> = rows.iter().map(|&i| libm::exp(data[(i, 0)])).collect();
+                let model = params.refit(&shared, &rows, &local, 3).unwrap();
+                digest(&model, &[], &mut h1);
+                assert_eq!(*first.get_or_insert(h1), h1, "case {case}: {threads} threads");
+            }
+            h ^= first.unwrap();
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        assert_eq!(h, 0x54a3_6844_fd18_5cbf, "digest {h:#x}: the fit rounds differently");
     }
 
     /// A random rotation of `R^d` (Gram–Schmidt on Gaussian columns).
@@ -801,7 +1106,7 @@ mod tests {
             let moved: f64 = (0..k).map(|c| plain_resp[(c, i)] * dl[c]).sum();
             let lse_bound = moved + k as f64 * negligible + 2.0 * U * (lse.abs() + 1.0);
             for c in 0..k {
-                let (p, b) = (plain_resp[(c, i)], batched.resp[(i, c)]);
+                let (p, b) = (plain_resp[(c, i)], batched.resp()[(i, c)]);
                 let tol = 4.0 * (negligible + p * (dl[c] + lse_bound + 2.0 * U));
                 prop_assert!((p - b).abs() <= tol, "case {case}: r[{c},{i}] {p} vs {b}, tolerance {tol}");
             }
@@ -883,8 +1188,9 @@ mod tests {
             let plain = m_step(xt.as_ref(), &w, &resp, lambda).unwrap();
             let centred = Centred::new(xt.transpose(), &w);
             let kernel_resp = resp.transpose().to_owned();
-            let batched = centred
-                .model(&super::m_step(&centred.samples, &w, &kernel_resp, lambda, &Sequential).unwrap());
+            let batched = centred.model(
+                &super::m_step(&centred.samples, &w, kernel_resp.as_ref(), lambda, &Sequential).unwrap(),
+            );
             prop_assert_eq!(plain.n_components(), batched.n_components(), "case {}", case);
             // Per component: the samples with weight, N_k, the pairs the
             // batched step leaves out by its rule, and their share δ.
