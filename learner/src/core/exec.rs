@@ -61,8 +61,3 @@ pub fn map_mut<S: Send, T: Send>(
     exec.run(tasks);
     slots.into_iter().map(|s| s.expect("an executor runs every task")).collect()
 }
-
-/// `f(i, &mut items[i])` for every item through `exec`.
-pub fn for_each_mut<S: Send>(exec: &dyn Executor, items: &mut [S], f: &(dyn Fn(usize, &mut S) + Sync)) {
-    map_mut(exec, items, f);
-}

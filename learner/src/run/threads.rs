@@ -8,21 +8,44 @@
 //! which task.
 
 use std::any::Any;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::core::exec::Executor;
 
 type Task<'a> = Box<dyn FnOnce() + Send + 'a>;
+
+/// How long a thread that waits (a helper for the next batch, the caller
+/// for a batch's last task) spins before it sleeps. A fit hands out its
+/// batches tens of microseconds apart, and waking a sleeping thread costs
+/// about as much; between the learner steps the threads sleep.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// Spins until `done()` or [`SPIN`] has passed; whether `done()` held.
+fn spin_until(done: impl Fn() -> bool) -> bool {
+    let start = Instant::now();
+    loop {
+        for _ in 0..64 {
+            if done() {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        if start.elapsed() >= SPIN {
+            return done();
+        }
+    }
+}
 
 /// One call of [`Executor::run`]: its tasks, the next one to start, how
 /// many have not finished yet, and the first panic.
 struct Batch {
     tasks: Vec<Mutex<Option<Task<'static>>>>,
     next: AtomicUsize,
-    unfinished: Mutex<usize>,
+    unfinished: AtomicUsize,
+    lock: Mutex<()>,
     finished: Condvar,
     panic: Mutex<Option<Box<dyn Any + Send>>>,
 }
@@ -38,11 +61,67 @@ impl Batch {
                 if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(task)) {
                     self.panic.lock().unwrap_or_else(PoisonError::into_inner).get_or_insert(payload);
                 }
-                let mut unfinished = self.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
-                *unfinished -= 1;
-                if *unfinished == 0 {
+                if self.unfinished.fetch_sub(1, Ordering::AcqRel) == 1 {
+                    // Under the lock, so that a caller about to sleep sees
+                    // the count or gets the notification.
+                    let _guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
                     self.finished.notify_all();
                 }
+            }
+        }
+    }
+
+    /// Returns once every task has finished.
+    fn wait(&self) {
+        let done = || self.unfinished.load(Ordering::Acquire) == 0;
+        if spin_until(done) {
+            return;
+        }
+        let mut guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
+        while !done() {
+            guard = self.finished.wait(guard).unwrap_or_else(PoisonError::into_inner);
+        }
+    }
+}
+
+impl std::fmt::Debug for Batch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Batch").field("tasks", &self.tasks.len()).finish()
+    }
+}
+
+/// What the caller shares with its helpers: the latest batch, numbered.
+#[derive(Debug, Default)]
+struct Board {
+    batch: Mutex<Option<Arc<Batch>>>,
+    posted: AtomicU64,
+    stop: AtomicBool,
+    wake: Condvar,
+}
+
+impl Board {
+    /// A helper's life: wait for a batch newer than the last it saw (spin,
+    /// then sleep), help with it, repeat until told to stop.
+    fn serve(&self) {
+        let mut seen = 0;
+        loop {
+            let fresh = || self.posted.load(Ordering::Acquire) != seen || self.stop.load(Ordering::Acquire);
+            if !spin_until(fresh) {
+                let mut guard = self.batch.lock().unwrap_or_else(PoisonError::into_inner);
+                while !fresh() {
+                    guard = self.wake.wait(guard).unwrap_or_else(PoisonError::into_inner);
+                }
+            }
+            if self.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let batch = {
+                let guard = self.batch.lock().unwrap_or_else(PoisonError::into_inner);
+                seen = self.posted.load(Ordering::Acquire);
+                guard.clone()
+            };
+            if let Some(batch) = batch {
+                batch.work();
             }
         }
     }
@@ -56,13 +135,8 @@ impl Batch {
 #[derive(Debug)]
 pub struct Threads {
     n: usize,
-    helpers: Vec<(Sender<Arc<Batch>>, JoinHandle<()>)>,
-}
-
-impl std::fmt::Debug for Batch {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Batch").field("tasks", &self.tasks.len()).finish()
-    }
+    board: Arc<Board>,
+    helpers: Vec<JoinHandle<()>>,
 }
 
 impl Threads {
@@ -70,29 +144,26 @@ impl Threads {
     #[must_use]
     pub fn new(n: usize) -> Self {
         let n = n.max(1);
+        let board = Arc::new(Board::default());
         let helpers = (1..n)
             .filter_map(|i| {
-                let (tx, rx): (Sender<Arc<Batch>>, Receiver<Arc<Batch>>) = channel();
-                let handle = std::thread::Builder::new()
-                    .name(format!("learner-{i}"))
-                    .spawn(move || {
-                        for batch in rx {
-                            batch.work();
-                        }
-                    })
-                    .ok()?;
-                Some((tx, handle))
+                let board = Arc::clone(&board);
+                std::thread::Builder::new().name(format!("learner-{i}")).spawn(move || board.serve()).ok()
             })
             .collect::<Vec<_>>();
         // A helper that could not start leaves its tasks to the others.
-        Self { n: helpers.len() + 1, helpers }
+        Self { n: helpers.len() + 1, board, helpers }
     }
 }
 
 impl Drop for Threads {
     fn drop(&mut self) {
-        for (tx, handle) in self.helpers.drain(..) {
-            drop(tx);
+        {
+            let _guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            self.board.stop.store(true, Ordering::Release);
+        }
+        self.board.wake.notify_all();
+        for handle in self.helpers.drain(..) {
             let _ = handle.join();
         }
     }
@@ -114,8 +185,7 @@ unsafe fn erase<'a>(task: Task<'a>) -> Task<'static> {
 
 impl Executor for Threads {
     fn run<'a>(&self, tasks: Vec<Task<'a>>) {
-        let helpers = (self.n - 1).min(tasks.len().saturating_sub(1));
-        if helpers == 0 {
+        if self.n == 1 || tasks.len() < 2 {
             tasks.into_iter().for_each(|task| task());
             return;
         }
@@ -123,24 +193,30 @@ impl Executor for Threads {
         let batch = Arc::new(Batch {
             #[allow(unsafe_code)]
             // SAFETY: this function returns only after `unfinished` has
-            // dropped to 0, that is after every task has run.
+            // dropped to 0, that is after every task has run; a helper that
+            // still holds the batch afterwards finds no task in it.
             tasks: tasks.into_iter().map(|t| Mutex::new(Some(unsafe { erase(t) }))).collect(),
             next: AtomicUsize::new(0),
-            unfinished: Mutex::new(count),
+            unfinished: AtomicUsize::new(count),
+            lock: Mutex::new(()),
             finished: Condvar::new(),
             panic: Mutex::new(None),
         });
-        let mut sent = 0;
-        for (tx, _) in self.helpers.iter().take(helpers) {
-            sent += usize::from(tx.send(Arc::clone(&batch)).is_ok());
+        {
+            let mut guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            *guard = Some(Arc::clone(&batch));
+            self.board.posted.fetch_add(1, Ordering::Release);
         }
-        let _ = sent;
+        self.board.wake.notify_all();
         batch.work();
-        let mut unfinished = batch.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
-        while *unfinished > 0 {
-            unfinished = batch.finished.wait(unfinished).unwrap_or_else(PoisonError::into_inner);
+        batch.wait();
+        // The board keeps no finished batch (its tasks are gone anyway).
+        {
+            let mut guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            if guard.as_ref().is_some_and(|b| Arc::ptr_eq(b, &batch)) {
+                *guard = None;
+            }
         }
-        drop(unfinished);
         let panic = batch.panic.lock().unwrap_or_else(PoisonError::into_inner).take();
         if let Some(payload) = panic {
             std::panic::resume_unwind(payload);

@@ -24,7 +24,7 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
-use crate::core::exec::{Executor, Sequential, for_each_mut, map_mut};
+use crate::core::exec::{Executor, Sequential, map_mut};
 use crate::core::linalg::{cholesky_small, lower_inverse};
 
 impl GmmParams {
@@ -448,37 +448,25 @@ impl Component {
         self.whitener.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
     }
 
-    /// `log N(x_i; μ_k, Σ_k)` for every sample into `scratch.row`: one
-    /// product `X L_k⁻ᵀ` (a row per sample, into `scratch.y`), then
-    /// `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` summed over the dimensions in order, all
-    /// samples at once.
-    pub(super) fn log_density(&self, samples: &Samples, scratch: &mut Scratch) {
-        struct Kernel<'a>(&'a Component, &'a Samples, &'a mut Scratch);
-        impl pulp::WithSimd for Kernel<'_> {
-            type Output = ();
-            #[inline(always)]
-            fn with_simd<S: pulp::Simd>(self, _: S) {
-                self.0.log_density_kernel(self.1, self.2);
-            }
-        }
-        vectorised(Kernel(self, samples, scratch));
-    }
-
+    /// `log N(x_i; μ_k, Σ_k)` for the samples `x` (a row each) into `out`:
+    /// one product `X L_k⁻ᵀ` into `y`, then `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²`
+    /// summed over the dimensions in order, all samples at once. Each
+    /// sample's value depends only on its own row, so a block of rows gives
+    /// the bits of the same rows of all samples.
     #[inline(always)]
-    fn log_density_kernel(&self, samples: &Samples, scratch: &mut Scratch) {
-        let (n, dim) = (samples.x.nrows(), samples.x.ncols());
-        let Scratch { y, row, .. } = scratch;
-        matmul(y.as_mut(), Accum::Replace, samples.x.as_ref(), self.whitener.transpose(), 1.0, Par::Seq);
+    fn log_density_kernel(&self, x: MatRef<'_, f64>, y: &mut Mat<f64>, out: &mut [f64]) {
+        let (n, dim) = (x.nrows(), x.ncols());
+        matmul(y.as_mut(), Accum::Replace, x, self.whitener.transpose(), 1.0, Par::Seq);
         let base = -0.5 * self.log_det - 0.5 * dim as f64 * LOG_TAU;
-        row.clear();
-        row.resize(n, 0.0);
+        let out = &mut out[..n];
+        out.iter_mut().for_each(|o| *o = 0.0);
         for a in 0..dim {
             let wm: f64 = (0..=a).map(|b| self.whitener[(a, b)] * self.mean[b]).sum();
-            for (o, y) in row.iter_mut().zip(y.col_as_slice(a)) {
+            for (o, y) in out.iter_mut().zip(y.col_as_slice(a)) {
                 *o += (y - wm) * (y - wm);
             }
         }
-        row.iter_mut().for_each(|o| *o = base - 0.5 * *o);
+        out.iter_mut().for_each(|o| *o = base - 0.5 * *o);
     }
 }
 
@@ -569,44 +557,60 @@ impl EStep {
 /// responsibility that small moves no moment by more than that relative.
 pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
-/// One component's buffers, kept across the iterations of a fit: its pair
-/// weights `v`, the samples it keeps, the gathered block `B`, the whitened
-/// samples and its log densities.
+/// One component's buffers for its M-step, kept across the iterations of
+/// a fit: its pair weights `v`, the samples it keeps and the gathered
+/// block `B`.
 #[derive(Debug)]
 pub(super) struct Scratch {
     v: Vec<f64>,
     kept: Vec<usize>,
     b: Mat<f64>,
-    y: Mat<f64>,
-    row: Vec<f64>,
 }
 
 impl Scratch {
     fn new(n: usize, dim: usize) -> Self {
         let mut b = Mat::<f64>::zeros(0, 0);
         b.reserve(n, dim);
-        Self {
-            v: Vec::with_capacity(n),
-            kept: Vec::with_capacity(n),
-            b,
-            y: Mat::zeros(n, dim),
-            row: Vec::with_capacity(n),
-        }
+        Self { v: Vec::with_capacity(n), kept: Vec::with_capacity(n), b }
     }
 }
 
+/// The samples of one E-step task and its buffers: the whitened samples
+/// and the components' log densities (`K × len`, a row per component).
+#[derive(Debug)]
+struct Block {
+    start: usize,
+    len: usize,
+    y: Mat<f64>,
+    rows: Vec<f64>,
+}
+
+/// Samples per E-step task, about: the samples are split into an even
+/// number of blocks of near-equal size, fixed by `N` alone.
+const BLOCK: usize = 64;
+
 /// The buffers of one fit, reused by each of its iterations: a [`Scratch`]
-/// per component.
+/// per component and a [`Block`] per block of samples.
 #[derive(Debug)]
 pub(super) struct Workspace {
     scratch: Vec<Scratch>,
+    blocks: Vec<Block>,
     n: usize,
     dim: usize,
 }
 
 impl Workspace {
     pub(super) fn new(samples: &Samples) -> Self {
-        Self { scratch: Vec::new(), n: samples.len(), dim: samples.x.ncols() }
+        let (n, dim) = (samples.len(), samples.x.ncols());
+        // Fewer than 2 · BLOCK samples make one block.
+        let count = if n < 2 * BLOCK { 1 } else { 2 * n.div_ceil(2 * BLOCK) };
+        let blocks = (0..count)
+            .map(|b| {
+                let (start, end) = (b * n / count, (b + 1) * n / count);
+                Block { start, len: end - start, y: Mat::zeros(end - start, dim), rows: Vec::new() }
+            })
+            .collect();
+        Self { scratch: Vec::new(), blocks, n, dim }
     }
 
     /// The first `k` scratches.
@@ -618,8 +622,9 @@ impl Workspace {
     }
 }
 
-/// The E-step of `components`: each component's log densities (a task of
-/// `exec` each), then per sample the log-sum-exp in component order.
+/// The E-step of `components`: per block of samples (a task of `exec`
+/// each) every component's log densities, then per sample the log-sum-exp
+/// in component order.
 pub(super) fn e_step(components: &[Component], samples: &Samples, exec: &dyn Executor) -> EStep {
     let mut ws = Workspace::new(samples);
     e_step_in(components, samples, exec, &mut ws, Vec::new(), Vec::new())
@@ -631,53 +636,42 @@ fn e_step_in(
     samples: &Samples,
     exec: &dyn Executor,
     ws: &mut Workspace,
-    resp: Vec<f64>,
-    log_density: Vec<f64>,
-) -> EStep {
-    let scratch = ws.scratch(components.len());
-    for_each_mut(exec, scratch, &|c, s| components[c].log_density(samples, s));
-    join(components, scratch, exec, resp, log_density)
-}
-
-/// Samples per task of the per-sample join.
-const JOIN_BLOCK: usize = 64;
-
-/// The responsibilities and log densities from each component's log
-/// densities (`scratch[k].row`), a task of `exec` per block of
-/// [`JOIN_BLOCK`] samples.
-fn join(
-    components: &[Component],
-    scratch: &[Scratch],
-    exec: &dyn Executor,
     mut resp: Vec<f64>,
     mut log_density: Vec<f64>,
 ) -> EStep {
-    let k = components.len();
-    let n = scratch.first().map_or(0, |s| s.row.len());
+    let (n, k) = (samples.len(), components.len());
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
-    let rows: Vec<&[f64]> = scratch[..k].iter().map(|s| &s.row[..]).collect();
     resp.clear();
     resp.resize(n * k, 0.0);
     log_density.clear();
     log_density.resize(n, 0.0);
-    let blocks = n.div_ceil(JOIN_BLOCK);
-    let mut pieces: Vec<Vec<&mut [f64]>> = (0..blocks).map(|_| Vec::with_capacity(k)).collect();
+    // Each block's part of every component's column, and of `log_density`.
+    let mut pieces: Vec<(Vec<&mut [f64]>, &mut [f64])> = Vec::with_capacity(ws.blocks.len());
+    let mut rest_ld = &mut log_density[..];
+    for block in &ws.blocks {
+        let (head, tail) = rest_ld.split_at_mut(block.len);
+        pieces.push((Vec::with_capacity(k), head));
+        rest_ld = tail;
+    }
     if n > 0 {
         for col in resp.chunks_mut(n) {
-            for (piece, part) in pieces.iter_mut().zip(col.chunks_mut(JOIN_BLOCK)) {
-                piece.push(part);
+            let mut rest = col;
+            for ((cols, _), block) in pieces.iter_mut().zip(&ws.blocks) {
+                let (head, tail) = rest.split_at_mut(block.len);
+                cols.push(head);
+                rest = tail;
             }
         }
     }
-    let (rows, log_weights) = (&rows, &log_weights);
-    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = pieces
-        .into_iter()
-        .zip(log_density.chunks_mut(JOIN_BLOCK))
-        .enumerate()
-        .map(|(b, (mut cols, out))| {
+    let log_weights = &log_weights;
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = ws
+        .blocks
+        .iter_mut()
+        .zip(pieces)
+        .map(|(block, (mut cols, out))| {
             Box::new(move || {
-                vectorised(JoinBlock { start: b * JOIN_BLOCK, rows, log_weights, cols: &mut cols, out })
+                vectorised(EBlock { components, samples, log_weights, block, cols: &mut cols, out });
             }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();
@@ -686,52 +680,74 @@ fn join(
     EStep { resp, log_density, trace_precision }
 }
 
-/// The join of the samples `start..start + out.len()`: per sample the
-/// largest log term, the sum of the terms' exponentials (in component
-/// order), the responsibilities into `cols` and `log p(x_i)` into `out`.
-struct JoinBlock<'a, 'b> {
-    start: usize,
-    rows: &'a [&'a [f64]],
+/// The E-step of one block of samples: every component's log densities,
+/// then per sample the largest log term, the sum of the terms'
+/// exponentials (in component order), the responsibilities into `cols`
+/// and `log p(x_i)` into `out`.
+struct EBlock<'a, 'b> {
+    components: &'a [Component],
+    samples: &'a Samples,
     log_weights: &'a [f64],
+    block: &'a mut Block,
     cols: &'a mut [&'b mut [f64]],
     out: &'a mut [f64],
 }
 
-impl pulp::WithSimd for JoinBlock<'_, '_> {
+impl pulp::WithSimd for EBlock<'_, '_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { start, rows, log_weights, cols, out } = self;
-        join_block(start, rows, log_weights, cols, out);
+        let Self { components, samples, log_weights, block, cols, out } = self;
+        let Block { start, len: m, y, rows } = block;
+        let m = *m;
+        let x = samples.x.as_ref().subrows(*start, m);
+        rows.resize(components.len() * m, 0.0);
+        for (component, row) in components.iter().zip(rows.chunks_mut(m.max(1))) {
+            component.log_density_kernel(x, y, row);
+        }
+        join_block(rows, m, log_weights, cols, out);
     }
 }
 
+/// The join of one block of `m` samples from the components' log densities
+/// `rows` (a row of `m` per component).
 #[inline(always)]
-fn join_block(start: usize, rows: &[&[f64]], log_weights: &[f64], cols: &mut [&mut [f64]], out: &mut [f64]) {
-    let m = out.len();
-    let mut top = [f64::NEG_INFINITY; JOIN_BLOCK];
-    let top = &mut top[..m];
-    for (row, lw) in rows.iter().zip(log_weights) {
-        for (t, r) in top.iter_mut().zip(&row[start..start + m]) {
-            *t = t.max(r + lw);
-        }
+fn join_block(rows: &[f64], m: usize, log_weights: &[f64], cols: &mut [&mut [f64]], out: &mut [f64]) {
+    if m == 0 {
+        return;
     }
-    let mut sum = [0.0; JOIN_BLOCK];
-    let sum = &mut sum[..m];
-    for ((row, lw), col) in rows.iter().zip(log_weights).zip(cols.iter_mut()) {
-        for (((s, r), t), e) in sum.iter_mut().zip(&row[start..start + m]).zip(&*top).zip(col.iter_mut()) {
-            let d = (r + lw) - t;
-            *e = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
-            *s += *e;
+    let mut top = [f64::NEG_INFINITY; 2 * BLOCK];
+    let mut sum = [0.0; 2 * BLOCK];
+    // Blocks are at most 2 · BLOCK samples but for one of fewer than
+    // 2 · BLOCK samples each; a larger one runs in pieces.
+    for piece in (0..m).step_by(2 * BLOCK) {
+        let len = (m - piece).min(2 * BLOCK);
+        let (top, sum) = (&mut top[..len], &mut sum[..len]);
+        top.iter_mut().for_each(|t| *t = f64::NEG_INFINITY);
+        sum.iter_mut().for_each(|s| *s = 0.0);
+        for (row, lw) in rows.chunks(m).zip(log_weights) {
+            for (t, r) in top.iter_mut().zip(&row[piece..piece + len]) {
+                *t = t.max(r + lw);
+            }
         }
-    }
-    for col in cols.iter_mut() {
-        for (e, s) in col.iter_mut().zip(&*sum) {
-            *e /= s;
+        for ((row, lw), col) in rows.chunks(m).zip(log_weights).zip(cols.iter_mut()) {
+            let col = &mut col[piece..piece + len];
+            for (((s, r), t), e) in
+                sum.iter_mut().zip(&row[piece..piece + len]).zip(&*top).zip(col.iter_mut())
+            {
+                let d = (r + lw) - t;
+                *e = if d > NEGLIGIBLE_LOG { libm::exp(d) } else { 0.0 };
+                *s += *e;
+            }
         }
-    }
-    for ((o, t), s) in out.iter_mut().zip(&*top).zip(&*sum) {
-        *o = t + libm::log(*s);
+        for col in cols.iter_mut() {
+            for (e, s) in col[piece..piece + len].iter_mut().zip(&*sum) {
+                *e /= s;
+            }
+        }
+        for ((o, t), s) in out[piece..piece + len].iter_mut().zip(&*top).zip(&*sum) {
+            *o = t + libm::log(*s);
+        }
     }
 }
 
@@ -785,9 +801,9 @@ fn m_step_in(
     Ok(components)
 }
 
-/// One EM iteration from the E-step `e`: every component's M-step and then
-/// its log densities in one task of `exec`, then the per-sample join (a
-/// task per block of samples). The new E-step reuses the buffers of `e`.
+/// One EM iteration from the E-step `e`: every component's M-step (a task
+/// of `exec` each), then the E-step of the new components (a task per
+/// block of samples). The new E-step reuses the buffers of `e`.
 fn em_iteration(
     samples: &Samples,
     w: &[f64],
@@ -796,30 +812,9 @@ fn em_iteration(
     exec: &dyn Executor,
     ws: &mut Workspace,
 ) -> Result<(Vec<Component>, EStep), PolicyError> {
-    let k = e.resp.len().checked_div(samples.len()).unwrap_or(0);
-    let scratch = ws.scratch(k);
-    let parts = map_mut(exec, scratch, &|c, s| {
-        pair_weights(w, &e.resp, c, &mut s.v);
-        Component::moments(samples, s, lambda).map(|part| {
-            part.map(|component| {
-                component.log_density(samples, s);
-                component
-            })
-        })
-    });
-    // The surviving components' scratches move to the front, in order.
-    let mut components = Vec::with_capacity(parts.len());
-    for (c, part) in parts.into_iter().enumerate() {
-        if let Some(component) = part? {
-            ws.scratch.swap(components.len(), c);
-            components.push(component);
-        }
-    }
-    if components.is_empty() {
-        return Err(PolicyError::NoWeight);
-    }
+    let components = m_step_in(samples, w, &e.resp, lambda, exec, ws)?;
     let EStep { resp, log_density, .. } = e;
-    let e = join(&components, &ws.scratch[..components.len()], exec, resp, log_density);
+    let e = e_step_in(&components, samples, exec, ws, resp, log_density);
     Ok((components, e))
 }
 
