@@ -45,17 +45,21 @@ pub fn map<T: Send>(exec: &dyn Executor, n: usize, f: &(dyn Fn(usize) -> T + Syn
 
 /// `f(i, &mut items[i])` for every item through `exec`, the results in
 /// index order: each task owns its item (a buffer it reuses, say) for the
-/// time it runs.
+/// time it runs. The tasks are handed out in decreasing order of
+/// `cost(&items[i])` (ties in index order), so that on several threads the
+/// largest do not come last; the order changes no result.
 pub fn map_mut<S: Send, T: Send>(
     exec: &dyn Executor,
     items: &mut [S],
+    cost: &dyn Fn(&S) -> usize,
     f: &(dyn Fn(usize, &mut S) -> T + Sync),
 ) -> Vec<T> {
     let mut slots: Vec<Option<T>> = (0..items.len()).map(|_| None).collect();
-    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = slots
-        .iter_mut()
-        .zip(items.iter_mut())
-        .enumerate()
+    let mut order: Vec<(usize, (&mut Option<T>, &mut S))> =
+        slots.iter_mut().zip(items.iter_mut()).enumerate().collect();
+    order.sort_by_key(|(i, (_, item))| (std::cmp::Reverse(cost(item)), *i));
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = order
+        .into_iter()
         .map(|(i, (slot, item))| Box::new(move || *slot = Some(f(i, item))) as Box<dyn FnOnce() + Send + '_>)
         .collect();
     exec.run(tasks);

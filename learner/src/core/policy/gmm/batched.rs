@@ -227,7 +227,15 @@ impl GmmParams {
             .ok_or(PolicyError::NoWeight)?;
         Ok(centres
             .iter()
-            .map(|&c| Component { mass: 1.0 / k as f64, mean: xt.col_as_slice(c).to_vec(), ..all.clone() })
+            .map(|&c| {
+                let mean = xt.col_as_slice(c).to_vec();
+                Component {
+                    mass: 1.0 / k as f64,
+                    whitened_mean: whitened_mean(&all.whitener, &mean),
+                    mean,
+                    ..all.clone()
+                }
+            })
             .collect())
     }
 }
@@ -320,11 +328,14 @@ impl Centred {
         (0..model.n_components())
             .map(|c| {
                 let chol = model.chols[c].clone();
+                let mean: Vec<f64> = model.means[c].iter().zip(&self.shift).map(|(m, s)| m - s).collect();
+                let whitener = lower_inverse(chol.as_ref());
                 Component {
                     mass: model.weights[c],
-                    mean: model.means[c].iter().zip(&self.shift).map(|(m, s)| m - s).collect(),
+                    whitened_mean: whitened_mean(&whitener, &mean),
+                    mean,
                     cov: model.covs[c].clone(),
-                    whitener: lower_inverse(chol.as_ref()),
+                    whitener,
                     log_det: crate::core::linalg::cholesky_log_det(chol.as_ref()),
                     chol,
                 }
@@ -345,8 +356,15 @@ pub(super) struct Component {
     pub(super) chol: Mat<f64>,
     /// `L_k⁻¹`.
     pub(super) whitener: Mat<f64>,
+    /// `L_k⁻¹ μ_k`.
+    whitened_mean: Vec<f64>,
     /// `log det Σ_k`.
     pub(super) log_det: f64,
+}
+
+/// `L⁻¹ μ` from `L⁻¹` (lower-triangular), each entry summed in order.
+fn whitened_mean(whitener: &Mat<f64>, mean: &[f64]) -> Vec<f64> {
+    (0..mean.len()).map(|a| (0..=a).map(|b| whitener[(a, b)] * mean[b]).sum()).collect()
 }
 
 /// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
@@ -440,7 +458,8 @@ impl Component {
         let chol = cholesky_small(&cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
         let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
         let whitener = lower_inverse_by_columns(&chol);
-        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, log_det }))
+        let whitened_mean = whitened_mean(&whitener, &mean);
+        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, whitened_mean, log_det }))
     }
 
     /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`.
@@ -460,8 +479,7 @@ impl Component {
         let base = -0.5 * self.log_det - 0.5 * dim as f64 * LOG_TAU;
         let out = &mut out[..n];
         out.iter_mut().for_each(|o| *o = 0.0);
-        for a in 0..dim {
-            let wm: f64 = (0..=a).map(|b| self.whitener[(a, b)] * self.mean[b]).sum();
+        for (a, &wm) in self.whitened_mean.iter().enumerate() {
             for (o, y) in out.iter_mut().zip(y.col_as_slice(a)) {
                 *o += (y - wm) * (y - wm);
             }
@@ -789,12 +807,19 @@ fn m_step_in(
 ) -> Result<Vec<Component>, PolicyError> {
     let k = resp.len().checked_div(samples.len()).unwrap_or(0);
     let scratch = ws.scratch(k);
-    let parts = map_mut(exec, scratch, &|c, s| {
+    // The kept samples of the last iteration estimate each task's cost.
+    let parts = map_mut(exec, scratch, &|s| s.kept.len(), &|c, s| {
         pair_weights(w, resp, c, &mut s.v);
         Component::moments(samples, s, lambda)
     });
-    let components: Vec<Component> =
-        parts.into_iter().filter_map(Result::transpose).collect::<Result<_, _>>()?;
+    // The surviving components' scratches move to the front, in order.
+    let mut components = Vec::with_capacity(parts.len());
+    for (c, part) in parts.into_iter().enumerate() {
+        if let Some(component) = part? {
+            ws.scratch.swap(components.len(), c);
+            components.push(component);
+        }
+    }
     if components.is_empty() {
         return Err(PolicyError::NoWeight);
     }
