@@ -24,10 +24,13 @@ type Task<'a> = Box<dyn FnOnce() + Send + 'a>;
 const SPIN: Duration = Duration::from_micros(200);
 
 /// Spins until `done()` or [`SPIN`] has passed; whether `done()` held.
+/// It yields the core between short spins, so that on a machine with more
+/// runnable threads than cores the thread it waits for (or any other) runs
+/// instead.
 fn spin_until(done: impl Fn() -> bool) -> bool {
     let start = Instant::now();
     loop {
-        for _ in 0..64 {
+        for _ in 0..16 {
             if done() {
                 return true;
             }
@@ -36,6 +39,7 @@ fn spin_until(done: impl Fn() -> bool) -> bool {
         if start.elapsed() >= SPIN {
             return done();
         }
+        std::thread::yield_now();
     }
 }
 
@@ -234,7 +238,7 @@ mod tests {
     use faer::Mat;
 
     use super::*;
-    use crate::core::exec::{Sequential, map};
+    use crate::core::exec::{Sequential, map, map_mut};
     use crate::core::policy::GmmParams;
 
     #[test]
@@ -263,6 +267,52 @@ mod tests {
         assert!(caught.is_err());
         assert_eq!(ran.load(Ordering::SeqCst), 8);
         assert_eq!(map(&threads, 4, &|i| i), vec![0, 1, 2, 3]);
+    }
+
+    /// Two tasks of one batch run at the same time, on the caller's thread
+    /// and the helper's, both while the helper is still spinning after the
+    /// last batch and after it has gone to sleep.
+    #[test]
+    fn two_tasks_of_a_batch_run_at_once_whether_the_helper_spins_or_sleeps() {
+        let threads = Threads::new(2);
+        for round in 0..6 {
+            if round % 2 == 1 {
+                // Past the spin: the helper sleeps until the next batch.
+                std::thread::sleep(SPIN * 5);
+            }
+            let started = AtomicUsize::new(0);
+            let met = map(&threads, 2, &|_| {
+                started.fetch_add(1, Ordering::SeqCst);
+                let deadline = Instant::now() + Duration::from_secs(20);
+                while started.load(Ordering::SeqCst) < 2 && Instant::now() < deadline {
+                    std::thread::yield_now();
+                }
+                started.load(Ordering::SeqCst) == 2
+            });
+            assert_eq!(met, [true, true], "round {round}: the tasks did not overlap");
+        }
+    }
+
+    /// `map_mut` hands out the costliest items first and returns the
+    /// results in index order, each item visited once.
+    #[test]
+    fn map_mut_keeps_index_order_whatever_the_costs() {
+        let threads = Threads::new(2);
+        for exec in [&threads as &dyn Executor, &Sequential] {
+            let mut items: Vec<(usize, usize)> = (0..9).map(|i| ((i * 7) % 5, 0)).collect();
+            let order = Mutex::new(Vec::new());
+            let out = map_mut(exec, &mut items, &|item| item.0, &|i, item| {
+                order.lock().unwrap().push(item.0);
+                item.1 += 1;
+                i * 10
+            });
+            assert_eq!(out, (0..9).map(|i| i * 10).collect::<Vec<_>>());
+            assert!(items.iter().all(|item| item.1 == 1), "{items:?}");
+            if exec.width() == 1 {
+                let order = order.into_inner().unwrap();
+                assert!(order.windows(2).all(|w| w[0] >= w[1]), "{order:?}");
+            }
+        }
     }
 
     /// The mixture fit gives the same bits on 1, 2 and 3 threads as on the
