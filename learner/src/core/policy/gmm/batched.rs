@@ -14,9 +14,20 @@
 //! - E-step: the whitened samples `L_k⁻¹ X` as one product, from which
 //!   `‖L_k⁻¹ (x_i − μ_k)‖² = ‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²`;
 //!
-//! then, per sample, a log-sum-exp over the components. The components run
-//! as tasks of an [`Executor`]; their outputs are reduced in component order,
-//! so the fit is the same bits on any number of threads.
+//! then, per sample, a log-sum-exp over the components. An iteration is two
+//! batches of tasks of an [`Executor`]: the M-steps, a task per component
+//! (the largest first), then the E-step, a task per block of samples (every
+//! component's log densities of its rows, then their join), the blocks an
+//! even number of near-equal ones fixed by `N` alone. Each task writes only
+//! its own outputs and every sum runs in the same order whoever runs it, so
+//! the fit is the same bits on any number of threads (pinned by
+//! `the_fits_bits_are_the_recorded_ones_on_any_number_of_threads`).
+//!
+//! A fit keeps its buffers ([`Workspace`]) across its iterations, and the
+//! elementwise loops run compiled for the processor's vector instructions
+//! (AVX2 where it has them, chosen at run time): they fuse no multiply with
+//! an add and keep every sum's order, so the bits are those of the plain
+//! x86-64 build.
 
 use curio_proto::Stream;
 use faer::linalg::matmul::matmul;
