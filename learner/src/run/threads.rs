@@ -8,21 +8,48 @@
 //! which task.
 
 use std::any::Any;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::core::exec::Executor;
 
 type Task<'a> = Box<dyn FnOnce() + Send + 'a>;
+
+/// How long a thread that waits (a helper for the next batch, the caller
+/// for a batch's last task) spins before it sleeps. A fit hands out its
+/// batches tens of microseconds apart, and waking a sleeping thread costs
+/// about as much; between the learner steps the threads sleep.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// Spins until `done()` or [`SPIN`] has passed; whether `done()` held.
+/// It yields the core between short spins, so that on a machine with more
+/// runnable threads than cores the thread it waits for (or any other) runs
+/// instead.
+fn spin_until(done: impl Fn() -> bool) -> bool {
+    let start = Instant::now();
+    loop {
+        for _ in 0..16 {
+            if done() {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        if start.elapsed() >= SPIN {
+            return done();
+        }
+        std::thread::yield_now();
+    }
+}
 
 /// One call of [`Executor::run`]: its tasks, the next one to start, how
 /// many have not finished yet, and the first panic.
 struct Batch {
     tasks: Vec<Mutex<Option<Task<'static>>>>,
     next: AtomicUsize,
-    unfinished: Mutex<usize>,
+    unfinished: AtomicUsize,
+    lock: Mutex<()>,
     finished: Condvar,
     panic: Mutex<Option<Box<dyn Any + Send>>>,
 }
@@ -38,11 +65,67 @@ impl Batch {
                 if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(task)) {
                     self.panic.lock().unwrap_or_else(PoisonError::into_inner).get_or_insert(payload);
                 }
-                let mut unfinished = self.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
-                *unfinished -= 1;
-                if *unfinished == 0 {
+                if self.unfinished.fetch_sub(1, Ordering::AcqRel) == 1 {
+                    // Under the lock, so that a caller about to sleep sees
+                    // the count or gets the notification.
+                    let _guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
                     self.finished.notify_all();
                 }
+            }
+        }
+    }
+
+    /// Returns once every task has finished.
+    fn wait(&self) {
+        let done = || self.unfinished.load(Ordering::Acquire) == 0;
+        if spin_until(done) {
+            return;
+        }
+        let mut guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
+        while !done() {
+            guard = self.finished.wait(guard).unwrap_or_else(PoisonError::into_inner);
+        }
+    }
+}
+
+impl std::fmt::Debug for Batch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Batch").field("tasks", &self.tasks.len()).finish()
+    }
+}
+
+/// What the caller shares with its helpers: the latest batch, numbered.
+#[derive(Debug, Default)]
+struct Board {
+    batch: Mutex<Option<Arc<Batch>>>,
+    posted: AtomicU64,
+    stop: AtomicBool,
+    wake: Condvar,
+}
+
+impl Board {
+    /// A helper's life: wait for a batch newer than the last it saw (spin,
+    /// then sleep), help with it, repeat until told to stop.
+    fn serve(&self) {
+        let mut seen = 0;
+        loop {
+            let fresh = || self.posted.load(Ordering::Acquire) != seen || self.stop.load(Ordering::Acquire);
+            if !spin_until(fresh) {
+                let mut guard = self.batch.lock().unwrap_or_else(PoisonError::into_inner);
+                while !fresh() {
+                    guard = self.wake.wait(guard).unwrap_or_else(PoisonError::into_inner);
+                }
+            }
+            if self.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let batch = {
+                let guard = self.batch.lock().unwrap_or_else(PoisonError::into_inner);
+                seen = self.posted.load(Ordering::Acquire);
+                guard.clone()
+            };
+            if let Some(batch) = batch {
+                batch.work();
             }
         }
     }
@@ -56,13 +139,8 @@ impl Batch {
 #[derive(Debug)]
 pub struct Threads {
     n: usize,
-    helpers: Vec<(Sender<Arc<Batch>>, JoinHandle<()>)>,
-}
-
-impl std::fmt::Debug for Batch {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Batch").field("tasks", &self.tasks.len()).finish()
-    }
+    board: Arc<Board>,
+    helpers: Vec<JoinHandle<()>>,
 }
 
 impl Threads {
@@ -70,29 +148,26 @@ impl Threads {
     #[must_use]
     pub fn new(n: usize) -> Self {
         let n = n.max(1);
+        let board = Arc::new(Board::default());
         let helpers = (1..n)
             .filter_map(|i| {
-                let (tx, rx): (Sender<Arc<Batch>>, Receiver<Arc<Batch>>) = channel();
-                let handle = std::thread::Builder::new()
-                    .name(format!("learner-{i}"))
-                    .spawn(move || {
-                        for batch in rx {
-                            batch.work();
-                        }
-                    })
-                    .ok()?;
-                Some((tx, handle))
+                let board = Arc::clone(&board);
+                std::thread::Builder::new().name(format!("learner-{i}")).spawn(move || board.serve()).ok()
             })
             .collect::<Vec<_>>();
         // A helper that could not start leaves its tasks to the others.
-        Self { n: helpers.len() + 1, helpers }
+        Self { n: helpers.len() + 1, board, helpers }
     }
 }
 
 impl Drop for Threads {
     fn drop(&mut self) {
-        for (tx, handle) in self.helpers.drain(..) {
-            drop(tx);
+        {
+            let _guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            self.board.stop.store(true, Ordering::Release);
+        }
+        self.board.wake.notify_all();
+        for handle in self.helpers.drain(..) {
             let _ = handle.join();
         }
     }
@@ -114,8 +189,7 @@ unsafe fn erase<'a>(task: Task<'a>) -> Task<'static> {
 
 impl Executor for Threads {
     fn run<'a>(&self, tasks: Vec<Task<'a>>) {
-        let helpers = (self.n - 1).min(tasks.len().saturating_sub(1));
-        if helpers == 0 {
+        if self.n == 1 || tasks.len() < 2 {
             tasks.into_iter().for_each(|task| task());
             return;
         }
@@ -123,24 +197,30 @@ impl Executor for Threads {
         let batch = Arc::new(Batch {
             #[allow(unsafe_code)]
             // SAFETY: this function returns only after `unfinished` has
-            // dropped to 0, that is after every task has run.
+            // dropped to 0, that is after every task has run; a helper that
+            // still holds the batch afterwards finds no task in it.
             tasks: tasks.into_iter().map(|t| Mutex::new(Some(unsafe { erase(t) }))).collect(),
             next: AtomicUsize::new(0),
-            unfinished: Mutex::new(count),
+            unfinished: AtomicUsize::new(count),
+            lock: Mutex::new(()),
             finished: Condvar::new(),
             panic: Mutex::new(None),
         });
-        let mut sent = 0;
-        for (tx, _) in self.helpers.iter().take(helpers) {
-            sent += usize::from(tx.send(Arc::clone(&batch)).is_ok());
+        {
+            let mut guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            *guard = Some(Arc::clone(&batch));
+            self.board.posted.fetch_add(1, Ordering::Release);
         }
-        let _ = sent;
+        self.board.wake.notify_all();
         batch.work();
-        let mut unfinished = batch.unfinished.lock().unwrap_or_else(PoisonError::into_inner);
-        while *unfinished > 0 {
-            unfinished = batch.finished.wait(unfinished).unwrap_or_else(PoisonError::into_inner);
+        batch.wait();
+        // The board keeps no finished batch (its tasks are gone anyway).
+        {
+            let mut guard = self.board.batch.lock().unwrap_or_else(PoisonError::into_inner);
+            if guard.as_ref().is_some_and(|b| Arc::ptr_eq(b, &batch)) {
+                *guard = None;
+            }
         }
-        drop(unfinished);
         let panic = batch.panic.lock().unwrap_or_else(PoisonError::into_inner).take();
         if let Some(payload) = panic {
             std::panic::resume_unwind(payload);
@@ -158,7 +238,7 @@ mod tests {
     use faer::Mat;
 
     use super::*;
-    use crate::core::exec::{Sequential, map};
+    use crate::core::exec::{Sequential, map, map_mut};
     use crate::core::policy::GmmParams;
 
     #[test]
@@ -187,6 +267,52 @@ mod tests {
         assert!(caught.is_err());
         assert_eq!(ran.load(Ordering::SeqCst), 8);
         assert_eq!(map(&threads, 4, &|i| i), vec![0, 1, 2, 3]);
+    }
+
+    /// Two tasks of one batch run at the same time, on the caller's thread
+    /// and the helper's, both while the helper is still spinning after the
+    /// last batch and after it has gone to sleep.
+    #[test]
+    fn two_tasks_of_a_batch_run_at_once_whether_the_helper_spins_or_sleeps() {
+        let threads = Threads::new(2);
+        for round in 0..6 {
+            if round % 2 == 1 {
+                // Past the spin: the helper sleeps until the next batch.
+                std::thread::sleep(SPIN * 5);
+            }
+            let started = AtomicUsize::new(0);
+            let met = map(&threads, 2, &|_| {
+                started.fetch_add(1, Ordering::SeqCst);
+                let deadline = Instant::now() + Duration::from_secs(20);
+                while started.load(Ordering::SeqCst) < 2 && Instant::now() < deadline {
+                    std::thread::yield_now();
+                }
+                started.load(Ordering::SeqCst) == 2
+            });
+            assert_eq!(met, [true, true], "round {round}: the tasks did not overlap");
+        }
+    }
+
+    /// `map_mut` hands out the costliest items first and returns the
+    /// results in index order, each item visited once.
+    #[test]
+    fn map_mut_keeps_index_order_whatever_the_costs() {
+        let threads = Threads::new(2);
+        for exec in [&threads as &dyn Executor, &Sequential] {
+            let mut items: Vec<(usize, usize)> = (0..9).map(|i| ((i * 7) % 5, 0)).collect();
+            let order = Mutex::new(Vec::new());
+            let out = map_mut(exec, &mut items, &|item| item.0, &|i, item| {
+                order.lock().unwrap().push(item.0);
+                item.1 += 1;
+                i * 10
+            });
+            assert_eq!(out, (0..9).map(|i| i * 10).collect::<Vec<_>>());
+            assert!(items.iter().all(|item| item.1 == 1), "{items:?}");
+            if exec.width() == 1 {
+                let order = order.into_inner().unwrap();
+                assert!(order.windows(2).all(|w| w[0] >= w[1]), "{order:?}");
+            }
+        }
     }
 
     /// The mixture fit gives the same bits on 1, 2 and 3 threads as on the
