@@ -299,8 +299,7 @@ proptest! {
     }
 
     /// Weights are a distribution and the KL bound holds, for any problem
-    /// the solver solves; one it cannot solve is reported as not converged
-    /// (see `a_tiny_problem_with_a_loose_bound_is_reported_not_solved`),
+    /// the solver solves; one it cannot solve is reported as not converged,
     /// never answered with weights that break the constraints.
     #[test]
     fn weights_are_a_distribution_within_the_bound(
@@ -343,13 +342,127 @@ fn newton_agrees_with_the_conic_reference_when_the_bound_is_inactive() {
     }
 }
 
-/// A known limit: 14 samples, three linear features and a loose bound
-/// (ε = 2.2, near log 14) put the optimum at η's floor, where the dual is
-/// nearly a linear program and Newton's steps do not settle. The solver
-/// says so instead of returning weights that miss the features.
+/// 14 samples, three linear features and a loose bound (ε = 2.2, near
+/// log 14) put the optimum at η's floor with the bound inactive (KL 1.55):
+/// the dual there is nearly a linear program in θ, whose kinks are η apart,
+/// and the joint Newton method creeps from a θ far from the optimum for all
+/// its iterations. The continuation on η then solves it.
 #[test]
-fn a_tiny_problem_with_a_loose_bound_is_reported_not_solved() {
+fn a_tiny_problem_with_a_loose_bound_is_solved_at_the_floor() {
     let (r, phi) = problem_data(451, 14, &FeatureMap::Linear, 1.0);
-    let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(2.2192275749178876).build().unwrap();
-    assert!(matches!(newton().solve(&problem), Err(RepsError::NotConverged { .. })));
+    let epsilon = 2.2192275749178876;
+    let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+    let sol = newton().solve(&problem).unwrap();
+    assert!(!sol.kl_bound_active && sol.eta == 0.0);
+    assert!(sol.kl <= epsilon + 1e-8 && (sol.kl - problem.kl(&sol.weights)).abs() < 1e-12, "KL {}", sol.kl);
+    assert!(sol.feature_error <= 1e-8, "feature error {}", sol.feature_error);
+    assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+    // The linear program's vertex: three samples carry the weight.
+    assert_eq!(sol.weights.iter().filter(|w| **w > 1e-9).count(), 3, "{:?}", sol.weights);
+    #[cfg(feature = "conic")]
+    {
+        let conic = ConicSettings::default().solve(&problem).unwrap();
+        assert!(!conic.kl_bound_active);
+        let werr = sol.weights.iter().zip(&conic.weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(werr < 1e-5, "weights differ by {werr}");
+        assert!(
+            (sol.dual_value - conic.dual_value).abs() < 1e-9,
+            "{} vs {}",
+            sol.dual_value,
+            conic.dual_value
+        );
+    }
+}
+
+/// `max_i |a_i − b_i|`.
+fn max_difference(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+/// A fixed sweep of the regime where the joint Newton method can fail: 2 to
+/// 20 samples, linear features, ε from log N − 0.6 to log N + 1, returns
+/// from 1e-3 to 1e3. Every problem is solved to the tolerances.
+#[test]
+fn small_problems_with_loose_bounds_are_all_solved() {
+    for index in 0..200u64 {
+        let n = 2 + (index as usize * 7) % 19;
+        let epsilon = ((n as f64).ln() - 0.6 + 1.6 * ((index * 37) % 101) as f64 / 100.0).max(0.05);
+        let (r, phi) = problem_data(1000 + index, n, &FeatureMap::Linear, 10f64.powi(index as i32 % 7 - 3));
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let sol =
+            newton().solve(&problem).unwrap_or_else(|e| panic!("problem {index} (n {n}, ε {epsilon}): {e}"));
+        assert!(sol.kl <= epsilon + 1e-8, "problem {index}: KL {}", sol.kl);
+        assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8, "problem {index}: KL {}", sol.kl);
+        assert!(sol.feature_error <= 1e-8, "problem {index}: feature error {}", sol.feature_error);
+        assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Small problems with ε near and above log N are solved to the
+    /// tolerances or reported, never answered with weights that break the
+    /// constraints; with `conic`, clarabel (same η floor) agrees on the
+    /// weights and the dual value.
+    #[test]
+    fn small_problems_with_loose_bounds_are_solved_or_reported(
+        index in 0u64..10_000,
+        n in 2usize..20,
+        offset in -0.6f64..1.0,
+        log_scale in -3.0f64..3.0,
+    ) {
+        let scale = 10f64.powf(log_scale);
+        let epsilon = ((n as f64).ln() + offset).max(0.05);
+        let (r, phi) = problem_data(index, n, &FeatureMap::Linear, scale);
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let sol = match newton().solve(&problem) {
+            Ok(sol) => sol,
+            Err(RepsError::NotConverged { .. }) => return Ok(()),
+            Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
+        };
+        prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+        prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        prop_assert!(sol.kl <= epsilon + 1e-8, "KL {}", sol.kl);
+        prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8, "KL {}", sol.kl);
+        prop_assert!(sol.feature_error <= 1e-8, "feature error {}", sol.feature_error);
+        #[cfg(feature = "conic")]
+        {
+            let conic = ConicSettings::default().solve(&problem).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+            // At η's floor a θ error δ moves the weights by about δ/η, so
+            // the interior point's accuracy in θ allows a few 1e-6 there.
+            let werr = max_difference(&sol.weights, &conic.weights);
+            prop_assert!(werr < 1e-4, "weights differ by {werr}");
+            let std = {
+                let mean = r.iter().sum::<f64>() / n as f64;
+                (r.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64).sqrt()
+            };
+            let gap = (sol.dual_value - conic.dual_value).abs();
+            prop_assert!(gap <= 1e-8 * std, "dual values {} vs {}", sol.dual_value, conic.dual_value);
+        }
+    }
+
+    /// The continuation on η, run alone, finds what the joint Newton method
+    /// finds on the problems that one solves: the fallback is exercised
+    /// well beyond the regime that needs it.
+    #[test]
+    fn the_continuation_agrees_with_the_joint_newton_method(
+        index in 0u64..10_000,
+        n in 2usize..80,
+        epsilon in 0.01f64..4.0,
+        log_scale in -6.0f64..6.0,
+        quadratic in proptest::bool::ANY,
+    ) {
+        let features = if quadratic { FeatureMap::Quadratic } else { FeatureMap::Linear };
+        let (r, phi) = problem_data(index, n, &features, 10f64.powf(log_scale));
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let Ok(joint) = newton().solve(&problem) else { return Ok(()) };
+        let alone = newton().solve_by_continuation(&problem).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+        prop_assert_eq!(joint.kl_bound_active, alone.kl_bound_active);
+        prop_assert!(alone.feature_error <= 1e-8 && alone.kl <= epsilon + 1e-8);
+        let wmax = joint.weights.iter().copied().fold(0.0, f64::max);
+        let werr = max_difference(&joint.weights, &alone.weights);
+        prop_assert!(werr <= 1e-6 * wmax, "weights differ by {werr} (max weight {wmax})");
+    }
 }
