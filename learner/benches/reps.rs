@@ -59,6 +59,24 @@ fn dual(c: &mut Criterion) {
         });
     }
     group.finish();
+    // 14 samples, linear features, ε near log 14: the optimum at η's floor,
+    // where the joint Newton method gives up and the continuation on η
+    // solves it.
+    let mut s = StreamKey::new(2014, 0, 0, Purpose::TEST, 451).stream();
+    let contexts: Vec<[f64; 2]> =
+        (0..14).map(|_| [s.uniform_in(0.0, 3.0), s.uniform_in(-3.0, 3.0)]).collect();
+    let phi = Mat::from_fn(14, 3, |i, j| if j == 0 { 1.0 } else { contexts[i][j - 1] });
+    let returns: Vec<f64> = contexts
+        .iter()
+        .map(|c| -(c[0] - 1.0).powi(2) - 0.3 * c[1].abs() + 0.5 * s.standard_normal())
+        .collect();
+    let p = RepsProblem::builder(&returns, phi.as_ref()).epsilon(2.2192275749178876).build().unwrap();
+    let newton = NewtonSettings::default();
+    let sol = newton.solve(&p).unwrap();
+    assert!(!sol.kl_bound_active && sol.feature_error <= 1e-8, "not solved: {sol:?}");
+    println!("floor, n = 14: {} Newton iterations, feature error {:.1e}", sol.iterations, sol.feature_error);
+    c.benchmark_group("reps_dual_floor")
+        .bench_function(BenchmarkId::new("newton", 14), |b| b.iter(|| newton.solve(black_box(&p)).unwrap()));
 }
 
 fn em(c: &mut Criterion) {

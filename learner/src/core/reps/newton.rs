@@ -12,6 +12,24 @@
 //! η reaches `η_min` with `∂g/∂η > 0`, and only θ is then optimised.
 //! It stops when `|KL − ε| ≤ kl_tolerance` (or the bound is inactive) and
 //! every feature constraint is met to `feature_tolerance`.
+//!
+//! **At η's floor.** With few samples and a loose bound (ε near log N) the
+//! optimum lies at or just above `η_min`, where the dual is nearly the
+//! linear program `max_i(R_i − θᵀφ_i) + θᵀφ̂` in θ: its kinks are about η
+//! apart, Newton's quadratic model holds only that far from the iterate,
+//! and from a θ far from the optimum (the one-dimensional steps at θ = 0
+//! take η to the floor first) the joint iteration creeps for all of
+//! `max_iterations`. When the joint method ends that way, or finds no
+//! descent step, a continuation on η takes over from the start, with
+//! `max_iterations` of its own: θ is fitted by Newton on θ alone at
+//! η₀ = 1/√(2ε), then at η₀/4, η₀/16, … down to the floor, each stage warm
+//! started from the last (close enough to be in Newton's region at the next
+//! η). It stops at the floor if the bound holds there (inactive), or, at the
+//! first stage that violates the bound, solves `KL(η) = ε` on the bracket
+//! of the last two stages by a safeguarded Newton iteration on η, whose
+//! derivative along the path is the Schur complement of the θ block of the
+//! Hessian. Problems the joint method solves never reach the continuation,
+//! so their results are unchanged bit for bit.
 
 use super::dual::DualEvaluation;
 use super::{
@@ -23,7 +41,9 @@ use crate::core::linalg::{cholesky_jittered, cholesky_solve};
 /// Settings of the Newton solver.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NewtonSettings {
-    /// Maximum Newton iterations.
+    /// Maximum Newton iterations of the joint method, and again of the
+    /// continuation on η that takes over when it fails (see the module
+    /// docs); `iterations` in a solution counts both.
     pub max_iterations: usize,
     /// Tolerance on `|KL(p‖q) − ε|`.
     pub kl_tolerance: f64,
