@@ -399,6 +399,44 @@ fn small_problems_with_loose_bounds_are_all_solved() {
     }
 }
 
+/// Problem `index` of a family with 2 to 30 samples, linear (or, every
+/// fifth, quadratic) features, ε from log N − 1 to log N + 1.5, returns
+/// from 1e-4 to 1e4 and, for odd `index`, a non-uniform base distribution.
+fn loose_problem(index: u64) -> RepsProblem {
+    let mut s = stream(90_000 + index);
+    let n = 2 + (index as usize * 7) % 29;
+    let features = if index % 5 == 0 { FeatureMap::Quadratic } else { FeatureMap::Linear };
+    let epsilon = ((n as f64).ln() - 1.0 + 2.5 * s.uniform_in(0.0, 1.0)).max(0.02);
+    let (r, phi) = problem_data(index % 1000, n, &features, 10f64.powf(s.uniform_in(-4.0, 4.0)));
+    let q: Vec<f64> = (0..n).map(|_| if index % 2 == 0 { 1.0 } else { s.uniform_in(0.05, 1.0) }).collect();
+    RepsProblem::builder(&r, phi.as_ref()).base(&q).epsilon(epsilon).build().unwrap()
+}
+
+/// The problems among the first 20 000 of [`loose_problem`] on which the
+/// joint Newton method alone ends without converging (4 to 26 samples, the
+/// bound inactive or just active): solved, and with `conic` in agreement
+/// with clarabel.
+#[test]
+fn the_loose_problems_the_joint_method_gives_up_on_are_solved() {
+    for index in [1333, 5102, 6954, 9561, 13454, 14203, 15404, 19944] {
+        let problem = loose_problem(index);
+        let epsilon = problem.epsilon();
+        let sol = newton().solve(&problem).unwrap_or_else(|e| panic!("problem {index}: {e}"));
+        assert!(sol.kl <= epsilon + 1e-8, "problem {index}: KL {}", sol.kl);
+        assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8, "problem {index}: KL {}", sol.kl);
+        assert!(sol.feature_error <= 1e-8, "problem {index}: feature error {}", sol.feature_error);
+        assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+        #[cfg(feature = "conic")]
+        {
+            let conic = ConicSettings::default().solve(&problem).unwrap();
+            assert_eq!(sol.kl_bound_active, conic.kl_bound_active, "problem {index}");
+            let werr = max_difference(&sol.weights, &conic.weights);
+            assert!(werr < 1e-4, "problem {index}: weights differ by {werr}");
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
 
