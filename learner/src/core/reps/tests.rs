@@ -405,10 +405,11 @@ fn small_problems_with_loose_bounds_are_all_solved() {
 fn loose_problem(index: u64) -> RepsProblem {
     let mut s = stream(90_000 + index);
     let n = 2 + (index as usize * 7) % 29;
-    let features = if index % 5 == 0 { FeatureMap::Quadratic } else { FeatureMap::Linear };
+    let features = if index.is_multiple_of(5) { FeatureMap::Quadratic } else { FeatureMap::Linear };
     let epsilon = ((n as f64).ln() - 1.0 + 2.5 * s.uniform_in(0.0, 1.0)).max(0.02);
     let (r, phi) = problem_data(index % 1000, n, &features, 10f64.powf(s.uniform_in(-4.0, 4.0)));
-    let q: Vec<f64> = (0..n).map(|_| if index % 2 == 0 { 1.0 } else { s.uniform_in(0.05, 1.0) }).collect();
+    let q: Vec<f64> =
+        (0..n).map(|_| if index.is_multiple_of(2) { 1.0 } else { s.uniform_in(0.05, 1.0) }).collect();
     RepsProblem::builder(&r, phi.as_ref()).base(&q).epsilon(epsilon).build().unwrap()
 }
 
