@@ -23,8 +23,8 @@
 //! descent step, a continuation on η takes over from the start, with
 //! `max_iterations` of its own: θ is fitted by Newton on θ alone at
 //! η₀ = 1/√(2ε), then at η₀/4, η₀/16, … down to the floor, each stage warm
-//! started from the last (close enough to be in Newton's region at the next
-//! η). It stops at the floor if the bound holds there (inactive), or, at the
+//! started from the last, whose θ is within a few Newton steps of the next
+//! stage's (about 25 steps in all on 14 samples). It stops at the floor if the bound holds there (inactive), or, at the
 //! first stage that violates the bound, solves `KL(η) = ε` on the bracket
 //! of the last two stages by a safeguarded Newton iteration on η, whose
 //! derivative along the path is the Schur complement of the θ block of the
