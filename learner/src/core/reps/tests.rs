@@ -40,6 +40,25 @@ fn newton() -> NewtonSettings {
     NewtonSettings::default()
 }
 
+/// The Newton solution of `problem` if it solved it, checked against the
+/// tolerances (weights a distribution, KL within ε and on it when the
+/// bound is active, features matched); `None` if it reported that it did
+/// not converge. Any other error, or a solution that breaks a constraint,
+/// fails the property.
+fn solved_or_reported(problem: &RepsProblem, epsilon: f64) -> Result<Option<RepsSolution>, TestCaseError> {
+    let sol = match newton().solve(problem) {
+        Ok(sol) => sol,
+        Err(RepsError::NotConverged { .. }) => return Ok(None),
+        Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
+    };
+    prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
+    prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    prop_assert!(sol.kl <= epsilon + 1e-8, "KL {}", sol.kl);
+    prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8, "KL {}", sol.kl);
+    prop_assert!(sol.feature_error <= 1e-8, "feature error {}", sol.feature_error);
+    Ok(Some(sol))
+}
+
 #[test]
 fn optimum_meets_kl_and_feature_constraints_on_hard_problems() {
     for (index, features) in [FeatureMap::Linear, FeatureMap::Quadratic, rbf26()].iter().enumerate() {
@@ -310,16 +329,7 @@ proptest! {
     ) {
         let (r, phi) = problem_data(index, n, &FeatureMap::Linear, 10f64.powf(log_scale));
         let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
-        let sol = match newton().solve(&problem) {
-            Ok(sol) => sol,
-            Err(RepsError::NotConverged { .. }) => return Ok(()),
-            Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
-        };
-        prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
-        prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        prop_assert!(sol.kl <= epsilon + 1e-8);
-        prop_assert!(sol.feature_error <= 1e-8);
-        prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8);
+        solved_or_reported(&problem, epsilon)?;
     }
 }
 
@@ -456,16 +466,9 @@ proptest! {
         let epsilon = ((n as f64).ln() + offset).max(0.05);
         let (r, phi) = problem_data(index, n, &FeatureMap::Linear, scale);
         let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
-        let sol = match newton().solve(&problem) {
-            Ok(sol) => sol,
-            Err(RepsError::NotConverged { .. }) => return Ok(()),
-            Err(e) => return Err(TestCaseError::fail(format!("{e}"))),
-        };
-        prop_assert!(sol.weights.iter().all(|w| w.is_finite() && *w >= 0.0));
-        prop_assert!((sol.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        prop_assert!(sol.kl <= epsilon + 1e-8, "KL {}", sol.kl);
-        prop_assert!(!sol.kl_bound_active || (sol.kl - epsilon).abs() <= 1e-8, "KL {}", sol.kl);
-        prop_assert!(sol.feature_error <= 1e-8, "feature error {}", sol.feature_error);
+        // Checked here; with `conic` compared with clarabel below.
+        #[cfg_attr(not(feature = "conic"), expect(unused_variables))]
+        let Some(sol) = solved_or_reported(&problem, epsilon)? else { return Ok(()) };
         #[cfg(feature = "conic")]
         {
             let conic = ConicSettings::default().solve(&problem).map_err(|e| TestCaseError::fail(format!("{e}")))?;
