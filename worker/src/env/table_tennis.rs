@@ -283,6 +283,18 @@ impl BallPhysics {
             }
         }
     }
+
+    /// The rally of an episode whose closest approach was `min_distance`:
+    /// no hit, or the hit (with the time left in its step) and where its
+    /// return lands within `limit` seconds.
+    #[must_use]
+    pub(crate) fn rally(&self, min_distance: f64, hit: Option<(Hit, f64)>, dt: f64, limit: f64) -> Rally {
+        let Some((hit, rest)) = hit else {
+            return Rally { min_distance, hit: None, landing: None };
+        };
+        let landing = self.landing(&hit, rest, dt, limit);
+        Rally { min_distance, hit: Some(hit), landing: Some(landing) }
+    }
 }
 
 /// What happened in one episode, in more detail than the [`Outcome`].
@@ -361,6 +373,24 @@ pub struct Hit {
     pub racket_velocity: [f64; 3],
     /// Ball velocity just after the hit (m/s).
     pub velocity_out: [f64; 3],
+}
+
+impl Hit {
+    /// A hit a fraction `f` into step `step` of `dt`, with the time left in
+    /// that step (what the return flies before [`BallPhysics::landing`]'s
+    /// steps).
+    pub(crate) fn in_step(
+        step: usize,
+        f: f64,
+        dt: f64,
+        position: [f64; 3],
+        velocity_in: [f64; 3],
+        racket_velocity: [f64; 3],
+        velocity_out: [f64; 3],
+    ) -> (Self, f64) {
+        let time = (step as f64 + f) * dt;
+        (Self { time, position, velocity_in, racket_velocity, velocity_out }, (1.0 - f) * dt)
+    }
 }
 
 /// The `table-tennis` task. See the module docs.
@@ -501,27 +531,14 @@ impl TableTennis {
                     let vb = lerp3(&ball.v, &next.v, f);
                     let vr = lerp3(&rv0, &rv1, f);
                     let out = reflect(&vb, &vr, &n, cfg.racket_restitution, cfg.racket_grip);
-                    hit = Some((
-                        Hit {
-                            time: (step as f64 + f) * dt,
-                            position: pb,
-                            velocity_in: vb,
-                            racket_velocity: vr,
-                            velocity_out: out,
-                        },
-                        (1.0 - f) * dt,
-                    ));
+                    hit = Some(Hit::in_step(step, f, dt, pb, vb, vr, out));
                     break;
                 }
             }
             ball = next;
             min_distance = min_distance.min(norm(&sub3(&ball.p, &r1)));
         }
-        let Some((hit, rest)) = hit else {
-            return Rally { min_distance, hit: None, landing: None };
-        };
-        let landing = self.physics.landing(&hit, rest, dt, cfg.return_time_limit);
-        Rally { min_distance, hit: Some(hit), landing: Some(landing) }
+        self.physics.rally(min_distance, hit, dt, cfg.return_time_limit)
     }
 
     /// Eq. 5.4 for a rally: `−min_distance + I_hit (c − ‖landing − target‖)`.

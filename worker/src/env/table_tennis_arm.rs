@@ -291,16 +291,7 @@ impl TableTennisArm {
                     let d = sub3(&next_pose.centre, &pose.centre);
                     let vr = [d[0] / dt, d[1] / dt, d[2] / dt];
                     let out = reflect(&vb, &vr, &n, cfg.racket_restitution, cfg.racket_grip);
-                    hit = Some((
-                        Hit {
-                            time: (step as f64 + f) * dt,
-                            position: pb,
-                            velocity_in: vb,
-                            racket_velocity: vr,
-                            velocity_out: out,
-                        },
-                        (1.0 - f) * dt,
-                    ));
+                    hit = Some(Hit::in_step(step, f, dt, pb, vb, vr, out));
                     break;
                 }
             }
@@ -308,11 +299,7 @@ impl TableTennisArm {
             pose = next_pose;
             min_distance = min_distance.min(norm(&sub3(&ball.p, &pose.centre)));
         }
-        let Some((hit, rest)) = hit else {
-            return Rally { min_distance, hit: None, landing: None };
-        };
-        let landing = self.physics.landing(&hit, rest, dt, cfg.return_time_limit);
-        Rally { min_distance, hit: Some(hit), landing: Some(landing) }
+        self.physics.rally(min_distance, hit, dt, cfg.return_time_limit)
     }
 
     /// Eq. 5.4 for a rally, with the `table-tennis` target and bonus.
