@@ -437,15 +437,17 @@ fn start_locked(
     dispatch: &mut dyn Dispatch,
     lock: rundir::RunLock,
 ) -> Result<Summary, RunError> {
-    output::write_atomic(&dir.join("config.toml"), exp.file.to_toml().as_bytes())?;
+    let config = exp.file.to_toml();
+    output::write_atomic(&dir.join("config.toml"), config.as_bytes())?;
     let trials = (0..exp.file.trials).map(|t| TrialState::new(&exp, t)).collect::<Result<Vec<_>, _>>()?;
     let outputs = output::Outputs::create(dir, exp.context_dim())?;
     dispatch.attach_journal(journal::Writer::new(dir));
+    let persister = persist::Persister::start(dir.to_owned(), config, outputs)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
         trials,
-        persister: persist::Persister::start(dir.to_owned(), outputs)?,
+        persister,
         dispatch,
         options,
         elapsed_before: 0.0,
@@ -524,11 +526,12 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
     let journal = journal::Index::read(dir).map_err(|(path, error)| RunError::Io { path, error })?;
     let mut dispatch = open_dispatch(&exp, &options)?;
     dispatch.attach_journal(journal::Writer::new(dir));
+    let persister = persist::Persister::start(dir.to_owned(), exp.file.to_toml(), outputs)?;
     let mut run = Run {
         exp,
         dir: dir.to_owned(),
         trials: ck.trials,
-        persister: persist::Persister::start(dir.to_owned(), outputs)?,
+        persister,
         dispatch: dispatch.as_mut(),
         options,
         elapsed_before: ck.elapsed_s,
@@ -673,7 +676,6 @@ impl Run<'_> {
             self.persister.submit(persist::Iteration {
                 rows: self.trials.iter().zip(reports).map(|(t, r)| (t.trial, t.episodes, r)).collect(),
                 wall_s,
-                config: self.exp.file.to_toml(),
                 trials: self.trials.clone(),
             })?;
             sums.iterations += 1;

@@ -27,8 +27,6 @@ pub(crate) struct Iteration {
     pub rows: Vec<(u32, u64, IterationReport)>,
     /// The run's wall time at the end of the iteration.
     pub wall_s: f64,
-    /// The experiment file, as the checkpoint stores it.
-    pub config: String,
     /// Every trial's state after the iteration.
     pub trials: Vec<TrialState>,
 }
@@ -41,11 +39,13 @@ pub(crate) struct Persister {
 }
 
 impl Persister {
-    /// Starts the writer of the run in `dir`, whose tables are `outputs`.
+    /// Starts the writer of the run in `dir`, whose tables are `outputs` and
+    /// whose checkpoints hold `config`, the experiment file as the
+    /// checkpoint stores it (it does not change while the run runs).
     ///
     /// # Errors
     /// [`RunError::Io`] if the thread cannot be started.
-    pub(crate) fn start(dir: PathBuf, mut outputs: Outputs) -> Result<Self, RunError> {
+    pub(crate) fn start(dir: PathBuf, config: String, mut outputs: Outputs) -> Result<Self, RunError> {
         let (tx, rx) = mpsc::sync_channel::<Iteration>(0);
         let at = dir.clone();
         let thread = thread::Builder::new()
@@ -59,7 +59,7 @@ impl Persister {
                     checkpoint::write(
                         &dir,
                         &Checkpoint {
-                            config: it.config,
+                            config: config.clone(),
                             trials: it.trials,
                             metrics,
                             contexts,
@@ -154,12 +154,12 @@ mod tests {
     fn each_iteration_reaches_the_disk_in_order_with_its_checkpoint() {
         let (exp, trials) = toy();
         let dir = scratch("order");
-        let mut p = Persister::start(dir.clone(), Outputs::create(&dir, exp.context_dim()).unwrap()).unwrap();
+        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
+        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
         for i in 0..3 {
             let it = Iteration {
                 rows: vec![(0, 20 * u64::from(i + 1), report(i))],
                 wall_s: f64::from(i),
-                config: exp.file.to_toml(),
                 trials: trials.clone(),
             };
             p.submit(it).unwrap();
@@ -180,13 +180,9 @@ mod tests {
         let dir = scratch("fail");
         // A directory where the checkpoint's temporary file must go.
         std::fs::create_dir_all(dir.join("checkpoint.tmp")).unwrap();
-        let mut p = Persister::start(dir.clone(), Outputs::create(&dir, exp.context_dim()).unwrap()).unwrap();
-        let it = |i| Iteration {
-            rows: vec![(0, 20, report(i))],
-            wall_s: 0.0,
-            config: exp.file.to_toml(),
-            trials: trials.clone(),
-        };
+        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
+        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
+        let it = |i| Iteration { rows: vec![(0, 20, report(i))], wall_s: 0.0, trials: trials.clone() };
         p.submit(it(0)).unwrap();
         // The writer fails on the first checkpoint: the next hand-over, or
         // the finish, returns that error.
