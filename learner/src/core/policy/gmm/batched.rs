@@ -30,8 +30,7 @@
 //! x86-64 build.
 
 use curio_proto::Stream;
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Mat, MatRef};
 
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
@@ -268,24 +267,45 @@ pub struct SharedFit {
 }
 
 /// The samples in both layouts the kernels read: `xt` with a column per
-/// sample (`D × N`, for the M-step's gathers) and `x` with a row per sample
-/// (`N × D`, for the E-step's products).
+/// sample (`D × N`, for the M-step's gathers) and `x` in chunks of
+/// [`CHUNK`] samples, each chunk a `CHUNK × D` column-major tile (a
+/// dimension's `CHUNK` values side by side; the samples past `N` zero), for
+/// the E-step's kernel.
 #[derive(Clone, Debug)]
 pub(super) struct Samples {
     pub(super) xt: Mat<f64>,
-    pub(super) x: Mat<f64>,
+    x: Vec<f64>,
 }
 
 impl Samples {
     /// The samples of `xt` (a column each).
     pub(super) fn new(xt: Mat<f64>) -> Self {
-        let x = xt.transpose().to_owned();
+        let (dim, n) = (xt.nrows(), xt.ncols());
+        let mut x = vec![0.0; n.div_ceil(CHUNK) * CHUNK * dim];
+        for (c, tile) in x.chunks_exact_mut(CHUNK * dim).enumerate() {
+            for (j, lanes) in tile.chunks_exact_mut(CHUNK).enumerate() {
+                for (l, v) in lanes.iter_mut().enumerate().take(n.saturating_sub(c * CHUNK)) {
+                    *v = xt[(j, c * CHUNK + l)];
+                }
+            }
+        }
         Self { xt, x }
+    }
+
+    /// The tile of chunk `c`.
+    fn tile(&self, c: usize) -> &[f64] {
+        let size = CHUNK * self.dim();
+        &self.x[c * size..][..size]
     }
 
     /// The number of samples.
     pub(super) fn len(&self) -> usize {
         self.xt.ncols()
+    }
+
+    /// The number of dimensions.
+    fn dim(&self) -> usize {
+        self.xt.nrows()
     }
 
     /// The samples `rows`, in that order.
@@ -344,6 +364,7 @@ impl Centred {
                 Component {
                     mass: model.weights[c],
                     whitened_mean: whitened_mean(&whitener, &mean),
+                    rows: packed_rows(&whitener),
                     mean,
                     cov: model.covs[c].clone(),
                     whitener,
@@ -367,10 +388,24 @@ pub(super) struct Component {
     pub(super) chol: Mat<f64>,
     /// `L_k⁻¹`.
     pub(super) whitener: Mat<f64>,
+    /// The rows of `L_k⁻¹`, each up to its diagonal, one after the other
+    /// (row `a` at `a(a + 1)/2`): what the E-step's kernel reads.
+    rows: Vec<f64>,
     /// `L_k⁻¹ μ_k`.
     whitened_mean: Vec<f64>,
     /// `log det Σ_k`.
     pub(super) log_det: f64,
+}
+
+/// The rows of a lower-triangular matrix up to its diagonal, one after the
+/// other.
+fn packed_rows(lower: &Mat<f64>) -> Vec<f64> {
+    let d = lower.nrows();
+    let mut out = Vec::with_capacity(d * (d + 1) / 2);
+    for a in 0..d {
+        out.extend((0..=a).map(|b| lower[(a, b)]));
+    }
+    out
 }
 
 /// `L⁻¹ μ` from `L⁻¹` (lower-triangular), each entry summed in order.
@@ -430,37 +465,30 @@ impl Component {
             }
         }
         mean.iter_mut().for_each(|m| *m /= nk);
-        // B = diag(√v) (X − 1 μᵀ) over the kept samples, a row each: `v`
-        // becomes √v over the kept samples, in place.
+        // B = (X − μ 1ᵀ) diag(√v) over the kept samples, a column of
+        // `stride` each (the rows past `dim` zero): `v` becomes √v over the
+        // kept samples, in place.
         let m = kept.len();
         for (p, &i) in kept.iter().enumerate() {
             v[p] = v[i].sqrt();
         }
-        let root = &v[..m];
-        b.resize_with(m, dim, |_, _| 0.0);
-        if m == samples.len() {
-            for j in 0..dim {
-                let (src, mj) = (samples.x.col_as_slice(j), mean[j]);
-                for ((dst, x), r) in b.col_as_slice_mut(j).iter_mut().zip(src).zip(root) {
-                    *dst = r * (x - mj);
-                }
+        let stride = dim.next_multiple_of(GRAM_COLS);
+        if b.len() < m * stride {
+            b.resize(m * stride, 0.0);
+        }
+        for ((col, &i), r) in b.chunks_exact_mut(stride).zip(kept.iter()).zip(&v[..m]) {
+            for ((dst, x), mj) in col.iter_mut().zip(xt.col_as_slice(i)).zip(&mean) {
+                *dst = r * (x - mj);
             }
-        } else {
-            for j in 0..dim {
-                let (src, mj) = (samples.x.col_as_slice(j), mean[j]);
-                for ((dst, &i), r) in b.col_as_slice_mut(j).iter_mut().zip(kept.iter()).zip(root) {
-                    *dst = r * (src[i] - mj);
-                }
-            }
+            col[dim..].iter_mut().for_each(|z| *z = 0.0);
         }
         let mut cov = Mat::<f64>::zeros(dim, dim);
-        matmul(&mut cov, Accum::Replace, b.transpose(), b.as_ref(), 1.0, Par::Seq);
+        gram_lower(&b[..m * stride], stride, dim, &mut cov);
         for j in 0..dim {
             let col = &mut cov.col_as_slice_mut(j)[j..];
             col[0] += lambda;
             col.iter_mut().for_each(|x| *x /= nk);
         }
-        // The product is symmetric up to rounding; the lower half is kept.
         for j in 0..dim {
             for i in 0..j {
                 cov[(i, j)] = cov[(j, i)];
@@ -470,7 +498,8 @@ impl Component {
         let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
         let whitener = lower_inverse_by_columns(&chol);
         let whitened_mean = whitened_mean(&whitener, &mean);
-        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, whitened_mean, log_det }))
+        let rows = packed_rows(&whitener);
+        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, rows, whitened_mean, log_det }))
     }
 
     /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`.
@@ -478,34 +507,156 @@ impl Component {
         self.whitener.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
     }
 
-    /// `log N(x_i; μ_k, Σ_k)` for the samples `x` (a row each) into `out`:
-    /// one product `X L_k⁻ᵀ` into `y`, then `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²`
-    /// summed over the dimensions in order, all samples at once. Each
-    /// sample's value depends only on its own row, so a block of rows gives
-    /// the bits of the same rows of all samples.
+    /// `log N(x_i; μ_k, Σ_k)` of the samples of chunks `first..` into
+    /// `out` (its length the number of samples), a chunk at a time. Each
+    /// sample's value depends only on its own coordinates, so a block of
+    /// chunks gives the bits of the same samples of all.
     #[inline(always)]
-    fn log_density_kernel(&self, x: MatRef<'_, f64>, y: &mut Mat<f64>, out: &mut [f64]) {
-        let (n, dim) = (x.nrows(), x.ncols());
-        matmul(y.as_mut(), Accum::Replace, x, self.whitener.transpose(), 1.0, Par::Seq);
-        let base = -0.5 * self.log_det - 0.5 * dim as f64 * LOG_TAU;
-        let out = &mut out[..n];
-        out.iter_mut().for_each(|o| *o = 0.0);
-        for (a, &wm) in self.whitened_mean.iter().enumerate() {
-            for (o, y) in out.iter_mut().zip(y.col_as_slice(a)) {
-                *o += (y - wm) * (y - wm);
+    fn log_density_kernel(&self, samples: &Samples, first: usize, out: &mut [f64]) {
+        let base = -0.5 * self.log_det - 0.5 * samples.dim() as f64 * LOG_TAU;
+        for (c, out) in out.chunks_mut(CHUNK).enumerate() {
+            let q = self.whitened_distances(samples.tile(first + c));
+            for (o, q) in out.iter_mut().zip(&q) {
+                *o = base - 0.5 * q;
             }
         }
-        out.iter_mut().for_each(|o| *o = base - 0.5 * *o);
+    }
+
+    /// `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` for the [`CHUNK`] samples of `tile`:
+    /// `y_a = Σ_{b ≤ a} (L_k⁻¹)_ab x_ib` in order of `b`, two rows `a` at a
+    /// time (every load of `x` serves both), then `Σ_a (y_a − (L_k⁻¹ μ_k)_a)²`
+    /// in order of `a`. The triangle is half the multiplications of a dense
+    /// product, and nothing is stored between the two.
+    #[inline(always)]
+    fn whitened_distances(&self, tile: &[f64]) -> [f64; CHUNK] {
+        let dim = self.mean.len();
+        let rows = &self.rows;
+        let mut acc = [0.0; CHUNK];
+        let mut a = 0;
+        while a + 1 < dim {
+            let r0 = &rows[a * (a + 1) / 2..][..=a];
+            let r1 = &rows[(a + 1) * (a + 2) / 2..][..a + 2];
+            let (mut y0, mut y1) = ([0.0; CHUNK], [0.0; CHUNK]);
+            for ((x, &w0), &w1) in tile.chunks_exact(CHUNK).zip(r0).zip(r1) {
+                for l in 0..CHUNK {
+                    y0[l] += w0 * x[l];
+                    y1[l] += w1 * x[l];
+                }
+            }
+            let (w1, x) = (r1[a + 1], &tile[(a + 1) * CHUNK..][..CHUNK]);
+            for l in 0..CHUNK {
+                y1[l] += w1 * x[l];
+            }
+            let (m0, m1) = (self.whitened_mean[a], self.whitened_mean[a + 1]);
+            for l in 0..CHUNK {
+                let d = y0[l] - m0;
+                acc[l] += d * d;
+            }
+            for l in 0..CHUNK {
+                let d = y1[l] - m1;
+                acc[l] += d * d;
+            }
+            a += 2;
+        }
+        if a < dim {
+            let r0 = &rows[a * (a + 1) / 2..][..=a];
+            let mut y0 = [0.0; CHUNK];
+            for (x, &w0) in tile.chunks_exact(CHUNK).zip(r0) {
+                for l in 0..CHUNK {
+                    y0[l] += w0 * x[l];
+                }
+            }
+            let m0 = self.whitened_mean[a];
+            for l in 0..CHUNK {
+                let d = y0[l] - m0;
+                acc[l] += d * d;
+            }
+        }
+        acc
+    }
+}
+
+/// Samples per step of the E-step's kernel: three vectors of four, so
+/// that two rows of the whitening keep six sums in flight.
+const CHUNK: usize = 16;
+
+/// Output rows and columns per tile of [`gram_lower`].
+const GRAM_ROWS: usize = 8;
+const GRAM_COLS: usize = 4;
+
+/// The lower triangle (with the diagonal) of `B Bᵀ` into `out`, `B` the
+/// `dim × m` matrix of the columns of `b` (each `stride` long, a multiple
+/// of [`GRAM_COLS`], the rows past `dim` zero): every entry is its sum over
+/// the columns in order, so it does not depend on the tiling. Tiles of
+/// [`GRAM_ROWS`] rows (fewer at the bottom) by [`GRAM_COLS`] columns keep
+/// their sums in registers; only the tiles that reach the lower triangle
+/// are computed.
+#[inline(always)]
+fn gram_lower(b: &[f64], stride: usize, dim: usize, out: &mut Mat<f64>) {
+    let mut a0 = 0;
+    while a0 < dim {
+        let tall = a0 + GRAM_ROWS <= stride;
+        let height = if tall { GRAM_ROWS } else { GRAM_COLS };
+        let mut b0 = 0;
+        while b0 < (a0 + height).min(dim) {
+            if tall {
+                store_tile(&gram_tile::<GRAM_ROWS>(b, stride, a0, b0), a0, b0, dim, out);
+            } else {
+                store_tile(&gram_tile::<GRAM_COLS>(b, stride, a0, b0), a0, b0, dim, out);
+            }
+            b0 += GRAM_COLS;
+        }
+        a0 += height;
+    }
+}
+
+/// The sums `Σ_p B_ap B_bp` of rows `a0..a0 + R` and columns
+/// `b0..b0 + GRAM_COLS`, over `p` in order.
+#[inline(always)]
+fn gram_tile<const R: usize>(b: &[f64], stride: usize, a0: usize, b0: usize) -> [[f64; R]; GRAM_COLS] {
+    let mut acc = [[0.0; R]; GRAM_COLS];
+    for col in b.chunks_exact(stride) {
+        let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
+        let s: &[f64; GRAM_COLS] = col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
+        for (acc, &s) in acc.iter_mut().zip(s) {
+            for l in 0..R {
+                acc[l] += x[l] * s;
+            }
+        }
+    }
+    acc
+}
+
+/// The entries of a tile on or below the diagonal of a `dim × dim` result.
+#[inline(always)]
+fn store_tile<const R: usize>(tile: &[[f64; R]; GRAM_COLS], a0: usize, b0: usize, dim: usize, out: &mut Mat<f64>) {
+    for (j, col) in tile.iter().enumerate() {
+        let bj = b0 + j;
+        if bj >= dim {
+            break;
+        }
+        for (l, &v) in col.iter().enumerate() {
+            let a = a0 + l;
+            if a >= bj && a < dim {
+                out[(a, bj)] = v;
+            }
+        }
     }
 }
 
 /// Runs `kernel` compiled for the widest vector instructions the
-/// processor has (checked at run time; the kernel's body must be inlined
-/// into its `with_simd`). The kernels' loops are elementwise, their sums
-/// run in the same order at any width and nothing fuses a multiply with an
-/// add, so the bits do not depend on the instructions chosen.
+/// processor has (AVX-512, AVX2 or none, checked at run time; the kernel's
+/// body must be inlined into its `with_simd`). Every lane of the kernels'
+/// loops is one sample or one entry of a result, whose sums run in the same
+/// order at any width, and nothing fuses a multiply with an add, so the
+/// bits do not depend on the instructions chosen (pinned by
+/// `the_fit_gives_the_same_bits_with_any_vector_instructions`).
 #[inline(always)]
 fn vectorised<K: pulp::WithSimd>(kernel: K) -> K::Output {
+    #[cfg(test)]
+    if let Some(arch) = tests::FORCED_ARCH.with(std::cell::Cell::get) {
+        return arch.dispatch(kernel);
+    }
     pulp::Arch::new().dispatch(kernel)
 }
 
@@ -593,29 +744,31 @@ pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 pub(super) struct Scratch {
     v: Vec<f64>,
     kept: Vec<usize>,
-    b: Mat<f64>,
+    b: Vec<f64>,
 }
 
 impl Scratch {
     fn new(n: usize, dim: usize) -> Self {
-        let mut b = Mat::<f64>::zeros(0, 0);
-        b.reserve(n, dim);
-        Self { v: Vec::with_capacity(n), kept: Vec::with_capacity(n), b }
+        Self {
+            v: Vec::with_capacity(n),
+            kept: Vec::with_capacity(n),
+            b: Vec::with_capacity(n * dim.next_multiple_of(GRAM_COLS)),
+        }
     }
 }
 
-/// The samples of one E-step task and its buffers: the whitened samples
-/// and the components' log densities (`K × len`, a row per component).
+/// The samples of one E-step task (those of chunks `first..`, `len` of
+/// them) and its buffer of the components' log densities (`K × len`, a row
+/// per component).
 #[derive(Debug)]
 struct Block {
-    start: usize,
+    first: usize,
     len: usize,
-    y: Mat<f64>,
     rows: Vec<f64>,
 }
 
-/// Samples per E-step task, about: the samples are split into an even
-/// number of blocks of near-equal size, fixed by `N` alone.
+/// Samples per E-step task, about: the chunks of samples are split into an
+/// even number of blocks of near-equal size, fixed by `N` alone.
 const BLOCK: usize = 64;
 
 /// The buffers of one fit, reused by each of its iterations: a [`Scratch`]
@@ -630,13 +783,14 @@ pub(super) struct Workspace {
 
 impl Workspace {
     pub(super) fn new(samples: &Samples) -> Self {
-        let (n, dim) = (samples.len(), samples.x.ncols());
+        let (n, dim) = (samples.len(), samples.dim());
         // Fewer than 2 · BLOCK samples make one block.
-        let count = if n < 2 * BLOCK { 1 } else { 2 * n.div_ceil(2 * BLOCK) };
+        let (chunks, per_block) = (n.div_ceil(CHUNK), BLOCK.div_ceil(CHUNK));
+        let count = if chunks < 2 * per_block { 1 } else { 2 * chunks.div_ceil(2 * per_block) };
         let blocks = (0..count)
             .map(|b| {
-                let (start, end) = (b * n / count, (b + 1) * n / count);
-                Block { start, len: end - start, y: Mat::zeros(end - start, dim), rows: Vec::new() }
+                let (first, end) = (b * chunks / count, (b + 1) * chunks / count);
+                Block { first, len: (end * CHUNK).min(n) - first * CHUNK, rows: Vec::new() }
             })
             .collect();
         Self { scratch: Vec::new(), blocks, n, dim }
@@ -727,12 +881,11 @@ impl pulp::WithSimd for EBlock<'_, '_> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
         let Self { components, samples, log_weights, block, cols, out } = self;
-        let Block { start, len: m, y, rows } = block;
+        let Block { first, len: m, rows } = block;
         let m = *m;
-        let x = samples.x.as_ref().subrows(*start, m);
         rows.resize(components.len() * m, 0.0);
         for (component, row) in components.iter().zip(rows.chunks_mut(m.max(1))) {
-            component.log_density_kernel(x, y, row);
+            component.log_density_kernel(samples, *first, row);
         }
         join_block(rows, m, log_weights, cols, out);
     }
@@ -984,7 +1137,50 @@ mod tests {
             h ^= first.unwrap();
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
-        assert_eq!(h, 0x54a3_6844_fd18_5cbf, "digest {h:#x}: the fit rounds differently");
+        assert_eq!(h, 0x99e6_6e64_3266_ac49, "digest {h:#x}: the fit rounds differently");
+    }
+
+    thread_local! {
+        /// The instructions the kernels run on this thread, if not the
+        /// widest the processor has.
+        pub(super) static FORCED_ARCH: std::cell::Cell<Option<pulp::Arch>> = const { std::cell::Cell::new(None) };
+    }
+
+    /// The fit, the shared fit and a refit on the caller's thread with
+    /// no vector instructions, with AVX2 and with AVX-512 (those the
+    /// processor has) give the same bits: each lane computes one sample
+    /// or one entry with the operations of the scalar code.
+    #[test]
+    fn the_fit_gives_the_same_bits_with_any_vector_instructions() {
+        let (n, d, k) = (300, 11, 5);
+        let mut s = stream(990);
+        let data = Mat::from_fn(n, d, |i, j| (i % 5) as f64 * 0.2 * (j as f64).cos() + s.standard_normal());
+        let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+        let params = GmmParams::new(k).unwrap();
+        let run = |arch: pulp::Arch| {
+            FORCED_ARCH.with(|f| f.set(Some(arch)));
+            let mut h = 0xcbf2_9ce4_8422_2325_u64;
+            let fit = params.fit_with(data.as_ref(), &weights, &mut stream(991), &Sequential).unwrap();
+            digest(&fit.model, &fit.objective, &mut h);
+            let shared = params.fit_shared(data.as_ref(), &weights, &mut stream(992)).unwrap();
+            let rows: Vec<usize> = (0..n).filter(|i| i % 4 != 2).collect();
+            let local: Vec<f64> = rows.iter().map(|&i| libm::exp(data[(i, 1)])).collect();
+            digest(&params.refit(&shared, &rows, &local, 2).unwrap(), &shared.fit.objective, &mut h);
+            FORCED_ARCH.with(|f| f.set(None));
+            h
+        };
+        let scalar = run(pulp::Arch::Scalar);
+        let mut compared = 0;
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            assert_eq!(run(pulp::Arch::V3(v3)), scalar, "AVX2 against none");
+            compared += 1;
+        }
+        if let Some(v4) = pulp::x86::V4::try_new() {
+            assert_eq!(run(pulp::Arch::V4(v4)), scalar, "AVX-512 against none");
+            compared += 1;
+        }
+        assert_eq!(run(pulp::Arch::new()), scalar);
+        eprintln!("compared {compared} vector instruction sets with the scalar kernels");
     }
 
     /// A random rotation of `R^d` (Gram–Schmidt on Gaussian columns).
