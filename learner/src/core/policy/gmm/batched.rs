@@ -1,33 +1,41 @@
-//! The EM kernels: each component's M-step and E-step as a few large
-//! matrix products, the fit they make ([`GmmParams::fit`]), the shared fit
-//! over every sample and the warm-started local refits that start from it.
+//! The EM kernels: each component's M-step and E-step as two register-tiled
+//! loops over whole blocks of samples, the fit they make
+//! ([`GmmParams::fit`]), the shared fit over every sample and the
+//! warm-started local refits that start from it.
 //!
-//! Layout: the samples are the columns of a `D × N` matrix, shifted by their
-//! weighted mean (so that the products below subtract nothing large), and
+//! Layout: the samples shifted by their weighted mean (so that the sums
+//! below subtract nothing large), both as the columns of a `D × N` matrix
+//! and in chunks of [`CHUNK`] samples, a dimension's values side by side;
 //! the responsibilities an `N × K` matrix with a column per component. One
 //! EM iteration is, per component `k` (independent of the others):
 //!
-//! - M-step: `N_k = Σ_i w_i r_ik`, the mean `X v / N_k` and the scatter as
-//!   one Gram product `B Bᵀ`, `B = (X − μ_k 1ᵀ) diag(√v)` over the samples
-//!   the component is responsible for (`v_i = w_i r_ik`), then its Cholesky
-//!   factor `L_k` and `L_k⁻¹`;
-//! - E-step: the whitened samples `L_k⁻¹ X` as one product, from which
-//!   `‖L_k⁻¹ (x_i − μ_k)‖² = ‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²`;
+//! - M-step: `N_k = Σ_i w_i r_ik`, the mean `X v / N_k` and the lower
+//!   triangle of the scatter `B Bᵀ`, `B = (X − μ_k 1ᵀ) diag(√v)` over the
+//!   samples the component is responsible for (`v_i = w_i r_ik`), in tiles
+//!   of 8 × 4 entries whose sums stay in registers ([`gram_lower`]), then
+//!   its Cholesky factor `L_k` and `L_k⁻¹`;
+//! - E-step: `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` for a chunk of samples at a time,
+//!   `L_k⁻¹ x_i` over the triangle only, two rows at a time, squared and
+//!   summed as it goes (`whitened_distances`): half the multiplications of
+//!   a dense product, and nothing stored in between;
 //!
 //! then, per sample, a log-sum-exp over the components. An iteration is two
 //! batches of tasks of an [`Executor`]: the M-steps, a task per component
-//! (the largest first), then the E-step, a task per block of samples (every
-//! component's log densities of its rows, then their join), the blocks an
-//! even number of near-equal ones fixed by `N` alone. Each task writes only
-//! its own outputs and every sum runs in the same order whoever runs it, so
-//! the fit is the same bits on any number of threads (pinned by
+//! (the largest first), then the E-step, a task per block of chunks (every
+//! component's log densities of its samples, then their join), the blocks
+//! an even number of near-equal ones fixed by `N` alone. Each task writes
+//! only its own outputs and every sum runs in the same order whoever runs
+//! it, so the fit is the same bits on any number of threads (pinned by
 //! `the_fits_bits_are_the_recorded_ones_on_any_number_of_threads`).
 //!
 //! A fit keeps its buffers ([`Workspace`]) across its iterations, and the
-//! elementwise loops run compiled for the processor's vector instructions
-//! (AVX2 where it has them, chosen at run time): they fuse no multiply with
-//! an add and keep every sum's order, so the bits are those of the plain
-//! x86-64 build.
+//! loops run compiled for the processor's vector instructions (AVX-512 or
+//! AVX2 where it has them, chosen at run time). Each lane is one sample or
+//! one entry of a result and runs the scalar code's operations in its
+//! order, with no multiply fused into an add, so the bits do not depend on
+//! the instructions chosen or on the tiling (pinned by
+//! `the_fit_gives_the_same_bits_with_any_vector_instructions`). No product
+//! goes through a library whose blocking depends on the machine.
 
 use curio_proto::Stream;
 use faer::{Mat, MatRef};
