@@ -462,8 +462,15 @@ impl Component {
             return Ok(None);
         }
         let cutoff = PAIR_CUTOFF * total;
-        kept.clear();
-        kept.extend((0..v.len()).filter(|&i| v[i] > 0.0 && v[i] >= cutoff));
+        // Without a branch per sample: every index is written, and the
+        // count moves past it only if the pair is kept.
+        kept.resize(v.len(), 0);
+        let mut m = 0;
+        for (i, &vi) in v.iter().enumerate() {
+            kept[m] = i;
+            m += usize::from(vi > 0.0 && vi >= cutoff);
+        }
+        kept.truncate(m);
         let nk: f64 = kept.iter().map(|&i| v[i]).sum();
         let mut mean = vec![0.0; dim];
         for &i in kept.iter() {
@@ -476,7 +483,6 @@ impl Component {
         // B = (X − μ 1ᵀ) diag(√v) over the kept samples, a column of
         // `stride` each (the rows past `dim` zero): `v` becomes √v over the
         // kept samples, in place.
-        let m = kept.len();
         for (p, &i) in kept.iter().enumerate() {
             v[p] = v[i].sqrt();
         }
@@ -504,9 +510,8 @@ impl Component {
         }
         let chol = cholesky_small(&cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
         let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
-        let whitener = lower_inverse_by_columns(&chol);
+        let (whitener, rows) = lower_inverse_by_columns(&chol);
         let whitened_mean = whitened_mean(&whitener, &mean);
-        let rows = packed_rows(&whitener);
         Ok(Some(Self { mass: nk, mean, cov, chol, whitener, rows, whitened_mean, log_det }))
     }
 
@@ -673,9 +678,10 @@ fn vectorised<K: pulp::WithSimd>(kernel: K) -> K::Output {
 /// divided by `l_kk`, then subtracted (times `l_ik`) from each row `i > k`.
 /// Every entry sees the operations of the column-by-column substitution in
 /// the same order; the rows are the contiguous columns of its transpose,
-/// so each step is one elementwise slice update.
+/// so each step is one elementwise slice update. Also returns the rows up
+/// to the diagonal, one after the other (see `Component::rows`).
 #[inline(always)]
-fn lower_inverse_by_columns(l: &Mat<f64>) -> Mat<f64> {
+fn lower_inverse_by_columns(l: &Mat<f64>) -> (Mat<f64>, Vec<f64>) {
     let n = l.nrows();
     // `t` is the inverse's transpose: its column `k` is row `k` of the
     // inverse, of which entries `0..=k` are not zero.
@@ -709,7 +715,11 @@ fn lower_inverse_by_columns(l: &Mat<f64>) -> Mat<f64> {
             }
         }
     }
-    t.transpose().to_owned()
+    let mut rows = Vec::with_capacity(n * (n + 1) / 2);
+    for k in 0..n {
+        rows.extend_from_slice(&t.col_as_slice(k)[..=k]);
+    }
+    (t.transpose().to_owned(), rows)
 }
 
 /// What an E-step yields apart from any weights.
