@@ -249,7 +249,7 @@ impl GmmParams {
                 let mean = xt.col_as_slice(c).to_vec();
                 Component {
                     mass: 1.0 / k as f64,
-                    whitened_mean: whitened_mean(&all.whitener, &mean),
+                    whitened_mean: whitened_mean(&all.rows, &mean),
                     mean,
                     ..all.clone()
                 }
@@ -368,14 +368,13 @@ impl Centred {
             .map(|c| {
                 let chol = model.chols[c].clone();
                 let mean: Vec<f64> = model.means[c].iter().zip(&self.shift).map(|(m, s)| m - s).collect();
-                let whitener = lower_inverse(chol.as_ref());
+                let rows = packed_rows(&lower_inverse(chol.as_ref()));
                 Component {
                     mass: model.weights[c],
-                    whitened_mean: whitened_mean(&whitener, &mean),
-                    rows: packed_rows(&whitener),
+                    whitened_mean: whitened_mean(&rows, &mean),
+                    rows,
                     mean,
                     cov: model.covs[c].clone(),
-                    whitener,
                     log_det: crate::core::linalg::cholesky_log_det(chol.as_ref()),
                     chol,
                 }
@@ -394,8 +393,6 @@ pub(super) struct Component {
     pub(super) mean: Vec<f64>,
     pub(super) cov: Mat<f64>,
     pub(super) chol: Mat<f64>,
-    /// `L_k⁻¹`.
-    pub(super) whitener: Mat<f64>,
     /// The rows of `L_k⁻¹`, each up to its diagonal, one after the other
     /// (row `a` at `a(a + 1)/2`): what the E-step's kernel reads.
     rows: Vec<f64>,
@@ -416,9 +413,10 @@ fn packed_rows(lower: &Mat<f64>) -> Vec<f64> {
     out
 }
 
-/// `L⁻¹ μ` from `L⁻¹` (lower-triangular), each entry summed in order.
-fn whitened_mean(whitener: &Mat<f64>, mean: &[f64]) -> Vec<f64> {
-    (0..mean.len()).map(|a| (0..=a).map(|b| whitener[(a, b)] * mean[b]).sum()).collect()
+/// `L⁻¹ μ` from the rows of `L⁻¹` (see `Component::rows`), each entry
+/// summed in order.
+fn whitened_mean(rows: &[f64], mean: &[f64]) -> Vec<f64> {
+    (0..mean.len()).map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum()).collect()
 }
 
 /// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
@@ -510,14 +508,17 @@ impl Component {
         }
         let chol = cholesky_small(&cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
         let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
-        let (whitener, rows) = lower_inverse_by_columns(&chol);
-        let whitened_mean = whitened_mean(&whitener, &mean);
-        Ok(Some(Self { mass: nk, mean, cov, chol, whitener, rows, whitened_mean, log_det }))
+        let rows = lower_inverse_rows(&chol);
+        let whitened_mean = whitened_mean(&rows, &mean);
+        Ok(Some(Self { mass: nk, mean, cov, chol, rows, whitened_mean, log_det }))
     }
 
-    /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`.
+    /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`, summed column by column of `L_k⁻¹`.
     fn trace_precision(&self) -> f64 {
-        self.whitener.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
+        let dim = self.mean.len();
+        (0..dim)
+            .map(|b| (b..dim).map(|a| self.rows[a * (a + 1) / 2 + b]).map(|v| v * v).sum::<f64>())
+            .sum()
     }
 
     /// `log N(x_i; μ_k, Σ_k)` of the samples of chunks `first..` into
@@ -673,15 +674,16 @@ fn vectorised<K: pulp::WithSimd>(kernel: K) -> K::Output {
     pulp::Arch::new().dispatch(kernel)
 }
 
-/// The inverse of a lower-triangular matrix by forward substitution on the
-/// columns of the identity, all columns at once: row `k` of the inverse is
-/// divided by `l_kk`, then subtracted (times `l_ik`) from each row `i > k`.
-/// Every entry sees the operations of the column-by-column substitution in
-/// the same order; the rows are the contiguous columns of its transpose,
-/// so each step is one elementwise slice update. Also returns the rows up
-/// to the diagonal, one after the other (see `Component::rows`).
+/// The rows of the inverse of a lower-triangular matrix, each up to its
+/// diagonal, one after the other (see `Component::rows`), by forward
+/// substitution on the columns of the identity, all columns at once: row
+/// `k` of the inverse is divided by `l_kk`, then subtracted (times `l_ik`)
+/// from each row `i > k`. Every entry sees the operations of the
+/// column-by-column substitution in the same order; the rows are the
+/// contiguous columns of its transpose, so each step is one elementwise
+/// slice update.
 #[inline(always)]
-fn lower_inverse_by_columns(l: &Mat<f64>) -> (Mat<f64>, Vec<f64>) {
+fn lower_inverse_rows(l: &Mat<f64>) -> Vec<f64> {
     let n = l.nrows();
     // `t` is the inverse's transpose: its column `k` is row `k` of the
     // inverse, of which entries `0..=k` are not zero.
@@ -719,7 +721,7 @@ fn lower_inverse_by_columns(l: &Mat<f64>) -> (Mat<f64>, Vec<f64>) {
     for k in 0..n {
         rows.extend_from_slice(&t.col_as_slice(k)[..=k]);
     }
-    (t.transpose().to_owned(), rows)
+    rows
 }
 
 /// What an E-step yields apart from any weights.
