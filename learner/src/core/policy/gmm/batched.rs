@@ -454,7 +454,7 @@ impl Component {
     ) -> Result<Option<Self>, PolicyError> {
         let xt = &samples.xt;
         let dim = xt.nrows();
-        let Scratch { v, kept, b, .. } = scratch;
+        let Scratch { v, kept, b, tiles } = scratch;
         let total: f64 = v.iter().sum();
         if !(total > 1e-12) {
             return Ok(None);
@@ -495,7 +495,7 @@ impl Component {
             col[dim..].iter_mut().for_each(|z| *z = 0.0);
         }
         let mut cov = Mat::<f64>::zeros(dim, dim);
-        gram_lower(&b[..m * stride], stride, dim, &mut cov);
+        gram_lower(&b[..m * stride], stride, dim, tiles, &mut cov);
         for j in 0..dim {
             let col = &mut cov.col_as_slice_mut(j)[j..];
             col[0] += lambda;
@@ -598,38 +598,55 @@ const CHUNK: usize = 16;
 const GRAM_ROWS: usize = 8;
 const GRAM_COLS: usize = 4;
 
+/// Columns of `B` per panel of [`gram_lower`]: a panel (28 KB at 27
+/// dimensions) stays in the first-level cache while every tile sums over it.
+const GRAM_PANEL: usize = 128;
+
 /// The lower triangle (with the diagonal) of `B Bᵀ` into `out`, `B` the
 /// `dim × m` matrix of the columns of `b` (each `stride` long, a multiple
-/// of [`GRAM_COLS`], the rows past `dim` zero): every entry is its sum over
-/// the columns in order, so it does not depend on the tiling. Tiles of
-/// [`GRAM_ROWS`] rows (fewer at the bottom) by [`GRAM_COLS`] columns keep
-/// their sums in registers; only the tiles that reach the lower triangle
-/// are computed.
+/// of [`GRAM_COLS`], the rows past `dim` zero). Tiles of [`GRAM_ROWS`] rows
+/// (fewer at the bottom) by [`GRAM_COLS`] columns keep their sums in
+/// registers, panel after panel of [`GRAM_PANEL`] columns (between panels
+/// a tile's sums wait in `tiles`, a `stride × stride` buffer); only the
+/// tiles that reach the lower triangle are computed. Every entry is its sum
+/// over the columns in order, so neither the tiling nor the panels change
+/// its bits.
 #[inline(always)]
-fn gram_lower(b: &[f64], stride: usize, dim: usize, out: &mut Mat<f64>) {
-    let mut a0 = 0;
-    while a0 < dim {
-        let tall = a0 + GRAM_ROWS <= stride;
-        let height = if tall { GRAM_ROWS } else { GRAM_COLS };
-        let mut b0 = 0;
-        while b0 < (a0 + height).min(dim) {
-            if tall {
-                store_tile(&gram_tile::<GRAM_ROWS>(b, stride, a0, b0), a0, b0, dim, out);
-            } else {
-                store_tile(&gram_tile::<GRAM_COLS>(b, stride, a0, b0), a0, b0, dim, out);
+fn gram_lower(b: &[f64], stride: usize, dim: usize, tiles: &mut Vec<f64>, out: &mut Mat<f64>) {
+    tiles.clear();
+    tiles.resize(stride * stride, 0.0);
+    for panel in b.chunks(GRAM_PANEL * stride) {
+        let mut a0 = 0;
+        while a0 < dim {
+            let tall = a0 + GRAM_ROWS <= stride;
+            let height = if tall { GRAM_ROWS } else { GRAM_COLS };
+            let mut b0 = 0;
+            while b0 < (a0 + height).min(dim) {
+                if tall {
+                    gram_tile::<GRAM_ROWS>(panel, stride, a0, b0, tiles);
+                } else {
+                    gram_tile::<GRAM_COLS>(panel, stride, a0, b0, tiles);
+                }
+                b0 += GRAM_COLS;
             }
-            b0 += GRAM_COLS;
+            a0 += height;
         }
-        a0 += height;
+    }
+    for bj in 0..dim {
+        out.col_as_slice_mut(bj)[bj..].copy_from_slice(&tiles[bj * stride + bj..bj * stride + dim]);
     }
 }
 
-/// The sums `Σ_p B_ap B_bp` of rows `a0..a0 + R` and columns
-/// `b0..b0 + GRAM_COLS`, over `p` in order.
+/// Adds the sums `Σ_p B_ap B_bp` over the columns `p` of `panel` in order
+/// to the entries of rows `a0..a0 + R` and columns `b0..b0 + GRAM_COLS` of
+/// `tiles` (column-major, `stride` rows).
 #[inline(always)]
-fn gram_tile<const R: usize>(b: &[f64], stride: usize, a0: usize, b0: usize) -> [[f64; R]; GRAM_COLS] {
+fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize, tiles: &mut [f64]) {
     let mut acc = [[0.0; R]; GRAM_COLS];
-    for col in b.chunks_exact(stride) {
+    for (j, acc) in acc.iter_mut().enumerate() {
+        acc.copy_from_slice(&tiles[(b0 + j) * stride + a0..][..R]);
+    }
+    for col in panel.chunks_exact(stride) {
         let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
         let s: &[f64; GRAM_COLS] = col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
         for (acc, &s) in acc.iter_mut().zip(s) {
@@ -638,23 +655,8 @@ fn gram_tile<const R: usize>(b: &[f64], stride: usize, a0: usize, b0: usize) -> 
             }
         }
     }
-    acc
-}
-
-/// The entries of a tile on or below the diagonal of a `dim × dim` result.
-#[inline(always)]
-fn store_tile<const R: usize>(tile: &[[f64; R]; GRAM_COLS], a0: usize, b0: usize, dim: usize, out: &mut Mat<f64>) {
-    for (j, col) in tile.iter().enumerate() {
-        let bj = b0 + j;
-        if bj >= dim {
-            break;
-        }
-        for (l, &v) in col.iter().enumerate() {
-            let a = a0 + l;
-            if a >= bj && a < dim {
-                out[(a, bj)] = v;
-            }
-        }
+    for (j, acc) in acc.iter().enumerate() {
+        tiles[(b0 + j) * stride + a0..][..R].copy_from_slice(acc);
     }
 }
 
@@ -758,13 +760,14 @@ impl EStep {
 pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
 /// One component's buffers for its M-step, kept across the iterations of
-/// a fit: its pair weights `v`, the samples it keeps and the gathered
-/// block `B`.
+/// a fit: its pair weights `v`, the samples it keeps, the gathered block
+/// `B` and the Gram kernel's tiles.
 #[derive(Debug)]
 pub(super) struct Scratch {
     v: Vec<f64>,
     kept: Vec<usize>,
     b: Vec<f64>,
+    tiles: Vec<f64>,
 }
 
 impl Scratch {
@@ -773,6 +776,7 @@ impl Scratch {
             v: Vec::with_capacity(n),
             kept: Vec::with_capacity(n),
             b: Vec::with_capacity(n * dim.next_multiple_of(GRAM_COLS)),
+            tiles: Vec::new(),
         }
     }
 }
