@@ -6,6 +6,7 @@
 pub mod active_reps;
 pub mod context_box;
 pub mod exec;
+pub(crate) mod exp;
 pub mod features;
 pub mod gp;
 pub mod kde;

@@ -942,7 +942,7 @@ fn join_block(rows: &[f64], m: usize, log_weights: &[f64], cols: &mut [&mut [f64
                 sum.iter_mut().zip(&row[piece..piece + len]).zip(&*top).zip(col.iter_mut())
             {
                 let d = (r + lw) - t;
-                let value = exp_not_above_zero(d.max(NEGLIGIBLE_LOG));
+                let value = crate::core::exp::exp(d.max(NEGLIGIBLE_LOG));
                 *e = if d > NEGLIGIBLE_LOG { value } else { 0.0 };
                 *s += *e;
             }
@@ -956,52 +956,6 @@ fn join_block(rows: &[f64], m: usize, log_weights: &[f64], cols: &mut [&mut [f64
             *o = t + libm::log(*s);
         }
     }
-}
-
-/// `1/n!` for `n = 13, 12, …, 0`: the Taylor polynomial of `exp` on
-/// `|r| ≤ ln 2 / 2`, whose remainder `r¹⁴/14!` is below `5·10⁻¹⁸`.
-const EXP_TAYLOR: [f64; 14] = [
-    1.0 / 6_227_020_800.0,
-    1.0 / 479_001_600.0,
-    1.0 / 39_916_800.0,
-    1.0 / 3_628_800.0,
-    1.0 / 362_880.0,
-    1.0 / 40_320.0,
-    1.0 / 5_040.0,
-    1.0 / 720.0,
-    1.0 / 120.0,
-    1.0 / 24.0,
-    1.0 / 6.0,
-    1.0 / 2.0,
-    1.0,
-    1.0,
-];
-
-/// `exp(x)` for `x` in `[NEGLIGIBLE_LOG, 0]`, with the same operations on
-/// every lane, so that a loop over it vectorises (libm's `exp` is a call
-/// per value) and gives the same bits at any width: `x = k ln 2 + r` with
-/// `k` rounded to the nearest integer by adding and subtracting `1.5·2⁵²`,
-/// `r` by Cody and Waite's two-part `ln 2` (`k ln2_hi` is exact for
-/// `|k| < 2¹¹`), `exp(r)` by [`EXP_TAYLOR`] in Horner's form and `2^k` by
-/// writing `k + 1023` into the exponent bits. Within 2 ulp of the correctly
-/// rounded value (`exp_not_above_zero_is_within_two_ulp_of_libm`); the
-/// result is normal, no special case arises in this range.
-#[inline(always)]
-fn exp_not_above_zero(x: f64) -> f64 {
-    const ROUND: f64 = 6_755_399_441_055_744.0;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
-    let shifted = x * std::f64::consts::LOG2_E + ROUND;
-    let k = shifted - ROUND;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    let mut p = EXP_TAYLOR[0];
-    for c in &EXP_TAYLOR[1..] {
-        p = p * r + c;
-    }
-    // The low bits of `shifted` hold `k` (two's complement offset by the
-    // bits of `ROUND`).
-    let k_bits = shifted.to_bits().wrapping_sub(ROUND.to_bits());
-    p * f64::from_bits(k_bits.wrapping_add(1023) << 52)
 }
 
 /// `v_i = w_i r_ik` of component `k` into `v`.
@@ -1252,28 +1206,6 @@ mod tests {
         }
         assert_eq!(run(pulp::Arch::new()), scalar);
         eprintln!("compared {compared} vector instruction sets with the scalar kernels");
-    }
-
-    /// The join's `exp` against libm's on a fine grid of its range and at
-    /// its ends: within 2 ulp everywhere.
-    #[test]
-    fn exp_not_above_zero_is_within_two_ulp_of_libm() {
-        let mut worst: f64 = 0.0;
-        let n = 400_000;
-        for i in 0..=n {
-            let x = NEGLIGIBLE_LOG * f64::from(i) / f64::from(n);
-            let (ours, reference) = (exp_not_above_zero(x), libm::exp(x));
-            let ulp = f64::from_bits(reference.to_bits() + 1) - reference;
-            worst = worst.max((ours - reference).abs() / ulp);
-        }
-        for x in [0.0, -0.0, -f64::MIN_POSITIVE, NEGLIGIBLE_LOG, -std::f64::consts::LN_2 / 2.0] {
-            let (ours, reference) = (exp_not_above_zero(x), libm::exp(x));
-            let ulp = f64::from_bits(reference.to_bits() + 1) - reference;
-            worst = worst.max((ours - reference).abs() / ulp);
-        }
-        eprintln!("exp_not_above_zero: at most {worst} ulp from libm");
-        assert!(worst <= 2.0, "{worst} ulp");
-        assert_eq!(exp_not_above_zero(0.0), 1.0);
     }
 
     /// A random rotation of `R^d` (Gram–Schmidt on Gaussian columns).
