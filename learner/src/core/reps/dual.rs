@@ -4,6 +4,10 @@ use std::cell::Cell;
 
 use faer::Mat;
 
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Par};
+
+use crate::core::exec::{Executor, Sequential, map, map_mut};
 use crate::core::linalg::gram;
 
 /// The REPS dual over `x = (η, θ_1, …, θ_d)`:
@@ -110,6 +114,20 @@ impl RepsDual {
     /// pass over the samples.
     #[must_use]
     pub fn evaluate(&self, x: &[f64], order: usize) -> DualEvaluation {
+        self.evaluate_with(x, order, &Sequential)
+    }
+
+    /// [`evaluate`](Self::evaluate) with the sample blocks (see
+    /// [`sample_blocks`]) run as tasks of `exec`: the same bits whatever
+    /// executor runs them.
+    ///
+    /// Each block `b` shifts its log-sum-exp by its own maximum `m_b` and
+    /// returns `s_b = Σ_i exp(a_i − m_b)`, `Σ_i exp(a_i − m_b) δ_i` and
+    /// `Σ_i exp(a_i − m_b) φ_i` over its samples, `a_i = log q_i + δ_i/η`;
+    /// they are combined in block order with the factors `exp(m_b − m)`,
+    /// `m = max_b m_b`, which are at most 1, so nothing overflows.
+    #[must_use]
+    pub fn evaluate_with(&self, x: &[f64], order: usize, exec: &dyn Executor) -> DualEvaluation {
         let n = self.returns.len();
         let d = self.features.ncols();
         let eta = x[0];
@@ -128,39 +146,47 @@ impl RepsDual {
                 mean_phi: Vec::new(),
             };
         }
-        // δ = R − Φθ, column by column (contiguous, vectorises).
-        let mut delta = self.returns.clone();
-        for (j, &t) in theta.iter().enumerate() {
-            if t != 0.0 {
-                for (di, f) in delta.iter_mut().zip(self.features.col(j).iter()) {
-                    *di -= t * f;
-                }
-            }
-        }
-        // a_i = log q_i + δ_i/η; log Z = m + log Σ exp(a_i − m).
         let inv_eta = 1.0 / eta;
-        let mut w: Vec<f64> = delta.iter().zip(&self.log_base).map(|(d, lq)| lq + d * inv_eta).collect();
-        let m = w.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let bounds = sample_blocks(n, d);
+        let mut delta = vec![0.0; n];
+        let mut w = vec![0.0; n];
+        let mut items = split_blocks(&bounds, &mut delta, &mut w);
+        let (returns, features, log_base) = (&self.returns[..], &self.features, &self.log_base[..]);
+        let partials = map_mut(exec, &mut items, &|item| item.delta.len(), &|_, item| {
+            block_partial(returns, features, log_base, item, theta, inv_eta, order >= 1)
+        });
+        drop(items);
+        // Combine in block order.
+        let m = partials.iter().map(|p| p.max).fold(f64::NEG_INFINITY, f64::max);
+        let scales: Vec<f64> = partials
+            .iter()
+            .map(|p| if p.max == f64::NEG_INFINITY { 0.0 } else { libm::exp(p.max - m) })
+            .collect();
         let mut sum = 0.0;
-        for wi in &mut w {
-            *wi = libm::exp(*wi - m);
-            sum += *wi;
+        let mut sum_delta = 0.0;
+        let mut sum_phi = vec![0.0; if order >= 1 { d } else { 0 }];
+        for (p, &c) in partials.iter().zip(&scales) {
+            sum += c * p.sum;
+            sum_delta += c * p.sum_delta;
+            for (acc, v) in sum_phi.iter_mut().zip(&p.sum_phi) {
+                *acc += c * v;
+            }
         }
         let log_z = m + libm::log(sum);
         let theta_phi: f64 = theta.iter().zip(&self.target).map(|(t, f)| t * f).sum();
         let value = eta * self.epsilon + theta_phi + eta * log_z;
         let inv_sum = 1.0 / sum;
-        for wi in &mut w {
-            *wi *= inv_sum;
+        for (&(lo, hi), &c) in bounds.iter().zip(&scales) {
+            let f = c * inv_sum;
+            w[lo..hi].iter_mut().for_each(|wi| *wi *= f);
         }
         let p = w;
-        let mean_delta: f64 = p.iter().zip(&delta).map(|(p, d)| p * d).sum();
+        let mean_delta = sum_delta * inv_sum;
         let kl = (mean_delta * inv_eta - log_z).max(0.0);
         let mut gradient = Vec::new();
         let mut mean_phi = Vec::new();
         if order >= 1 {
-            mean_phi =
-                (0..d).map(|j| p.iter().zip(self.features.col(j).iter()).map(|(p, f)| p * f).sum()).collect();
+            mean_phi = sum_phi.iter().map(|v| v * inv_sum).collect();
             gradient.reserve(1 + d);
             gradient.push(self.epsilon + log_z - mean_delta * inv_eta);
             gradient.extend(self.target.iter().zip(&mean_phi).map(|(t, m)| t - m));
@@ -177,11 +203,10 @@ impl RepsDual {
             mean_phi,
         };
         if order >= 2 {
-            self.fill_hessian(&mut eval);
+            self.fill_hessian_with(&mut eval, exec);
         }
         eval
     }
-
     /// `∂²g/∂η² = Var_p(δ)/η³` from an evaluation of order 0 or more, in
     /// `O(N)`: what a one-dimensional Newton step on η needs.
     #[must_use]
@@ -202,6 +227,16 @@ impl RepsDual {
     /// # Panics
     /// If `eval` is of order 0.
     pub fn fill_hessian(&self, eval: &mut DualEvaluation) {
+        self.fill_hessian_with(eval, &Sequential);
+    }
+
+    /// [`fill_hessian`](Self::fill_hessian) with the sample blocks run as
+    /// tasks of `exec`: each block's Gram matrix of its centred,
+    /// `√p`-scaled columns, summed in block order.
+    ///
+    /// # Panics
+    /// If `eval` is of order 0.
+    pub fn fill_hessian_with(&self, eval: &mut DualEvaluation, exec: &dyn Executor) {
         let d = self.features.ncols();
         if eval.hessian.nrows() == 1 + d || !(eval.eta > 0.0) {
             if eval.hessian.nrows() != 1 + d {
@@ -213,26 +248,163 @@ impl RepsDual {
         self.counters[2].set(self.counters[2].get() + 1);
         let n = self.returns.len();
         let inv_eta = 1.0 / eval.eta;
-        // Centred, √p-scaled columns [δ, φ_1..φ_d]; BᵀB = Cov_p.
-        let sqrt_p: Vec<f64> = eval.weights.iter().map(|p| p.sqrt()).collect();
-        let mut b = Mat::zeros(n, 1 + d);
-        for ((o, sp), dl) in b.col_mut(0).iter_mut().zip(&sqrt_p).zip(&eval.delta) {
-            *o = sp * (dl - eval.mean_delta);
-        }
-        for j in 0..d {
-            let mj = eval.mean_phi[j];
-            for ((o, sp), f) in b.col_mut(1 + j).iter_mut().zip(&sqrt_p).zip(self.features.col(j).iter()) {
-                *o = sp * (f - mj);
+        let bounds = sample_blocks(n, d);
+        let ev = &*eval;
+        let features = &self.features;
+        let grams = map(exec, bounds.len(), &|b| {
+            let (lo, hi) = bounds[b];
+            let len = hi - lo;
+            // Centred, √p-scaled columns [δ, φ_1..φ_d]; BᵀB = Cov_p.
+            let sqrt_p: Vec<f64> = ev.weights[lo..hi].iter().map(|p| p.sqrt()).collect();
+            let mut m = Mat::<f64>::zeros(len, 1 + d);
+            for ((o, sp), dl) in m.col_as_slice_mut(0).iter_mut().zip(&sqrt_p).zip(&ev.delta[lo..hi]) {
+                *o = sp * (dl - ev.mean_delta);
+            }
+            for j in 0..d {
+                let mj = ev.mean_phi[j];
+                let col = &features.col_as_slice(j)[lo..hi];
+                for ((o, sp), f) in m.col_as_slice_mut(1 + j).iter_mut().zip(&sqrt_p).zip(col) {
+                    *o = sp * (f - mj);
+                }
+            }
+            gram(m.as_ref())
+        });
+        let mut c = Mat::<f64>::zeros(1 + d, 1 + d);
+        for g in &grams {
+            for j in 0..=d {
+                for (acc, v) in c.col_as_slice_mut(j).iter_mut().zip(g.col_as_slice(j)) {
+                    *acc += v;
+                }
             }
         }
-        let c = gram(b.as_ref());
-        eval.hessian = Mat::from_fn(1 + d, 1 + d, |i, j| {
-            let s = match (i == 0, j == 0) {
-                (true, true) => inv_eta * inv_eta * inv_eta,
-                (true, false) | (false, true) => inv_eta * inv_eta,
-                (false, false) => inv_eta,
-            };
-            s * c[(i, j)]
-        });
+        let s0 = inv_eta * inv_eta * inv_eta;
+        let s1 = inv_eta * inv_eta;
+        for j in 0..=d {
+            for (i, v) in c.col_as_slice_mut(j).iter_mut().enumerate() {
+                *v *= match (i == 0, j == 0) {
+                    (true, true) => s0,
+                    (true, false) | (false, true) => s1,
+                    (false, false) => inv_eta,
+                };
+            }
+        }
+        eval.hessian = c;
     }
+}
+
+/// Work (samples × `(1 + d)` columns) below which splitting the samples
+/// does not pay for handing a block to another thread: a block of a dual
+/// evaluation costs about 1 ns per unit, a task a few microseconds.
+const BLOCK_WORK: usize = 4096;
+
+/// The sample blocks `[lo, hi)` of an evaluation on `n` samples and `d`
+/// features: `⌊n (1 + d) / BLOCK_WORK⌋` blocks (at least one) of nearly
+/// equal size, fixed by the problem's size alone so that the partial sums,
+/// combined in block order, are the same bits on any executor. The README
+/// preset (400 samples, 25 features) has two.
+#[must_use]
+pub fn sample_blocks(n: usize, d: usize) -> Vec<(usize, usize)> {
+    let count = (n.saturating_mul(1 + d) / BLOCK_WORK).clamp(1, n.max(1));
+    (0..count).map(|b| (b * n / count, (b + 1) * n / count)).collect()
+}
+
+/// One block's share of an evaluation: its `δ` and unnormalised weights
+/// `exp(a_i − m_b)` written in place, and its partial sums.
+fn block_partial(
+    returns: &[f64],
+    features: &Mat<f64>,
+    log_base: &[f64],
+    item: &mut Block<'_>,
+    theta: &[f64],
+    inv_eta: f64,
+    with_phi: bool,
+) -> Partial {
+    let (lo, len) = (item.lo, item.delta.len());
+    let delta = &mut *item.delta;
+    let w = &mut *item.weights;
+    // δ = R − Φθ, column by column (contiguous, vectorises; elementwise,
+    // so the blocks do not change its bits).
+    delta.copy_from_slice(&returns[lo..lo + len]);
+    for (j, &t) in theta.iter().enumerate() {
+        if t != 0.0 {
+            let col = &features.col_as_slice(j)[lo..lo + len];
+            for (di, f) in delta.iter_mut().zip(col) {
+                *di -= t * f;
+            }
+        }
+    }
+    let mut max = f64::NEG_INFINITY;
+    for ((wi, di), lq) in w.iter_mut().zip(delta.iter()).zip(&log_base[lo..lo + len]) {
+        *wi = lq + di * inv_eta;
+        max = max.max(*wi);
+    }
+    if max == f64::NEG_INFINITY {
+        // Every sample of the block has q_i = 0: weight 0.
+        w.iter_mut().for_each(|wi| *wi = 0.0);
+        return Partial {
+            max,
+            sum: 0.0,
+            sum_delta: 0.0,
+            sum_phi: vec![0.0; if with_phi { theta.len() } else { 0 }],
+        };
+    }
+    for wi in w.iter_mut() {
+        *wi = libm::exp(*wi - max);
+    }
+    let sum = sum4(w.iter().copied());
+    let sum_delta = sum4(w.iter().zip(delta.iter()).map(|(w, d)| w * d));
+    let mut sum_phi = Vec::new();
+    if with_phi {
+        // Φ_bᵀ w by faer (vectorised dot products).
+        let d = theta.len();
+        let mut out = Mat::<f64>::zeros(d, 1);
+        let wcol = faer::MatRef::from_column_major_slice(w, len, 1);
+        matmul(&mut out, Accum::Replace, features.subrows(lo, len).transpose(), wcol, 1.0, Par::Seq);
+        sum_phi = out.col_as_slice(0).to_vec();
+    }
+    Partial { max, sum, sum_delta, sum_phi }
+}
+
+/// A block's slices of the per-sample outputs.
+struct Block<'a> {
+    lo: usize,
+    delta: &'a mut [f64],
+    weights: &'a mut [f64],
+}
+
+/// Splits `delta` and `weights` at `bounds`.
+fn split_blocks<'a>(
+    bounds: &[(usize, usize)],
+    delta: &'a mut [f64],
+    weights: &'a mut [f64],
+) -> Vec<Block<'a>> {
+    let mut out = Vec::with_capacity(bounds.len());
+    let (mut delta, mut weights) = (delta, weights);
+    for &(lo, hi) in bounds {
+        let (a, rest) = std::mem::take(&mut delta).split_at_mut(hi - lo);
+        let (b, rest_w) = std::mem::take(&mut weights).split_at_mut(hi - lo);
+        delta = rest;
+        weights = rest_w;
+        out.push(Block { lo, delta: a, weights: b });
+    }
+    out
+}
+
+/// A block's partial sums (see [`RepsDual::evaluate_with`]).
+struct Partial {
+    max: f64,
+    sum: f64,
+    sum_delta: f64,
+    sum_phi: Vec<f64>,
+}
+
+/// `Σ x_i` with four interleaved accumulators (lanes `i mod 4`), added
+/// `(s_0 + s_1) + (s_2 + s_3)` at the end: a fixed order that does not wait
+/// on one addition per term.
+fn sum4(x: impl Iterator<Item = f64>) -> f64 {
+    let mut s = [0.0; 4];
+    for (i, v) in x.enumerate() {
+        s[i & 3] += v;
+    }
+    (s[0] + s[1]) + (s[2] + s[3])
 }

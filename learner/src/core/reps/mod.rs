@@ -32,7 +32,9 @@ pub mod conic;
 mod dual;
 pub mod newton;
 
-pub use dual::{DualEvaluation, RepsDual};
+pub use dual::{DualEvaluation, RepsDual, sample_blocks};
+
+use crate::core::exec::Executor;
 
 use faer::prelude::*;
 
@@ -349,6 +351,18 @@ pub trait DualSolver {
     /// fails; [`RepsError::InfeasibleTarget`] when a constant feature's target
     /// cannot be met.
     fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError>;
+
+    /// [`solve`](Self::solve) with the independent work of the solve run
+    /// by `exec`, in a split fixed by the problem: the same bits as
+    /// [`solve`](Self::solve) whatever the executor. By default it ignores
+    /// `exec`.
+    ///
+    /// # Errors
+    /// As [`solve`](Self::solve).
+    fn solve_with(&self, problem: &RepsProblem, exec: &dyn Executor) -> Result<RepsSolution, RepsError> {
+        let _ = exec;
+        self.solve(problem)
+    }
 }
 
 /// Which solver to use, selectable from configuration.
@@ -371,10 +385,14 @@ impl Default for Solver {
 
 impl DualSolver for Solver {
     fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
+        self.solve_with(problem, &crate::core::exec::Sequential)
+    }
+
+    fn solve_with(&self, problem: &RepsProblem, exec: &dyn Executor) -> Result<RepsSolution, RepsError> {
         match self {
-            Self::Newton(s) => s.solve(problem),
+            Self::Newton(s) => s.solve_with(problem, exec),
             #[cfg(feature = "conic")]
-            Self::Conic(s) => s.solve(problem),
+            Self::Conic(s) => s.solve_with(problem, exec),
         }
     }
 }

@@ -36,6 +36,7 @@ use super::{
     DualSolver, Normalised, Prepared, RepsDual, RepsError, RepsProblem, RepsSolution, degenerate_solution,
     normalise,
 };
+use crate::core::exec::{Executor, Sequential};
 use crate::core::linalg::{cholesky_jittered, cholesky_solve};
 
 /// Settings of the Newton solver.
@@ -61,11 +62,17 @@ impl Default for NewtonSettings {
 
 impl DualSolver for NewtonSettings {
     fn solve(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
+        self.solve_with(problem, &Sequential)
+    }
+
+    /// Each evaluation's sample blocks run as tasks of `exec` (see
+    /// [`RepsDual::evaluate_with`]): the same bits as [`solve`](Self::solve).
+    fn solve_with(&self, problem: &RepsProblem, exec: &dyn Executor) -> Result<RepsSolution, RepsError> {
         let norm = match normalise(problem)? {
             Prepared::Degenerate => return Ok(degenerate_solution(problem)),
             Prepared::Proper(n) => n,
         };
-        let (x, active, iterations) = self.minimise(&norm)?;
+        let (x, active, iterations) = self.minimise(&norm, exec)?;
         Ok(norm.finish(problem, x[0], &x[1..], active, iterations, norm.dual.evaluations()))
     }
 }
@@ -105,14 +112,14 @@ impl NewtonSettings {
             Prepared::Degenerate => return Ok(degenerate_solution(problem)),
             Prepared::Proper(n) => n,
         };
-        let (x, active, iterations) = self.continuation(&norm.dual, 0)?;
+        let (x, active, iterations) = self.continuation(&norm.dual, 0, &Sequential)?;
         Ok(norm.finish(problem, x[0], &x[1..], active, iterations, norm.dual.evaluations()))
     }
 
     /// Minimises the normalised dual; returns `(x, bound active, iterations)`.
-    fn minimise(&self, norm: &Normalised) -> Result<(Vec<f64>, bool, usize), RepsError> {
+    fn minimise(&self, norm: &Normalised, exec: &dyn Executor) -> Result<(Vec<f64>, bool, usize), RepsError> {
         let dual = &norm.dual;
-        self.joint(dual).or_else(|Stall { iterations }| self.continuation(dual, iterations))
+        self.joint(dual, exec).or_else(|Stall { iterations }| self.continuation(dual, iterations, exec))
     }
 
     /// `Some(bound active)` when `(x, eval)` meets the tolerances.
@@ -136,13 +143,13 @@ impl NewtonSettings {
     }
 
     /// Damped Newton on `(η, θ)` jointly.
-    fn joint(&self, dual: &RepsDual) -> Result<(Vec<f64>, bool, usize), Stall> {
+    fn joint(&self, dual: &RepsDual, exec: &dyn Executor) -> Result<(Vec<f64>, bool, usize), Stall> {
         let n_params = dual.n_params();
         // Start: θ = 0 and the η at which a Gaussian-return approximation
         // reaches KL = ε (Var δ = 1 on normalised returns): η₀ = 1/√(2ε).
         let mut x = vec![0.0; n_params];
         x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
-        let mut eval = dual.evaluate(&x, 1);
+        let mut eval = dual.evaluate_with(&x, 1, exec);
         // A few one-dimensional Newton steps on η at θ = 0 (O(N) each, no
         // Hessian) bring the KL near ε before the full steps start; each
         // step is kept within a factor of 10 of the current η.
@@ -158,7 +165,7 @@ impl NewtonSettings {
             let eta = (x[0] - gap / curvature).clamp(0.1 * x[0], 10.0 * x[0]).max(self.eta_min);
             let mut trial = x.clone();
             trial[0] = eta;
-            let trial_eval = dual.evaluate(&trial, 1);
+            let trial_eval = dual.evaluate_with(&trial, 1, exec);
             if trial_eval.value > eval.value {
                 break;
             }
@@ -180,13 +187,13 @@ impl NewtonSettings {
             }
             iterations += 1;
             let first = usize::from(inactive);
-            let Some((trial, trial_eval)) = self.step(dual, &x, &mut eval, first) else {
+            let Some((trial, trial_eval)) = self.step(dual, &x, &mut eval, first, exec) else {
                 return Err(Stall { iterations });
             };
             x = trial;
             eval = match trial_eval {
                 Some(e) => e,
-                None => dual.evaluate(&x, 1),
+                None => dual.evaluate_with(&x, 1, exec),
             };
         }
     }
@@ -204,11 +211,12 @@ impl NewtonSettings {
         &self,
         dual: &RepsDual,
         mut iterations: usize,
+        exec: &dyn Executor,
     ) -> Result<(Vec<f64>, bool, usize), RepsError> {
         let limit = iterations + self.max_iterations;
         let mut x = vec![0.0; dual.n_params()];
         x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
-        let mut stage = self.fit_theta(dual, x, &mut iterations, limit)?;
+        let mut stage = self.fit_theta(dual, x, &mut iterations, limit, exec)?;
         if let Some(active) = self.converged(&stage.x, &stage.eval) {
             return Ok((stage.x, active, iterations));
         }
@@ -223,7 +231,7 @@ impl NewtonSettings {
                 }
                 let mut x = stage.x.clone();
                 x[0] *= CONTINUATION_FACTOR;
-                let next = self.fit_theta(dual, x, &mut iterations, limit)?;
+                let next = self.fit_theta(dual, x, &mut iterations, limit, exec)?;
                 if let Some(active) = self.converged(&next.x, &next.eval) {
                     return Ok((next.x, active, iterations));
                 }
@@ -237,7 +245,7 @@ impl NewtonSettings {
             loop {
                 let mut x = stage.x.clone();
                 x[0] = (x[0] / CONTINUATION_FACTOR).max(self.eta_min);
-                let next = self.fit_theta(dual, x, &mut iterations, limit)?;
+                let next = self.fit_theta(dual, x, &mut iterations, limit, exec)?;
                 if let Some(active) = self.converged(&next.x, &next.eval) {
                     return Ok((next.x, active, iterations));
                 }
@@ -260,7 +268,7 @@ impl NewtonSettings {
         loop {
             let near = if lo.gap().abs() < hi.gap().abs() { &lo } else { &hi };
             let (a, b) = (lo.x[0], hi.x[0]);
-            let curvature = self.path_curvature(dual, near);
+            let curvature = self.path_curvature(dual, near, exec);
             let newton = near.x[0] - near.gap() / curvature;
             let eta = if curvature > 0.0 && newton > a && newton < b && near.gap().abs() <= 0.5 * last_gap {
                 newton
@@ -273,7 +281,7 @@ impl NewtonSettings {
             last_gap = near.gap().abs();
             let mut x = near.x.clone();
             x[0] = eta;
-            let next = self.fit_theta(dual, x, &mut iterations, limit)?;
+            let next = self.fit_theta(dual, x, &mut iterations, limit, exec)?;
             if let Some(active) = self.converged(&next.x, &next.eval) {
                 return Ok((next.x, active, iterations));
             }
@@ -287,9 +295,9 @@ impl NewtonSettings {
 
     /// `h″(η) = g_ηη − g_ηθ g_θθ⁻¹ g_θη` at a stage: the derivative of
     /// `ε − KL` along the path θ(η).
-    fn path_curvature(&self, dual: &RepsDual, stage: &Stage) -> f64 {
+    fn path_curvature(&self, dual: &RepsDual, stage: &Stage, exec: &dyn Executor) -> f64 {
         let mut eval = stage.eval.clone();
-        dual.fill_hessian(&mut eval);
+        dual.fill_hessian_with(&mut eval, exec);
         let h = &eval.hessian;
         let d = dual.n_params() - 1;
         if d == 0 {
@@ -311,8 +319,9 @@ impl NewtonSettings {
         mut x: Vec<f64>,
         iterations: &mut usize,
         limit: usize,
+        exec: &dyn Executor,
     ) -> Result<Stage, RepsError> {
-        let mut eval = dual.evaluate(&x, 1);
+        let mut eval = dual.evaluate_with(&x, 1, exec);
         loop {
             let feature_error = eval.gradient[1..].iter().fold(0.0f64, |m, g| m.max(g.abs()));
             if feature_error <= self.feature_tolerance {
@@ -322,13 +331,13 @@ impl NewtonSettings {
                 return Err(self.not_converged(&x, &eval, *iterations));
             }
             *iterations += 1;
-            let Some((trial, trial_eval)) = self.step(dual, &x, &mut eval, 1) else {
+            let Some((trial, trial_eval)) = self.step(dual, &x, &mut eval, 1, exec) else {
                 return Err(self.not_converged(&x, &eval, *iterations));
             };
             x = trial;
             eval = match trial_eval {
                 Some(e) => e,
-                None => dual.evaluate(&x, 1),
+                None => dual.evaluate_with(&x, 1, exec),
             };
         }
     }
@@ -342,8 +351,9 @@ impl NewtonSettings {
         x: &[f64],
         eval: &mut DualEvaluation,
         first: usize,
+        exec: &dyn Executor,
     ) -> Option<(Vec<f64>, Option<DualEvaluation>)> {
-        dual.fill_hessian(eval);
+        dual.fill_hessian_with(eval, exec);
         let n_params = dual.n_params();
         let m = n_params - first;
         let max_diag = (first..n_params).map(|i| eval.hessian[(i, i)]).fold(0.0f64, f64::max);
@@ -387,7 +397,7 @@ impl NewtonSettings {
                 let change: f64 =
                     eval.gradient.iter().zip(trial.iter().zip(x)).map(|(g, (t, x))| g * (t - x)).sum();
                 if change < 0.0 {
-                    let trial_eval = dual.evaluate(&trial, if attempt == 0 { 1 } else { 0 });
+                    let trial_eval = dual.evaluate_with(&trial, if attempt == 0 { 1 } else { 0 }, exec);
                     if trial_eval.value <= eval.value + 1e-4 * change {
                         accepted = Some((trial, (attempt == 0).then_some(trial_eval)));
                         break;

@@ -508,3 +508,142 @@ proptest! {
         prop_assert!(werr <= 1e-6 * wmax, "weights differ by {werr} (max weight {wmax})");
     }
 }
+
+/// The split of the samples depends on the size alone: a few dozen samples
+/// stay one block, the README preset's 400 samples on 25 features are two,
+/// and the blocks cover the samples in order.
+#[test]
+fn the_sample_blocks_follow_the_problem_size() {
+    assert_eq!(dual::sample_blocks(40, 5), vec![(0, 40)]);
+    assert_eq!(dual::sample_blocks(1, 0), vec![(0, 1)]);
+    assert_eq!(dual::sample_blocks(400, 25), vec![(0, 200), (200, 400)]);
+    for (n, d) in [(2000, 25), (10_000, 5), (333, 40)] {
+        let blocks = dual::sample_blocks(n, d);
+        assert_eq!(blocks.first().map(|b| b.0), Some(0));
+        assert_eq!(blocks.last().map(|b| b.1), Some(n));
+        assert!(blocks.windows(2).all(|w| w[0].1 == w[1].0 && w[0].0 < w[0].1));
+    }
+}
+
+/// `(g, ∇g, ∇²g)` by the definitions in one plain pass over the samples,
+/// in the original order and with one max shift: the reference the blocked
+/// evaluation is checked against.
+fn naive_dual(dual: &RepsDual, base: &[f64], x: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
+    let (phi, r) = (dual.features(), dual.returns());
+    let (n, d) = (phi.nrows(), phi.ncols());
+    let (eta, theta) = (x[0], &x[1..]);
+    let delta: Vec<f64> =
+        (0..n).map(|i| r[i] - (0..d).map(|j| theta[j] * phi[(i, j)]).sum::<f64>()).collect();
+    let a: Vec<f64> = (0..n).map(|i| libm::log(base[i]) + delta[i] / eta).collect();
+    let m = a.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let z: f64 = a.iter().map(|a| libm::exp(a - m)).sum();
+    let log_z = m + libm::log(z);
+    let p: Vec<f64> = a.iter().map(|a| libm::exp(a - log_z)).collect();
+    let value =
+        eta * dual.epsilon() + theta.iter().zip(dual.target()).map(|(t, f)| t * f).sum::<f64>() + eta * log_z;
+    let cols: Vec<Vec<f64>> =
+        std::iter::once(delta.clone()).chain((0..d).map(|j| (0..n).map(|i| phi[(i, j)]).collect())).collect();
+    let means: Vec<f64> = cols.iter().map(|c| c.iter().zip(&p).map(|(c, p)| c * p).sum()).collect();
+    let mut gradient = vec![dual.epsilon() + log_z - means[0] / eta];
+    gradient.extend((0..d).map(|j| dual.target()[j] - means[1 + j]));
+    let hessian = Mat::from_fn(1 + d, 1 + d, |k, l| {
+        let cov: f64 = (0..n).map(|i| p[i] * (cols[k][i] - means[k]) * (cols[l][i] - means[l])).sum();
+        cov / eta.powi(1 + i32::from(k == 0) + i32::from(l == 0))
+    });
+    (value, gradient, hessian)
+}
+
+/// The blocked evaluation (two blocks here, the second with `q = 0` on
+/// some samples) agrees with the plain pass to rounding.
+#[test]
+fn the_blocked_evaluation_agrees_with_a_plain_pass() {
+    let n = 400;
+    let (r, phi) = problem_data(77, n, &rbf26(), 1.0);
+    let q: Vec<f64> = (0..n).map(|i| if i % 7 == 3 { 0.0 } else { 1.0 + (i % 5) as f64 }).collect();
+    let qsum: f64 = q.iter().sum();
+    let q: Vec<f64> = q.iter().map(|x| x / qsum).collect();
+    let d = phi.ncols();
+    let target: Vec<f64> = (0..d).map(|j| phi.col(j).iter().zip(&q).map(|(f, q)| f * q).sum()).collect();
+    let dual = RepsDual::new(r, phi, &q, target, 0.8);
+    assert_eq!(dual::sample_blocks(n, d).len(), 2);
+    let mut s = stream(78);
+    for eta in [0.05, 0.7, 4.0] {
+        let mut x = vec![eta];
+        x.extend((0..d).map(|_| 0.5 * s.standard_normal()));
+        let eval = dual.evaluate(&x, 2);
+        let (value, gradient, hessian) = naive_dual(&dual, &q, &x);
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-10 * (1.0 + b.abs());
+        assert!(close(eval.value, value), "η = {eta}: {} vs {value}", eval.value);
+        for k in 0..=d {
+            assert!(close(eval.gradient[k], gradient[k]), "η = {eta}, ∇g[{k}]");
+            for l in 0..=d {
+                assert!(close(eval.hessian[(k, l)], hessian[(k, l)]), "η = {eta}, ∇²g[{k},{l}]");
+            }
+        }
+        assert!((eval.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(eval.weights.iter().zip(&q).all(|(p, q)| *q > 0.0 || *p == 0.0));
+    }
+}
+
+/// A block whose samples all have `q = 0` adds nothing: the same value as
+/// the dual on the other samples alone.
+#[test]
+fn a_block_without_base_weight_adds_nothing() {
+    let n = 400;
+    let (r, phi) = problem_data(79, n, &rbf26(), 1.0);
+    let d = phi.ncols();
+    let q: Vec<f64> = (0..n).map(|i| if i < 200 { 0.0 } else { 1.0 / 200.0 }).collect();
+    let target: Vec<f64> = (0..d).map(|j| phi.col(j).iter().zip(&q).map(|(f, q)| f * q).sum()).collect();
+    let dual = RepsDual::new(r.clone(), phi.clone(), &q, target.clone(), 0.8);
+    let half = RepsDual::new(r[200..].to_vec(), phi.subrows(200, 200).to_owned(), &q[200..], target, 0.8);
+    let mut x = vec![0.9];
+    x.extend((0..d).map(|j| 0.1 * j as f64 - 1.0));
+    let (a, b) = (dual.evaluate(&x, 1), half.evaluate(&x, 1));
+    assert!((a.value - b.value).abs() <= 1e-12 * (1.0 + b.value.abs()));
+    assert!(a.weights[..200].iter().all(|p| *p == 0.0));
+    for k in 0..=d {
+        assert!((a.gradient[k] - b.gradient[k]).abs() <= 1e-12 * (1.0 + b.gradient[k].abs()));
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(8))]
+
+    /// ∇g and ∇²g against central finite differences on a problem of two
+    /// sample blocks.
+    #[test]
+    fn gradient_and_hessian_match_finite_differences_over_two_blocks(
+        index in 0u64..1000,
+        eta in 0.3f64..5.0,
+        epsilon in 0.05f64..3.0,
+    ) {
+        let n = 400;
+        let (r, phi) = problem_data(index, n, &rbf26(), 1.0);
+        let d = phi.ncols();
+        let q = vec![1.0 / n as f64; n];
+        let target: Vec<f64> = (0..d).map(|j| phi.col(j).iter().zip(&q).map(|(f, q)| f * q).sum()).collect();
+        let dual = RepsDual::new(r, phi, &q, target, epsilon);
+        prop_assert_eq!(dual::sample_blocks(n, d).len(), 2);
+        let mut s = stream(index + 5000);
+        let mut x = vec![eta];
+        x.extend((0..d).map(|_| 0.3 * s.standard_normal()));
+        let eval = dual.evaluate(&x, 2);
+        let h = 1e-5;
+        for k in 0..=d {
+            let mut xp = x.clone();
+            let mut xm = x.clone();
+            xp[k] += h;
+            xm[k] -= h;
+            let fd = (dual.evaluate(&xp, 0).value - dual.evaluate(&xm, 0).value) / (2.0 * h);
+            let g = eval.gradient[k];
+            prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
+            let gp = dual.evaluate(&xp, 1).gradient;
+            let gm = dual.evaluate(&xm, 1).gradient;
+            for l in 0..=d {
+                let fd = (gp[l] - gm[l]) / (2.0 * h);
+                let hv = eval.hessian[(l, k)];
+                prop_assert!((fd - hv).abs() <= 1e-5 * (1.0 + hv.abs()), "hess[{l},{k}]: fd {fd} vs {hv}");
+            }
+        }
+    }
+}
