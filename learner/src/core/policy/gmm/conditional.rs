@@ -6,6 +6,7 @@ use faer::Mat;
 
 use super::super::{LOG_TAU, PolicyError};
 use super::Gmm;
+use crate::core::exec::{Executor, Sequential, map};
 use crate::core::linalg::{
     cholesky, cholesky_jittered, cholesky_log_det, cholesky_solve, lower_inverse, to_row_major,
 };
@@ -22,54 +23,72 @@ impl Gmm {
     /// # Errors
     /// If `context_dim` is not between 1 and `dim − 1`.
     pub fn conditional(&self, context_dim: usize) -> Result<ConditionalGmm, PolicyError> {
+        self.conditional_with(context_dim, &Sequential)
+    }
+
+    /// [`conditional`](Self::conditional) with its components, which are
+    /// independent, run as tasks of `exec` and collected in component
+    /// order: the same bits whatever executor runs them.
+    ///
+    /// # Errors
+    /// As [`conditional`](Self::conditional); the first failing component's
+    /// error.
+    pub fn conditional_with(
+        &self,
+        context_dim: usize,
+        exec: &dyn Executor,
+    ) -> Result<ConditionalGmm, PolicyError> {
         let dim = self.dim();
         if context_dim == 0 || context_dim >= dim {
             return Err(PolicyError::Param { name: "context_dim", reason: "must be in 1..dim" });
         }
-        let (ds, da) = (context_dim, dim - context_dim);
-        let mut parts = Vec::with_capacity(self.n_components());
-        for c in 0..self.n_components() {
-            let cov = &self.covs[c];
-            let mean = &self.means[c];
-            let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
-            let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
-            // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
-            let mut regression = Mat::zeros(da, ds);
-            for a in 0..da {
-                let mut col: Vec<f64> = (0..ds).map(|i| cov[(i, ds + a)]).collect();
-                cholesky_solve(lss.as_ref(), &mut col);
-                for i in 0..ds {
-                    regression[(a, i)] = col[i];
-                }
+        let parts = map(exec, self.n_components(), &|c| self.conditional_part(c, context_dim));
+        let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
+        Ok(ConditionalGmm { context_dim, action_dim: dim - context_dim, parts })
+    }
+
+    /// Component `c`'s term of the conditional.
+    fn conditional_part(&self, c: usize, ds: usize) -> Result<GmrPart, PolicyError> {
+        let da = self.dim() - ds;
+        let cov = &self.covs[c];
+        let mean = &self.means[c];
+        let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
+        let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
+        // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
+        let mut regression = Mat::zeros(da, ds);
+        for a in 0..da {
+            let mut col: Vec<f64> = (0..ds).map(|i| cov[(i, ds + a)]).collect();
+            cholesky_solve(lss.as_ref(), &mut col);
+            for i in 0..ds {
+                regression[(a, i)] = col[i];
             }
-            let mut cond = Mat::from_fn(da, da, |a, b| {
-                cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
-            });
-            for a in 0..da {
-                for b in 0..a {
-                    let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
-                    cond[(a, b)] = avg;
-                    cond[(b, a)] = avg;
-                }
-            }
-            let (chol, _) = cholesky_jittered(cond.as_ref(), 1e-12)
-                .ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
-            let offset: Vec<f64> = (0..da)
-                .map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>())
-                .collect();
-            parts.push(GmrPart {
-                log_norm: libm::log(self.weights[c])
-                    - 0.5 * cholesky_log_det(lss.as_ref())
-                    - 0.5 * ds as f64 * LOG_TAU,
-                context_mean: mean[..ds].to_vec(),
-                whitener: lower_inverse(lss.as_ref()),
-                regression,
-                offset,
-                cov: cond,
-                chol,
-            });
         }
-        Ok(ConditionalGmm { context_dim: ds, action_dim: da, parts })
+        let mut cond = Mat::from_fn(da, da, |a, b| {
+            cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
+        });
+        for a in 0..da {
+            for b in 0..a {
+                let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
+                cond[(a, b)] = avg;
+                cond[(b, a)] = avg;
+            }
+        }
+        let (chol, _) =
+            cholesky_jittered(cond.as_ref(), 1e-12).ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
+        let offset: Vec<f64> = (0..da)
+            .map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>())
+            .collect();
+        Ok(GmrPart {
+            log_norm: libm::log(self.weights[c])
+                - 0.5 * cholesky_log_det(lss.as_ref())
+                - 0.5 * ds as f64 * LOG_TAU,
+            context_mean: mean[..ds].to_vec(),
+            whitener: lower_inverse(lss.as_ref()),
+            regression,
+            offset,
+            cov: cond,
+            chol,
+        })
     }
 }
 
