@@ -4,7 +4,9 @@
 
 use std::time::Instant;
 
-use curio_proto::{ActionMode, EpisodeResult, EpisodeSpec, FeatureMap, PolicySnapshot, Purpose, StreamKey};
+use curio_proto::{
+    ActionMode, EpisodeResult, EpisodeSpec, FeatureError, FeatureMap, PolicySnapshot, Purpose, StreamKey,
+};
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
@@ -16,7 +18,7 @@ use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
-use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution};
+use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution, sample_blocks};
 use crate::core::retention::{LocalActivation, RetentionError};
 use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
@@ -219,6 +221,34 @@ pub enum PolicyState {
     },
 }
 
+/// [`feature_matrix`] with its rows in the blocks of the dual's samples
+/// ([`sample_blocks`], fixed by the size alone) run as tasks of `exec`.
+/// Each row is computed on its own, so the bits are those of
+/// [`feature_matrix`] whatever the executor.
+fn feature_matrix_with(
+    map: &FeatureMap,
+    contexts: faer::MatRef<'_, f64>,
+    exec: &dyn Executor,
+) -> Result<Mat<f64>, FeatureError> {
+    let n = contexts.nrows();
+    let blocks = sample_blocks(n, map.n_features(contexts.ncols()));
+    if blocks.len() < 2 {
+        return feature_matrix(map, contexts);
+    }
+    let parts = crate::core::exec::map(exec, blocks.len(), &|b| {
+        let (lo, hi) = blocks[b];
+        feature_matrix(map, contexts.subrows(lo, hi - lo))
+    });
+    let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
+    let mut phi = Mat::zeros(n, parts[0].ncols());
+    for (&(lo, hi), part) in blocks.iter().zip(&parts) {
+        for j in 0..part.ncols() {
+            phi.col_as_slice_mut(j)[lo..hi].copy_from_slice(part.col_as_slice(j));
+        }
+    }
+    Ok(phi)
+}
+
 fn from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64> {
     Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
 }
@@ -248,6 +278,15 @@ impl PolicyState {
     /// # Errors
     /// If the parameters do not form a valid policy.
     pub fn snapshot(&self) -> Result<PolicySnapshot, PolicyError> {
+        self.snapshot_with(&Sequential)
+    }
+
+    /// [`snapshot`](Self::snapshot) with a mixture's conditional components
+    /// run as tasks of `exec`: the same bits.
+    ///
+    /// # Errors
+    /// As [`snapshot`](Self::snapshot).
+    pub fn snapshot_with(&self, exec: &dyn Executor) -> Result<PolicySnapshot, PolicyError> {
         match self {
             Self::LinearGaussian { features, context_dim, action_dim, gain, cov } => {
                 let m = features.n_features(*context_dim);
@@ -266,7 +305,7 @@ impl PolicyState {
                     means.clone(),
                     covs.iter().map(|c| from_row_major(c, d, d)).collect(),
                 )?;
-                Ok(PolicySnapshot::ConditionalGmm(g.conditional(*context_dim)?.snapshot()))
+                Ok(PolicySnapshot::ConditionalGmm(g.conditional_with(*context_dim, exec)?.snapshot()))
             }
         }
     }
@@ -495,7 +534,7 @@ impl TrialState {
             }
             _ => {
                 let started = Instant::now();
-                let snapshot = self.policy.snapshot().map_err(|e| self.policy_error(e))?;
+                let snapshot = self.policy.snapshot_with(step.exec).map_err(|e| self.policy_error(e))?;
                 step.profile.snapshot += started.elapsed().as_secs_f64();
                 Ok(Prepared {
                     policies: vec![snapshot],
@@ -777,14 +816,15 @@ impl TrialState {
             PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
                 let started = Instant::now();
                 let s = self.training.contexts();
-                let phi = feature_matrix(features, s.as_ref()).map_err(|e| self.policy_error(e.into()))?;
+                let phi = feature_matrix_with(features, s.as_ref(), step.exec)
+                    .map_err(|e| self.policy_error(e.into()))?;
                 let rewards = self.training.rewards();
                 let reps_error = |cause| TrialError::Reps { trial: self.trial, iteration, cause };
                 let problem = RepsProblem::builder(&rewards, phi.as_ref())
                     .epsilon(*epsilon)
                     .build()
                     .map_err(reps_error)?;
-                let sol = solver.solve(&problem).map_err(reps_error)?;
+                let sol = solver.solve_with(&problem, step.exec).map_err(reps_error)?;
                 dual.add(&sol);
                 step.profile.dual += started.elapsed().as_secs_f64();
                 self.fit_policy(exp, &sol.weights, step)?;
