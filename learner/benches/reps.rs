@@ -245,5 +245,69 @@ fn growth(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, dual, em, peak, growth);
+/// The dual of the README preset (reaching, `deploy/experiments/reaching-reps.toml`):
+/// N = 400 kept samples, 26 RBF features (25 after the bias vanishes in
+/// the normalisation) and ε = 0.8. One solve, and its parts at the
+/// solution: an evaluation with the gradient and one with the Hessian.
+fn dual_reaching(c: &mut Criterion) {
+    use curio_learner::core::reps::RepsDual;
+    let mut group = c.benchmark_group("reps_dual_reaching");
+    let mut s = StreamKey::new(1, 0, 0, Purpose::TEST, 400).stream();
+    let n = 400;
+    let contexts =
+        Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
+    let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 1.0).unwrap();
+    let phi = feature_matrix(&map, contexts.as_ref()).unwrap();
+    let returns: Vec<f64> = (0..n)
+        .map(|i| -(contexts[(i, 0)] - 1.5).powi(2) - 0.5 * contexts[(i, 1)].abs() + 0.3 * s.standard_normal())
+        .collect();
+    let p = RepsProblem::builder(&returns, phi.as_ref()).epsilon(0.8).build().unwrap();
+    let newton = NewtonSettings::default();
+    let sol = newton.solve(&p).unwrap();
+    println!("reaching, n = {n}: {} Newton iterations, {:?}", sol.iterations, sol.evaluations);
+    group.bench_function("solve", |b| b.iter(|| newton.solve(black_box(&p)).unwrap()));
+    // The same solve with each evaluation's two sample blocks on two
+    // threads (the same bits).
+    let two = curio_learner::run::threads::Threads::new(2);
+    group.bench_function("solve_2threads", |b| b.iter(|| newton.solve_with(black_box(&p), &two).unwrap()));
+    // The dual at the solution on the raw (not normalised) features: the
+    // cost of one evaluation does not depend on the scaling.
+    let dual = RepsDual::new(returns.clone(), phi.clone(), p.base(), p.target().to_vec(), 0.8);
+    let mut x = vec![sol.eta];
+    x.extend_from_slice(&sol.theta);
+    group.bench_function("evaluate_gradient", |b| b.iter(|| dual.evaluate(black_box(&x), 1)));
+    group.bench_function("evaluate_hessian", |b| b.iter(|| dual.evaluate(black_box(&x), 2)));
+    group.bench_function("evaluate_hessian_2threads", |b| {
+        b.iter(|| dual.evaluate_with(black_box(&x), 2, &two))
+    });
+    group.finish();
+}
+
+/// The policy snapshot of the README preset: the conditional `p(a|s)` of
+/// a 10-component mixture over 2 context and 25 action dimensions (fitted
+/// on reaching-like samples), on one thread and on two.
+fn snapshot(c: &mut Criterion) {
+    use curio_learner::core::policy::Gmm;
+    let (contexts, actions, _) = samples(400);
+    let joint = Mat::from_fn(400, 27, |i, j| if j < 2 { contexts[(i, j)] } else { actions[(i, j - 2)] });
+    let weights = vec![1.0 / 400.0; 400];
+    let mut stream = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 0).stream();
+    let fit = GmmParams::new(10)
+        .unwrap()
+        .iterations(10)
+        .unwrap()
+        .fit(joint.as_ref(), &weights, &mut stream)
+        .unwrap();
+    let g = fit.model;
+    let mut group = c.benchmark_group("policy_snapshot_k10_d27");
+    group.bench_function("mixture_new", |b| {
+        b.iter(|| Gmm::new(g.weights().to_vec(), g.means().to_vec(), g.covariances().to_vec()).unwrap())
+    });
+    group.bench_function("conditional", |b| b.iter(|| black_box(&g).conditional(2).unwrap()));
+    let cond = g.conditional(2).unwrap();
+    group.bench_function("wire", |b| b.iter(|| black_box(&cond).snapshot()));
+    group.finish();
+}
+
+criterion_group!(benches, dual, dual_reaching, snapshot, em, peak, growth);
 criterion_main!(benches);
