@@ -17,7 +17,7 @@ use crate::core::features::feature_matrix;
 use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
-use crate::core::policy::{Gmm, LinearGaussian, PolicyError};
+use crate::core::policy::{ConditionalGmm, Gmm, LinearGaussian, PolicyError};
 use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution, sample_blocks};
 use crate::core::retention::{LocalActivation, RetentionError};
 use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
@@ -298,15 +298,9 @@ impl PolicyState {
                 )?;
                 Ok(PolicySnapshot::LinearGaussian(p.snapshot()))
             }
-            Self::Gmm { context_dim, weights, means, covs } => {
-                let d = means[0].len();
-                let g = Gmm::new(
-                    weights.clone(),
-                    means.clone(),
-                    covs.iter().map(|c| from_row_major(c, d, d)).collect(),
-                )?;
-                Ok(PolicySnapshot::ConditionalGmm(g.conditional_with(*context_dim, exec)?.snapshot()))
-            }
+            Self::Gmm { context_dim, weights, means, covs } => Ok(PolicySnapshot::ConditionalGmm(
+                ConditionalGmm::from_joint(weights, means, covs, *context_dim, exec)?.snapshot(),
+            )),
         }
     }
 }

@@ -2,9 +2,9 @@
 //! regression.
 
 use curio_proto::{ConditionalGmmSnapshot, GmrComponent};
-use faer::Mat;
+use faer::{Mat, MatRef};
 
-use super::super::{LOG_TAU, PolicyError};
+use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::Gmm;
 use crate::core::exec::{Executor, Sequential, map};
 use crate::core::linalg::{
@@ -42,53 +42,120 @@ impl Gmm {
         if context_dim == 0 || context_dim >= dim {
             return Err(PolicyError::Param { name: "context_dim", reason: "must be in 1..dim" });
         }
-        let parts = map(exec, self.n_components(), &|c| self.conditional_part(c, context_dim));
+        let parts = map(exec, self.n_components(), &|c| {
+            gmr_part(self.weights[c], &self.means[c], self.covs[c].as_ref(), context_dim)
+                .map(|(part, _)| part)
+        });
         let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
         Ok(ConditionalGmm { context_dim, action_dim: dim - context_dim, parts })
     }
+}
 
-    /// Component `c`'s term of the conditional.
-    fn conditional_part(&self, c: usize, ds: usize) -> Result<GmrPart, PolicyError> {
-        let da = self.dim() - ds;
-        let cov = &self.covs[c];
-        let mean = &self.means[c];
-        let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
-        let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
-        // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
-        let mut regression = Mat::zeros(da, ds);
-        for a in 0..da {
-            let mut col: Vec<f64> = (0..ds).map(|i| cov[(i, ds + a)]).collect();
-            cholesky_solve(lss.as_ref(), &mut col);
-            for i in 0..ds {
-                regression[(a, i)] = col[i];
+/// One component's term of the conditional (see [`Gmm::conditional`]) from
+/// its weight (normalised), mean and joint covariance, and the jitter its
+/// conditional covariance needed to factor (0 when none).
+fn gmr_part(
+    weight: f64,
+    mean: &[f64],
+    cov: MatRef<'_, f64>,
+    ds: usize,
+) -> Result<(GmrPart, f64), PolicyError> {
+    let da = mean.len() - ds;
+    let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
+    let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
+    // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
+    let mut regression = Mat::zeros(da, ds);
+    let mut col = vec![0.0; ds];
+    for a in 0..da {
+        for (i, x) in col.iter_mut().enumerate() {
+            *x = cov[(i, ds + a)];
+        }
+        cholesky_solve(lss.as_ref(), &mut col);
+        for i in 0..ds {
+            regression[(a, i)] = col[i];
+        }
+    }
+    let mut cond = Mat::from_fn(da, da, |a, b| {
+        cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
+    });
+    for a in 0..da {
+        for b in 0..a {
+            let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
+            cond[(a, b)] = avg;
+            cond[(b, a)] = avg;
+        }
+    }
+    let (chol, jitter) =
+        cholesky_jittered(cond.as_ref(), 1e-12).ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
+    let offset: Vec<f64> =
+        (0..da).map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>()).collect();
+    let part = GmrPart {
+        log_norm: libm::log(weight) - 0.5 * cholesky_log_det(lss.as_ref()) - 0.5 * ds as f64 * LOG_TAU,
+        context_mean: mean[..ds].to_vec(),
+        whitener: lower_inverse(lss.as_ref()),
+        regression,
+        offset,
+        cov: cond,
+        chol,
+    };
+    Ok((part, jitter))
+}
+
+impl ConditionalGmm {
+    /// The conditional `p(a|s)` of the joint mixture with these weights,
+    /// means and row-major covariances, as
+    /// `Gmm::new(…)?.conditional_with(context_dim, exec)` gives it, bit for
+    /// bit, without building the mixture: the joint Cholesky factors that
+    /// [`Gmm::new`] computes only to check each covariance are not needed,
+    /// as a covariance is positive definite when its context block and the
+    /// conditional covariance (its Schur complement) are, and those are
+    /// factored here anyway; a conditional covariance that needs a jitter
+    /// to factor is reported as a covariance that is not positive definite.
+    /// Each component is a task of `exec`.
+    ///
+    /// # Errors
+    /// What [`Gmm::new`] reports for the parts (the error of the first
+    /// failing component), or a `context_dim` outside `1..dim`.
+    pub fn from_joint(
+        weights: &[f64],
+        means: &[Vec<f64>],
+        covs: &[Vec<f64>],
+        context_dim: usize,
+        exec: &dyn Executor,
+    ) -> Result<Self, PolicyError> {
+        let k = weights.len();
+        let w = normalised_weights(weights, k)?;
+        if means.len() != k || covs.len() != k {
+            return Err(PolicyError::Shape {
+                what: "components",
+                expected: k,
+                got: means.len().min(covs.len()),
+            });
+        }
+        let dim = means.first().map_or(0, Vec::len);
+        for (m, c) in means.iter().zip(covs) {
+            if m.len() != dim || c.len() != dim * dim {
+                return Err(PolicyError::Shape { what: "component dimension", expected: dim, got: m.len() });
             }
         }
-        let mut cond = Mat::from_fn(da, da, |a, b| {
-            cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
+        if context_dim == 0 || context_dim >= dim {
+            return Err(PolicyError::Param { name: "context_dim", reason: "must be in 1..dim" });
+        }
+        let parts = map(exec, k, &|c| {
+            if means[c].iter().any(|x| !x.is_finite()) {
+                return Err(PolicyError::NonFinite("mean"));
+            }
+            let cov = MatRef::from_row_major_slice(&covs[c], dim, dim);
+            check_finite("covariance", cov)?;
+            let not_pd = PolicyError::NotPositiveDefinite("mixture component");
+            let (part, jitter) = gmr_part(w[c], &means[c], cov, context_dim).map_err(|_| not_pd.clone())?;
+            if jitter > 0.0 {
+                return Err(not_pd);
+            }
+            Ok(part)
         });
-        for a in 0..da {
-            for b in 0..a {
-                let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
-                cond[(a, b)] = avg;
-                cond[(b, a)] = avg;
-            }
-        }
-        let (chol, _) =
-            cholesky_jittered(cond.as_ref(), 1e-12).ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
-        let offset: Vec<f64> = (0..da)
-            .map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>())
-            .collect();
-        Ok(GmrPart {
-            log_norm: libm::log(self.weights[c])
-                - 0.5 * cholesky_log_det(lss.as_ref())
-                - 0.5 * ds as f64 * LOG_TAU,
-            context_mean: mean[..ds].to_vec(),
-            whitener: lower_inverse(lss.as_ref()),
-            regression,
-            offset,
-            cov: cond,
-            chol,
-        })
+        let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
+        Ok(Self { context_dim, action_dim: dim - context_dim, parts })
     }
 }
 
@@ -356,6 +423,37 @@ mod tests {
                 assert!((u - v).abs() < 1e-10);
             }
         }
+    }
+
+    /// The conditional from the joint parts is the mixture's conditional,
+    /// bit for bit, and the parts a mixture rejects are rejected.
+    #[test]
+    fn the_conditional_from_the_joint_parts_is_the_mixtures() {
+        let mut s = stream(31);
+        let (k, dim, ds) = (3, 5, 2);
+        let covs: Vec<Mat<f64>> = (0..k)
+            .map(|_| {
+                let b = Mat::from_fn(dim, dim, |_, _| s.standard_normal());
+                &b * b.transpose() + Mat::<f64>::identity(dim, dim) * 0.1
+            })
+            .collect();
+        let means: Vec<Vec<f64>> = (0..k).map(|_| (0..dim).map(|_| s.standard_normal()).collect()).collect();
+        let weights = vec![2.0, 1.0, 1.0];
+        let rows: Vec<Vec<f64>> = covs.iter().map(|c| to_row_major(c.as_ref())).collect();
+        let g = Gmm::new(weights.clone(), means.clone(), covs).unwrap();
+        let direct = ConditionalGmm::from_joint(&weights, &means, &rows, ds, &Sequential).unwrap();
+        assert_eq!(direct, g.conditional(ds).unwrap());
+        assert!(ConditionalGmm::from_joint(&weights, &means, &rows, 0, &Sequential).is_err());
+        assert!(ConditionalGmm::from_joint(&weights, &means, &rows[..2], ds, &Sequential).is_err());
+        let mut bad = rows.clone();
+        bad[1][dim * dim - 1] = -1.0;
+        assert_eq!(
+            ConditionalGmm::from_joint(&weights, &means, &bad, ds, &Sequential),
+            Err(PolicyError::NotPositiveDefinite("mixture component"))
+        );
+        bad[1][0] = f64::NAN;
+        assert!(ConditionalGmm::from_joint(&weights, &means, &bad, ds, &Sequential).is_err());
+        assert!(ConditionalGmm::from_joint(&[0.0; 3], &means, &rows, ds, &Sequential).is_err());
     }
 
     #[test]
