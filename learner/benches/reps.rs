@@ -276,6 +276,9 @@ fn dual_reaching(c: &mut Criterion) {
     let mut x = vec![sol.eta];
     x.extend_from_slice(&sol.theta);
     group.bench_function("evaluate_gradient", |b| b.iter(|| dual.evaluate(black_box(&x), 1)));
+    group.bench_function("evaluate_gradient_2threads", |b| {
+        b.iter(|| dual.evaluate_with(black_box(&x), 1, &two))
+    });
     group.bench_function("evaluate_hessian", |b| b.iter(|| dual.evaluate(black_box(&x), 2)));
     group.bench_function("evaluate_hessian_2threads", |b| {
         b.iter(|| dual.evaluate_with(black_box(&x), 2, &two))
