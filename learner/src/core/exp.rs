@@ -95,15 +95,20 @@ mod tests {
         assert_eq!(exp(0.0), 1.0);
     }
 
-    /// Outside the range, `exp_in_place` gives libm's values.
+    /// Outside the range, `exp_in_place` gives libm's bits (subnormals,
+    /// 0, ∞, NaN), inside it [`exp`]'s.
     #[test]
     fn exp_in_place_takes_libm_outside_the_range() {
-        let mut x = vec![-1.0, -800.0, f64::NEG_INFINITY, 710.0, -0.5];
+        let outside = [-709.5, -745.0, -800.0, f64::NEG_INFINITY, 710.0, f64::INFINITY];
+        let mut x = outside.to_vec();
+        x.extend([-1.0, -0.5]);
         exp_in_place(&mut x);
-        assert_eq!(x[1..4], [libm::exp(-800.0), 0.0, f64::INFINITY]);
-        assert!(ulps(x[0], libm::exp(-1.0)) <= 2.0 && ulps(x[4], libm::exp(-0.5)) <= 2.0);
-        let mut nan = vec![f64::NAN];
+        for (y, v) in x.iter().zip(outside) {
+            assert_eq!(y.to_bits(), libm::exp(v).to_bits(), "exp({v})");
+        }
+        assert_eq!((x[6].to_bits(), x[7].to_bits()), (exp(-1.0).to_bits(), exp(-0.5).to_bits()));
+        let mut nan = vec![f64::NAN, 0.0];
         exp_in_place(&mut nan);
-        assert!(nan[0].is_nan());
+        assert!(nan[0].is_nan() && nan[1] == 1.0);
     }
 }

@@ -351,7 +351,7 @@ fn block_partial(
     for wi in w.iter_mut() {
         *wi -= max;
     }
-    exp_in_place(w);
+    crate::core::exp::exp_in_place(w);
     let sum = sum4(w.iter().copied());
     let sum_delta = sum4(w.iter().zip(delta.iter()).map(|(w, d)| w * d));
     let mut sum_phi = Vec::new();
@@ -364,72 +364,6 @@ fn block_partial(
         sum_phi = out.col_as_slice(0).to_vec();
     }
     Partial { max, sum, sum_delta, sum_phi }
-}
-
-/// `x ← exp(x)` elementwise, for the `x ≤ 0` of the weights.
-///
-/// `libm::exp` is a scalar call of a few dozen cycles, the largest share
-/// of an evaluation; this one is branch-free on `[−708, 709]`, so the loop
-/// vectorises. With `x = k ln 2 + r`, `k` the nearest integer (found by
-/// the `1.5 · 2⁵²` shift, which rounds to nearest), `ln 2` split into a
-/// 32-bit head and its tail (Cody and Waite) so that `r` is exact to
-/// rounding, and `|r| ≤ ln 2 / 2`, `exp(r)` is its Taylor polynomial to
-/// degree 13 (truncation below 10⁻¹⁷ relative) by Horner, scaled by `2^k`
-/// built in the exponent bits. Its error is within a few ulp of the true
-/// value; it is plain arithmetic, so the same bits on every machine.
-/// Values outside the range (underflow to subnormals or 0, `−∞` from
-/// `q_i = 0`, overflow, NaN) are redone by `libm::exp` in a second pass.
-pub(super) fn exp_in_place(x: &mut [f64]) {
-    let inside = |v: f64| (EXP_LOW..=EXP_HIGH).contains(&v);
-    if x.iter().fold(true, |all, v| all & inside(*v)) {
-        for v in x.iter_mut() {
-            *v = exp_core(*v);
-        }
-    } else {
-        for v in x.iter_mut() {
-            *v = if inside(*v) { exp_core(*v) } else { libm::exp(*v) };
-        }
-    }
-}
-
-/// The range of [`exp_core`].
-const EXP_LOW: f64 = -708.0;
-const EXP_HIGH: f64 = 709.0;
-
-/// `exp(x)` for `x` in `[EXP_LOW, EXP_HIGH]`; see [`exp_in_place`].
-#[inline(always)]
-fn exp_core(x: f64) -> f64 {
-    const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5 · 2⁵²
-    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
-    // 1/j! for j = 13 down to 2.
-    const C: [f64; 12] = [
-        1.0 / 6_227_020_800.0,
-        1.0 / 479_001_600.0,
-        1.0 / 39_916_800.0,
-        1.0 / 3_628_800.0,
-        1.0 / 362_880.0,
-        1.0 / 40_320.0,
-        1.0 / 5_040.0,
-        1.0 / 720.0,
-        1.0 / 120.0,
-        1.0 / 24.0,
-        1.0 / 6.0,
-        0.5,
-    ];
-    let shifted = x * std::f64::consts::LOG2_E + SHIFT;
-    let k = shifted - SHIFT;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    let mut p = C[0];
-    for c in &C[1..] {
-        p = p * r + c;
-    }
-    p = (p * r + 1.0) * r + 1.0;
-    // k ∈ [−1022, 1023] on the range, so 2^k is a normal number; k + 1023
-    // is the low bits of `shifted`'s mantissa plus 1023, which the shift
-    // by 52 moves into the exponent field (all integer steps vectorise).
-    let scale = f64::from_bits(shifted.to_bits().wrapping_add(1023) << 52);
-    p * scale
 }
 
 /// A block's slices of the per-sample outputs.

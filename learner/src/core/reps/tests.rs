@@ -647,28 +647,3 @@ proptest! {
         }
     }
 }
-
-/// The vectorised exponential of the weights against `libm::exp`: within
-/// 2 ulp on its range, and `libm::exp` itself outside it.
-#[test]
-fn the_weights_exponential_is_exp_to_a_few_ulp() {
-    let mut s = stream(80);
-    let mut xs: Vec<f64> = (0..20_000).map(|_| s.uniform_in(-708.0, 709.0)).collect();
-    xs.extend((0..20_000).map(|_| s.uniform_in(-2.0, 0.0)));
-    xs.extend([0.0, -0.0, -708.0, 709.0, 1e-300, -1e-300, std::f64::consts::LN_2 * 0.5]);
-    let mut ys = xs.clone();
-    dual::exp_in_place(&mut ys);
-    for (x, y) in xs.iter().zip(&ys) {
-        let e = libm::exp(*x);
-        let ulp = (e.to_bits() as i64 - y.to_bits() as i64).abs();
-        assert!(ulp <= 2, "exp({x}) = {y}, libm {e}: {ulp} ulp");
-    }
-    let mut edge = vec![-709.5, -745.0, -800.0, f64::NEG_INFINITY, 710.0, f64::INFINITY, -1.0];
-    dual::exp_in_place(&mut edge);
-    for (y, x) in edge.iter().zip([-709.5, -745.0, -800.0, f64::NEG_INFINITY, 710.0, f64::INFINITY]) {
-        assert_eq!(y.to_bits(), libm::exp(x).to_bits());
-    }
-    let mut nan = vec![f64::NAN, 0.0];
-    dual::exp_in_place(&mut nan);
-    assert!(nan[0].is_nan() && nan[1] == 1.0);
-}
