@@ -90,7 +90,6 @@ mod tests {
         for x in [0.0, -0.0, -f64::MIN_POSITIVE, 1e-300, EXP_LOW, EXP_HIGH, -std::f64::consts::LN_2 / 2.0] {
             worst = worst.max(ulps(exp(x), libm::exp(x)));
         }
-        eprintln!("exp: at most {worst} ulp from libm");
         assert!(worst <= 2.0, "{worst} ulp");
         assert_eq!(exp(0.0), 1.0);
     }

@@ -58,7 +58,19 @@ impl GmmParams {
         stream: &mut Stream,
         exec: &dyn Executor,
     ) -> Result<GmmFit, PolicyError> {
-        let (centred, w, mut ws, mut components) = self.start(data, weights, stream)?;
+        self.fit_on(data, weights, stream, exec, pulp::Arch::new())
+    }
+
+    /// [`fit_with`](Self::fit_with) with the kernels compiled for `arch`.
+    fn fit_on(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+        arch: pulp::Arch,
+    ) -> Result<GmmFit, PolicyError> {
+        let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
         let lambda = self.covariance_regulariser;
         let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
@@ -77,10 +89,11 @@ impl GmmParams {
         data: MatRef<'_, f64>,
         weights: &[f64],
         stream: &mut Stream,
+        arch: pulp::Arch,
     ) -> Result<(Centred, Vec<f64>, Workspace, Vec<Component>), PolicyError> {
         check_finite("data", data)?;
         let w = normalised_weights(weights, data.nrows())?;
-        let centred = Centred::new(data, &w);
+        let centred = Centred::new(data, &w, arch);
         let mut ws = Workspace::new(&centred.samples);
         let components = self.initial_components(&centred.samples, &w, stream, &mut ws)?;
         Ok((centred, w, ws, components))
@@ -117,7 +130,20 @@ impl GmmParams {
         stream: &mut Stream,
         exec: &dyn Executor,
     ) -> Result<SharedFit, PolicyError> {
-        let (centred, w, mut ws, mut components) = self.start(data, weights, stream)?;
+        self.fit_shared_on(data, weights, stream, exec, pulp::Arch::new())
+    }
+
+    /// [`fit_shared_with`](Self::fit_shared_with) with the kernels compiled
+    /// for `arch` (and so the refits that start from it).
+    fn fit_shared_on(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+        arch: pulp::Arch,
+    ) -> Result<SharedFit, PolicyError> {
+        let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
         let lambda = self.covariance_regulariser;
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
         let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
@@ -199,7 +225,7 @@ impl GmmParams {
             });
         }
         let w = normalised_weights(weights, data.nrows())?;
-        let centred = Centred::new(data, &w);
+        let centred = Centred::new(data, &w, pulp::Arch::new());
         let components = centred.components(model);
         Ok(e_step(&components, &centred.samples, &Sequential).objective(&w, self.covariance_regulariser))
     }
@@ -278,16 +304,17 @@ pub struct SharedFit {
 /// sample (`D × N`, for the M-step's gathers) and `x` in chunks of
 /// [`CHUNK`] samples, each chunk a `CHUNK × D` column-major tile (a
 /// dimension's `CHUNK` values side by side; the samples past `N` zero), for
-/// the E-step's kernel.
+/// the E-step's kernel; and the instructions the kernels on them run with.
 #[derive(Clone, Debug)]
 pub(super) struct Samples {
     pub(super) xt: Mat<f64>,
     x: Vec<f64>,
+    arch: pulp::Arch,
 }
 
 impl Samples {
-    /// The samples of `xt` (a column each).
-    pub(super) fn new(xt: Mat<f64>) -> Self {
+    /// The samples of `xt` (a column each), for kernels on `arch`.
+    pub(super) fn new(xt: Mat<f64>, arch: pulp::Arch) -> Self {
         let (dim, n) = (xt.nrows(), xt.ncols());
         let mut x = vec![0.0; n.div_ceil(CHUNK) * CHUNK * dim];
         for (c, tile) in x.chunks_exact_mut(CHUNK * dim).enumerate() {
@@ -297,7 +324,7 @@ impl Samples {
                 }
             }
         }
-        Self { xt, x }
+        Self { xt, x, arch }
     }
 
     /// The tile of chunk `c`.
@@ -322,7 +349,7 @@ impl Samples {
         for (col, &i) in rows.iter().enumerate() {
             xt.col_as_slice_mut(col).copy_from_slice(self.xt.col_as_slice(i));
         }
-        Self::new(xt)
+        Self::new(xt, self.arch)
     }
 }
 
@@ -335,8 +362,8 @@ pub(super) struct Centred {
 
 impl Centred {
     /// The rows of `data` (`N × D`) as columns, less their mean under the
-    /// normalised weights `w`.
-    pub(super) fn new(data: MatRef<'_, f64>, w: &[f64]) -> Self {
+    /// normalised weights `w`, for kernels on `arch`.
+    pub(super) fn new(data: MatRef<'_, f64>, w: &[f64], arch: pulp::Arch) -> Self {
         let (n, dim) = (data.nrows(), data.ncols());
         let shift: Vec<f64> = (0..dim)
             .map(|j| {
@@ -344,7 +371,7 @@ impl Centred {
                 (0..n).map(|i| w[i] * col[i]).sum()
             })
             .collect();
-        Self { samples: Samples::new(Mat::from_fn(dim, n, |j, i| data[(i, j)] - shift[j])), shift }
+        Self { samples: Samples::new(Mat::from_fn(dim, n, |j, i| data[(i, j)] - shift[j]), arch), shift }
     }
 
     /// The mixture of `components` in the data's coordinates, its weights
@@ -443,7 +470,7 @@ impl Component {
                 Component::moments_kernel(self.0, self.1, self.2)
             }
         }
-        vectorised(Kernel(samples, scratch, lambda))
+        vectorised(samples.arch, Kernel(samples, scratch, lambda))
     }
 
     #[inline(always)]
@@ -660,20 +687,17 @@ fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize,
     }
 }
 
-/// Runs `kernel` compiled for the widest vector instructions the
-/// processor has (AVX-512, AVX2 or none, checked at run time; the kernel's
-/// body must be inlined into its `with_simd`). Every lane of the kernels'
-/// loops is one sample or one entry of a result, whose sums run in the same
-/// order at any width, and nothing fuses a multiply with an add, so the
-/// bits do not depend on the instructions chosen (pinned by
+/// Runs `kernel` compiled for `arch`, the widest vector instructions the
+/// processor has (AVX-512, AVX2 or none, checked at run time by
+/// `pulp::Arch::new` when a fit starts; the kernel's body must be inlined
+/// into its `with_simd`). Every lane of the kernels' loops is one sample or
+/// one entry of a result, whose sums run in the same order at any width,
+/// and nothing fuses a multiply with an add, so the bits do not depend on
+/// the instructions chosen (pinned by
 /// `the_fit_gives_the_same_bits_with_any_vector_instructions`).
 #[inline(always)]
-fn vectorised<K: pulp::WithSimd>(kernel: K) -> K::Output {
-    #[cfg(test)]
-    if let Some(arch) = tests::FORCED_ARCH.with(std::cell::Cell::get) {
-        return arch.dispatch(kernel);
-    }
-    pulp::Arch::new().dispatch(kernel)
+fn vectorised<K: pulp::WithSimd>(arch: pulp::Arch, kernel: K) -> K::Output {
+    arch.dispatch(kernel)
 }
 
 /// The rows of the inverse of a lower-triangular matrix, each up to its
@@ -878,7 +902,7 @@ fn e_step_in(
         .zip(pieces)
         .map(|(block, (mut cols, out))| {
             Box::new(move || {
-                vectorised(EBlock { components, samples, log_weights, block, cols: &mut cols, out });
+                vectorised(samples.arch, EBlock { components, samples, log_weights, block, cols: &mut cols, out });
             }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();
@@ -1165,12 +1189,6 @@ mod tests {
         assert_eq!(h, 0xcb22_e3cb_c217_fb68, "digest {h:#x}: the fit rounds differently");
     }
 
-    thread_local! {
-        /// The instructions the kernels run on this thread, if not the
-        /// widest the processor has.
-        pub(super) static FORCED_ARCH: std::cell::Cell<Option<pulp::Arch>> = const { std::cell::Cell::new(None) };
-    }
-
     /// The fit, the shared fit and a refit on the caller's thread with
     /// no vector instructions, with AVX2 and with AVX-512 (those the
     /// processor has) give the same bits: each lane computes one sample
@@ -1183,29 +1201,24 @@ mod tests {
         let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
         let params = GmmParams::new(k).unwrap();
         let run = |arch: pulp::Arch| {
-            FORCED_ARCH.with(|f| f.set(Some(arch)));
             let mut h = 0xcbf2_9ce4_8422_2325_u64;
-            let fit = params.fit_with(data.as_ref(), &weights, &mut stream(991), &Sequential).unwrap();
+            let fit = params.fit_on(data.as_ref(), &weights, &mut stream(991), &Sequential, arch).unwrap();
             digest(&fit.model, &fit.objective, &mut h);
-            let shared = params.fit_shared(data.as_ref(), &weights, &mut stream(992)).unwrap();
+            let shared =
+                params.fit_shared_on(data.as_ref(), &weights, &mut stream(992), &Sequential, arch).unwrap();
             let rows: Vec<usize> = (0..n).filter(|i| i % 4 != 2).collect();
             let local: Vec<f64> = rows.iter().map(|&i| libm::exp(data[(i, 1)])).collect();
             digest(&params.refit(&shared, &rows, &local, 2).unwrap(), &shared.fit.objective, &mut h);
-            FORCED_ARCH.with(|f| f.set(None));
             h
         };
         let scalar = run(pulp::Arch::Scalar);
-        let mut compared = 0;
         if let Some(v3) = pulp::x86::V3::try_new() {
             assert_eq!(run(pulp::Arch::V3(v3)), scalar, "AVX2 against none");
-            compared += 1;
         }
         if let Some(v4) = pulp::x86::V4::try_new() {
             assert_eq!(run(pulp::Arch::V4(v4)), scalar, "AVX-512 against none");
-            compared += 1;
         }
-        assert_eq!(run(pulp::Arch::new()), scalar);
-        eprintln!("compared {compared} vector instruction sets with the scalar kernels");
+        assert_eq!(run(pulp::Arch::new()), scalar, "the widest against none");
     }
 
     /// A random rotation of `R^d` (Gram–Schmidt on Gaussian columns).
@@ -1325,7 +1338,7 @@ mod tests {
         let (model, xt, w) = differential_case(case);
         let (d, n, k) = (xt.nrows(), xt.ncols(), model.n_components());
         let (plain_objective, plain_resp) = plain_e_step(&model, xt.as_ref(), &w, lambda);
-        let centred = Centred::new(xt.transpose(), &w);
+        let centred = Centred::new(xt.transpose(), &w, pulp::Arch::new());
         let batched = e_step(&centred.components(&model), &centred.samples, &Sequential);
         let sqrt_kappa: Vec<f64> = model.covs.iter().map(|c| condition(c).0.sqrt()).collect();
         let inverses: Vec<Mat<f64>> = model.chols.iter().map(|l| lower_inverse(l.as_ref())).collect();
@@ -1438,7 +1451,7 @@ mod tests {
             let (d, n) = (xt.nrows(), xt.ncols());
             let (_, resp) = plain_e_step(&model, xt.as_ref(), &w, lambda);
             let plain = m_step(xt.as_ref(), &w, &resp, lambda).unwrap();
-            let centred = Centred::new(xt.transpose(), &w);
+            let centred = Centred::new(xt.transpose(), &w, pulp::Arch::new());
             let kernel_resp = resp.transpose().to_owned();
             let batched = centred.model(
                 &super::m_step(&centred.samples, &w, kernel_resp.as_ref(), lambda, &Sequential).unwrap(),
