@@ -109,9 +109,10 @@ impl ConditionalGmm {
     /// [`Gmm::new`] computes only to check each covariance are not needed,
     /// as a covariance is positive definite when its context block and the
     /// conditional covariance (its Schur complement) are, and those are
-    /// factored here anyway; a conditional covariance that needs a jitter
-    /// to factor is reported as a covariance that is not positive definite.
-    /// Each component is a task of `exec`.
+    /// factored here anyway. Only where one of them does not factor without
+    /// a jitter is the joint covariance factored, to decide as `Gmm::new`
+    /// would: refused, or the jittered conditional of before. Each
+    /// component is a task of `exec`.
     ///
     /// # Errors
     /// What [`Gmm::new`] reports for the parts (the error of the first
@@ -147,12 +148,16 @@ impl ConditionalGmm {
             }
             let cov = MatRef::from_row_major_slice(&covs[c], dim, dim);
             check_finite("covariance", cov)?;
-            let not_pd = PolicyError::NotPositiveDefinite("mixture component");
-            let (part, jitter) = gmr_part(w[c], &means[c], cov, context_dim).map_err(|_| not_pd.clone())?;
-            if jitter > 0.0 {
-                return Err(not_pd);
+            match gmr_part(w[c], &means[c], cov, context_dim) {
+                Ok((part, jitter)) if jitter == 0.0 => Ok(part),
+                other => {
+                    // Where the blocks do not factor plainly, the joint
+                    // covariance decides, as `Gmm::new` checks it: not
+                    // positive definite, or the jittered conditional.
+                    cholesky(cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
+                    other.map(|(part, _)| part)
+                }
             }
-            Ok(part)
         });
         let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
         Ok(Self { context_dim, action_dim: dim - context_dim, parts })
