@@ -443,7 +443,9 @@ fn packed_rows(lower: &Mat<f64>) -> Vec<f64> {
 /// `L⁻¹ μ` from the rows of `L⁻¹` (see `Component::rows`), each entry
 /// summed in order.
 fn whitened_mean(rows: &[f64], mean: &[f64]) -> Vec<f64> {
-    (0..mean.len()).map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum()).collect()
+    (0..mean.len())
+        .map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum())
+        .collect()
 }
 
 /// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
@@ -543,9 +545,7 @@ impl Component {
     /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`, summed column by column of `L_k⁻¹`.
     fn trace_precision(&self) -> f64 {
         let dim = self.mean.len();
-        (0..dim)
-            .map(|b| (b..dim).map(|a| self.rows[a * (a + 1) / 2 + b]).map(|v| v * v).sum::<f64>())
-            .sum()
+        (0..dim).map(|b| (b..dim).map(|a| self.rows[a * (a + 1) / 2 + b]).map(|v| v * v).sum::<f64>()).sum()
     }
 
     /// `log N(x_i; μ_k, Σ_k)` of the samples of chunks `first..` into
@@ -675,7 +675,8 @@ fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize,
     }
     for col in panel.chunks_exact(stride) {
         let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
-        let s: &[f64; GRAM_COLS] = col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
+        let s: &[f64; GRAM_COLS] =
+            col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
         for (acc, &s) in acc.iter_mut().zip(s) {
             for l in 0..R {
                 acc[l] += x[l] * s;
@@ -902,7 +903,10 @@ fn e_step_in(
         .zip(pieces)
         .map(|(block, (mut cols, out))| {
             Box::new(move || {
-                vectorised(samples.arch, EBlock { components, samples, log_weights, block, cols: &mut cols, out });
+                vectorised(
+                    samples.arch,
+                    EBlock { components, samples, log_weights, block, cols: &mut cols, out },
+                );
             }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();

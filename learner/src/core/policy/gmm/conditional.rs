@@ -149,7 +149,7 @@ impl ConditionalGmm {
             let cov = MatRef::from_row_major_slice(&covs[c], dim, dim);
             check_finite("covariance", cov)?;
             match gmr_part(w[c], &means[c], cov, context_dim) {
-                Ok((part, jitter)) if jitter == 0.0 => Ok(part),
+                Ok((part, 0.0)) => Ok(part),
                 other => {
                     // Where the blocks do not factor plainly, the joint
                     // covariance decides, as `Gmm::new` checks it: not
