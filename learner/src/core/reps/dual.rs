@@ -400,7 +400,7 @@ const EXP_HIGH: f64 = 709.0;
 #[inline(always)]
 fn exp_core(x: f64) -> f64 {
     const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5 · 2⁵²
-    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
     const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
     // 1/j! for j = 13 down to 2.
     const C: [f64; 12] = [
