@@ -309,6 +309,24 @@ fn snapshot(c: &mut Criterion) {
     group.bench_function("conditional", |b| b.iter(|| black_box(&g).conditional(2).unwrap()));
     let cond = g.conditional(2).unwrap();
     group.bench_function("wire", |b| b.iter(|| black_box(&cond).snapshot()));
+    // What the learner step does: the conditional straight from the
+    // policy state's parts, its components on one and on two threads.
+    use curio_learner::core::exec::Sequential;
+    use curio_learner::core::policy::ConditionalGmm;
+    let rows: Vec<Vec<f64>> = g
+        .covariances()
+        .iter()
+        .map(|c| (0..27).flat_map(|i| (0..27).map(move |j| c[(i, j)])).collect())
+        .collect();
+    let two = curio_learner::run::threads::Threads::new(2);
+    for (name, exec) in [
+        ("from_joint", &Sequential as &dyn curio_learner::core::exec::Executor),
+        ("from_joint_2threads", &two),
+    ] {
+        group.bench_function(name, |b| {
+            b.iter(|| ConditionalGmm::from_joint(g.weights(), g.means(), black_box(&rows), 2, exec).unwrap())
+        });
+    }
     group.finish();
 }
 
