@@ -15,7 +15,12 @@
 //! presets' at commit 50bde35, which moved the mixture fit to the batched
 //! kernels (their products and sums round in another order, so every
 //! mixture fit changed in its last bits; the ActiveREPS one fits no
-//! mixture and kept its digests). `policy_digest` is defined in
+//! mixture and kept its digests). All three were re-recorded when the REPS
+//! dual moved to sample blocks (partial sums per block of samples, each
+//! with its own log-sum-exp shift, combined in block order; `Φᵀp` by faer;
+//! four-lane sums; a vectorised exponential), which rounds every dual,
+//! and so every weight, fit and episode after the first iteration,
+//! differently. `policy_digest` is defined in
 //! `learner/src/run/output.rs` (the canonical encoding of
 //! `curio_proto::policy`).
 
@@ -58,8 +63,8 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-reps", &file),
         [
-            "ed0099b86cedfdda7e12c5e2fbab9744647efbbea4f6c66bf643277dd751dec8",
-            "2052a44c2e0baeb6615a1d4d6d6ac12ff7d74fbb1c8558ff38ceb59e8ce4b2f1",
+            "ff96000cbbbb1dc7de8804b24631488736fedc2f88a971588fdeb183b37a1c9b",
+            "8a111532cea650ec4518982aff150452f19161af0e097b12bb8b42653b5f0046",
         ]
     );
 }
@@ -75,8 +80,8 @@ fn warm_started_local_reps_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-localreps-active", &file),
         [
-            "588bca0071cf1808ddd347183357a3390608290f71d58411c14677387e8eae3b",
-            "b470ff00ace41fa58616c35807073db04f956d68395cdfabeb93c1fa98e6e1da",
+            "4b7fc17c3183719d40028835d81cb803d9a23c9b09fa63455ae83968799d1f23",
+            "c2dbbd65b05e9b083a1453eaa043fb596d5c2498bb86c7b17d85260ba30c86f1",
         ]
     );
 }
@@ -92,8 +97,8 @@ fn active_reps_on_table_tennis_gives_the_recorded_digests() {
     assert_eq!(
         digests("table-tennis-active", &file),
         [
-            "d597b6950b0e8290b1f24e4060521f1577a35dbeb6b45aae1cffaa6c6554e32b",
-            "4a0b888126976c5b65cca396f6f5922e6b59b3fcc9e84db154ed6fc0392a3eb0",
+            "facb4c0016bde0620712d264af4d6cb04c2178482f715bdee014560f04cf3799",
+            "1059d8cc88e292ea460213f19823b632cf29409094c1864b94cdb61a45232f30",
         ]
     );
 }

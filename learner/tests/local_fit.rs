@@ -36,7 +36,9 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// the mixture fit moved to the batched kernels, which round in another
 /// order: these are the same runs' digests at that commit (50bde35),
 /// recorded with `curio run FILE --out DIR --threads 2`, FILE being the preset with
-/// `trials = 2`, `iterations = 4` and `local_fit = "independent"`. A changed
+/// `trials = 2`, `iterations = 4` and `local_fit = "independent"`; then
+/// re-recorded the same way when the REPS dual moved to sample blocks,
+/// which rounds every local dual differently (see `tests/golden.rs`). A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
 #[test]
@@ -45,15 +47,15 @@ fn the_independent_fit_gives_the_recorded_digests() {
         (
             "reaching-localreps-active",
             [
-                "2e0d9666763f14a1125bcc53b006e313c7492afbe4e5407e92c036b86c04c2ef",
-                "a639f48dcf5feea79b7b2d5483cad56aa02b69e17d57d247da8faa90d7e5a9d2",
+                "7fef5dd5c012f41f65b0460f9e908a67b72a9b506b56b2c9fb2daea7829a8f26",
+                "d045210b54794f31197d7aaf75e575f13b004126b336027d5c4fd3b49e313554",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "7b8898e8d93c6aa2df1606e75fc2962cf2e9ab7321dfc41dd24b1a90a0dcff7f",
-                "5d771df2519002f5fc14871b924239bf7b6c0dd89a8829d581335a3307ece33b",
+                "c437a2dfd123404d204ace40aff6992cf240a38464e9b2e98a6c4dcfc6a82de4",
+                "9186b17a277939cf08ceac376e408ae6492fba7d2c0645384424ebea58c93014",
             ],
         ),
     ];
