@@ -20,7 +20,10 @@
 //! with its own log-sum-exp shift, combined in block order; `Φᵀp` by faer;
 //! four-lane sums; a vectorised exponential), which rounds every dual,
 //! and so every weight, fit and episode after the first iteration,
-//! differently. `policy_digest` is defined in
+//! differently; the two mixture presets' at the same commit also for the
+//! mixture fit's own kernels (the triangle of the whitening, the Gram
+//! tiles, the vectorised exponential in the join), which round the EM in
+//! another order again. `policy_digest` is defined in
 //! `learner/src/run/output.rs` (the canonical encoding of
 //! `curio_proto::policy`).
 
@@ -63,8 +66,8 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-reps", &file),
         [
-            "ff96000cbbbb1dc7de8804b24631488736fedc2f88a971588fdeb183b37a1c9b",
-            "8a111532cea650ec4518982aff150452f19161af0e097b12bb8b42653b5f0046",
+            "55df5af11b3f5317ffd712e6d3a71f49589b2937fa12a502b75f1f314a77e3a3",
+            "ef681f03c70ed4acf8373a223624d1d19d302890e83a3375f4cf5633b653565d",
         ]
     );
 }
@@ -80,8 +83,8 @@ fn warm_started_local_reps_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-localreps-active", &file),
         [
-            "4b7fc17c3183719d40028835d81cb803d9a23c9b09fa63455ae83968799d1f23",
-            "c2dbbd65b05e9b083a1453eaa043fb596d5c2498bb86c7b17d85260ba30c86f1",
+            "63d39573befb1a7d4e1a7d094d6d446f1d37c4b9bbb009dc9877484cb0dbb013",
+            "dae976f8d59e5843ef84daafbc17ae03d0e9ac6d38d82f26ab32f73aca4a08d6",
         ]
     );
 }

@@ -38,7 +38,8 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// recorded with `curio run FILE --out DIR --threads 2`, FILE being the preset with
 /// `trials = 2`, `iterations = 4` and `local_fit = "independent"`; then
 /// re-recorded the same way when the REPS dual moved to sample blocks,
-/// which rounds every local dual differently (see `tests/golden.rs`). A changed
+/// which rounds every local dual differently, together with the mixture
+/// fit's own kernels (see `tests/golden.rs`). A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
 #[test]
@@ -47,15 +48,15 @@ fn the_independent_fit_gives_the_recorded_digests() {
         (
             "reaching-localreps-active",
             [
-                "7fef5dd5c012f41f65b0460f9e908a67b72a9b506b56b2c9fb2daea7829a8f26",
-                "d045210b54794f31197d7aaf75e575f13b004126b336027d5c4fd3b49e313554",
+                "7d16ab531d5af1e3e16982468b803bce125693a72d4908c606e1cb77b6a00e53",
+                "333ce75262ed277d6efb9eceeb1dffe037f1e7e81a7a2dda18e0c023a0822397",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "c437a2dfd123404d204ace40aff6992cf240a38464e9b2e98a6c4dcfc6a82de4",
-                "9186b17a277939cf08ceac376e408ae6492fba7d2c0645384424ebea58c93014",
+                "7e80be625a01ad9e6fa4f57b9f8fac5ee60c480227d84903f46e2ca0da7d5538",
+                "45121ff4adb757cd2e68e74b939f5e660cdda1a780229f6b4c08b5e27f0ce381",
             ],
         ),
     ];
