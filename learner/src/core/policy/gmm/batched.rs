@@ -874,9 +874,9 @@ fn e_step_in(
     let (n, k) = (samples.len(), components.len());
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
-    resp.clear();
+    // Every entry is written by its block's join: the old values (of the
+    // last E-step) need no clearing.
     resp.resize(n * k, 0.0);
-    log_density.clear();
     log_density.resize(n, 0.0);
     // Each block's part of every component's column, and of `log_density`.
     let mut pieces: Vec<(Vec<&mut [f64]>, &mut [f64])> = Vec::with_capacity(ws.blocks.len());
