@@ -818,7 +818,12 @@ impl TrialState {
                     .epsilon(*epsilon)
                     .build()
                     .map_err(reps_error)?;
-                let sol = solver.solve_with(&problem, step.exec).map_err(reps_error)?;
+                // On this machine a Newton solve's blocks (about 5 µs each,
+                // 40 rounds per solve) gained nothing on two threads
+                // against the rounds' hand-overs (BENCHMARKS.md), so the
+                // dual runs them on this thread; the blocks, and so the bits,
+                // are the same either way.
+                let sol = solver.solve(&problem).map_err(reps_error)?;
                 dual.add(&sol);
                 step.profile.dual += started.elapsed().as_secs_f64();
                 self.fit_policy(exp, &sol.weights, step)?;
