@@ -4,8 +4,9 @@
 use curio_proto::{ConditionalGmmSnapshot, GmrComponent};
 use faer::{Mat, MatRef};
 
-use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
+use super::super::{LOG_TAU, PolicyError, check_finite};
 use super::Gmm;
+use super::mixture::checked_parts;
 use crate::core::exec::{Executor, Sequential, map};
 use crate::core::linalg::{
     cholesky, cholesky_jittered, cholesky_log_det, cholesky_solve, lower_inverse, to_row_major,
@@ -125,20 +126,7 @@ impl ConditionalGmm {
         exec: &dyn Executor,
     ) -> Result<Self, PolicyError> {
         let k = weights.len();
-        let w = normalised_weights(weights, k)?;
-        if means.len() != k || covs.len() != k {
-            return Err(PolicyError::Shape {
-                what: "components",
-                expected: k,
-                got: means.len().min(covs.len()),
-            });
-        }
-        let dim = means.first().map_or(0, Vec::len);
-        for (m, c) in means.iter().zip(covs) {
-            if m.len() != dim || c.len() != dim * dim {
-                return Err(PolicyError::Shape { what: "component dimension", expected: dim, got: m.len() });
-            }
-        }
+        let (w, dim) = checked_parts(weights, means, covs.len(), |c, dim| covs[c].len() == dim * dim)?;
         if context_dim == 0 || context_dim >= dim {
             return Err(PolicyError::Param { name: "context_dim", reason: "must be in 1..dim" });
         }

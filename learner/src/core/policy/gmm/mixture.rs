@@ -5,6 +5,30 @@ use faer::Mat;
 use super::super::{PolicyError, check_finite, gaussian_log_density, normalised_weights};
 use crate::core::linalg::cholesky;
 
+/// The normalised `weights` and the dimension of a mixture's parts, once
+/// their shapes are checked: `n_covs` covariances and as many means as
+/// weights, every mean as long as the first, every covariance `c` fitting
+/// that dimension (`cov_fits(c, dim)`).
+pub(super) fn checked_parts(
+    weights: &[f64],
+    means: &[Vec<f64>],
+    n_covs: usize,
+    cov_fits: impl Fn(usize, usize) -> bool,
+) -> Result<(Vec<f64>, usize), PolicyError> {
+    let k = weights.len();
+    let w = normalised_weights(weights, k)?;
+    if means.len() != k || n_covs != k {
+        return Err(PolicyError::Shape { what: "components", expected: k, got: means.len().min(n_covs) });
+    }
+    let dim = means.first().map_or(0, Vec::len);
+    for (c, m) in means.iter().enumerate() {
+        if m.len() != dim || !cov_fits(c, dim) {
+            return Err(PolicyError::Shape { what: "component dimension", expected: dim, got: m.len() });
+        }
+    }
+    Ok((w, dim))
+}
+
 /// A Gaussian mixture `Σ_k π_k N(x; μ_k, Σ_k)`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Gmm {
@@ -21,21 +45,11 @@ impl Gmm {
     /// Shapes, weights, non-finite values or a covariance that is not
     /// positive definite.
     pub fn new(weights: Vec<f64>, means: Vec<Vec<f64>>, covs: Vec<Mat<f64>>) -> Result<Self, PolicyError> {
-        let k = weights.len();
-        let w = normalised_weights(&weights, k)?;
-        if means.len() != k || covs.len() != k {
-            return Err(PolicyError::Shape {
-                what: "components",
-                expected: k,
-                got: means.len().min(covs.len()),
-            });
-        }
-        let dim = means.first().map_or(0, Vec::len);
-        let mut chols = Vec::with_capacity(k);
+        let (w, _) = checked_parts(&weights, &means, covs.len(), |c, dim| {
+            covs[c].nrows() == dim && covs[c].ncols() == dim
+        })?;
+        let mut chols = Vec::with_capacity(weights.len());
         for (m, c) in means.iter().zip(&covs) {
-            if m.len() != dim || c.nrows() != dim || c.ncols() != dim {
-                return Err(PolicyError::Shape { what: "component dimension", expected: dim, got: m.len() });
-            }
             if m.iter().any(|x| !x.is_finite()) {
                 return Err(PolicyError::NonFinite("mean"));
             }
