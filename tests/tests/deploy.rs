@@ -627,7 +627,12 @@ fn gone(pid: &str) -> bool {
 }
 
 fn start_script(scratch: &util::Scratch, workers: usize, finish: bool) -> std::process::Child {
-    Command::new(script())
+    // A shell cannot trap a signal that was ignored when it started, and a
+    // test run from a background job inherits an ignored SIGINT: `env`
+    // restores its default, as a terminal's Ctrl-C would find it.
+    Command::new("env")
+        .arg("--default-signal=INT")
+        .arg(script())
         .arg(workers.to_string())
         .env("CURIO_BIN_DIR", fake_bin(scratch))
         .env("CURIO_OUT", scratch.path("out"))
