@@ -20,6 +20,12 @@ const EPSILON: f64 = 0.5;
 /// `n` samples on the reaching context box [0,3]×[−3,3] with 26 RBF
 /// features (5×5 grid plus bias) and a smooth return with noise.
 fn problem(n: usize) -> RepsProblem {
+    let (returns, phi) = reaching_data(n);
+    RepsProblem::builder(&returns, phi.as_ref()).epsilon(EPSILON).build().unwrap()
+}
+
+/// The returns and RBF features of [`problem`]'s `n` samples.
+fn reaching_data(n: usize) -> (Vec<f64>, Mat<f64>) {
     let mut s = StreamKey::new(1, 0, 0, Purpose::TEST, n as u64).stream();
     let contexts =
         Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
@@ -28,7 +34,7 @@ fn problem(n: usize) -> RepsProblem {
     let returns: Vec<f64> = (0..n)
         .map(|i| -(contexts[(i, 0)] - 1.5).powi(2) - 0.5 * contexts[(i, 1)].abs() + 0.3 * s.standard_normal())
         .collect();
-    RepsProblem::builder(&returns, phi.as_ref()).epsilon(EPSILON).build().unwrap()
+    (returns, phi)
 }
 
 fn dual(c: &mut Criterion) {
@@ -252,15 +258,8 @@ fn growth(c: &mut Criterion) {
 fn dual_reaching(c: &mut Criterion) {
     use curio_learner::core::reps::RepsDual;
     let mut group = c.benchmark_group("reps_dual_reaching");
-    let mut s = StreamKey::new(1, 0, 0, Purpose::TEST, 400).stream();
     let n = 400;
-    let contexts =
-        Mat::from_fn(n, 2, |_, j| if j == 0 { s.uniform_in(0.0, 3.0) } else { s.uniform_in(-3.0, 3.0) });
-    let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 1.0).unwrap();
-    let phi = feature_matrix(&map, contexts.as_ref()).unwrap();
-    let returns: Vec<f64> = (0..n)
-        .map(|i| -(contexts[(i, 0)] - 1.5).powi(2) - 0.5 * contexts[(i, 1)].abs() + 0.3 * s.standard_normal())
-        .collect();
+    let (returns, phi) = reaching_data(n);
     let p = RepsProblem::builder(&returns, phi.as_ref()).epsilon(0.8).build().unwrap();
     let newton = NewtonSettings::default();
     let sol = newton.solve(&p).unwrap();
