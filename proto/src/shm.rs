@@ -62,6 +62,11 @@
 //! as a dead one: any process that creates a node may clean up dead nodes
 //! before anyone else sees them.
 //!
+//! A process killed while it created a service can leave an empty
+//! shared-memory object that iceoryx2 would wait for without end, in every
+//! later process of the user that cleans up dead nodes or opens that
+//! service; such objects are removed first ([`abandoned`]).
+//!
 //! # Users
 //!
 //! Each user's iceoryx2 state lives apart: `/tmp/iceoryx2-<uid>/` and
@@ -89,6 +94,9 @@ use std::collections::BTreeSet;
 use iceoryx2::node::{NodeListFailure, NodeState, NodeView};
 
 use crate::link::{Delivery, FrameSender, LearnerLink, LinkError, WorkerLink};
+
+mod abandoned;
+use abandoned::Abandoned;
 
 /// The iceoryx2 service flavour of every port here: inter-process and
 /// `Send + Sync`.
@@ -321,7 +329,7 @@ pub fn user_state_dir() -> std::io::Result<std::path::PathBuf> {
 /// (`/dev/shm/iox2_<uid>_*`), so that each user's nodes and services live
 /// apart. iceoryx2 creates its root directory for its first user only
 /// (mode 0750), so a shared root would lock every other user out.
-fn user_config() -> Result<Config, ShmError> {
+fn user_config() -> Result<(Config, Abandoned), ShmError> {
     let uid = user_id().map_err(|e| ShmError::UserState(e.to_string()))?;
     let mut config = Config::global_config().clone();
     let root = config.global.root_path().to_string();
@@ -332,7 +340,7 @@ fn user_config() -> Result<Config, ShmError> {
     let prefix = format!("{}{uid}_", config.global.prefix);
     config.global.prefix = FileName::new(prefix.as_bytes())
         .map_err(|e| ShmError::UserState(format!("prefix {prefix:?}: {e:?}")))?;
-    Ok(config)
+    Ok((config, Abandoned::new(&prefix, uid)))
 }
 
 /// The node name of the learner of `run`.
@@ -375,6 +383,9 @@ impl Route {
 pub struct ShmNode {
     node: Node<Flavour>,
     run: RunId,
+    /// This user's half-created objects, removed before every call that
+    /// could wait for one (see [`abandoned`]).
+    abandoned: Abandoned,
 }
 
 impl ShmNode {
@@ -388,14 +399,17 @@ impl ShmNode {
         static QUIET: std::sync::Once = std::sync::Once::new();
         QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
         let node_name = NodeName::new(name).map_err(|_| ShmError::InvalidName { name: name.to_owned() })?;
-        let config = user_config()?;
+        let (config, abandoned) = user_config()?;
+        abandoned.start_janitor();
+        // Creating a node cleans up dead nodes.
+        abandoned.settle();
         let node = NodeBuilder::new()
             .config(&config)
             .name(&node_name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Flavour>()
             .map_err(ShmError::Node)?;
-        Ok(Self { node, run: run.clone() })
+        Ok(Self { node, run: run.clone(), abandoned })
     }
 
     /// The run this node belongs to.
@@ -477,6 +491,7 @@ impl ShmNode {
     /// Dead nodes that could not be cleaned up (another process is cleaning
     /// them, or permissions) are left for a later call.
     pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.abandoned.settle();
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
@@ -501,6 +516,9 @@ impl ShmNode {
     /// process leaves for a moment (iceoryx2 cleaning up a killed learner's
     /// service reports `HangsInCreation`).
     fn services(&self, route: Route) -> Result<(DataFactory, WakeFactory), ShmError> {
+        // Opening a service cleans up dead nodes, and opens its dynamic
+        // configuration.
+        self.abandoned.settle();
         let name = route.service_name(&self.run);
         let data_name = service_name(&name)?;
         let data = retry(limits::OPEN_PATIENCE, transient_data, || {
@@ -530,6 +548,13 @@ impl ShmNode {
         })
         .map_err(|cause| ShmError::WakeService { service: name, cause })?;
         Ok((data, wake))
+    }
+}
+
+impl Drop for ShmNode {
+    /// Dropping the node cleans up dead nodes.
+    fn drop(&mut self) {
+        self.abandoned.settle();
     }
 }
 
@@ -1081,6 +1106,96 @@ mod tests {
         let cleaned = node.cleanup_dead_nodes();
         assert!(cleaned >= 1, "cleaned up {cleaned} dead nodes");
         assert_eq!(rx.senders(), 0);
+    }
+
+    /// Set in the child process of
+    /// [`a_service_half_created_by_a_killed_process_blocks_no_one`] to the
+    /// run id it creates a service in.
+    const CHILD_HALF_RUN_ENV: &str = "CURIO_SHM_TEST_CHILD_HALF_RUN";
+
+    /// The names of this user's iceoryx2 objects in `/dev/shm` that end in
+    /// `.dynamic` (services' dynamic configurations).
+    fn dynamic_configs() -> BTreeSet<String> {
+        let (config, _) = user_config().unwrap();
+        let prefix = config.global.prefix.to_string();
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .filter_map(|e| e.unwrap().file_name().into_string().ok())
+            .filter(|n| n.starts_with(prefix.as_str()) && n.ends_with(".dynamic"))
+            .collect()
+    }
+
+    #[test]
+    fn a_service_half_created_by_a_killed_process_blocks_no_one() {
+        use std::io::BufRead;
+        if let Ok(run) = std::env::var(CHILD_HALF_RUN_ENV) {
+            // Child: create a worker's mailbox services, say so, wait to be
+            // killed.
+            let run = RunId::new(&run).unwrap();
+            let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(5))).unwrap();
+            let _rx = node.receiver(Route::ToWorker(Mailbox(5))).unwrap();
+            println!("child ready");
+            let parent = std::os::unix::process::parent_id();
+            let give_up = Instant::now() + 2 * WAIT;
+            while std::os::unix::process::parent_id() == parent && Instant::now() < give_up {
+                thread::park_timeout(Duration::from_millis(200));
+            }
+            std::process::exit(1);
+        }
+        // Alone: the services the child creates are the only new ones.
+        let _exclusive = NODES.write().unwrap();
+        let run = unique_run("half");
+        let before = dynamic_configs();
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "shm::tests::a_service_half_created_by_a_killed_process_blocks_no_one",
+                "--nocapture",
+                "--test-threads=1",
+            ])
+            .env(CHILD_HALF_RUN_ENV, run.as_str())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        assert!(lines.any(|l| l.unwrap().contains("child ready")), "the child never got ready");
+        // What a kill between creating a dynamic configuration and sizing
+        // it leaves: the object empty and write-only, its creator dead.
+        let made: Vec<String> = dynamic_configs().difference(&before).cloned().collect();
+        assert_eq!(made.len(), 2, "the mailbox's data and wake-up services: {made:?}");
+        for name in &made {
+            let path = std::path::Path::new("/dev/shm").join(name);
+            std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(0).unwrap();
+            std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(0o200)).unwrap();
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        // A new node (which cleans up dead nodes), an explicit cleanup and
+        // the same service again, in a thread: they must not wait for ever.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let start = Instant::now();
+        let worker_run = run.clone();
+        thread::spawn(move || {
+            let outcome = (|| {
+                let node = ShmNode::open(&worker_run, "after-the-kill")?;
+                node.cleanup_dead_nodes();
+                let reader = node.receiver(Route::ToWorker(Mailbox(5)))?;
+                let writer = node.sender(Route::ToWorker(Mailbox(5)), Mailbox::LEARNER)?;
+                Ok::<_, ShmError>((reader, writer))
+            })();
+            let _ = tx.send(outcome.map(|(reader, writer)| {
+                let _ = writer.send(b"again");
+                reader.recv_timeout(WAIT).map(|frames| frames.len())
+            }));
+        });
+        let outcome = rx.recv_timeout(WAIT).expect("a new node waited for the half-created service");
+        assert_eq!(outcome.unwrap().unwrap(), 1, "the service works again");
+        assert!(start.elapsed() < WAIT);
+        for name in &made {
+            // Removed, or made anew by the service's new creator.
+            let len = std::fs::metadata(std::path::Path::new("/dev/shm").join(name)).map_or(1, |m| m.len());
+            assert!(len > 0, "{name} is still empty");
+        }
     }
 
     #[test]

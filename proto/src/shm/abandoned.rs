@@ -1,0 +1,205 @@
+//! Shared-memory objects that a killed process left half-created.
+//!
+//! iceoryx2 0.10 creates a service's dynamic configuration as a POSIX
+//! shared-memory object in three steps: create it empty, size it, fill it.
+//! A process killed between the first two leaves an empty object behind,
+//! tagged to its node. Whoever opens that object later waits for it to be
+//! sized: every dead-node cleanup does (creating a node, opening a service
+//! and dropping a node all clean up dead nodes), and so does opening the
+//! service. A process that may open the object despite its write-only mode
+//! (its owner as root) then waits for ever, silently, because that one path
+//! of iceoryx2's wait loop never checks its timeout; any later run of the
+//! same user on the host would hang at its start.
+//!
+//! So before each of those calls, and every [`JANITOR_EVERY`] in a thread
+//! of its own, [`Abandoned`] removes this user's empty iceoryx2 objects that
+//! have been empty for [`GRACE`]. Their creators are dead: sizing follows
+//! creation by one system call. A waiting call then finds no object, and
+//! iceoryx2 removes the corrupted service with its dead node. An empty
+//! object younger than [`GRACE`] is waited for before the call (at most
+//! [`GRACE`] and a little): it is either sized by then or removed.
+
+use std::os::unix::fs::MetadataExt;
+use std::path::PathBuf;
+use std::sync::Once;
+use std::time::{Duration, Instant, SystemTime};
+
+/// How long an object must have been empty to count as abandoned.
+pub(super) const GRACE: Duration = Duration::from_secs(2);
+
+/// How often the janitor thread sweeps.
+const JANITOR_EVERY: Duration = Duration::from_millis(500);
+
+/// Where Linux keeps POSIX shared-memory objects (`shm_open`).
+const SHM_DIR: &str = "/dev/shm";
+
+/// One user's iceoryx2 shared-memory objects: those in [`SHM_DIR`] owned by
+/// `uid` whose names start with `prefix` (iceoryx2's file prefix for this
+/// user, see `user_config`).
+#[derive(Clone, Debug)]
+pub(super) struct Abandoned {
+    dir: PathBuf,
+    prefix: String,
+    uid: u32,
+}
+
+/// What one sweep saw: empty objects removed, and empty ones too young to
+/// judge.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub(super) struct Sweep {
+    pub(super) removed: usize,
+    pub(super) young: usize,
+}
+
+impl Abandoned {
+    /// The objects of user `uid` with iceoryx2 prefix `prefix`.
+    pub(super) fn new(prefix: &str, uid: u32) -> Self {
+        Self { dir: PathBuf::from(SHM_DIR), prefix: prefix.to_owned(), uid }
+    }
+
+    /// The same in `dir` instead of [`SHM_DIR`].
+    #[cfg(test)]
+    fn in_dir(dir: &std::path::Path, prefix: &str, uid: u32) -> Self {
+        Self { dir: dir.to_owned(), prefix: prefix.to_owned(), uid }
+    }
+
+    /// Removes the empty objects that have been empty for [`GRACE`] at
+    /// `now`, and counts the younger ones. An unreadable directory (no
+    /// `/dev/shm`) has none.
+    pub(super) fn sweep(&self, now: SystemTime) -> Sweep {
+        let mut seen = Sweep::default();
+        let Ok(entries) = std::fs::read_dir(&self.dir) else {
+            return seen;
+        };
+        for entry in entries.flatten() {
+            if !entry.file_name().to_str().is_some_and(|n| n.starts_with(&self.prefix)) {
+                continue;
+            }
+            // Not followed if a link: only plain files of this user count.
+            let Ok(meta) = entry.metadata() else {
+                continue;
+            };
+            if !meta.file_type().is_file() || meta.len() != 0 || meta.uid() != self.uid {
+                continue;
+            }
+            let age = meta.modified().ok().and_then(|m| now.duration_since(m).ok()).unwrap_or_default();
+            if age < GRACE {
+                seen.young += 1;
+            } else if std::fs::remove_file(entry.path()).is_ok() {
+                seen.removed += 1;
+            }
+        }
+        seen
+    }
+
+    /// Sweeps until no empty object is too young to judge, or [`GRACE`]
+    /// and half a second have passed; returns how many objects it removed.
+    pub(super) fn settle(&self) -> usize {
+        let give_up = Instant::now() + GRACE + Duration::from_millis(500);
+        let mut removed = 0;
+        loop {
+            let seen = self.sweep(SystemTime::now());
+            removed += seen.removed;
+            if seen.young == 0 || Instant::now() >= give_up {
+                return removed;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Starts, once per process, a thread that sweeps every
+    /// [`JANITOR_EVERY`]: a cleanup that began before an object was
+    /// abandoned is then released too.
+    pub(super) fn start_janitor(&self) {
+        static STARTED: Once = Once::new();
+        STARTED.call_once(|| {
+            let this = self.clone();
+            // Without the thread only that rare case is left to the sweeps
+            // before each call.
+            let _ = std::thread::Builder::new().name("curio-shm-janitor".into()).spawn(move || {
+                loop {
+                    std::thread::sleep(JANITOR_EVERY);
+                    this.sweep(SystemTime::now());
+                }
+            });
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("curio-abandoned-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    fn uid() -> u32 {
+        std::fs::metadata("/proc/self").unwrap().uid()
+    }
+
+    #[test]
+    fn only_this_users_empty_objects_of_the_prefix_past_the_grace_are_removed() {
+        let dir = scratch("sweep");
+        let write = |name: &str, bytes: &[u8]| std::fs::write(dir.join(name), bytes).unwrap();
+        write("iox2_7_a.dynamic", b"");
+        write("iox2_7_b.dynamic", b"sized");
+        write("iox2_70_c.dynamic", b"");
+        write("other_d", b"");
+        std::fs::create_dir(dir.join("iox2_7_dir")).unwrap();
+        let sweeper = Abandoned::in_dir(&dir, "iox2_7_", uid());
+        let names = || {
+            let mut v: Vec<String> = std::fs::read_dir(&dir)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().into_string().unwrap())
+                .collect();
+            v.sort();
+            v
+        };
+        // Just made: too young to judge.
+        assert_eq!(sweeper.sweep(SystemTime::now()), Sweep { removed: 0, young: 1 });
+        let later = SystemTime::now() + GRACE;
+        assert_eq!(sweeper.sweep(later), Sweep { removed: 1, young: 0 });
+        assert_eq!(names(), ["iox2_70_c.dynamic", "iox2_7_b.dynamic", "iox2_7_dir", "other_d"]);
+        // Another user's objects are left alone.
+        let stranger = Abandoned::in_dir(&dir, "iox2_70_", uid() + 1);
+        assert_eq!(stranger.sweep(later), Sweep::default());
+        assert_eq!(names().len(), 4);
+        // No directory, nothing to sweep.
+        assert_eq!(Abandoned::in_dir(&dir.join("missing"), "iox2_", uid()).sweep(later), Sweep::default());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn settle_waits_for_a_young_empty_object_to_be_sized_or_abandoned() {
+        let dir = scratch("settle");
+        let sweeper = Abandoned::in_dir(&dir, "iox2_7_", uid());
+        // Sized by its (live) creator a moment later: settle returns then.
+        let path = dir.join("iox2_7_live.dynamic");
+        std::fs::write(&path, b"").unwrap();
+        let sizer = std::thread::spawn({
+            let path = path.clone();
+            move || {
+                std::thread::sleep(Duration::from_millis(200));
+                std::fs::write(&path, b"sized").unwrap();
+            }
+        });
+        let start = Instant::now();
+        assert_eq!(sweeper.settle(), 0);
+        let waited = start.elapsed();
+        sizer.join().unwrap();
+        assert!(waited >= Duration::from_millis(150) && waited < GRACE, "waited {waited:?}");
+        assert!(path.exists());
+        // Never sized: removed once past the grace.
+        let dead = dir.join("iox2_7_dead.dynamic");
+        std::fs::write(&dead, b"").unwrap();
+        let start = Instant::now();
+        assert_eq!(sweeper.settle(), 1);
+        assert!(start.elapsed() >= GRACE, "{:?}", start.elapsed());
+        assert!(!dead.exists() && path.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
