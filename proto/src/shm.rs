@@ -1129,11 +1129,12 @@ mod tests {
     fn a_service_half_created_by_a_killed_process_blocks_no_one() {
         use std::io::BufRead;
         if let Ok(run) = std::env::var(CHILD_HALF_RUN_ENV) {
-            // Child: create a worker's mailbox services, say so, wait to be
-            // killed.
+            // Child: create a worker's mailbox services (as their writer:
+            // a reader's port would outlive the corrupted service), say so,
+            // wait to be killed.
             let run = RunId::new(&run).unwrap();
             let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(5))).unwrap();
-            let _rx = node.receiver(Route::ToWorker(Mailbox(5))).unwrap();
+            let _tx = node.sender(Route::ToWorker(Mailbox(5)), Mailbox(5)).unwrap();
             println!("child ready");
             let parent = std::os::unix::process::parent_id();
             let give_up = Instant::now() + 2 * WAIT;
