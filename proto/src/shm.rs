@@ -65,7 +65,9 @@
 //! A process killed while it created a service can leave an empty
 //! shared-memory object that iceoryx2 would wait for without end, in every
 //! later process of the user that cleans up dead nodes or opens that
-//! service; such objects are removed first ([`abandoned`]).
+//! service, or a static configuration it never finished, which makes
+//! every later open of the service fail; both are removed first
+//! ([`abandoned`]).
 //!
 //! # Users
 //!
@@ -340,7 +342,8 @@ fn user_config() -> Result<(Config, Abandoned), ShmError> {
     let prefix = format!("{}{uid}_", config.global.prefix);
     config.global.prefix = FileName::new(prefix.as_bytes())
         .map_err(|e| ShmError::UserState(format!("prefix {prefix:?}: {e:?}")))?;
-    Ok((config, Abandoned::new(&prefix, uid)))
+    let statics = std::path::PathBuf::from(config.global.service_dir().to_string());
+    Ok((config, Abandoned::new(statics, &prefix, uid)))
 }
 
 /// The node name of the learner of `run`.
@@ -1108,30 +1111,58 @@ mod tests {
         assert_eq!(rx.senders(), 0);
     }
 
-    /// Set in the child process of
-    /// [`a_service_half_created_by_a_killed_process_blocks_no_one`] to the
-    /// run id it creates a service in.
+    /// Set in the child process of [`a_service_half_created`] to the run id
+    /// it creates a service in.
     const CHILD_HALF_RUN_ENV: &str = "CURIO_SHM_TEST_CHILD_HALF_RUN";
 
-    /// The names of this user's iceoryx2 objects in `/dev/shm` that end in
-    /// `.dynamic` (services' dynamic configurations).
-    fn dynamic_configs() -> BTreeSet<String> {
+    /// The names of this user's iceoryx2 files in `dir` (or `/dev/shm`)
+    /// that end in `suffix`.
+    fn iceoryx2_files(dir: Option<std::path::PathBuf>, suffix: &str) -> BTreeSet<String> {
         let (config, _) = user_config().unwrap();
         let prefix = config.global.prefix.to_string();
-        std::fs::read_dir("/dev/shm")
+        let dir = dir.unwrap_or_else(|| "/dev/shm".into());
+        std::fs::read_dir(&dir)
             .unwrap()
             .filter_map(|e| e.unwrap().file_name().into_string().ok())
-            .filter(|n| n.starts_with(prefix.as_str()) && n.ends_with(".dynamic"))
+            .filter(|n| n.starts_with(prefix.as_str()) && n.ends_with(suffix))
             .collect()
     }
 
-    #[test]
-    fn a_service_half_created_by_a_killed_process_blocks_no_one() {
+    /// Services' dynamic configurations (shared memory).
+    fn dynamic_configs() -> BTreeSet<String> {
+        iceoryx2_files(None, ".dynamic")
+    }
+
+    /// Services' static configurations (files) and their directory.
+    fn static_configs() -> (std::path::PathBuf, BTreeSet<String>) {
+        let (config, _) = user_config().unwrap();
+        let dir = std::path::PathBuf::from(config.global.service_dir().to_string());
+        (dir.clone(), iceoryx2_files(Some(dir), ".service"))
+    }
+
+    /// What a process killed while it created a service leaves behind.
+    #[derive(Clone, Copy, Debug)]
+    enum Half {
+        /// Killed between creating the dynamic configuration and sizing it:
+        /// an empty, write-only object.
+        EmptyDynamic,
+        /// Killed before it finished the static configuration and tagged
+        /// its node with the service: the file written but still writable,
+        /// and no dead node to clean it up with.
+        UnfinishedStatic,
+    }
+
+    /// A child (this test binary, running `test`) creates a worker's mailbox
+    /// services, they are left as `half` describes and the child is
+    /// killed; then a new node, a cleanup and the same services again must
+    /// work, within [`WAIT`].
+    fn a_service_half_created(test: &str, half: Half) {
         use std::io::BufRead;
+        use std::os::unix::fs::PermissionsExt;
         if let Ok(run) = std::env::var(CHILD_HALF_RUN_ENV) {
-            // Child: create a worker's mailbox services (as their writer:
-            // a reader's port would outlive the corrupted service), say so,
-            // wait to be killed.
+            // Child: create the mailbox's services (as their writer: a
+            // reader's port would outlive a corrupted service), say so, wait
+            // to be killed.
             let run = RunId::new(&run).unwrap();
             let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(5))).unwrap();
             let _tx = node.sender(Route::ToWorker(Mailbox(5)), Mailbox(5)).unwrap();
@@ -1146,33 +1177,54 @@ mod tests {
         // Alone: the services the child creates are the only new ones.
         let _exclusive = NODES.write().unwrap();
         let run = unique_run("half");
-        let before = dynamic_configs();
+        let (statics, statics_before) = static_configs();
+        let dynamics_before = dynamic_configs();
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-            .args([
-                "--exact",
-                "shm::tests::a_service_half_created_by_a_killed_process_blocks_no_one",
-                "--nocapture",
-                "--test-threads=1",
-            ])
+            .args(["--exact", &format!("shm::tests::{test}"), "--nocapture", "--test-threads=1"])
             .env(CHILD_HALF_RUN_ENV, run.as_str())
             .stdout(std::process::Stdio::piped())
             .spawn()
             .unwrap();
         let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
         assert!(lines.any(|l| l.unwrap().contains("child ready")), "the child never got ready");
-        // What a kill between creating a dynamic configuration and sizing
-        // it leaves: the object empty and write-only, its creator dead.
-        let made: Vec<String> = dynamic_configs().difference(&before).cloned().collect();
+        let made: Vec<std::path::PathBuf> = match half {
+            Half::EmptyDynamic => dynamic_configs()
+                .difference(&dynamics_before)
+                .map(|n| std::path::Path::new("/dev/shm").join(n))
+                .collect(),
+            Half::UnfinishedStatic => {
+                static_configs().1.difference(&statics_before).map(|n| statics.join(n)).collect()
+            }
+        };
         assert_eq!(made.len(), 2, "the mailbox's data and wake-up services: {made:?}");
-        for name in &made {
-            let path = std::path::Path::new("/dev/shm").join(name);
-            std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(0).unwrap();
-            std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(0o200)).unwrap();
+        match half {
+            Half::EmptyDynamic => {
+                for path in &made {
+                    std::fs::OpenOptions::new().write(true).open(path).unwrap().set_len(0).unwrap();
+                    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o200)).unwrap();
+                }
+                child.kill().unwrap();
+                child.wait().unwrap();
+            }
+            Half::UnfinishedStatic => {
+                // A dead node tagged with the service gets it removed with
+                // it; a creator killed before its tag leaves no such node.
+                // So: the child's node is cleaned up first, then the files
+                // are made as such a creator leaves them.
+                let contents: Vec<Vec<u8>> = made.iter().map(|p| std::fs::read(p).unwrap()).collect();
+                child.kill().unwrap();
+                child.wait().unwrap();
+                ShmNode::open(&run, "cleaner").unwrap().cleanup_dead_nodes();
+                for (path, content) in made.iter().zip(&contents) {
+                    assert!(!path.exists(), "{} outlived its dead node", path.display());
+                    std::fs::write(path, content).unwrap();
+                    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+                }
+            }
         }
-        child.kill().unwrap();
-        child.wait().unwrap();
         // A new node (which cleans up dead nodes), an explicit cleanup and
-        // the same service again, in a thread: they must not wait for ever.
+        // the same services again, in a thread: they must neither wait for
+        // ever nor fail.
         let (tx, rx) = std::sync::mpsc::channel();
         let start = Instant::now();
         let worker_run = run.clone();
@@ -1192,11 +1244,33 @@ mod tests {
         let outcome = rx.recv_timeout(WAIT).expect("a new node waited for the half-created service");
         assert_eq!(outcome.unwrap().unwrap(), 1, "the service works again");
         assert!(start.elapsed() < WAIT);
-        for name in &made {
-            // Removed, or made anew by the service's new creator.
-            let len = std::fs::metadata(std::path::Path::new("/dev/shm").join(name)).map_or(1, |m| m.len());
-            assert!(len > 0, "{name} is still empty");
+        for path in &made {
+            // Removed, or made anew (and finished) by the new creator.
+            if let Ok(meta) = std::fs::metadata(path) {
+                match half {
+                    Half::EmptyDynamic => assert!(meta.len() > 0, "{} is still empty", path.display()),
+                    Half::UnfinishedStatic => {
+                        assert_eq!(meta.permissions().mode() & 0o777, 0o400, "{}", path.display());
+                    }
+                }
+            }
         }
+    }
+
+    #[test]
+    fn a_service_half_created_by_a_killed_process_blocks_no_one() {
+        a_service_half_created(
+            "a_service_half_created_by_a_killed_process_blocks_no_one",
+            Half::EmptyDynamic,
+        );
+    }
+
+    #[test]
+    fn a_service_a_killed_process_left_unfinished_can_be_opened_again() {
+        a_service_half_created(
+            "a_service_a_killed_process_left_unfinished_can_be_opened_again",
+            Half::UnfinishedStatic,
+        );
     }
 
     #[test]

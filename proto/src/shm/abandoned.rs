@@ -11,13 +11,20 @@
 //! of iceoryx2's wait loop never checks its timeout; any later run of the
 //! same user on the host would hang at its start.
 //!
+//! A service's static configuration, a file that stays writable until its
+//! creator has set the service up, is the other half: a creator killed
+//! before that leaves it writable for ever, and every later open of the
+//! service's name reports `HangsInCreation`, so that run id can never be
+//! used again on the host.
+//!
 //! So before each of those calls, and every [`JANITOR_EVERY`] in a thread
 //! of its own, [`Abandoned`] removes this user's empty iceoryx2 objects that
-//! have been empty for [`GRACE`]. Their creators are dead: sizing follows
-//! creation by one system call. A waiting call then finds no object, and
-//! iceoryx2 removes the corrupted service with its dead node. An empty
-//! object younger than [`GRACE`] is waited for before the call (at most
-//! [`GRACE`] and a little): it is either sized by then or removed.
+//! have been empty for [`GRACE`], and the static configurations that have
+//! been writable for as long. Their creators are dead: each step follows
+//! the one before by a few system calls. A waiting call then finds no
+//! object, and iceoryx2 removes the corrupted service with its dead node.
+//! What is younger than [`GRACE`] is waited for before the call (at most
+//! [`GRACE`] and a little): it is finished by then or removed.
 
 use std::os::unix::fs::MetadataExt;
 use std::path::PathBuf;
@@ -33,18 +40,24 @@ const JANITOR_EVERY: Duration = Duration::from_millis(500);
 /// Where Linux keeps POSIX shared-memory objects (`shm_open`).
 const SHM_DIR: &str = "/dev/shm";
 
-/// One user's iceoryx2 shared-memory objects: those in [`SHM_DIR`] owned by
-/// `uid` whose names start with `prefix` (iceoryx2's file prefix for this
-/// user, see `user_config`).
+/// The mode iceoryx2 gives a static configuration while it is created
+/// (a finished one is read-only).
+const STATIC_IN_CREATION: u32 = 0o600;
+
+/// One user's iceoryx2 objects: the shared-memory objects in [`SHM_DIR`] and
+/// the static configurations in `statics` (iceoryx2's service directory)
+/// owned by `uid` whose names start with `prefix` (iceoryx2's file prefix
+/// for this user, see `user_config`).
 #[derive(Clone, Debug)]
 pub(super) struct Abandoned {
     dir: PathBuf,
+    statics: PathBuf,
     prefix: String,
     uid: u32,
 }
 
-/// What one sweep saw: empty objects removed, and empty ones too young to
-/// judge.
+/// What one sweep saw: unfinished objects removed, and unfinished ones too
+/// young to judge.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub(super) struct Sweep {
     pub(super) removed: usize,
@@ -52,23 +65,41 @@ pub(super) struct Sweep {
 }
 
 impl Abandoned {
-    /// The objects of user `uid` with iceoryx2 prefix `prefix`.
-    pub(super) fn new(prefix: &str, uid: u32) -> Self {
-        Self { dir: PathBuf::from(SHM_DIR), prefix: prefix.to_owned(), uid }
+    /// The objects of user `uid` with iceoryx2 prefix `prefix` and service
+    /// directory `statics`.
+    pub(super) fn new(statics: PathBuf, prefix: &str, uid: u32) -> Self {
+        Self { dir: PathBuf::from(SHM_DIR), statics, prefix: prefix.to_owned(), uid }
     }
 
-    /// The same in `dir` instead of [`SHM_DIR`].
+    /// The same with `dir` instead of [`SHM_DIR`].
     #[cfg(test)]
-    fn in_dir(dir: &std::path::Path, prefix: &str, uid: u32) -> Self {
-        Self { dir: dir.to_owned(), prefix: prefix.to_owned(), uid }
+    fn in_dirs(dir: &std::path::Path, statics: &std::path::Path, prefix: &str, uid: u32) -> Self {
+        Self { dir: dir.to_owned(), statics: statics.to_owned(), prefix: prefix.to_owned(), uid }
     }
 
-    /// Removes the empty objects that have been empty for [`GRACE`] at
-    /// `now`, and counts the younger ones. An unreadable directory (no
-    /// `/dev/shm`) has none.
+    /// Removes the empty shared-memory objects that have been empty for
+    /// [`GRACE`] at `now` and the static configurations that have been in
+    /// creation as long, and counts the younger ones. A directory that
+    /// cannot be read (no `/dev/shm`) has none.
     pub(super) fn sweep(&self, now: SystemTime) -> Sweep {
+        use std::os::unix::fs::PermissionsExt;
+        let mut seen = self.sweep_dir(&self.dir, now, |meta| meta.len() == 0);
+        let statics = self
+            .sweep_dir(&self.statics, now, |meta| meta.permissions().mode() & 0o7777 == STATIC_IN_CREATION);
+        seen.removed += statics.removed;
+        seen.young += statics.young;
+        seen
+    }
+
+    /// [`sweep`](Self::sweep) in `dir`, of the files `unfinished` accepts.
+    fn sweep_dir(
+        &self,
+        dir: &std::path::Path,
+        now: SystemTime,
+        unfinished: impl Fn(&std::fs::Metadata) -> bool,
+    ) -> Sweep {
         let mut seen = Sweep::default();
-        let Ok(entries) = std::fs::read_dir(&self.dir) else {
+        let Ok(entries) = std::fs::read_dir(dir) else {
             return seen;
         };
         for entry in entries.flatten() {
@@ -79,7 +110,7 @@ impl Abandoned {
             let Ok(meta) = entry.metadata() else {
                 continue;
             };
-            if !meta.file_type().is_file() || meta.len() != 0 || meta.uid() != self.uid {
+            if !meta.file_type().is_file() || meta.uid() != self.uid || !unfinished(&meta) {
                 continue;
             }
             let age = meta.modified().ok().and_then(|m| now.duration_since(m).ok()).unwrap_or_default();
@@ -150,7 +181,7 @@ mod tests {
         write("iox2_70_c.dynamic", b"");
         write("other_d", b"");
         std::fs::create_dir(dir.join("iox2_7_dir")).unwrap();
-        let sweeper = Abandoned::in_dir(&dir, "iox2_7_", uid());
+        let sweeper = Abandoned::in_dirs(&dir, &dir.join("none"), "iox2_7_", uid());
         let names = || {
             let mut v: Vec<String> = std::fs::read_dir(&dir)
                 .unwrap()
@@ -165,18 +196,47 @@ mod tests {
         assert_eq!(sweeper.sweep(later), Sweep { removed: 1, young: 0 });
         assert_eq!(names(), ["iox2_70_c.dynamic", "iox2_7_b.dynamic", "iox2_7_dir", "other_d"]);
         // Another user's objects are left alone.
-        let stranger = Abandoned::in_dir(&dir, "iox2_70_", uid() + 1);
+        let stranger = Abandoned::in_dirs(&dir, &dir.join("none"), "iox2_70_", uid() + 1);
         assert_eq!(stranger.sweep(later), Sweep::default());
         assert_eq!(names().len(), 4);
         // No directory, nothing to sweep.
-        assert_eq!(Abandoned::in_dir(&dir.join("missing"), "iox2_", uid()).sweep(later), Sweep::default());
+        let nowhere = Abandoned::in_dirs(&dir.join("missing"), &dir.join("none"), "iox2_", uid());
+        assert_eq!(nowhere.sweep(later), Sweep::default());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn only_static_configurations_left_in_creation_past_the_grace_are_removed() {
+        use std::os::unix::fs::PermissionsExt;
+        let root = scratch("statics");
+        let (shm, statics) = (root.join("shm"), root.join("services"));
+        std::fs::create_dir_all(&shm).unwrap();
+        std::fs::create_dir_all(&statics).unwrap();
+        let write = |name: &str, mode: u32| {
+            let path = statics.join(name);
+            std::fs::write(&path, b"config").unwrap();
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+        };
+        write("iox2_7_made.service", 0o400);
+        write("iox2_7_making.service", 0o600);
+        write("iox2_7_odd.service", 0o644);
+        write("iox2_70_other.service", 0o600);
+        let sweeper = Abandoned::in_dirs(&shm, &statics, "iox2_7_", uid());
+        assert_eq!(sweeper.sweep(SystemTime::now()), Sweep { removed: 0, young: 1 });
+        assert_eq!(sweeper.sweep(SystemTime::now() + GRACE), Sweep { removed: 1, young: 0 });
+        let mut left: Vec<String> = std::fs::read_dir(&statics)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["iox2_70_other.service", "iox2_7_made.service", "iox2_7_odd.service"]);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
     fn settle_waits_for_a_young_empty_object_to_be_sized_or_abandoned() {
         let dir = scratch("settle");
-        let sweeper = Abandoned::in_dir(&dir, "iox2_7_", uid());
+        let sweeper = Abandoned::in_dirs(&dir, &dir.join("none"), "iox2_7_", uid());
         // Sized by its (live) creator a moment later: settle returns then.
         let path = dir.join("iox2_7_live.dynamic");
         std::fs::write(&path, b"").unwrap();
