@@ -1048,6 +1048,17 @@ mod tests {
         }
     }
 
+    /// A child process's end: parked until the test kills it, or exits
+    /// should the test process die first (or after twice [`WAIT`]).
+    fn wait_to_be_killed() -> ! {
+        let parent = std::os::unix::process::parent_id();
+        let give_up = Instant::now() + 2 * WAIT;
+        while std::os::unix::process::parent_id() == parent && Instant::now() < give_up {
+            thread::park_timeout(Duration::from_millis(200));
+        }
+        std::process::exit(1);
+    }
+
     /// Set in the child process of [`killed_sender_is_cleaned_up`] to the run
     /// id it joins.
     const CHILD_RUN_ENV: &str = "CURIO_SHM_TEST_CHILD_RUN";
@@ -1066,13 +1077,7 @@ mod tests {
                 paused: None,
             })))
             .unwrap();
-            // Should the test process die first, do not linger.
-            let parent = std::os::unix::process::parent_id();
-            let give_up = Instant::now() + 2 * WAIT;
-            while std::os::unix::process::parent_id() == parent && Instant::now() < give_up {
-                thread::park_timeout(Duration::from_millis(200));
-            }
-            std::process::exit(1);
+            wait_to_be_killed();
         }
 
         let shared = NODES.read().unwrap();
@@ -1167,12 +1172,7 @@ mod tests {
             let node = ShmNode::open(&run, &worker_node_name(&run, Mailbox(5))).unwrap();
             let _tx = node.sender(Route::ToWorker(Mailbox(5)), Mailbox(5)).unwrap();
             println!("child ready");
-            let parent = std::os::unix::process::parent_id();
-            let give_up = Instant::now() + 2 * WAIT;
-            while std::os::unix::process::parent_id() == parent && Instant::now() < give_up {
-                thread::park_timeout(Duration::from_millis(200));
-            }
-            std::process::exit(1);
+            wait_to_be_killed();
         }
         // Alone: the services the child creates are the only new ones.
         let _exclusive = NODES.write().unwrap();
