@@ -31,7 +31,7 @@ use std::path::PathBuf;
 use std::sync::Once;
 use std::time::{Duration, Instant, SystemTime};
 
-/// How long an object must have been empty to count as abandoned.
+/// How long an object must have stayed unfinished to count as abandoned.
 pub(super) const GRACE: Duration = Duration::from_secs(2);
 
 /// How often the janitor thread sweeps.
@@ -123,7 +123,7 @@ impl Abandoned {
         seen
     }
 
-    /// Sweeps until no empty object is too young to judge, or [`GRACE`]
+    /// Sweeps until no unfinished object is too young to judge, or [`GRACE`]
     /// and half a second have passed; returns how many objects it removed.
     pub(super) fn settle(&self) -> usize {
         let give_up = Instant::now() + GRACE + Duration::from_millis(500);
