@@ -256,9 +256,11 @@ mod tests {
         // Never sized: removed once past the grace.
         let dead = dir.join("iox2_7_dead.dynamic");
         std::fs::write(&dead, b"").unwrap();
-        let start = Instant::now();
+        // Ages are judged by the file's time, which a coarse clock gives.
+        let made = std::fs::metadata(&dead).unwrap().modified().unwrap();
         assert_eq!(sweeper.settle(), 1);
-        assert!(start.elapsed() >= GRACE, "{:?}", start.elapsed());
+        let age = SystemTime::now().duration_since(made).unwrap();
+        assert!(age >= GRACE, "removed at the age of {age:?}");
         assert!(!dead.exists() && path.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
