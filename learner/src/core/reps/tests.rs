@@ -40,6 +40,30 @@ fn newton() -> NewtonSettings {
     NewtonSettings::default()
 }
 
+/// The dual's evaluation at `x` with its gradient and Hessian, checked
+/// against central finite differences of its value and of its gradient.
+fn derivatives_match_finite_differences(dual: &RepsDual, x: &[f64]) -> Result<DualEvaluation, TestCaseError> {
+    let eval = dual.evaluate(x, 2);
+    let h = 1e-5;
+    for k in 0..x.len() {
+        let mut xp = x.to_vec();
+        let mut xm = x.to_vec();
+        xp[k] += h;
+        xm[k] -= h;
+        let fd = (dual.evaluate(&xp, 0).value - dual.evaluate(&xm, 0).value) / (2.0 * h);
+        let g = eval.gradient[k];
+        prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
+        let gp = dual.evaluate(&xp, 1).gradient;
+        let gm = dual.evaluate(&xm, 1).gradient;
+        for l in 0..x.len() {
+            let fd = (gp[l] - gm[l]) / (2.0 * h);
+            let hv = eval.hessian[(l, k)];
+            prop_assert!((fd - hv).abs() <= 1e-5 * (1.0 + hv.abs()), "hess[{l},{k}]: fd {fd} vs {hv}");
+        }
+    }
+    Ok(eval)
+}
+
 /// The Newton solution of `problem` if it solved it, checked against the
 /// tolerances (weights a distribution, KL within ε and on it when the
 /// bound is active, features matched); `None` if it reported that it did
@@ -290,24 +314,7 @@ proptest! {
         let dual = RepsDual::new(r, phi, &q, target, epsilon);
         let mut x = vec![eta];
         x.extend(&theta);
-        let eval = dual.evaluate(&x, 2);
-        let h = 1e-5;
-        for k in 0..6 {
-            let mut xp = x.clone();
-            let mut xm = x.clone();
-            xp[k] += h;
-            xm[k] -= h;
-            let fd = (dual.evaluate(&xp, 0).value - dual.evaluate(&xm, 0).value) / (2.0 * h);
-            let g = eval.gradient[k];
-            prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
-            let gp = dual.evaluate(&xp, 1).gradient;
-            let gm = dual.evaluate(&xm, 1).gradient;
-            for l in 0..6 {
-                let fd = (gp[l] - gm[l]) / (2.0 * h);
-                let hv = eval.hessian[(l, k)];
-                prop_assert!((fd - hv).abs() <= 1e-5 * (1.0 + hv.abs()), "hess[{l},{k}]: fd {fd} vs {hv}");
-            }
-        }
+        let eval = derivatives_match_finite_differences(&dual, &x)?;
         // The Hessian is symmetric positive semi-definite.
         for l in 0..6 {
             for k in 0..6 {
@@ -627,23 +634,6 @@ proptest! {
         let mut s = stream(index + 5000);
         let mut x = vec![eta];
         x.extend((0..d).map(|_| 0.3 * s.standard_normal()));
-        let eval = dual.evaluate(&x, 2);
-        let h = 1e-5;
-        for k in 0..=d {
-            let mut xp = x.clone();
-            let mut xm = x.clone();
-            xp[k] += h;
-            xm[k] -= h;
-            let fd = (dual.evaluate(&xp, 0).value - dual.evaluate(&xm, 0).value) / (2.0 * h);
-            let g = eval.gradient[k];
-            prop_assert!((fd - g).abs() <= 1e-6 * (1.0 + g.abs()), "grad[{k}]: fd {fd} vs {g}");
-            let gp = dual.evaluate(&xp, 1).gradient;
-            let gm = dual.evaluate(&xm, 1).gradient;
-            for l in 0..=d {
-                let fd = (gp[l] - gm[l]) / (2.0 * h);
-                let hv = eval.hessian[(l, k)];
-                prop_assert!((fd - hv).abs() <= 1e-5 * (1.0 + hv.abs()), "hess[{l},{k}]: fd {fd} vs {hv}");
-            }
-        }
+        derivatives_match_finite_differences(&dual, &x)?;
     }
 }
