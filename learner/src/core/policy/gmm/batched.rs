@@ -70,6 +70,24 @@ impl GmmParams {
         exec: &dyn Executor,
         arch: pulp::Arch,
     ) -> Result<GmmFit, PolicyError> {
+        let (centred, components, _, objective) = self.em(data, weights, stream, exec, arch, None)?;
+        Ok(GmmFit { model: centred.model(&components), objective })
+    }
+
+    /// EM from the start of [`fit`](Self::fit) for at most `n_iterations`
+    /// iterations, stopping early once an iteration gains less than
+    /// `tolerance` of what EM has gained since the initialisation (never
+    /// without one): the centred samples, the last components, their
+    /// E-step and the objective per iteration.
+    fn em(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+        arch: pulp::Arch,
+        tolerance: Option<f64>,
+    ) -> Result<(Centred, Vec<Component>, EStep, Vec<f64>), PolicyError> {
         let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
         let lambda = self.covariance_regulariser;
         let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
@@ -77,9 +95,14 @@ impl GmmParams {
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
             (components, e) = em_iteration(&centred.samples, &w, e, lambda, exec, &mut ws)?;
-            objective.push(e.objective(&w, lambda));
+            let (first, last) = (objective[0], objective[objective.len() - 1]);
+            let value = e.objective(&w, lambda);
+            objective.push(value);
+            if tolerance.is_some_and(|t| value - last < t * (value - first)) {
+                break;
+            }
         }
-        Ok(GmmFit { model: centred.model(&components), objective })
+        Ok((centred, components, e, objective))
     }
 
     /// The checked weights, the centred samples, the fit's buffers and the
@@ -143,21 +166,9 @@ impl GmmParams {
         exec: &dyn Executor,
         arch: pulp::Arch,
     ) -> Result<SharedFit, PolicyError> {
-        let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
-        let lambda = self.covariance_regulariser;
-        let mut objective = Vec::with_capacity(self.n_iterations + 1);
-        let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
-        objective.push(e.objective(&w, lambda));
-        for _ in 0..self.n_iterations {
-            (components, e) = em_iteration(&centred.samples, &w, e, lambda, exec, &mut ws)?;
-            let (first, last) = (objective[0], objective[objective.len() - 1]);
-            let value = e.objective(&w, lambda);
-            objective.push(value);
-            if value - last < SHARED_FIT_TOLERANCE * (value - first) {
-                break;
-            }
-        }
-        Ok(SharedFit { fit: GmmFit { model: centred.model(&components), objective }, centred, e_step: e })
+        let (centred, components, e_step, objective) =
+            self.em(data, weights, stream, exec, arch, Some(SHARED_FIT_TOLERANCE))?;
+        Ok(SharedFit { fit: GmmFit { model: centred.model(&components), objective }, centred, e_step })
     }
 
     /// A warm-started local fit: weighted EM on the rows `rows` of the data
