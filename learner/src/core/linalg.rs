@@ -45,16 +45,11 @@ pub(crate) fn cholesky(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
 }
 
 /// The lower Cholesky factor of a small symmetric positive definite matrix
-/// by the unblocked right-looking algorithm on contiguous columns (reads the
-/// lower triangle only), or `None` if a pivot is not positive and finite.
-/// For the sizes of a mixture component (tens) it is several times faster
-/// than [`cholesky`], whose blocked factorisation allocates; it rounds
-/// differently, so estimators whose bits are pinned keep [`cholesky`].
-///
-/// It writes the factor in place of a copy of the lower triangle, so that
-/// every update is elementwise on contiguous slices and vectorises without
-/// changing its bits (see `vectorised` in the mixture kernels).
-#[inline(always)]
+/// by the textbook unblocked right-looking algorithm on contiguous columns
+/// (reads the lower triangle only), or `None` if a pivot is not positive
+/// and finite: the reference whose bits the mixture fit's padded
+/// factorisation gives (see `cholesky_in_place` in the mixture kernels).
+#[cfg(test)]
 pub(crate) fn cholesky_small(a: &Mat<f64>) -> Option<Mat<f64>> {
     let n = a.nrows();
     let mut l = Mat::<f64>::zeros(n, n);

@@ -4,22 +4,30 @@
 //! warm-started local refits that start from it.
 //!
 //! Layout: the samples shifted by their weighted mean (so that the sums
-//! below subtract nothing large), both as the columns of a `D × N` matrix
-//! and in chunks of [`CHUNK`] samples, a dimension's values side by side;
-//! the responsibilities an `N × K` matrix with a column per component. One
-//! EM iteration is, per component `k` (independent of the others):
+//! below subtract nothing large), both as padded columns and in chunks of
+//! [`CHUNK`] samples, a dimension's values side by side; the
+//! responsibilities an `N × K` matrix with a column per component. One EM
+//! iteration is, per component `k` (independent of the others):
 //!
 //! - M-step: `N_k = Σ_i w_i r_ik`, the mean `X v / N_k` and the lower
 //!   triangle of the scatter `B Bᵀ`, `B = (X − μ_k 1ᵀ) diag(√v)` over the
 //!   samples the component is responsible for (`v_i = w_i r_ik`), in tiles
 //!   of 8 × 4 entries whose sums stay in registers ([`gram_lower`]), then
-//!   its Cholesky factor `L_k` and `L_k⁻¹`;
+//!   its Cholesky factor `L_k` and `L_k⁻¹`, each column's or row's sums in
+//!   registers too ([`cholesky_in_place`], [`inverse_rows_padded`]);
 //! - E-step: `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` for a chunk of samples at a time,
 //!   `L_k⁻¹ x_i` over the triangle only, two rows at a time, squared and
-//!   summed as it goes (`whitened_distances`): half the multiplications of
-//!   a dense product, and nothing stored in between;
+//!   summed as it goes (`Component::log_densities`): half the
+//!   multiplications of a dense product, and nothing stored in between;
 //!
-//! then, per sample, a log-sum-exp over the components. An iteration is two
+//! then, per sample, a log-sum-exp over the components. Most pairs of a
+//! fitted mixture are negligible (below `e⁻⁴⁰` of their sample's largest
+//! term, which the log-sum-exp skips): the E-step sorts the samples by
+//! their last dominant component, computes each chunk's most common one
+//! first, and stops a component's distances for a chunk as soon as their
+//! partial sums show every sample negligible. A stop never changes a value,
+//! only how much of a distance is computed (pinned by
+//! `stopping_the_negligible_distances_early_changes_no_bits`). An iteration is two
 //! batches of tasks of an [`Executor`]: the M-steps, a task per component
 //! (the largest first), then the E-step, a task per block of chunks (every
 //! component's log densities of its samples, then their join), the blocks
@@ -43,7 +51,7 @@ use faer::{Mat, MatRef};
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
 use crate::core::exec::{Executor, Sequential, map_mut};
-use crate::core::linalg::{cholesky_small, lower_inverse};
+use crate::core::linalg::lower_inverse;
 
 impl GmmParams {
     /// Weighted EM as [`fit`](Self::fit) describes it, with the components'
@@ -311,37 +319,42 @@ pub struct SharedFit {
     e_step: EStep,
 }
 
-/// The samples in both layouts the kernels read: `xt` with a column per
-/// sample (`D × N`, for the M-step's gathers) and `x` in chunks of
-/// [`CHUNK`] samples, each chunk a `CHUNK × D` column-major tile (a
-/// dimension's `CHUNK` values side by side; the samples past `N` zero), for
-/// the E-step's kernel; and the instructions the kernels on them run with.
+/// The samples with a column per sample (`xt`, `D × N`), the same columns
+/// padded with zeros to a multiple of [`LANES`] (`padded`, for the M-step's
+/// gathers: its sums over a block of dimensions stay in registers), and
+/// the instructions the kernels on them run with. The E-step reads them
+/// in chunks, see [`Workspace`].
 #[derive(Clone, Debug)]
 pub(super) struct Samples {
     pub(super) xt: Mat<f64>,
-    x: Vec<f64>,
+    padded: Vec<f64>,
     arch: pulp::Arch,
 }
+
+/// The lanes of the M-step's blocks of dimensions: a vector of eight.
+const LANES: usize = 8;
 
 impl Samples {
     /// The samples of `xt` (a column each), for kernels on `arch`.
     pub(super) fn new(xt: Mat<f64>, arch: pulp::Arch) -> Self {
-        let (dim, n) = (xt.nrows(), xt.ncols());
-        let mut x = vec![0.0; n.div_ceil(CHUNK) * CHUNK * dim];
-        for (c, tile) in x.chunks_exact_mut(CHUNK * dim).enumerate() {
-            for (j, lanes) in tile.chunks_exact_mut(CHUNK).enumerate() {
-                for (l, v) in lanes.iter_mut().enumerate().take(n.saturating_sub(c * CHUNK)) {
-                    *v = xt[(j, c * CHUNK + l)];
-                }
-            }
+        let stride = xt.nrows().next_multiple_of(LANES);
+        let mut padded = vec![0.0; stride * xt.ncols()];
+        for (i, col) in padded.chunks_exact_mut(stride).enumerate() {
+            col[..xt.nrows()].copy_from_slice(xt.col_as_slice(i));
         }
-        Self { xt, x, arch }
+        Self { xt, padded, arch }
     }
 
-    /// The tile of chunk `c`.
-    fn tile(&self, c: usize) -> &[f64] {
-        let size = CHUNK * self.dim();
-        &self.x[c * size..][..size]
+    /// The length of a padded column.
+    fn stride(&self) -> usize {
+        self.dim().next_multiple_of(LANES)
+    }
+
+    /// Sample `i`'s padded column.
+    #[inline(always)]
+    fn padded(&self, i: usize) -> &[f64] {
+        let stride = self.stride();
+        &self.padded[i * stride..][..stride]
     }
 
     /// The number of samples.
@@ -395,8 +408,8 @@ impl Centred {
                 .iter()
                 .map(|c| c.mean.iter().zip(&self.shift).map(|(m, s)| m + s).collect())
                 .collect(),
-            covs: components.iter().map(|c| c.cov.clone()).collect(),
-            chols: components.iter().map(|c| c.chol.clone()).collect(),
+            covs: components.iter().map(|c| square(&c.cov)).collect(),
+            chols: components.iter().map(|c| square(&c.chol)).collect(),
         }
     }
 
@@ -404,7 +417,7 @@ impl Centred {
     pub(super) fn components(&self, model: &Gmm) -> Vec<Component> {
         (0..model.n_components())
             .map(|c| {
-                let chol = model.chols[c].clone();
+                let chol = &model.chols[c];
                 let mean: Vec<f64> = model.means[c].iter().zip(&self.shift).map(|(m, s)| m - s).collect();
                 let rows = packed_rows(&lower_inverse(chol.as_ref()));
                 Component {
@@ -412,13 +425,24 @@ impl Centred {
                     whitened_mean: whitened_mean(&rows, &mean),
                     rows,
                     mean,
-                    cov: model.covs[c].clone(),
+                    cov: flat(&model.covs[c]),
                     log_det: crate::core::linalg::cholesky_log_det(chol.as_ref()),
-                    chol,
+                    chol: flat(chol),
                 }
             })
             .collect()
     }
+}
+
+/// The `D × D` matrix of the column-major `values`.
+fn square(values: &[f64]) -> Mat<f64> {
+    let d = values.len().isqrt();
+    Mat::from_fn(d, d, |i, j| values[j * d + i])
+}
+
+/// The entries of `m`, column-major.
+fn flat(m: &Mat<f64>) -> Vec<f64> {
+    (0..m.ncols()).flat_map(|j| m.col_as_slice(j).iter().copied()).collect()
 }
 
 /// One mixture component in the kernels' coordinates, with what its E-step
@@ -429,8 +453,9 @@ pub(super) struct Component {
     pub(super) mass: f64,
     /// `μ_k` (centred).
     pub(super) mean: Vec<f64>,
-    pub(super) cov: Mat<f64>,
-    pub(super) chol: Mat<f64>,
+    /// `Σ_k` and its Cholesky factor `L_k`, `D × D` column-major.
+    cov: Vec<f64>,
+    chol: Vec<f64>,
     /// The rows of `L_k⁻¹`, each up to its diagonal, one after the other
     /// (row `a` at `a(a + 1)/2`): what the E-step's kernel reads.
     rows: Vec<f64>,
@@ -457,6 +482,20 @@ fn whitened_mean(rows: &[f64], mean: &[f64]) -> Vec<f64> {
     (0..mean.len())
         .map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum())
         .collect()
+}
+
+/// `out_l = Σ_p v_p b_{p, d0 + l}` over the columns `p` of `b` (each
+/// `stride` long) in order (`out` `W` long), the `W` sums in registers.
+#[inline(always)]
+fn weighted_sum<const W: usize>(b: &[f64], stride: usize, v: &[f64], d0: usize, out: &mut [f64]) {
+    let mut acc = [0.0; W];
+    for (col, &vp) in b.chunks_exact(stride).zip(v) {
+        let x = &col[d0..d0 + W];
+        for l in 0..W {
+            acc[l] += vp * x[l];
+        }
+    }
+    out.copy_from_slice(&acc);
 }
 
 /// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
@@ -492,9 +531,8 @@ impl Component {
         scratch: &mut Scratch,
         lambda: f64,
     ) -> Result<Option<Self>, PolicyError> {
-        let xt = &samples.xt;
-        let dim = xt.nrows();
-        let Scratch { v, kept, b, tiles } = scratch;
+        let dim = samples.dim();
+        let Scratch { v, kept } = scratch;
         let total: f64 = v.iter().sum();
         if !(total > 1e-12) {
             return Ok(None);
@@ -510,46 +548,70 @@ impl Component {
         }
         kept.truncate(m);
         let nk: f64 = kept.iter().map(|&i| v[i]).sum();
-        let mut mean = vec![0.0; dim];
-        for &i in kept.iter() {
-            let vi = v[i];
-            for (m, x) in mean.iter_mut().zip(xt.col_as_slice(i)) {
-                *m += vi * x;
-            }
-        }
-        mean.iter_mut().for_each(|m| *m /= nk);
-        // B = (X − μ 1ᵀ) diag(√v) over the kept samples, a column of
-        // `stride` each (the rows past `dim` zero): `v` becomes √v over the
-        // kept samples, in place.
-        for (p, &i) in kept.iter().enumerate() {
-            v[p] = v[i].sqrt();
-        }
-        let stride = dim.next_multiple_of(GRAM_COLS);
+        // The kept samples' padded columns (zero past `dim`) gathered into
+        // `B` once; their mean a block of up to four vectors of dimensions
+        // at a time, each block's sums in registers over the samples in
+        // order; then `B = (X − μ 1ᵀ) diag(√v)` in place.
+        let stride = samples.stride();
+        // Taken out of the thread's slot and put back, not borrowed in a
+        // closure: the kernel's instructions reach no closure that is not
+        // inlined.
+        let mut buffers = MOMENT_BUFFERS.take();
+        let MomentBuffers { b, tiles, inverse } = &mut buffers;
         if b.len() < m * stride {
             b.resize(m * stride, 0.0);
         }
-        for ((col, &i), r) in b.chunks_exact_mut(stride).zip(kept.iter()).zip(&v[..m]) {
-            for ((dst, x), mj) in col.iter_mut().zip(xt.col_as_slice(i)).zip(&mean) {
-                *dst = r * (x - mj);
-            }
-            col[dim..].iter_mut().for_each(|z| *z = 0.0);
+        let b = &mut b[..m * stride];
+        for (col, &i) in b.chunks_exact_mut(stride).zip(kept.iter()) {
+            col.copy_from_slice(samples.padded(i));
         }
-        let mut cov = Mat::<f64>::zeros(dim, dim);
-        gram_lower(&b[..m * stride], stride, dim, tiles, &mut cov);
+        // `v` becomes the weights of the kept samples, in place.
+        for (p, &i) in kept.iter().enumerate() {
+            v[p] = v[i];
+        }
+        let v = &v[..m];
+        let mut mean = vec![0.0; stride];
+        for (d0, block) in (0..stride).step_by(4 * LANES).zip(mean.chunks_mut(4 * LANES)) {
+            match block.len() / LANES {
+                4 => weighted_sum::<{ 4 * LANES }>(b, stride, v, d0, block),
+                3 => weighted_sum::<{ 3 * LANES }>(b, stride, v, d0, block),
+                2 => weighted_sum::<{ 2 * LANES }>(b, stride, v, d0, block),
+                _ => weighted_sum::<LANES>(b, stride, v, d0, block),
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= nk);
+        for (col, vi) in b.chunks_exact_mut(stride).zip(v) {
+            let r = vi.sqrt();
+            for (x, mj) in col.iter_mut().zip(&mean) {
+                *x = r * (*x - mj);
+            }
+        }
+        mean.truncate(dim);
+        gram_lower(b, stride, dim, tiles);
+        // The covariance's lower triangle in place of the Gram's, and
+        // in full; then its factor in place of it.
+        let mut cov = vec![0.0; dim * dim];
         for j in 0..dim {
-            let col = &mut cov.col_as_slice_mut(j)[j..];
+            let col = &mut tiles[j * stride + j..j * stride + dim];
             col[0] += lambda;
-            col.iter_mut().for_each(|x| *x /= nk);
-        }
-        for j in 0..dim {
-            for i in 0..j {
-                cov[(i, j)] = cov[(j, i)];
+            col.iter_mut().for_each(|g| *g /= nk);
+            cov[j * dim + j..(j + 1) * dim].copy_from_slice(col);
+            for (i, &g) in col.iter().enumerate().skip(1) {
+                cov[(j + i) * dim + j] = g;
             }
         }
-        let chol = cholesky_small(&cov).ok_or(PolicyError::NotPositiveDefinite("mixture component"))?;
-        let log_det = crate::core::linalg::cholesky_log_det(chol.as_ref());
-        let rows = lower_inverse_rows(&chol);
+        if !cholesky_in_place(tiles, dim, stride) {
+            MOMENT_BUFFERS.set(buffers);
+            return Err(PolicyError::NotPositiveDefinite("mixture component"));
+        }
+        let mut chol = vec![0.0; dim * dim];
+        for j in 0..dim {
+            chol[j * dim + j..(j + 1) * dim].copy_from_slice(&tiles[j * stride + j..j * stride + dim]);
+        }
+        let log_det = 2.0 * (0..dim).map(|j| libm::log(tiles[j * stride + j])).sum::<f64>();
+        let rows = inverse_rows_padded(tiles, dim, stride, inverse);
         let whitened_mean = whitened_mean(&rows, &mean);
+        MOMENT_BUFFERS.set(buffers);
         Ok(Some(Self { mass: nk, mean, cov, chol, rows, whitened_mean, log_det }))
     }
 
@@ -559,28 +621,22 @@ impl Component {
         (0..dim).map(|b| (b..dim).map(|a| self.rows[a * (a + 1) / 2 + b]).map(|v| v * v).sum::<f64>()).sum()
     }
 
-    /// `log N(x_i; μ_k, Σ_k)` of the samples of chunks `first..` into
-    /// `out` (its length the number of samples), a chunk at a time. Each
-    /// sample's value depends only on its own coordinates, so a block of
-    /// chunks gives the bits of the same samples of all.
+    /// `log N(x_i; μ_k, Σ_k) = base − ‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖² / 2` for the
+    /// [`CHUNK`] samples of `tile` (`base = −log det Σ_k / 2 − D log τ / 2`),
+    /// or `None` once `exit` shows every one of them negligible.
+    ///
+    /// The distances are summed row by row, `y_a = Σ_{b ≤ a} (L_k⁻¹)_ab x_ib`
+    /// in order of `b`, two rows `a` at a time (every load of `x` serves
+    /// both), then `Σ_a (y_a − (L_k⁻¹ μ_k)_a)²` in order of `a`: the
+    /// triangle is half the multiplications of a dense product, and nothing
+    /// is stored between the two. The sum only grows with each row, and so
+    /// does a rounded sum of terms that are not negative; so once the log
+    /// term `(base − sum/2 + log π_k) − top` of a partial sum is at most
+    /// [`NEGLIGIBLE_LOG`] in every lane, the join would find the full one
+    /// there too and skip it: the rest of the rows are not computed. Each
+    /// sample's value depends only on its own coordinates.
     #[inline(always)]
-    fn log_density_kernel(&self, samples: &Samples, first: usize, out: &mut [f64]) {
-        let base = -0.5 * self.log_det - 0.5 * samples.dim() as f64 * LOG_TAU;
-        for (c, out) in out.chunks_mut(CHUNK).enumerate() {
-            let q = self.whitened_distances(samples.tile(first + c));
-            for (o, q) in out.iter_mut().zip(&q) {
-                *o = base - 0.5 * q;
-            }
-        }
-    }
-
-    /// `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` for the [`CHUNK`] samples of `tile`:
-    /// `y_a = Σ_{b ≤ a} (L_k⁻¹)_ab x_ib` in order of `b`, two rows `a` at a
-    /// time (every load of `x` serves both), then `Σ_a (y_a − (L_k⁻¹ μ_k)_a)²`
-    /// in order of `a`. The triangle is half the multiplications of a dense
-    /// product, and nothing is stored between the two.
-    #[inline(always)]
-    fn whitened_distances(&self, tile: &[f64]) -> [f64; CHUNK] {
+    fn log_densities(&self, tile: &[f64], base: f64, exit: Option<Exit<'_>>) -> Option<[f64; CHUNK]> {
         let dim = self.mean.len();
         let rows = &self.rows;
         let mut acc = [0.0; CHUNK];
@@ -609,6 +665,12 @@ impl Component {
                 acc[l] += d * d;
             }
             a += 2;
+            if let Some(exit) = &exit
+                && exit_checked_after(a)
+                && exit.negligible(base, &acc)
+            {
+                return None;
+            }
         }
         if a < dim {
             let r0 = &rows[a * (a + 1) / 2..][..=a];
@@ -624,8 +686,44 @@ impl Component {
                 acc[l] += d * d;
             }
         }
-        acc
+        let mut out = [0.0; CHUNK];
+        for (o, q) in out.iter_mut().zip(&acc) {
+            *o = base - 0.5 * q;
+        }
+        Some(out)
     }
+}
+
+/// What lets a component's distances stop early: its `log π_k` and, per
+/// lane, the largest log term `log π_j + log N(x_i; μ_j, Σ_j)` of the
+/// components computed before it (`+∞` in the lanes past the last sample).
+#[derive(Clone, Copy)]
+struct Exit<'a> {
+    log_weight: f64,
+    top: &'a [f64; CHUNK],
+}
+
+impl Exit<'_> {
+    /// Whether the log term of the partial distances `acc` is at most
+    /// [`NEGLIGIBLE_LOG`] below `top` in every lane, computed as the join
+    /// computes it.
+    #[inline(always)]
+    fn negligible(&self, base: f64, acc: &[f64; CHUNK]) -> bool {
+        let mut all = true;
+        for (q, t) in acc.iter().zip(self.top) {
+            let r = base - 0.5 * q;
+            all &= (r + self.log_weight) - t <= NEGLIGIBLE_LOG;
+        }
+        all
+    }
+}
+
+/// Whether the distances look for an exit after their first `rows` rows:
+/// after every pair of the first eight rows (where a row costs least and
+/// most exits happen), then after every fourth.
+#[inline(always)]
+fn exit_checked_after(rows: usize) -> bool {
+    rows <= 8 || rows.is_multiple_of(4)
 }
 
 /// Samples per step of the E-step's kernel: three vectors of four, so
@@ -636,27 +734,29 @@ const CHUNK: usize = 16;
 const GRAM_ROWS: usize = 8;
 const GRAM_COLS: usize = 4;
 
-/// Columns of `B` per panel of [`gram_lower`]: a panel (28 KB at 27
-/// dimensions) stays in the first-level cache while every tile sums over it.
+/// Columns of `B` per panel of [`gram_lower`]: every tile sums over a
+/// panel (32 KB at 27 dimensions, padded to 32) while it is in the first
+/// levels of cache (64 columns measured no faster).
 const GRAM_PANEL: usize = 128;
 
-/// The lower triangle (with the diagonal) of `B Bᵀ` into `out`, `B` the
-/// `dim × m` matrix of the columns of `b` (each `stride` long, a multiple
-/// of [`GRAM_COLS`], the rows past `dim` zero). Tiles of [`GRAM_ROWS`] rows
-/// (fewer at the bottom) by [`GRAM_COLS`] columns keep their sums in
-/// registers, panel after panel of [`GRAM_PANEL`] columns (between panels
-/// a tile's sums wait in `tiles`, a `stride × stride` buffer); only the
-/// tiles that reach the lower triangle are computed. Every entry is its sum
-/// over the columns in order, so neither the tiling nor the panels change
-/// its bits.
+/// The lower triangle (with the diagonal) of `B Bᵀ` into `tiles` (a
+/// `stride × stride` column-major buffer, the entry `(a, b)`, `a ≥ b`, at
+/// `b · stride + a`), `B` the `dim × m` matrix of the columns of `b` (each
+/// `stride` long, a multiple of [`GRAM_ROWS`], the rows past `dim` zero).
+/// Tiles of [`GRAM_ROWS`] rows (of [`GRAM_COLS`] where eight would pass
+/// the last multiple of four from `dim`) by [`GRAM_COLS`] columns keep
+/// their sums in registers, panel after panel of [`GRAM_PANEL`] columns
+/// (between panels a tile's sums wait in `tiles`); only the tiles that
+/// reach the lower triangle are computed. Every entry is its sum over the
+/// columns in order, so neither the tiling nor the panels change its bits.
 #[inline(always)]
-fn gram_lower(b: &[f64], stride: usize, dim: usize, tiles: &mut Vec<f64>, out: &mut Mat<f64>) {
+fn gram_lower(b: &[f64], stride: usize, dim: usize, tiles: &mut Vec<f64>) {
     tiles.clear();
     tiles.resize(stride * stride, 0.0);
     for panel in b.chunks(GRAM_PANEL * stride) {
         let mut a0 = 0;
         while a0 < dim {
-            let tall = a0 + GRAM_ROWS <= stride;
+            let tall = a0 + GRAM_ROWS <= dim.next_multiple_of(GRAM_COLS);
             let height = if tall { GRAM_ROWS } else { GRAM_COLS };
             let mut b0 = 0;
             while b0 < (a0 + height).min(dim) {
@@ -669,9 +769,6 @@ fn gram_lower(b: &[f64], stride: usize, dim: usize, tiles: &mut Vec<f64>, out: &
             }
             a0 += height;
         }
-    }
-    for bj in 0..dim {
-        out.col_as_slice_mut(bj)[bj..].copy_from_slice(&tiles[bj * stride + bj..bj * stride + dim]);
     }
 }
 
@@ -712,54 +809,130 @@ fn vectorised<K: pulp::WithSimd>(arch: pulp::Arch, kernel: K) -> K::Output {
     arch.dispatch(kernel)
 }
 
-/// The rows of the inverse of a lower-triangular matrix, each up to its
-/// diagonal, one after the other (see `Component::rows`), by forward
-/// substitution on the columns of the identity, all columns at once: row
-/// `k` of the inverse is divided by `l_kk`, then subtracted (times `l_ik`)
-/// from each row `i > k`. Every entry sees the operations of the
-/// column-by-column substitution in the same order; the rows are the
-/// contiguous columns of its transpose, so each step is one elementwise
-/// slice update.
+/// The Cholesky factor `L` of the symmetric matrix whose lower triangle is
+/// in `l` (`dim × dim` column-major, columns `stride` long, a multiple of
+/// [`LANES`]), in place of it (what is above the diagonal is left as it
+/// was); `false` if a pivot is not positive and finite.
+///
+/// Column by column, left to right: column `k` is `a_{·k} − Σ_{p<k} l_kp
+/// l_{·p}`, the terms subtracted in order of `p`, its diagonal the square
+/// root of that pivot and the rest divided by it. Each entry sees the
+/// operations of the textbook right-looking factorisation (which subtracts
+/// every column's update from the columns to its right as it goes) in the
+/// same order, so the two give the same bits (pinned by
+/// `the_padded_cholesky_factor_is_the_right_looking_one_bit_for_bit`), but
+/// a column's sums stay in registers, blocks of up to four vectors of rows
+/// from the one that holds the diagonal.
 #[inline(always)]
-fn lower_inverse_rows(l: &Mat<f64>) -> Vec<f64> {
-    let n = l.nrows();
-    // `t` is the inverse's transpose: its column `k` is row `k` of the
-    // inverse, of which entries `0..=k` are not zero.
-    let mut t = Mat::<f64>::zeros(n, n);
-    for k in 0..n {
-        t[(k, k)] = 1.0;
-    }
-    for k in 0..n {
-        let lk = l.col_as_slice(k);
-        let (left, mut right) = t.as_mut().split_at_col_mut(k + 1);
-        let mut row = left.col_mut(k);
-        let row = row
-            .as_mut()
-            .try_as_col_major_mut()
-            .expect("an owned matrix has contiguous columns")
-            .as_slice_mut();
-        let row = &mut row[..=k];
-        let d = lk[k];
-        row.iter_mut().for_each(|z| *z /= d);
-        let row = &*row;
-        for i in k + 1..n {
-            let target = right
-                .as_mut()
-                .col_mut(i - k - 1)
-                .try_as_col_major_mut()
-                .expect("an owned matrix has contiguous columns")
-                .as_slice_mut();
-            let lik = lk[i];
-            for (c, z) in target[..=k].iter_mut().zip(row) {
-                *c -= lik * z;
+fn cholesky_in_place(l: &mut [f64], dim: usize, stride: usize) -> bool {
+    for k in 0..dim {
+        let mut pivot = 0.0;
+        let first = k - k % LANES;
+        for r0 in (first..dim).step_by(4 * LANES) {
+            let done = match (stride - r0).min(4 * LANES) / LANES {
+                4 => cholesky_rows::<{ 4 * LANES }>(l, stride, dim, k, r0, &mut pivot),
+                3 => cholesky_rows::<{ 3 * LANES }>(l, stride, dim, k, r0, &mut pivot),
+                2 => cholesky_rows::<{ 2 * LANES }>(l, stride, dim, k, r0, &mut pivot),
+                _ => cholesky_rows::<LANES>(l, stride, dim, k, r0, &mut pivot),
+            };
+            if !done {
+                return false;
             }
         }
     }
-    let mut rows = Vec::with_capacity(n * (n + 1) / 2);
-    for k in 0..n {
-        rows.extend_from_slice(&t.col_as_slice(k)[..=k]);
+    true
+}
+
+/// Rows `r0..r0 + W` of column `k` of [`cholesky_in_place`] (the columns
+/// to its left are the factor's already, its own still the matrix's; the
+/// rows above a column's diagonal are read but give only rows that are not
+/// written); the block with the diagonal (the first) checks the pivot and
+/// leaves its square root in `d`, by which the rows below it are divided.
+#[inline(always)]
+fn cholesky_rows<const W: usize>(
+    l: &mut [f64],
+    stride: usize,
+    dim: usize,
+    k: usize,
+    r0: usize,
+    d: &mut f64,
+) -> bool {
+    let mut acc: [f64; W] = l[k * stride + r0..][..W].try_into().expect("a block of rows is in the column");
+    for p in 0..k {
+        let (f, col) = (l[p * stride + k], &l[p * stride + r0..][..W]);
+        for r in 0..W {
+            acc[r] -= f * col[r];
+        }
+    }
+    if r0 <= k {
+        let pivot = acc[k - r0];
+        if !(pivot > 0.0 && pivot.is_finite()) {
+            return false;
+        }
+        *d = pivot.sqrt();
+        l[k * stride + k] = *d;
+    }
+    // Divided as a whole block (elementwise: the same bits), the rows
+    // below the diagonal kept.
+    for a in &mut acc {
+        *a /= *d;
+    }
+    let (from, to) = ((k + 1).max(r0), dim.min(r0 + W));
+    if from < to {
+        l[k * stride + from..k * stride + to].copy_from_slice(&acc[from - r0..to - r0]);
+    }
+    true
+}
+
+/// The rows of `L⁻¹` for the factor `l` of [`cholesky_in_place`], each up to
+/// its diagonal, one after the other (see `Component::rows`), by way of
+/// `inv` (row `i` of `L⁻¹` at `i · stride`, zero past its diagonal).
+///
+/// Row `i` is `(e_i − Σ_{k<i} l_ik (L⁻¹)_{k·}) / l_ii`, the terms
+/// subtracted in order of `k`: the operations of forward substitution on
+/// the columns of the identity, each entry's in the same order (a zero
+/// term changes no bits), with the row's sums in registers, a block of up
+/// to four vectors of columns at a time.
+#[inline(always)]
+fn inverse_rows_padded(l: &[f64], dim: usize, stride: usize, inv: &mut Vec<f64>) -> Vec<f64> {
+    inv.clear();
+    inv.resize(stride * stride, 0.0);
+    for i in 0..dim {
+        let width = (i + 1).next_multiple_of(LANES);
+        for c0 in (0..width).step_by(4 * LANES) {
+            match (width - c0).min(4 * LANES) / LANES {
+                4 => inverse_row::<{ 4 * LANES }>(l, inv, stride, i, c0),
+                3 => inverse_row::<{ 3 * LANES }>(l, inv, stride, i, c0),
+                2 => inverse_row::<{ 2 * LANES }>(l, inv, stride, i, c0),
+                _ => inverse_row::<LANES>(l, inv, stride, i, c0),
+            }
+        }
+    }
+    let mut rows = Vec::with_capacity(dim * (dim + 1) / 2);
+    for i in 0..dim {
+        rows.extend_from_slice(&inv[i * stride..][..=i]);
     }
     rows
+}
+
+/// Columns `c0..c0 + W` of row `i` of [`inverse_rows_padded`]: the rows
+/// `k < c0` are zero there and are skipped.
+#[inline(always)]
+fn inverse_row<const W: usize>(l: &[f64], inv: &mut [f64], stride: usize, i: usize, c0: usize) {
+    let mut acc = [0.0; W];
+    if (c0..c0 + W).contains(&i) {
+        acc[i - c0] = 1.0;
+    }
+    for k in c0..i {
+        let (f, row) = (l[k * stride + i], &inv[k * stride + c0..][..W]);
+        for c in 0..W {
+            acc[c] -= f * row[c];
+        }
+    }
+    let d = l[i * stride + i];
+    for (dst, x) in inv[i * stride + c0..][..W].iter_mut().zip(&acc) {
+        *dst = x / d;
+    }
 }
 
 /// What an E-step yields apart from any weights.
@@ -772,6 +945,9 @@ pub(super) struct EStep {
     pub(super) log_density: Vec<f64>,
     /// `Σ_k tr(Σ_k⁻¹)`.
     pub(super) trace_precision: f64,
+    /// The chunks' components whose distances stopped early.
+    #[cfg(test)]
+    skipped: usize,
 }
 
 impl EStep {
@@ -796,49 +972,91 @@ impl EStep {
 pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
 /// One component's buffers for its M-step, kept across the iterations of
-/// a fit: its pair weights `v`, the samples it keeps, the gathered block
-/// `B` and the Gram kernel's tiles.
+/// a fit: its pair weights `v` and the samples it keeps (whose number
+/// estimates the cost of its next M-step).
 #[derive(Debug)]
 pub(super) struct Scratch {
     v: Vec<f64>,
     kept: Vec<usize>,
+}
+
+/// The buffers of the M-step after its weights (the gathered block `B`, the
+/// Gram kernel's tiles, then the covariance and its factor in their place,
+/// and the factor's inverse, padded), one set per thread: they hold nothing
+/// from one component to the next, and a set per component would make the
+/// fit's memory outgrow the second-level cache.
+#[derive(Default)]
+struct MomentBuffers {
     b: Vec<f64>,
     tiles: Vec<f64>,
+    inverse: Vec<f64>,
+}
+
+thread_local! {
+    static MOMENT_BUFFERS: std::cell::RefCell<MomentBuffers> = std::cell::RefCell::default();
 }
 
 impl Scratch {
-    fn new(n: usize, dim: usize) -> Self {
-        Self {
-            v: Vec::with_capacity(n),
-            kept: Vec::with_capacity(n),
-            b: Vec::with_capacity(n * dim.next_multiple_of(GRAM_COLS)),
-            tiles: Vec::new(),
-        }
+    fn new(n: usize) -> Self {
+        Self { v: Vec::with_capacity(n), kept: Vec::with_capacity(n) }
     }
 }
 
-/// The samples of one E-step task (those of chunks `first..`, `len` of
-/// them) and its buffer of the components' log densities (`K × len`, a row
-/// per component).
+/// The samples of one E-step task (chunks `first..` of the E-step's order,
+/// `len` samples) and its buffers for one chunk: every component's log
+/// densities (a row of [`CHUNK`] each) and whether they were computed.
 #[derive(Debug)]
 struct Block {
     first: usize,
     len: usize,
     rows: Vec<f64>,
+    live: Vec<bool>,
+    /// The chunks' components whose distances stopped early, in the last
+    /// E-step.
+    skipped: usize,
 }
 
 /// Samples per E-step task, about: the chunks of samples are split into an
 /// even number of blocks of near-equal size, fixed by `N` alone.
 const BLOCK: usize = 64;
 
+/// Marks a sample whose dominant component is not known.
+const UNKNOWN: u32 = u32::MAX;
+
 /// The buffers of one fit, reused by each of its iterations: a [`Scratch`]
-/// per component and a [`Block`] per block of samples.
+/// per component, a [`Block`] per block of samples, and the E-step's order
+/// of the samples with what it keeps in that order.
+///
+/// The E-step reads the samples in chunks of [`CHUNK`], each chunk a
+/// `CHUNK × D` column-major tile (a dimension's values side by side; the
+/// lanes past `N` zero). Its chunks hold the samples sorted by the
+/// component of their largest responsibility in the last E-step, so that
+/// a chunk's samples tend to be far from the same components, whose
+/// distances then stop early (see [`Component::log_densities`]); each
+/// chunk computes first the component most of its samples had, the lead.
+/// Neither the order nor the lead changes any value: they only decide how
+/// much of each distance is computed before it is known to be negligible.
 #[derive(Debug)]
 pub(super) struct Workspace {
     scratch: Vec<Scratch>,
     blocks: Vec<Block>,
     n: usize,
     dim: usize,
+    /// The samples in the E-step's order.
+    order: Vec<usize>,
+    /// The same order being built.
+    next: Vec<usize>,
+    /// The samples' tiles, a chunk of `order` each.
+    tiles: Vec<f64>,
+    /// Per chunk its lead component.
+    leads: Vec<u32>,
+    /// Per sample, the component of its largest responsibility in the last
+    /// E-step, or [`UNKNOWN`].
+    dominant: Vec<u32>,
+    /// The E-step's responsibilities (`N × K`) and log densities, in
+    /// `order`.
+    sorted_resp: Vec<f64>,
+    sorted_log_density: Vec<f64>,
 }
 
 impl Workspace {
@@ -850,18 +1068,96 @@ impl Workspace {
         let blocks = (0..count)
             .map(|b| {
                 let (first, end) = (b * chunks / count, (b + 1) * chunks / count);
-                Block { first, len: (end * CHUNK).min(n) - first * CHUNK, rows: Vec::new() }
+                Block {
+                    first,
+                    len: (end * CHUNK).min(n) - first * CHUNK,
+                    rows: Vec::new(),
+                    live: Vec::new(),
+                    skipped: 0,
+                }
             })
             .collect();
-        Self { scratch: Vec::new(), blocks, n, dim }
+        Self {
+            scratch: Vec::new(),
+            blocks,
+            n,
+            dim,
+            order: Vec::new(),
+            next: Vec::with_capacity(n),
+            tiles: Vec::new(),
+            leads: Vec::new(),
+            dominant: Vec::new(),
+            sorted_resp: Vec::new(),
+            sorted_log_density: Vec::new(),
+        }
     }
 
     /// The first `k` scratches.
     fn scratch(&mut self, k: usize) -> &mut [Scratch] {
         while self.scratch.len() < k {
-            self.scratch.push(Scratch::new(self.n, self.dim));
+            self.scratch.push(Scratch::new(self.n));
         }
         &mut self.scratch[..k]
+    }
+
+    /// The order and the leads of an E-step of `k` components: the samples
+    /// by their dominant component (those not known last), each in the
+    /// order of the samples; a chunk's lead its samples' most common
+    /// dominant component (the first of a tie, `0` if none is known). The
+    /// tiles are made again when the order changed.
+    fn arrange(&mut self, xt: &Mat<f64>, k: usize) {
+        let n = self.n;
+        let key = |i: usize| self.dominant.get(i).map_or(k, |&d| (d as usize).min(k));
+        let mut starts = vec![0usize; k + 2];
+        for i in 0..n {
+            starts[key(i) + 1] += 1;
+        }
+        for c in 1..starts.len() {
+            starts[c] += starts[c - 1];
+        }
+        self.next.clear();
+        self.next.resize(n, 0);
+        for i in 0..n {
+            let slot = &mut starts[key(i)];
+            self.next[*slot] = i;
+            *slot += 1;
+        }
+        let chunks = n.div_ceil(CHUNK);
+        if self.next != self.order || self.tiles.len() != chunks * CHUNK * self.dim {
+            std::mem::swap(&mut self.next, &mut self.order);
+            let dim = self.dim;
+            self.tiles.clear();
+            self.tiles.resize(chunks * CHUNK * dim, 0.0);
+            for (tile, samples) in self.tiles.chunks_exact_mut(CHUNK * dim).zip(self.order.chunks(CHUNK)) {
+                for (l, &i) in samples.iter().enumerate() {
+                    for (j, &x) in xt.col_as_slice(i).iter().enumerate() {
+                        tile[j * CHUNK + l] = x;
+                    }
+                }
+            }
+        }
+        let mut votes = vec![0usize; k + 1];
+        self.leads.clear();
+        for samples in self.order.chunks(CHUNK) {
+            votes.iter_mut().for_each(|v| *v = 0);
+            for &i in samples {
+                votes[key(i)] += 1;
+            }
+            let lead = (0..k).fold(0, |best, c| if votes[c] > votes[best] { c } else { best });
+            self.leads.push(lead as u32);
+        }
+    }
+
+    /// After an M-step kept the components `kept` (old indices, in order):
+    /// the dominant components under the new indices.
+    fn renumber(&mut self, kept: &[usize]) {
+        let mut new = vec![UNKNOWN; kept.last().map_or(0, |&c| c + 1)];
+        for (to, &from) in kept.iter().enumerate() {
+            new[from] = to as u32;
+        }
+        for d in &mut self.dominant {
+            *d = new.get(*d as usize).copied().unwrap_or(UNKNOWN);
+        }
     }
 }
 
@@ -882,58 +1178,94 @@ fn e_step_in(
     mut resp: Vec<f64>,
     mut log_density: Vec<f64>,
 ) -> EStep {
-    let (n, k) = (samples.len(), components.len());
+    let (n, k, dim) = (samples.len(), components.len(), samples.dim());
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
+    let bases: Vec<f64> = components.iter().map(|c| -0.5 * c.log_det - 0.5 * dim as f64 * LOG_TAU).collect();
+    ws.arrange(&samples.xt, k);
+    let Workspace { blocks, order, tiles, leads, dominant, sorted_resp, sorted_log_density, .. } = ws;
     // Every entry is written by its block's join: the old values (of the
     // last E-step) need no clearing.
-    resp.resize(n * k, 0.0);
-    log_density.resize(n, 0.0);
-    // Each block's part of every component's column, and of `log_density`.
-    let mut pieces: Vec<(Vec<&mut [f64]>, &mut [f64])> = Vec::with_capacity(ws.blocks.len());
-    let mut rest_ld = &mut log_density[..];
-    for block in &ws.blocks {
+    sorted_resp.resize(n * k, 0.0);
+    sorted_log_density.resize(n, 0.0);
+    // Each block's part of every component's column, and of the log
+    // densities.
+    let mut pieces: Vec<(Vec<&mut [f64]>, &mut [f64])> = Vec::with_capacity(blocks.len());
+    let mut rest_ld = &mut sorted_log_density[..];
+    for block in blocks.iter() {
         let (head, tail) = rest_ld.split_at_mut(block.len);
         pieces.push((Vec::with_capacity(k), head));
         rest_ld = tail;
     }
     if n > 0 {
-        for col in resp.chunks_mut(n) {
+        for col in sorted_resp.chunks_mut(n) {
             let mut rest = col;
-            for ((cols, _), block) in pieces.iter_mut().zip(&ws.blocks) {
+            for ((cols, _), block) in pieces.iter_mut().zip(blocks.iter()) {
                 let (head, tail) = rest.split_at_mut(block.len);
                 cols.push(head);
                 rest = tail;
             }
         }
     }
-    let log_weights = &log_weights;
-    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = ws
-        .blocks
+    let (log_weights, bases, tiles, leads) = (&log_weights, &bases, &tiles[..], &leads[..]);
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = blocks
         .iter_mut()
         .zip(pieces)
         .map(|(block, (mut cols, out))| {
+            let chunks = block.first..block.first + block.len.div_ceil(CHUNK);
+            let tiles = &tiles[chunks.start * CHUNK * dim..chunks.end * CHUNK * dim];
+            let leads = &leads[chunks];
             Box::new(move || {
                 vectorised(
                     samples.arch,
-                    EBlock { components, samples, log_weights, block, cols: &mut cols, out },
+                    EBlock { components, bases, log_weights, tiles, leads, block, cols: &mut cols, out },
                 );
             }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();
     exec.run(tasks);
+    // Back to the samples' order, and each sample's dominant component
+    // (the first of a tie) for the next E-step's order.
+    resp.resize(n * k, 0.0);
+    log_density.resize(n, 0.0);
+    dominant.clear();
+    dominant.resize(n, 0);
+    for (p, &i) in order.iter().enumerate() {
+        log_density[i] = sorted_log_density[p];
+    }
+    if n > 0 {
+        let mut best = vec![0.0; n];
+        for (c, (col, sorted)) in resp.chunks_mut(n).zip(sorted_resp.chunks(n)).enumerate() {
+            for (p, &i) in order.iter().enumerate() {
+                col[i] = sorted[p];
+                if sorted[p] > best[i] {
+                    best[i] = sorted[p];
+                    dominant[i] = c as u32;
+                }
+            }
+        }
+    }
     let trace_precision = components.iter().map(Component::trace_precision).sum();
-    EStep { resp, log_density, trace_precision }
+    EStep {
+        resp,
+        log_density,
+        trace_precision,
+        #[cfg(test)]
+        skipped: blocks.iter().map(|b| b.skipped).sum(),
+    }
 }
 
-/// The E-step of one block of samples: every component's log densities,
-/// then per sample the largest log term, the sum of the terms'
+/// The E-step of one block of samples, a chunk at a time: every component's
+/// log densities (the chunk's lead first, so that the others can stop
+/// early), then per sample the largest log term, the sum of the terms'
 /// exponentials (in component order), the responsibilities into `cols`
 /// and `log p(x_i)` into `out`.
 struct EBlock<'a, 'b> {
     components: &'a [Component],
-    samples: &'a Samples,
+    bases: &'a [f64],
     log_weights: &'a [f64],
+    tiles: &'a [f64],
+    leads: &'a [u32],
     block: &'a mut Block,
     cols: &'a mut [&'b mut [f64]],
     out: &'a mut [f64],
@@ -943,57 +1275,87 @@ impl pulp::WithSimd for EBlock<'_, '_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { components, samples, log_weights, block, cols, out } = self;
-        let Block { first, len: m, rows } = block;
-        let m = *m;
-        rows.resize(components.len() * m, 0.0);
-        for (component, row) in components.iter().zip(rows.chunks_mut(m.max(1))) {
-            component.log_density_kernel(samples, *first, row);
+        let Self { components, bases, log_weights, tiles, leads, block, cols, out } = self;
+        let Block { len: m, rows, live, skipped, .. } = block;
+        let (m, k) = (*m, components.len());
+        *skipped = 0;
+        if m == 0 || k == 0 {
+            return;
         }
-        join_block(rows, m, log_weights, cols, out);
+        rows.resize(k * CHUNK, 0.0);
+        live.resize(k, false);
+        let size = tiles.len() / leads.len();
+        for (c, (tile, &lead)) in tiles.chunks_exact(size).zip(leads).enumerate() {
+            let lanes = (m - c * CHUNK).min(CHUNK);
+            let mut top = [f64::NEG_INFINITY; CHUNK];
+            top[lanes..].iter_mut().for_each(|t| *t = f64::INFINITY);
+            let lead = lead as usize;
+            for j in std::iter::once(lead).chain((0..k).filter(|&j| j != lead)) {
+                let exit = (j != lead).then_some(Exit { log_weight: log_weights[j], top: &top });
+                live[j] = match components[j].log_densities(tile, bases[j], exit) {
+                    Some(r) => {
+                        for (t, r) in top.iter_mut().zip(&r) {
+                            *t = t.max(r + log_weights[j]);
+                        }
+                        rows[j * CHUNK..][..CHUNK].copy_from_slice(&r);
+                        true
+                    }
+                    None => {
+                        *skipped += 1;
+                        false
+                    }
+                };
+            }
+            join_chunk(rows, live, log_weights, &top, c * CHUNK..c * CHUNK + lanes, cols, out);
+        }
     }
 }
 
-/// The join of one block of `m` samples from the components' log densities
-/// `rows` (a row of `m` per component).
+/// The join of one chunk, the samples `at` of the block, from the log
+/// densities `rows` of the components that are `live` and the largest log
+/// term of each sample, `top`: a component that is not live has every term
+/// negligible, and its responsibilities are zero.
 #[inline(always)]
-fn join_block(rows: &[f64], m: usize, log_weights: &[f64], cols: &mut [&mut [f64]], out: &mut [f64]) {
-    if m == 0 {
-        return;
+fn join_chunk(
+    rows: &[f64],
+    live: &[bool],
+    log_weights: &[f64],
+    top: &[f64; CHUNK],
+    at: std::ops::Range<usize>,
+    cols: &mut [&mut [f64]],
+    out: &mut [f64],
+) {
+    let lanes = at.len();
+    let mut sum = [0.0; CHUNK];
+    for (((row, &live), &lw), col) in rows.chunks_exact(CHUNK).zip(live).zip(log_weights).zip(cols.iter_mut())
+    {
+        let col = &mut col[at.clone()];
+        if !live {
+            // Stores of a known length, not a call.
+            match <&mut [f64; CHUNK]>::try_from(&mut *col) {
+                Ok(all) => *all = [0.0; CHUNK],
+                Err(_) => col.iter_mut().for_each(|e| *e = 0.0),
+            }
+            continue;
+        }
+        let mut terms = [0.0; CHUNK];
+        for (((e, r), t), s) in terms.iter_mut().zip(row).zip(top).zip(sum.iter_mut()) {
+            let d = (r + lw) - t;
+            let value = crate::core::exp::exp(d.max(NEGLIGIBLE_LOG));
+            *e = if d > NEGLIGIBLE_LOG { value } else { 0.0 };
+            *s += *e;
+        }
+        col.copy_from_slice(&terms[..lanes]);
     }
-    let mut top = [f64::NEG_INFINITY; 2 * BLOCK];
-    let mut sum = [0.0; 2 * BLOCK];
-    // Blocks are at most 2 · BLOCK samples but for one of fewer than
-    // 2 · BLOCK samples each; a larger one runs in pieces.
-    for piece in (0..m).step_by(2 * BLOCK) {
-        let len = (m - piece).min(2 * BLOCK);
-        let (top, sum) = (&mut top[..len], &mut sum[..len]);
-        top.iter_mut().for_each(|t| *t = f64::NEG_INFINITY);
-        sum.iter_mut().for_each(|s| *s = 0.0);
-        for (row, lw) in rows.chunks(m).zip(log_weights) {
-            for (t, r) in top.iter_mut().zip(&row[piece..piece + len]) {
-                *t = t.max(r + lw);
-            }
-        }
-        for ((row, lw), col) in rows.chunks(m).zip(log_weights).zip(cols.iter_mut()) {
-            let col = &mut col[piece..piece + len];
-            for (((s, r), t), e) in
-                sum.iter_mut().zip(&row[piece..piece + len]).zip(&*top).zip(col.iter_mut())
-            {
-                let d = (r + lw) - t;
-                let value = crate::core::exp::exp(d.max(NEGLIGIBLE_LOG));
-                *e = if d > NEGLIGIBLE_LOG { value } else { 0.0 };
-                *s += *e;
-            }
-        }
-        for col in cols.iter_mut() {
-            for (e, s) in col[piece..piece + len].iter_mut().zip(&*sum) {
+    for (col, &live) in cols.iter_mut().zip(live) {
+        if live {
+            for (e, s) in col[at.clone()].iter_mut().zip(&sum) {
                 *e /= s;
             }
         }
-        for ((o, t), s) in out[piece..piece + len].iter_mut().zip(&*top).zip(&*sum) {
-            *o = t + libm::log(*s);
-        }
+    }
+    for ((o, t), s) in out[at].iter_mut().zip(top).zip(&sum) {
+        *o = t + libm::log(*s);
     }
 }
 
@@ -1042,14 +1404,19 @@ fn m_step_in(
     });
     // The surviving components' scratches move to the front, in order.
     let mut components = Vec::with_capacity(parts.len());
+    let mut kept = Vec::with_capacity(parts.len());
     for (c, part) in parts.into_iter().enumerate() {
         if let Some(component) = part? {
             ws.scratch.swap(components.len(), c);
             components.push(component);
+            kept.push(c);
         }
     }
     if components.is_empty() {
         return Err(PolicyError::NoWeight);
+    }
+    if kept.len() < k {
+        ws.renumber(&kept);
     }
     Ok(components)
 }
@@ -1146,6 +1513,175 @@ mod tests {
         assert!(params.refit(&shared, &[0, 1], &[1.0], 1).is_err());
         assert!(params.refit(&shared, &[0, 1], &[0.0, 0.0], 1).is_err());
         assert!(params.refit(&shared, &[0, 1], &[1.0, 1.0], 0).is_err());
+    }
+
+    /// The E-step sample by sample with the kernels' operations in their
+    /// order and no early stop: responsibilities (`N × K` column-major) and
+    /// log densities.
+    fn e_step_in_full(components: &[Component], samples: &Samples) -> (Vec<f64>, Vec<f64>) {
+        let (n, k, d) = (samples.len(), components.len(), samples.dim());
+        let total: f64 = components.iter().map(|c| c.mass).sum();
+        let (mut resp, mut log_density) = (vec![0.0; n * k], vec![0.0; n]);
+        for i in 0..n {
+            let x = samples.xt.col_as_slice(i);
+            let terms: Vec<f64> = components
+                .iter()
+                .map(|c| {
+                    let mut q = 0.0;
+                    for a in 0..d {
+                        let mut y = 0.0;
+                        for b in 0..=a {
+                            y += c.rows[a * (a + 1) / 2 + b] * x[b];
+                        }
+                        let diff = y - c.whitened_mean[a];
+                        q += diff * diff;
+                    }
+                    let base = -0.5 * c.log_det - 0.5 * d as f64 * LOG_TAU;
+                    (base - 0.5 * q) + libm::log(c.mass / total)
+                })
+                .collect();
+            let top = terms.iter().fold(f64::NEG_INFINITY, |t, r| t.max(*r));
+            let mut sum = 0.0;
+            for (c, r) in terms.iter().enumerate() {
+                let gap = r - top;
+                let e = if gap > NEGLIGIBLE_LOG { crate::core::exp::exp(gap) } else { 0.0 };
+                resp[c * n + i] = e;
+                sum += e;
+            }
+            for c in 0..k {
+                resp[c * n + i] /= sum;
+            }
+            log_density[i] = top + libm::log(sum);
+        }
+        (resp, log_density)
+    }
+
+    /// The E-step's early stops (and the order and leads that make them
+    /// likely) give the bits of the full E-step, and happen: a fitted
+    /// mixture on data in well-separated blobs, the E-step twice (the
+    /// second sorted by the first), against the full one sample by sample.
+    #[test]
+    fn stopping_the_negligible_distances_early_changes_no_bits() {
+        let (n, d) = (400, 9);
+        let mut s = stream(993);
+        // Six blobs 15 apart along six of the axes.
+        let data = Mat::from_fn(n, d, |i, j| if i % 6 == j { 15.0 } else { 0.0 } + s.standard_normal());
+        let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+        let params = GmmParams::new(6).unwrap();
+        let (centred, components, _, _) = params
+            .em(data.as_ref(), &weights, &mut stream(994), &Sequential, pulp::Arch::new(), None)
+            .unwrap();
+        let mut ws = Workspace::new(&centred.samples);
+        let first = e_step_in(&components, &centred.samples, &Sequential, &mut ws, vec![], vec![]);
+        let second = e_step_in(&components, &centred.samples, &Sequential, &mut ws, vec![], vec![]);
+        let (resp, log_density) = e_step_in_full(&components, &centred.samples);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for e in [&first, &second] {
+            assert_eq!(bits(&e.resp), bits(&resp));
+            assert_eq!(bits(&e.log_density), bits(&log_density));
+        }
+        let chunks = n.div_ceil(CHUNK) * components.len();
+        assert!(
+            second.skipped > chunks / 4,
+            "{} of {chunks} chunks' components stopped early",
+            second.skipped
+        );
+        assert!(
+            second.skipped >= first.skipped,
+            "sorting stopped fewer: {} < {}",
+            second.skipped,
+            first.skipped
+        );
+    }
+
+    /// A random symmetric positive definite `d × d` matrix, its
+    /// conditioning spread over several orders of magnitude.
+    fn spd(d: usize, s: &mut Stream) -> Mat<f64> {
+        let b = Mat::from_fn(d, d, |_, _| s.standard_normal());
+        let scale: Vec<f64> = (0..d).map(|_| libm::exp(3.0 * s.standard_normal())).collect();
+        Mat::from_fn(d, d, |i, j| {
+            let dot: f64 = (0..d).map(|p| b[(i, p)] * b[(j, p)]).sum();
+            scale[i].sqrt() * scale[j].sqrt() * dot + if i == j { 1e-3 } else { 0.0 }
+        })
+    }
+
+    /// `a` padded to columns of `stride` (its lower triangle, garbage above
+    /// it: the factorisation must not read it into the factor).
+    fn padded_lower(a: &Mat<f64>, stride: usize) -> Vec<f64> {
+        let d = a.nrows();
+        let mut out = vec![f64::NAN; stride * stride];
+        for j in 0..d {
+            for i in 0..stride {
+                out[j * stride + i] = if i >= j && i < d {
+                    a[(i, j)]
+                } else if i < d {
+                    1e300
+                } else {
+                    0.0
+                };
+            }
+        }
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        /// The padded, left-looking factor and the inverse's rows are the
+        /// textbook right-looking factor and forward substitution bit for
+        /// bit, at sizes over several blocks of rows.
+        #[test]
+        fn the_padded_cholesky_factor_is_the_right_looking_one_bit_for_bit(case in 0u64..1_000_000) {
+            let mut s = stream(case);
+            let d = 1 + (case % 41) as usize;
+            let a = spd(d, &mut s);
+            let stride = d.next_multiple_of(LANES);
+            let mut l = padded_lower(&a, stride);
+            prop_assert!(cholesky_in_place(&mut l, d, stride));
+            let reference = crate::core::linalg::cholesky_small(&a).unwrap();
+            for j in 0..d {
+                for i in j..d {
+                    prop_assert_eq!(l[j * stride + i].to_bits(), reference[(i, j)].to_bits(), "L[{},{}] at d = {}", i, j, d);
+                }
+            }
+            // Forward substitution on each column of the identity: at step
+            // `k` the entry is divided by `l_kk`, then taken (times `l_ik`)
+            // from every entry below.
+            let mut expected = Mat::<f64>::zeros(d, d);
+            for c in 0..d {
+                let mut t: Vec<f64> = (0..d).map(|i| if i == c { 1.0 } else { 0.0 }).collect();
+                for k in 0..d {
+                    t[k] /= reference[(k, k)];
+                    for i in k + 1..d {
+                        t[i] -= reference[(i, k)] * t[k];
+                    }
+                }
+                for i in 0..d {
+                    expected[(i, c)] = t[i];
+                }
+            }
+            let rows = inverse_rows_padded(&l, d, stride, &mut Vec::new());
+            for i in 0..d {
+                for c in 0..=i {
+                    prop_assert_eq!(rows[i * (i + 1) / 2 + c].to_bits(), expected[(i, c)].to_bits(), "L⁻¹[{},{}] at d = {}", i, c, d);
+                }
+            }
+        }
+    }
+
+    /// The padded factorisation refuses what the textbook one refuses: a
+    /// matrix that is not positive definite, or not finite.
+    #[test]
+    fn the_padded_cholesky_refuses_what_is_not_positive_definite() {
+        for a in [
+            faer::mat![[1.0, 2.0], [2.0, 1.0]],
+            faer::mat![[f64::NAN, 0.0], [0.0, 1.0]],
+            faer::mat![[1.0, 0.0], [0.0, f64::INFINITY]],
+        ] {
+            assert!(crate::core::linalg::cholesky_small(&a).is_none());
+            let mut l = padded_lower(&a, LANES);
+            assert!(!cholesky_in_place(&mut l, 2, LANES), "{a:?}");
+        }
     }
 
     /// FNV-1a over the bits of a mixture and an objective.
