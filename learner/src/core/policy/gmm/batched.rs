@@ -1044,8 +1044,15 @@ pub(super) struct Workspace {
     dim: usize,
     /// The samples in the E-step's order.
     order: Vec<usize>,
-    /// The same order being built.
+    /// The same order being built, and the samples by dominant component
+    /// it is dealt from.
     next: Vec<usize>,
+    sorted: Vec<usize>,
+    /// Where each chunk of `sorted` goes in the E-step's order: the chunks
+    /// dealt to the blocks in turn (the last, partial chunk last), so that
+    /// every block holds a share of each component's samples and the
+    /// blocks cost about the same.
+    slots: Vec<usize>,
     /// The samples' tiles, a chunk of `order` each.
     tiles: Vec<f64>,
     /// Per chunk its lead component.
@@ -1076,10 +1083,24 @@ impl Workspace {
                     skipped: 0,
                 }
             })
-            .collect();
+            .collect::<Vec<Block>>();
+        let mut slots = Vec::with_capacity(chunks);
+        for round in 0..chunks {
+            for block in &blocks {
+                let slot = block.first + round;
+                if slot < block.first + block.len.div_ceil(CHUNK) && slot + 1 < chunks {
+                    slots.push(slot);
+                }
+            }
+        }
+        if chunks > 0 {
+            slots.push(chunks - 1);
+        }
         Self {
             scratch: Vec::new(),
             blocks,
+            sorted: Vec::with_capacity(n),
+            slots,
             n,
             dim,
             order: Vec::new(),
@@ -1115,12 +1136,17 @@ impl Workspace {
         for c in 1..starts.len() {
             starts[c] += starts[c - 1];
         }
-        self.next.clear();
-        self.next.resize(n, 0);
+        self.sorted.clear();
+        self.sorted.resize(n, 0);
         for i in 0..n {
             let slot = &mut starts[key(i)];
-            self.next[*slot] = i;
+            self.sorted[*slot] = i;
             *slot += 1;
+        }
+        self.next.clear();
+        self.next.resize(n, 0);
+        for (samples, &slot) in self.sorted.chunks(CHUNK).zip(&self.slots) {
+            self.next[slot * CHUNK..][..samples.len()].copy_from_slice(samples);
         }
         let chunks = n.div_ceil(CHUNK);
         if self.next != self.order || self.tiles.len() != chunks * CHUNK * self.dim {
