@@ -102,7 +102,8 @@ impl GmmParams {
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
-            (components, e) = em_iteration(&centred.samples, &w, e, lambda, exec, &mut ws)?;
+            let old = std::mem::take(&mut components);
+            (components, e) = em_iteration(&centred.samples, &w, e, old, lambda, exec, &mut ws)?;
             let (first, last) = (objective[0], objective[objective.len() - 1]);
             let value = e.objective(&w, lambda);
             objective.push(value);
@@ -222,7 +223,8 @@ impl GmmParams {
                 None => e_step_in(&components, &samples, &Sequential, &mut ws, Vec::new(), Vec::new()),
             };
             let next;
-            (components, next) = em_iteration(&samples, &w, current, lambda, &Sequential, &mut ws)?;
+            let old = std::mem::take(&mut components);
+            (components, next) = em_iteration(&samples, &w, current, old, lambda, &Sequential, &mut ws)?;
             e = Some(next);
         }
         Ok(shared.centred.model(&components))
@@ -447,7 +449,7 @@ fn flat(m: &Mat<f64>) -> Vec<f64> {
 
 /// One mixture component in the kernels' coordinates, with what its E-step
 /// needs.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub(super) struct Component {
     /// `N_k`, the weight before normalisation.
     pub(super) mass: f64,
@@ -479,9 +481,25 @@ fn packed_rows(lower: &Mat<f64>) -> Vec<f64> {
 /// `L⁻¹ μ` from the rows of `L⁻¹` (see `Component::rows`), each entry
 /// summed in order.
 fn whitened_mean(rows: &[f64], mean: &[f64]) -> Vec<f64> {
-    (0..mean.len())
-        .map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum())
-        .collect()
+    let mut out = Vec::with_capacity(mean.len());
+    whitened_mean_into(rows, mean, &mut out);
+    out
+}
+
+/// [`whitened_mean`] into `out`.
+fn whitened_mean_into(rows: &[f64], mean: &[f64], out: &mut Vec<f64>) {
+    out.clear();
+    out.extend(
+        (0..mean.len())
+            .map(|a| rows[a * (a + 1) / 2..][..=a].iter().zip(mean).map(|(w, m)| w * m).sum::<f64>()),
+    );
+}
+
+/// `v` emptied and `len` zeros long, its allocation kept.
+fn zeroed(mut v: Vec<f64>, len: usize) -> Vec<f64> {
+    v.clear();
+    v.resize(len, 0.0);
+    v
 }
 
 /// `out_l = Σ_p v_p b_{p, d0 + l}` over the columns `p` of `b` (each
@@ -532,7 +550,9 @@ impl Component {
         lambda: f64,
     ) -> Result<Option<Self>, PolicyError> {
         let dim = samples.dim();
-        let Scratch { v, kept } = scratch;
+        let Scratch { v, kept, b, tiles, inverse, spare } = scratch;
+        // The buffers of this component's last M-step, if it had one.
+        let spare = spare.take().unwrap_or_default();
         let total: f64 = v.iter().sum();
         if !(total > 1e-12) {
             return Ok(None);
@@ -553,24 +573,22 @@ impl Component {
         // at a time, each block's sums in registers over the samples in
         // order; then `B = (X − μ 1ᵀ) diag(√v)` in place.
         let stride = samples.stride();
-        // Taken out of the thread's slot and put back, not borrowed in a
-        // closure: the kernel's instructions reach no closure that is not
-        // inlined.
-        let mut buffers = MOMENT_BUFFERS.take();
-        let MomentBuffers { b, tiles, inverse } = &mut buffers;
         if b.len() < m * stride {
             b.resize(m * stride, 0.0);
         }
         let b = &mut b[..m * stride];
         for (col, &i) in b.chunks_exact_mut(stride).zip(kept.iter()) {
-            col.copy_from_slice(samples.padded(i));
+            // A vector at a time: stores, not a call per column.
+            for (dst, src) in col.chunks_exact_mut(LANES).zip(samples.padded(i).chunks_exact(LANES)) {
+                dst.copy_from_slice(src);
+            }
         }
         // `v` becomes the weights of the kept samples, in place.
         for (p, &i) in kept.iter().enumerate() {
             v[p] = v[i];
         }
         let v = &v[..m];
-        let mut mean = vec![0.0; stride];
+        let mut mean = zeroed(spare.mean, stride);
         for (d0, block) in (0..stride).step_by(4 * LANES).zip(mean.chunks_mut(4 * LANES)) {
             match block.len() / LANES {
                 4 => weighted_sum::<{ 4 * LANES }>(b, stride, v, d0, block),
@@ -590,7 +608,7 @@ impl Component {
         gram_lower(b, stride, dim, tiles);
         // The covariance's lower triangle in place of the Gram's, and
         // in full; then its factor in place of it.
-        let mut cov = vec![0.0; dim * dim];
+        let mut cov = zeroed(spare.cov, dim * dim);
         for j in 0..dim {
             let col = &mut tiles[j * stride + j..j * stride + dim];
             col[0] += lambda;
@@ -601,17 +619,17 @@ impl Component {
             }
         }
         if !cholesky_in_place(tiles, dim, stride) {
-            MOMENT_BUFFERS.set(buffers);
             return Err(PolicyError::NotPositiveDefinite("mixture component"));
         }
-        let mut chol = vec![0.0; dim * dim];
+        let mut chol = zeroed(spare.chol, dim * dim);
         for j in 0..dim {
             chol[j * dim + j..(j + 1) * dim].copy_from_slice(&tiles[j * stride + j..j * stride + dim]);
         }
         let log_det = 2.0 * (0..dim).map(|j| libm::log(tiles[j * stride + j])).sum::<f64>();
-        let rows = inverse_rows_padded(tiles, dim, stride, inverse);
-        let whitened_mean = whitened_mean(&rows, &mean);
-        MOMENT_BUFFERS.set(buffers);
+        let mut rows = spare.rows;
+        inverse_rows_padded(tiles, dim, stride, inverse, &mut rows);
+        let mut whitened_mean = spare.whitened_mean;
+        whitened_mean_into(&rows, &mean, &mut whitened_mean);
         Ok(Some(Self { mass: nk, mean, cov, chol, rows, whitened_mean, log_det }))
     }
 
@@ -822,116 +840,214 @@ fn vectorised<K: pulp::WithSimd>(arch: pulp::Arch, kernel: K) -> K::Output {
 /// same order, so the two give the same bits (pinned by
 /// `the_padded_cholesky_factor_is_the_right_looking_one_bit_for_bit`), but
 /// a column's sums stay in registers, blocks of up to four vectors of rows
-/// from the one that holds the diagonal.
+/// from the one that holds the diagonal. Columns are made two at a time:
+/// the second's sums run beside the first's, and take their last term, the
+/// first column's, once it is done.
 #[inline(always)]
 fn cholesky_in_place(l: &mut [f64], dim: usize, stride: usize) -> bool {
-    for k in 0..dim {
-        let mut pivot = 0.0;
+    let mut k = 0;
+    while k < dim {
+        let pair = k + 1 < dim;
+        let mut pivots = Pivots::default();
         let first = k - k % LANES;
         for r0 in (first..dim).step_by(4 * LANES) {
-            let done = match (stride - r0).min(4 * LANES) / LANES {
-                4 => cholesky_rows::<{ 4 * LANES }>(l, stride, dim, k, r0, &mut pivot),
-                3 => cholesky_rows::<{ 3 * LANES }>(l, stride, dim, k, r0, &mut pivot),
-                2 => cholesky_rows::<{ 2 * LANES }>(l, stride, dim, k, r0, &mut pivot),
-                _ => cholesky_rows::<LANES>(l, stride, dim, k, r0, &mut pivot),
+            let done = match ((stride - r0).min(4 * LANES) / LANES, pair) {
+                (4, true) => cholesky_columns::<{ 4 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
+                (3, true) => cholesky_columns::<{ 3 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
+                (2, true) => cholesky_columns::<{ 2 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
+                (_, true) => cholesky_columns::<LANES, true>(l, stride, dim, k, r0, &mut pivots),
+                (4, false) => cholesky_columns::<{ 4 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
+                (3, false) => cholesky_columns::<{ 3 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
+                (2, false) => cholesky_columns::<{ 2 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
+                (_, false) => cholesky_columns::<LANES, false>(l, stride, dim, k, r0, &mut pivots),
             };
             if !done {
                 return false;
             }
         }
+        k += 1 + usize::from(pair);
     }
     true
 }
 
-/// Rows `r0..r0 + W` of column `k` of [`cholesky_in_place`] (the columns
-/// to its left are the factor's already, its own still the matrix's; the
-/// rows above a column's diagonal are read but give only rows that are not
-/// written); the block with the diagonal (the first) checks the pivot and
-/// leaves its square root in `d`, by which the rows below it are divided.
+/// Rows `r0..r0 + W` of column `j` of `l` (columns `stride` long).
 #[inline(always)]
-fn cholesky_rows<const W: usize>(
+fn rows_of<const W: usize>(l: &[f64], stride: usize, j: usize, r0: usize) -> [f64; W] {
+    l[j * stride + r0..][..W].try_into().expect("a block of rows is in the column")
+}
+
+/// What the first block of rows of a pair of columns leaves for the
+/// others: both diagonals and the second column's last factor `l_{k+1,k}`.
+#[derive(Default)]
+struct Pivots {
+    first: f64,
+    second: f64,
+    across: f64,
+}
+
+/// Rows `r0..r0 + W` of column `k` of [`cholesky_in_place`], and of column
+/// `k + 1` if `PAIR` (the columns to their left are the factor's already,
+/// theirs still the matrix's; the rows above a column's diagonal are read
+/// but give only rows that are not written); the block with the diagonals
+/// (the first) checks the pivots and leaves their square roots, by which
+/// the rows below them are divided.
+#[inline(always)]
+fn cholesky_columns<const W: usize, const PAIR: bool>(
     l: &mut [f64],
     stride: usize,
     dim: usize,
     k: usize,
     r0: usize,
-    d: &mut f64,
+    pivots: &mut Pivots,
 ) -> bool {
-    let mut acc: [f64; W] = l[k * stride + r0..][..W].try_into().expect("a block of rows is in the column");
+    let mut first = rows_of::<W>(l, stride, k, r0);
+    let mut second = if PAIR { rows_of::<W>(l, stride, k + 1, r0) } else { [0.0; W] };
     for p in 0..k {
-        let (f, col) = (l[p * stride + k], &l[p * stride + r0..][..W]);
+        let col = &l[p * stride + r0..][..W];
+        let f = l[p * stride + k];
         for r in 0..W {
-            acc[r] -= f * col[r];
+            first[r] -= f * col[r];
+        }
+        if PAIR {
+            let f = l[p * stride + k + 1];
+            for r in 0..W {
+                second[r] -= f * col[r];
+            }
         }
     }
     if r0 <= k {
-        let pivot = acc[k - r0];
+        let pivot = first[k - r0];
         if !(pivot > 0.0 && pivot.is_finite()) {
             return false;
         }
-        *d = pivot.sqrt();
-        l[k * stride + k] = *d;
+        pivots.first = pivot.sqrt();
+        l[k * stride + k] = pivots.first;
     }
     // Divided as a whole block (elementwise: the same bits), the rows
     // below the diagonal kept.
-    for a in &mut acc {
-        *a /= *d;
+    for x in &mut first {
+        *x /= pivots.first;
     }
-    let (from, to) = ((k + 1).max(r0), dim.min(r0 + W));
+    let to = dim.min(r0 + W);
+    let from = (k + 1).max(r0);
     if from < to {
-        l[k * stride + from..k * stride + to].copy_from_slice(&acc[from - r0..to - r0]);
+        l[k * stride + from..k * stride + to].copy_from_slice(&first[from - r0..to - r0]);
+    }
+    if PAIR {
+        // The first block holds row `k + 1` (a block of one vector that
+        // starts at or before `k` ends before `k + 1` only at `dim`).
+        if r0 <= k + 1 {
+            pivots.across = first[k + 1 - r0];
+        }
+        for r in 0..W {
+            second[r] -= pivots.across * first[r];
+        }
+        if r0 <= k + 1 {
+            let pivot = second[k + 1 - r0];
+            if !(pivot > 0.0 && pivot.is_finite()) {
+                return false;
+            }
+            pivots.second = pivot.sqrt();
+            l[(k + 1) * stride + k + 1] = pivots.second;
+        }
+        for x in &mut second {
+            *x /= pivots.second;
+        }
+        let from = (k + 2).max(r0);
+        if from < to {
+            l[(k + 1) * stride + from..(k + 1) * stride + to].copy_from_slice(&second[from - r0..to - r0]);
+        }
     }
     true
 }
 
 /// The rows of `L⁻¹` for the factor `l` of [`cholesky_in_place`], each up to
 /// its diagonal, one after the other (see `Component::rows`), by way of
-/// `inv` (row `i` of `L⁻¹` at `i · stride`, zero past its diagonal).
+/// `inv` (row `i` of `L⁻¹` at `i · stride`, zero past its diagonal), into
+/// `rows`.
 ///
 /// Row `i` is `(e_i − Σ_{k<i} l_ik (L⁻¹)_{k·}) / l_ii`, the terms
 /// subtracted in order of `k`: the operations of forward substitution on
 /// the columns of the identity, each entry's in the same order (a zero
 /// term changes no bits), with the row's sums in registers, a block of up
-/// to four vectors of columns at a time.
+/// to four vectors of columns at a time. Rows are made two at a time: the
+/// second's sums run beside the first's (each waits on its own additions
+/// only), and take their last term, the first row's, once it is done.
 #[inline(always)]
-fn inverse_rows_padded(l: &[f64], dim: usize, stride: usize, inv: &mut Vec<f64>) -> Vec<f64> {
+fn inverse_rows_padded(l: &[f64], dim: usize, stride: usize, inv: &mut Vec<f64>, rows: &mut Vec<f64>) {
     inv.clear();
     inv.resize(stride * stride, 0.0);
-    for i in 0..dim {
-        let width = (i + 1).next_multiple_of(LANES);
+    let mut i = 0;
+    while i < dim {
+        let pair = i + 1 < dim;
+        let width = (i + 1 + usize::from(pair)).next_multiple_of(LANES);
         for c0 in (0..width).step_by(4 * LANES) {
-            match (width - c0).min(4 * LANES) / LANES {
-                4 => inverse_row::<{ 4 * LANES }>(l, inv, stride, i, c0),
-                3 => inverse_row::<{ 3 * LANES }>(l, inv, stride, i, c0),
-                2 => inverse_row::<{ 2 * LANES }>(l, inv, stride, i, c0),
-                _ => inverse_row::<LANES>(l, inv, stride, i, c0),
+            match ((width - c0).min(4 * LANES) / LANES, pair) {
+                (4, true) => inverse_rows::<{ 4 * LANES }, true>(l, inv, stride, i, c0),
+                (3, true) => inverse_rows::<{ 3 * LANES }, true>(l, inv, stride, i, c0),
+                (2, true) => inverse_rows::<{ 2 * LANES }, true>(l, inv, stride, i, c0),
+                (_, true) => inverse_rows::<LANES, true>(l, inv, stride, i, c0),
+                (4, false) => inverse_rows::<{ 4 * LANES }, false>(l, inv, stride, i, c0),
+                (3, false) => inverse_rows::<{ 3 * LANES }, false>(l, inv, stride, i, c0),
+                (2, false) => inverse_rows::<{ 2 * LANES }, false>(l, inv, stride, i, c0),
+                (_, false) => inverse_rows::<LANES, false>(l, inv, stride, i, c0),
             }
         }
+        i += 1 + usize::from(pair);
     }
-    let mut rows = Vec::with_capacity(dim * (dim + 1) / 2);
+    rows.clear();
     for i in 0..dim {
         rows.extend_from_slice(&inv[i * stride..][..=i]);
     }
-    rows
 }
 
-/// Columns `c0..c0 + W` of row `i` of [`inverse_rows_padded`]: the rows
-/// `k < c0` are zero there and are skipped.
+/// Columns `c0..c0 + W` of row `i` of [`inverse_rows_padded`], and of row
+/// `i + 1` if `PAIR`: the rows `k < c0` are zero there and are skipped.
 #[inline(always)]
-fn inverse_row<const W: usize>(l: &[f64], inv: &mut [f64], stride: usize, i: usize, c0: usize) {
-    let mut acc = [0.0; W];
+fn inverse_rows<const W: usize, const PAIR: bool>(
+    l: &[f64],
+    inv: &mut [f64],
+    stride: usize,
+    i: usize,
+    c0: usize,
+) {
+    let (mut first, mut second) = ([0.0; W], [0.0; W]);
     if (c0..c0 + W).contains(&i) {
-        acc[i - c0] = 1.0;
+        first[i - c0] = 1.0;
+    }
+    if PAIR && (c0..c0 + W).contains(&(i + 1)) {
+        second[i + 1 - c0] = 1.0;
     }
     for k in c0..i {
         let (f, row) = (l[k * stride + i], &inv[k * stride + c0..][..W]);
         for c in 0..W {
-            acc[c] -= f * row[c];
+            first[c] -= f * row[c];
+        }
+        if PAIR {
+            let f = l[k * stride + i + 1];
+            for c in 0..W {
+                second[c] -= f * row[c];
+            }
         }
     }
     let d = l[i * stride + i];
-    for (dst, x) in inv[i * stride + c0..][..W].iter_mut().zip(&acc) {
-        *dst = x / d;
+    for x in &mut first {
+        *x /= d;
+    }
+    inv[i * stride + c0..][..W].copy_from_slice(&first);
+    if PAIR {
+        // Row `i`'s term, the last; zero where row `i` is (from `c0 > i`).
+        if c0 <= i {
+            let f = l[i * stride + i + 1];
+            for c in 0..W {
+                second[c] -= f * first[c];
+            }
+        }
+        let d = l[(i + 1) * stride + i + 1];
+        for x in &mut second {
+            *x /= d;
+        }
+        inv[(i + 1) * stride + c0..][..W].copy_from_slice(&second);
     }
 }
 
@@ -972,33 +1088,31 @@ impl EStep {
 pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
 /// One component's buffers for its M-step, kept across the iterations of
-/// a fit: its pair weights `v` and the samples it keeps (whose number
-/// estimates the cost of its next M-step).
+/// a fit: its pair weights `v`, the samples it keeps (whose number
+/// estimates the cost of its next M-step), the gathered block `B`, the
+/// Gram kernel's tiles (then the covariance and its factor in their
+/// place), the factor's inverse, padded, and the component of its last
+/// M-step, whose buffers the next one reuses.
 #[derive(Debug)]
 pub(super) struct Scratch {
     v: Vec<f64>,
     kept: Vec<usize>,
-}
-
-/// The buffers of the M-step after its weights (the gathered block `B`, the
-/// Gram kernel's tiles, then the covariance and its factor in their place,
-/// and the factor's inverse, padded), one set per thread: they hold nothing
-/// from one component to the next, and a set per component would make the
-/// fit's memory outgrow the second-level cache.
-#[derive(Default)]
-struct MomentBuffers {
     b: Vec<f64>,
     tiles: Vec<f64>,
     inverse: Vec<f64>,
-}
-
-thread_local! {
-    static MOMENT_BUFFERS: std::cell::RefCell<MomentBuffers> = std::cell::RefCell::default();
+    spare: Option<Component>,
 }
 
 impl Scratch {
     fn new(n: usize) -> Self {
-        Self { v: Vec::with_capacity(n), kept: Vec::with_capacity(n) }
+        Self {
+            v: Vec::with_capacity(n),
+            kept: Vec::with_capacity(n),
+            b: Vec::new(),
+            tiles: Vec::new(),
+            inverse: Vec::new(),
+            spare: None,
+        }
     }
 }
 
@@ -1022,6 +1136,10 @@ const BLOCK: usize = 64;
 
 /// Marks a sample whose dominant component is not known.
 const UNKNOWN: u32 = u32::MAX;
+
+/// The E-step sorts its samples again once more than one in this many has
+/// changed its dominant component.
+const RESORT: usize = 16;
 
 /// The buffers of one fit, reused by each of its iterations: a [`Scratch`]
 /// per component, a [`Block`] per block of samples, and the E-step's order
@@ -1058,8 +1176,9 @@ pub(super) struct Workspace {
     /// Per chunk its lead component.
     leads: Vec<u32>,
     /// Per sample, the component of its largest responsibility in the last
-    /// E-step, or [`UNKNOWN`].
+    /// E-step, or [`UNKNOWN`]; and the same when `order` was made.
     dominant: Vec<u32>,
+    arranged: Vec<u32>,
     /// The E-step's responsibilities (`N × K`) and log densities, in
     /// `order`.
     sorted_resp: Vec<f64>,
@@ -1108,6 +1227,7 @@ impl Workspace {
             tiles: Vec::new(),
             leads: Vec::new(),
             dominant: Vec::new(),
+            arranged: Vec::new(),
             sorted_resp: Vec::new(),
             sorted_log_density: Vec::new(),
         }
@@ -1125,9 +1245,39 @@ impl Workspace {
     /// by their dominant component (those not known last), each in the
     /// order of the samples; a chunk's lead its samples' most common
     /// dominant component (the first of a tie, `0` if none is known). The
-    /// tiles are made again when the order changed.
+    /// order (and with it the tiles) is made again only once more than one
+    /// sample in [`RESORT`] has changed its dominant component since it was
+    /// last made: a stale order makes fewer early stops, and a new one
+    /// costs a pass over every sample.
     fn arrange(&mut self, xt: &Mat<f64>, k: usize) {
         let n = self.n;
+        let chunks = n.div_ceil(CHUNK);
+        let moved = if self.arranged.len() == n && self.dominant.len() == n {
+            self.arranged.iter().zip(&self.dominant).filter(|(a, d)| a != d).count()
+        } else {
+            n + 1
+        };
+        if moved > n / RESORT || self.tiles.len() != chunks * CHUNK * self.dim {
+            self.sort(xt, k);
+        }
+        let key = |i: usize| self.dominant.get(i).map_or(k, |&d| (d as usize).min(k));
+        let mut votes = vec![0usize; k + 1];
+        self.leads.clear();
+        for samples in self.order.chunks(CHUNK) {
+            votes.iter_mut().for_each(|v| *v = 0);
+            for &i in samples {
+                votes[key(i)] += 1;
+            }
+            let lead = (0..k).fold(0, |best, c| if votes[c] > votes[best] { c } else { best });
+            self.leads.push(lead as u32);
+        }
+    }
+
+    /// The order of [`arrange`](Self::arrange) made again, and the tiles
+    /// if it changed.
+    fn sort(&mut self, xt: &Mat<f64>, k: usize) {
+        let n = self.n;
+        self.arranged.clone_from(&self.dominant);
         let key = |i: usize| self.dominant.get(i).map_or(k, |&d| (d as usize).min(k));
         let mut starts = vec![0usize; k + 2];
         for i in 0..n {
@@ -1162,15 +1312,14 @@ impl Workspace {
                 }
             }
         }
-        let mut votes = vec![0usize; k + 1];
-        self.leads.clear();
-        for samples in self.order.chunks(CHUNK) {
-            votes.iter_mut().for_each(|v| *v = 0);
-            for &i in samples {
-                votes[key(i)] += 1;
-            }
-            let lead = (0..k).fold(0, |best, c| if votes[c] > votes[best] { c } else { best });
-            self.leads.push(lead as u32);
+    }
+
+    /// Hands `components` (those of the last M-step, in order) to their
+    /// scratches, whose next M-step reuses their buffers.
+    fn recycle(&mut self, components: Vec<Component>) {
+        let scratch = self.scratch(components.len());
+        for (s, c) in scratch.iter_mut().zip(components) {
+            s.spare = Some(c);
         }
     }
 
@@ -1181,7 +1330,7 @@ impl Workspace {
         for (to, &from) in kept.iter().enumerate() {
             new[from] = to as u32;
         }
-        for d in &mut self.dominant {
+        for d in self.dominant.iter_mut().chain(&mut self.arranged) {
             *d = new.get(*d as usize).copied().unwrap_or(UNKNOWN);
         }
     }
@@ -1254,21 +1403,27 @@ fn e_step_in(
     // (the first of a tie) for the next E-step's order.
     resp.resize(n * k, 0.0);
     log_density.resize(n, 0.0);
-    dominant.clear();
-    dominant.resize(n, 0);
     for (p, &i) in order.iter().enumerate() {
         log_density[i] = sorted_log_density[p];
     }
     if n > 0 {
-        let mut best = vec![0.0; n];
+        // The dominant components in the E-step's order first, without a
+        // branch per pair.
+        let (mut best, mut sorted_dominant) = (vec![0.0; n], vec![0u32; n]);
         for (c, (col, sorted)) in resp.chunks_mut(n).zip(sorted_resp.chunks(n)).enumerate() {
             for (p, &i) in order.iter().enumerate() {
                 col[i] = sorted[p];
-                if sorted[p] > best[i] {
-                    best[i] = sorted[p];
-                    dominant[i] = c as u32;
-                }
             }
+            for ((b, d), &r) in best.iter_mut().zip(&mut sorted_dominant).zip(sorted) {
+                let more = r > *b;
+                *b = if more { r } else { *b };
+                *d = if more { c as u32 } else { *d };
+            }
+        }
+        dominant.clear();
+        dominant.resize(n, 0);
+        for (&i, &d) in order.iter().zip(&sorted_dominant) {
+            dominant[i] = d;
         }
     }
     let trace_precision = components.iter().map(Component::trace_precision).sum();
@@ -1449,15 +1604,18 @@ fn m_step_in(
 
 /// One EM iteration from the E-step `e`: every component's M-step (a task
 /// of `exec` each), then the E-step of the new components (a task per
-/// block of samples). The new E-step reuses the buffers of `e`.
+/// block of samples). The new M-step reuses the buffers of the components
+/// `old` it replaces, the new E-step those of `e`.
 fn em_iteration(
     samples: &Samples,
     w: &[f64],
     e: EStep,
+    old: Vec<Component>,
     lambda: f64,
     exec: &dyn Executor,
     ws: &mut Workspace,
 ) -> Result<(Vec<Component>, EStep), PolicyError> {
+    ws.recycle(old);
     let components = m_step_in(samples, w, &e.resp, lambda, exec, ws)?;
     let EStep { resp, log_density, .. } = e;
     let e = e_step_in(&components, samples, exec, ws, resp, log_density);
@@ -1686,7 +1844,8 @@ mod tests {
                     expected[(i, c)] = t[i];
                 }
             }
-            let rows = inverse_rows_padded(&l, d, stride, &mut Vec::new());
+            let mut rows = Vec::new();
+            inverse_rows_padded(&l, d, stride, &mut Vec::new(), &mut rows);
             for i in 0..d {
                 for c in 0..=i {
                     prop_assert_eq!(rows[i * (i + 1) / 2 + c].to_bits(), expected[(i, c)].to_bits(), "L⁻¹[{},{}] at d = {}", i, c, d);
