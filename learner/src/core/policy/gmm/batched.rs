@@ -98,7 +98,7 @@ impl GmmParams {
     ) -> Result<(Centred, Vec<Component>, EStep, Vec<f64>), PolicyError> {
         let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
         let lambda = self.covariance_regulariser;
-        let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, Vec::new(), Vec::new());
+        let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, EStep::empty());
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
         objective.push(e.objective(&w, lambda));
         for _ in 0..self.n_iterations {
@@ -210,17 +210,19 @@ impl GmmParams {
         let w = normalised_weights(weights, rows.len())?;
         let lambda = self.covariance_regulariser;
         let samples = shared.centred.samples.rows(rows);
-        let all = &shared.e_step.resp;
-        let resp: Vec<f64> = all.chunks(n_all).flat_map(|col| rows.iter().map(|&r| col[r])).collect();
+        let (all, position) = (&shared.e_step.resp, &shared.e_step.position);
+        let resp: Vec<f64> =
+            all.chunks(n_all).flat_map(|col| rows.iter().map(|&r| col[position[r] as usize])).collect();
         let mut ws = Workspace::new(&samples);
-        let mut components = m_step_in(&samples, &w, &resp, lambda, &Sequential, &mut ws)?;
+        let mut components =
+            m_step_in(&samples, &w, &resp, &in_order(rows.len()), lambda, &Sequential, &mut ws)?;
         // The E-step of an iteration's components is the one its join
         // made: the same operations on the same values.
         let mut e = None;
         for _ in 1..iterations {
             let current = match e.take() {
                 Some(e) => e,
-                None => e_step_in(&components, &samples, &Sequential, &mut ws, Vec::new(), Vec::new()),
+                None => e_step_in(&components, &samples, &Sequential, &mut ws, EStep::empty()),
             };
             let next;
             let old = std::mem::take(&mut components);
@@ -269,6 +271,10 @@ impl GmmParams {
         let mut centres: Vec<usize> = Vec::with_capacity(k);
         let mut dist2 = vec![f64::INFINITY; n];
         let mut scores = vec![0.0; n];
+        // The samples a dimension at a time, so that the distances to a
+        // centre are summed across samples, a sample per lane.
+        let by_dim: Vec<f64> = (0..dim).flat_map(|j| (0..n).map(move |i| xt[(j, i)])).collect();
+        let mut d = vec![0.0; n];
         for _ in 0..k {
             if centres.is_empty() {
                 scores.copy_from_slice(w);
@@ -278,11 +284,9 @@ impl GmmParams {
             let pick =
                 stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
             centres.push(pick);
-            let centre = xt.col_as_slice(pick);
-            for i in 0..n {
-                let x = xt.col_as_slice(i);
-                let d: f64 = (0..dim).map(|j| (x[j] - centre[j]) * (x[j] - centre[j])).sum();
-                dist2[i] = dist2[i].min(d);
+            vectorised(samples.arch, Distances { by_dim: &by_dim, centre: xt.col_as_slice(pick), d: &mut d });
+            for (m, d) in dist2.iter_mut().zip(&d) {
+                *m = m.min(*d);
             }
         }
         let scratch = &mut ws.scratch(1)[0];
@@ -514,6 +518,33 @@ fn weighted_sum<const W: usize>(b: &[f64], stride: usize, v: &[f64], d0: usize, 
         }
     }
     out.copy_from_slice(&acc);
+}
+
+/// The squared distances `d_i = Σ_j (x_ij − c_j)²` of every sample to a
+/// centre `c`, each summed in order of `j` (the samples `by_dim`, a
+/// dimension's values side by side).
+struct Distances<'a> {
+    by_dim: &'a [f64],
+    centre: &'a [f64],
+    d: &'a mut [f64],
+}
+
+impl pulp::WithSimd for Distances<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { by_dim, centre, d } = self;
+        d.iter_mut().for_each(|d| *d = 0.0);
+        if d.is_empty() {
+            return;
+        }
+        for (values, &c) in by_dim.chunks_exact(d.len()).zip(centre) {
+            for (d, x) in d.iter_mut().zip(values) {
+                let e = x - c;
+                *d += e * e;
+            }
+        }
+    }
 }
 
 /// Pairs `(i, k)` with `w_i r_ik < PAIR_CUTOFF · N_k` are left out of the
@@ -1055,8 +1086,10 @@ fn inverse_rows<const W: usize, const PAIR: bool>(
 #[derive(Clone, Debug)]
 pub(super) struct EStep {
     /// Responsibilities `r_ik`, `N × K` column-major (a column per
-    /// component).
+    /// component), the samples in the E-step's order: sample `i` in row
+    /// `position[i]`.
     resp: Vec<f64>,
+    position: Vec<u32>,
     /// `log p(x_i)` per sample.
     pub(super) log_density: Vec<f64>,
     /// `Σ_k tr(Σ_k⁻¹)`.
@@ -1067,17 +1100,30 @@ pub(super) struct EStep {
 }
 
 impl EStep {
+    /// No E-step: buffers for one.
+    fn empty() -> Self {
+        Self {
+            resp: Vec::new(),
+            position: Vec::new(),
+            log_density: Vec::new(),
+            trace_precision: 0.0,
+            #[cfg(test)]
+            skipped: 0,
+        }
+    }
+
     pub(super) fn objective(&self, w: &[f64], lambda: f64) -> f64 {
         let loglik: f64 =
             w.iter().zip(&self.log_density).filter(|(w, _)| **w > 0.0).map(|(w, l)| w * l).sum();
         loglik - 0.5 * lambda * self.trace_precision
     }
 
-    /// The responsibilities, `N × K`.
+    /// The responsibilities, `N × K`, in the samples' order.
     #[cfg(test)]
-    pub(super) fn resp(&self) -> MatRef<'_, f64> {
+    pub(super) fn resp(&self) -> Mat<f64> {
         let n = self.log_density.len();
-        MatRef::from_column_major_slice(&self.resp, n, self.resp.len().checked_div(n).unwrap_or(0))
+        let k = self.resp.len().checked_div(n).unwrap_or(0);
+        Mat::from_fn(n, k, |i, c| self.resp[c * n + self.position[i] as usize])
     }
 }
 
@@ -1179,10 +1225,9 @@ pub(super) struct Workspace {
     /// E-step, or [`UNKNOWN`]; and the same when `order` was made.
     dominant: Vec<u32>,
     arranged: Vec<u32>,
-    /// The E-step's responsibilities (`N × K`) and log densities, in
-    /// `order`.
-    sorted_resp: Vec<f64>,
+    /// The E-step's log densities and dominant components, in `order`.
     sorted_log_density: Vec<f64>,
+    sorted_dominant: Vec<u32>,
 }
 
 impl Workspace {
@@ -1228,7 +1273,7 @@ impl Workspace {
             leads: Vec::new(),
             dominant: Vec::new(),
             arranged: Vec::new(),
-            sorted_resp: Vec::new(),
+            sorted_dominant: Vec::new(),
             sorted_log_density: Vec::new(),
         }
     }
@@ -1251,6 +1296,13 @@ impl Workspace {
     /// costs a pass over every sample.
     fn arrange(&mut self, xt: &Mat<f64>, k: usize) {
         let n = self.n;
+        // The last E-step's dominant components, in the samples' order.
+        if self.sorted_dominant.len() == n && self.order.len() == n {
+            self.dominant.resize(n, 0);
+            for (&i, &d) in self.order.iter().zip(&self.sorted_dominant) {
+                self.dominant[i] = d;
+            }
+        }
         let chunks = n.div_ceil(CHUNK);
         let moved = if self.arranged.len() == n && self.dominant.len() == n {
             self.arranged.iter().zip(&self.dominant).filter(|(a, d)| a != d).count()
@@ -1330,7 +1382,7 @@ impl Workspace {
         for (to, &from) in kept.iter().enumerate() {
             new[from] = to as u32;
         }
-        for d in self.dominant.iter_mut().chain(&mut self.arranged) {
+        for d in self.sorted_dominant.iter_mut().chain(&mut self.arranged) {
             *d = new.get(*d as usize).copied().unwrap_or(UNKNOWN);
         }
     }
@@ -1341,43 +1393,46 @@ impl Workspace {
 /// in component order.
 pub(super) fn e_step(components: &[Component], samples: &Samples, exec: &dyn Executor) -> EStep {
     let mut ws = Workspace::new(samples);
-    e_step_in(components, samples, exec, &mut ws, Vec::new(), Vec::new())
+    e_step_in(components, samples, exec, &mut ws, EStep::empty())
 }
 
-/// [`e_step`] in `ws`, its outputs written into `resp` and `log_density`.
+/// [`e_step`] in `ws`, its outputs written into the buffers of `last` (an
+/// earlier E-step, or [`EStep::empty`]).
 fn e_step_in(
     components: &[Component],
     samples: &Samples,
     exec: &dyn Executor,
     ws: &mut Workspace,
-    mut resp: Vec<f64>,
-    mut log_density: Vec<f64>,
+    last: EStep,
 ) -> EStep {
     let (n, k, dim) = (samples.len(), components.len(), samples.dim());
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
     let bases: Vec<f64> = components.iter().map(|c| -0.5 * c.log_det - 0.5 * dim as f64 * LOG_TAU).collect();
     ws.arrange(&samples.xt, k);
-    let Workspace { blocks, order, tiles, leads, dominant, sorted_resp, sorted_log_density, .. } = ws;
+    let Workspace { blocks, order, tiles, leads, sorted_log_density, sorted_dominant, .. } = ws;
+    let EStep { mut resp, mut position, mut log_density, .. } = last;
     // Every entry is written by its block's join: the old values (of the
     // last E-step) need no clearing.
-    sorted_resp.resize(n * k, 0.0);
+    resp.resize(n * k, 0.0);
     sorted_log_density.resize(n, 0.0);
-    // Each block's part of every component's column, and of the log
-    // densities.
-    let mut pieces: Vec<(Vec<&mut [f64]>, &mut [f64])> = Vec::with_capacity(blocks.len());
-    let mut rest_ld = &mut sorted_log_density[..];
+    sorted_dominant.resize(n, 0);
+    // Each block's part of every component's column, of the log densities
+    // and of the dominant components.
+    let mut pieces: Vec<Piece<'_>> = Vec::with_capacity(blocks.len());
+    let (mut rest_ld, mut rest_dom) = (&mut sorted_log_density[..], &mut sorted_dominant[..]);
     for block in blocks.iter() {
         let (head, tail) = rest_ld.split_at_mut(block.len);
-        pieces.push((Vec::with_capacity(k), head));
-        rest_ld = tail;
+        let (dom, dom_tail) = rest_dom.split_at_mut(block.len);
+        pieces.push(Piece { cols: Vec::with_capacity(k), log_density: head, dominant: dom });
+        (rest_ld, rest_dom) = (tail, dom_tail);
     }
     if n > 0 {
-        for col in sorted_resp.chunks_mut(n) {
+        for col in resp.chunks_mut(n) {
             let mut rest = col;
-            for ((cols, _), block) in pieces.iter_mut().zip(blocks.iter()) {
+            for (piece, block) in pieces.iter_mut().zip(blocks.iter()) {
                 let (head, tail) = rest.split_at_mut(block.len);
-                cols.push(head);
+                piece.cols.push(head);
                 rest = tail;
             }
         }
@@ -1386,49 +1441,31 @@ fn e_step_in(
     let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = blocks
         .iter_mut()
         .zip(pieces)
-        .map(|(block, (mut cols, out))| {
+        .map(|(block, mut piece)| {
             let chunks = block.first..block.first + block.len.div_ceil(CHUNK);
             let tiles = &tiles[chunks.start * CHUNK * dim..chunks.end * CHUNK * dim];
             let leads = &leads[chunks];
             Box::new(move || {
                 vectorised(
                     samples.arch,
-                    EBlock { components, bases, log_weights, tiles, leads, block, cols: &mut cols, out },
+                    EBlock { components, bases, log_weights, tiles, leads, block, piece: &mut piece },
                 );
             }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();
     exec.run(tasks);
-    // Back to the samples' order, and each sample's dominant component
-    // (the first of a tie) for the next E-step's order.
-    resp.resize(n * k, 0.0);
+    // The log densities back in the samples' order; the responsibilities
+    // stay in the E-step's (the M-step reads them through `position`).
     log_density.resize(n, 0.0);
+    position.resize(n, 0);
     for (p, &i) in order.iter().enumerate() {
         log_density[i] = sorted_log_density[p];
-    }
-    if n > 0 {
-        // The dominant components in the E-step's order first, without a
-        // branch per pair.
-        let (mut best, mut sorted_dominant) = (vec![0.0; n], vec![0u32; n]);
-        for (c, (col, sorted)) in resp.chunks_mut(n).zip(sorted_resp.chunks(n)).enumerate() {
-            for (p, &i) in order.iter().enumerate() {
-                col[i] = sorted[p];
-            }
-            for ((b, d), &r) in best.iter_mut().zip(&mut sorted_dominant).zip(sorted) {
-                let more = r > *b;
-                *b = if more { r } else { *b };
-                *d = if more { c as u32 } else { *d };
-            }
-        }
-        dominant.clear();
-        dominant.resize(n, 0);
-        for (&i, &d) in order.iter().zip(&sorted_dominant) {
-            dominant[i] = d;
-        }
+        position[i] = p as u32;
     }
     let trace_precision = components.iter().map(Component::trace_precision).sum();
     EStep {
         resp,
+        position,
         log_density,
         trace_precision,
         #[cfg(test)]
@@ -1439,8 +1476,8 @@ fn e_step_in(
 /// The E-step of one block of samples, a chunk at a time: every component's
 /// log densities (the chunk's lead first, so that the others can stop
 /// early), then per sample the largest log term, the sum of the terms'
-/// exponentials (in component order), the responsibilities into `cols`
-/// and `log p(x_i)` into `out`.
+/// exponentials (in component order), and into `piece` the
+/// responsibilities, `log p(x_i)` and the dominant components.
 struct EBlock<'a, 'b> {
     components: &'a [Component],
     bases: &'a [f64],
@@ -1448,15 +1485,23 @@ struct EBlock<'a, 'b> {
     tiles: &'a [f64],
     leads: &'a [u32],
     block: &'a mut Block,
-    cols: &'a mut [&'b mut [f64]],
-    out: &'a mut [f64],
+    piece: &'a mut Piece<'b>,
+}
+
+/// One E-step block's part of the outputs, in the E-step's order: of every
+/// component's column of responsibilities, of the log densities and of the
+/// dominant components.
+struct Piece<'a> {
+    cols: Vec<&'a mut [f64]>,
+    log_density: &'a mut [f64],
+    dominant: &'a mut [u32],
 }
 
 impl pulp::WithSimd for EBlock<'_, '_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { components, bases, log_weights, tiles, leads, block, cols, out } = self;
+        let Self { components, bases, log_weights, tiles, leads, block, piece } = self;
         let Block { len: m, rows, live, skipped, .. } = block;
         let (m, k) = (*m, components.len());
         *skipped = 0;
@@ -1487,7 +1532,7 @@ impl pulp::WithSimd for EBlock<'_, '_> {
                     }
                 };
             }
-            join_chunk(rows, live, log_weights, &top, c * CHUNK..c * CHUNK + lanes, cols, out);
+            join_chunk(rows, live, log_weights, &top, c * CHUNK..c * CHUNK + lanes, piece);
         }
     }
 }
@@ -1503,12 +1548,15 @@ fn join_chunk(
     log_weights: &[f64],
     top: &[f64; CHUNK],
     at: std::ops::Range<usize>,
-    cols: &mut [&mut [f64]],
-    out: &mut [f64],
+    piece: &mut Piece<'_>,
 ) {
+    let Piece { cols, log_density: out, dominant } = piece;
     let lanes = at.len();
     let mut sum = [0.0; CHUNK];
-    for (((row, &live), &lw), col) in rows.chunks_exact(CHUNK).zip(live).zip(log_weights).zip(cols.iter_mut())
+    // Each sample's dominant component, the first of a tie.
+    let (mut best, mut which) = ([0.0; CHUNK], [0u32; CHUNK]);
+    for (j, (((row, &live), &lw), col)) in
+        rows.chunks_exact(CHUNK).zip(live).zip(log_weights).zip(cols.iter_mut()).enumerate()
     {
         let col = &mut col[at.clone()];
         if !live {
@@ -1526,6 +1574,11 @@ fn join_chunk(
             *e = if d > NEGLIGIBLE_LOG { value } else { 0.0 };
             *s += *e;
         }
+        for ((b, w), &e) in best.iter_mut().zip(&mut which).zip(&terms) {
+            let more = e > *b;
+            *b = if more { e } else { *b };
+            *w = if more { j as u32 } else { *w };
+        }
         col.copy_from_slice(&terms[..lanes]);
     }
     for (col, &live) in cols.iter_mut().zip(live) {
@@ -1535,16 +1588,23 @@ fn join_chunk(
             }
         }
     }
+    dominant[at.clone()].copy_from_slice(&which[..lanes]);
     for ((o, t), s) in out[at].iter_mut().zip(top).zip(&sum) {
         *o = t + libm::log(*s);
     }
 }
 
-/// `v_i = w_i r_ik` of component `k` into `v`.
-fn pair_weights(w: &[f64], resp: &[f64], k: usize, v: &mut Vec<f64>) {
-    let n = w.len();
+/// `v_i = w_i r_ik` of component `k` into `v`, sample `i`'s
+/// responsibilities in row `position[i]` of `resp`.
+fn pair_weights(w: &[f64], resp: &[f64], position: &[u32], k: usize, v: &mut Vec<f64>) {
+    let col = &resp[k * w.len()..(k + 1) * w.len()];
     v.clear();
-    v.extend(w.iter().zip(&resp[k * n..(k + 1) * n]).map(|(w, r)| w * r));
+    v.extend(w.iter().zip(position).map(|(w, &p)| w * col[p as usize]));
+}
+
+/// The positions of samples that are in their own order.
+fn in_order(n: usize) -> Vec<u32> {
+    (0..n as u32).collect()
 }
 
 /// The M-step of every component (a task of `exec` each) from the
@@ -1563,15 +1623,16 @@ pub(super) fn m_step(
     exec: &dyn Executor,
 ) -> Result<Vec<Component>, PolicyError> {
     let flat: Vec<f64> = resp.col_iter().flat_map(|c| c.iter().copied().collect::<Vec<_>>()).collect();
-    m_step_in(samples, w, &flat, lambda, exec, &mut Workspace::new(samples))
+    m_step_in(samples, w, &flat, &in_order(samples.len()), lambda, exec, &mut Workspace::new(samples))
 }
 
 /// [`m_step`] in `ws`, from the responsibilities `resp` (`N × K`
-/// column-major).
+/// column-major, sample `i` in row `position[i]`).
 fn m_step_in(
     samples: &Samples,
     w: &[f64],
     resp: &[f64],
+    position: &[u32],
     lambda: f64,
     exec: &dyn Executor,
     ws: &mut Workspace,
@@ -1580,7 +1641,7 @@ fn m_step_in(
     let scratch = ws.scratch(k);
     // The kept samples of the last iteration estimate each task's cost.
     let parts = map_mut(exec, scratch, &|s| s.kept.len(), &|c, s| {
-        pair_weights(w, resp, c, &mut s.v);
+        pair_weights(w, resp, position, c, &mut s.v);
         Component::moments(samples, s, lambda)
     });
     // The surviving components' scratches move to the front, in order.
@@ -1616,9 +1677,8 @@ fn em_iteration(
     ws: &mut Workspace,
 ) -> Result<(Vec<Component>, EStep), PolicyError> {
     ws.recycle(old);
-    let components = m_step_in(samples, w, &e.resp, lambda, exec, ws)?;
-    let EStep { resp, log_density, .. } = e;
-    let e = e_step_in(&components, samples, exec, ws, resp, log_density);
+    let components = m_step_in(samples, w, &e.resp, &e.position, lambda, exec, ws)?;
+    let e = e_step_in(&components, samples, exec, ws, e);
     Ok((components, e))
 }
 
@@ -1756,12 +1816,14 @@ mod tests {
             .em(data.as_ref(), &weights, &mut stream(994), &Sequential, pulp::Arch::new(), None)
             .unwrap();
         let mut ws = Workspace::new(&centred.samples);
-        let first = e_step_in(&components, &centred.samples, &Sequential, &mut ws, vec![], vec![]);
-        let second = e_step_in(&components, &centred.samples, &Sequential, &mut ws, vec![], vec![]);
+        let first = e_step_in(&components, &centred.samples, &Sequential, &mut ws, EStep::empty());
+        let second = e_step_in(&components, &centred.samples, &Sequential, &mut ws, EStep::empty());
         let (resp, log_density) = e_step_in_full(&components, &centred.samples);
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for e in [&first, &second] {
-            assert_eq!(bits(&e.resp), bits(&resp));
+            let natural: Vec<f64> =
+                e.resp().col_iter().flat_map(|c| c.iter().copied().collect::<Vec<_>>()).collect();
+            assert_eq!(bits(&natural), bits(&resp));
             assert_eq!(bits(&e.log_density), bits(&log_density));
         }
         let chunks = n.div_ceil(CHUNK) * components.len();
