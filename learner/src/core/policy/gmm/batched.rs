@@ -12,7 +12,7 @@
 //! - M-step: `N_k = Σ_i w_i r_ik`, the mean `X v / N_k` and the lower
 //!   triangle of the scatter `B Bᵀ`, `B = (X − μ_k 1ᵀ) diag(√v)` over the
 //!   samples the component is responsible for (`v_i = w_i r_ik`), in tiles
-//!   of 8 × 4 entries whose sums stay in registers ([`gram_lower`]), then
+//!   of 8 × 4 entries whose sums stay in registers ([`gram_panel`]), then
 //!   its Cholesky factor `L_k` and `L_k⁻¹`, each column's or row's sums in
 //!   registers too ([`cholesky_in_place`], [`inverse_rows_padded`]);
 //! - E-step: `‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖²` for a chunk of samples at a time,
@@ -506,13 +506,13 @@ fn zeroed(mut v: Vec<f64>, len: usize) -> Vec<f64> {
     v
 }
 
-/// `out_l = Σ_p v_p b_{p, d0 + l}` over the columns `p` of `b` (each
-/// `stride` long) in order (`out` `W` long), the `W` sums in registers.
+/// `out_l = Σ_p v_p x_{kept_p, d0 + l}` over the kept samples in order
+/// (`out` `W` long), the `W` sums in registers.
 #[inline(always)]
-fn weighted_sum<const W: usize>(b: &[f64], stride: usize, v: &[f64], d0: usize, out: &mut [f64]) {
+fn weighted_sum<const W: usize>(samples: &Samples, kept: &[usize], v: &[f64], d0: usize, out: &mut [f64]) {
     let mut acc = [0.0; W];
-    for (col, &vp) in b.chunks_exact(stride).zip(v) {
-        let x = &col[d0..d0 + W];
+    for (&i, &vp) in kept.iter().zip(v) {
+        let x = &samples.padded(i)[d0..d0 + W];
         for l in 0..W {
             acc[l] += vp * x[l];
         }
@@ -599,21 +599,14 @@ impl Component {
         }
         kept.truncate(m);
         let nk: f64 = kept.iter().map(|&i| v[i]).sum();
-        // The kept samples' padded columns (zero past `dim`) gathered into
-        // `B` once; their mean a block of up to four vectors of dimensions
-        // at a time, each block's sums in registers over the samples in
-        // order; then `B = (X − μ 1ᵀ) diag(√v)` in place.
+        // The mean over the kept samples' padded columns (zero past `dim`),
+        // a block of up to four vectors of dimensions at a time, each
+        // block's sums in registers over the samples in order; then, a
+        // panel of samples at a time, `B = (X − μ 1ᵀ) diag(√v)` gathered
+        // into a buffer that stays in the first-level cache and summed into
+        // the Gram's tiles: no pass over all of `B`, which for thousands
+        // of samples would not fit the caches.
         let stride = samples.stride();
-        if b.len() < m * stride {
-            b.resize(m * stride, 0.0);
-        }
-        let b = &mut b[..m * stride];
-        for (col, &i) in b.chunks_exact_mut(stride).zip(kept.iter()) {
-            // A vector at a time: stores, not a call per column.
-            for (dst, src) in col.chunks_exact_mut(LANES).zip(samples.padded(i).chunks_exact(LANES)) {
-                dst.copy_from_slice(src);
-            }
-        }
         // `v` becomes the weights of the kept samples, in place.
         for (p, &i) in kept.iter().enumerate() {
             v[p] = v[i];
@@ -622,21 +615,27 @@ impl Component {
         let mut mean = zeroed(spare.mean, stride);
         for (d0, block) in (0..stride).step_by(4 * LANES).zip(mean.chunks_mut(4 * LANES)) {
             match block.len() / LANES {
-                4 => weighted_sum::<{ 4 * LANES }>(b, stride, v, d0, block),
-                3 => weighted_sum::<{ 3 * LANES }>(b, stride, v, d0, block),
-                2 => weighted_sum::<{ 2 * LANES }>(b, stride, v, d0, block),
-                _ => weighted_sum::<LANES>(b, stride, v, d0, block),
+                4 => weighted_sum::<{ 4 * LANES }>(samples, kept, v, d0, block),
+                3 => weighted_sum::<{ 3 * LANES }>(samples, kept, v, d0, block),
+                2 => weighted_sum::<{ 2 * LANES }>(samples, kept, v, d0, block),
+                _ => weighted_sum::<LANES>(samples, kept, v, d0, block),
             }
         }
         mean.iter_mut().for_each(|m| *m /= nk);
-        for (col, vi) in b.chunks_exact_mut(stride).zip(v) {
-            let r = vi.sqrt();
-            for (x, mj) in col.iter_mut().zip(&mean) {
-                *x = r * (*x - mj);
+        tiles.clear();
+        tiles.resize(stride * stride, 0.0);
+        b.resize(GRAM_PANEL * stride, 0.0);
+        for (panel, weights) in kept.chunks(GRAM_PANEL).zip(v.chunks(GRAM_PANEL)) {
+            let b = &mut b[..panel.len() * stride];
+            for ((col, &i), vi) in b.chunks_exact_mut(stride).zip(panel).zip(weights) {
+                let r = vi.sqrt();
+                for ((dst, x), mj) in col.iter_mut().zip(samples.padded(i)).zip(&mean) {
+                    *dst = r * (x - mj);
+                }
             }
+            gram_panel(b, stride, dim, tiles);
         }
         mean.truncate(dim);
-        gram_lower(b, stride, dim, tiles);
         // The covariance's lower triangle in place of the Gram's, and
         // in full; then its factor in place of it.
         let mut cov = zeroed(spare.cov, dim * dim);
@@ -779,45 +778,41 @@ fn exit_checked_after(rows: usize) -> bool {
 /// that two rows of the whitening keep six sums in flight.
 const CHUNK: usize = 16;
 
-/// Output rows and columns per tile of [`gram_lower`].
+/// Output rows and columns per tile of [`gram_panel`].
 const GRAM_ROWS: usize = 8;
 const GRAM_COLS: usize = 4;
 
-/// Columns of `B` per panel of [`gram_lower`]: every tile sums over a
-/// panel (32 KB at 27 dimensions, padded to 32) while it is in the first
-/// levels of cache (64 columns measured no faster).
-const GRAM_PANEL: usize = 128;
+/// Columns of `B` per panel of [`gram_panel`]: a panel (16 KB at 27
+/// dimensions, padded to 32) is gathered and summed by every tile while it
+/// is in the first-level cache.
+const GRAM_PANEL: usize = 64;
 
-/// The lower triangle (with the diagonal) of `B Bᵀ` into `tiles` (a
+/// Adds the lower triangle (with the diagonal) of `B Bᵀ` to `tiles` (a
 /// `stride × stride` column-major buffer, the entry `(a, b)`, `a ≥ b`, at
-/// `b · stride + a`), `B` the `dim × m` matrix of the columns of `b` (each
-/// `stride` long, a multiple of [`GRAM_ROWS`], the rows past `dim` zero).
-/// Tiles of [`GRAM_ROWS`] rows (of [`GRAM_COLS`] where eight would pass
-/// the last multiple of four from `dim`) by [`GRAM_COLS`] columns keep
-/// their sums in registers, panel after panel of [`GRAM_PANEL`] columns
-/// (between panels a tile's sums wait in `tiles`); only the tiles that
-/// reach the lower triangle are computed. Every entry is its sum over the
-/// columns in order, so neither the tiling nor the panels change its bits.
+/// `b · stride + a`), `B` the `dim × m` matrix of the columns of `panel`
+/// (each `stride` long, a multiple of [`GRAM_ROWS`], the rows past `dim`
+/// zero). Tiles of [`GRAM_ROWS`] rows (of [`GRAM_COLS`] where eight would
+/// pass the last multiple of four from `dim`) by [`GRAM_COLS`] columns keep
+/// their sums in registers over the panel's columns (between panels a
+/// tile's sums wait in `tiles`); only the tiles that reach the lower
+/// triangle are computed. Every entry is its sum over the columns in
+/// order, so neither the tiling nor the panels change its bits.
 #[inline(always)]
-fn gram_lower(b: &[f64], stride: usize, dim: usize, tiles: &mut Vec<f64>) {
-    tiles.clear();
-    tiles.resize(stride * stride, 0.0);
-    for panel in b.chunks(GRAM_PANEL * stride) {
-        let mut a0 = 0;
-        while a0 < dim {
-            let tall = a0 + GRAM_ROWS <= dim.next_multiple_of(GRAM_COLS);
-            let height = if tall { GRAM_ROWS } else { GRAM_COLS };
-            let mut b0 = 0;
-            while b0 < (a0 + height).min(dim) {
-                if tall {
-                    gram_tile::<GRAM_ROWS>(panel, stride, a0, b0, tiles);
-                } else {
-                    gram_tile::<GRAM_COLS>(panel, stride, a0, b0, tiles);
-                }
-                b0 += GRAM_COLS;
+fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [f64]) {
+    let mut a0 = 0;
+    while a0 < dim {
+        let tall = a0 + GRAM_ROWS <= dim.next_multiple_of(GRAM_COLS);
+        let height = if tall { GRAM_ROWS } else { GRAM_COLS };
+        let mut b0 = 0;
+        while b0 < (a0 + height).min(dim) {
+            if tall {
+                gram_tile::<GRAM_ROWS>(panel, stride, a0, b0, tiles);
+            } else {
+                gram_tile::<GRAM_COLS>(panel, stride, a0, b0, tiles);
             }
-            a0 += height;
+            b0 += GRAM_COLS;
         }
+        a0 += height;
     }
 }
 
@@ -1135,7 +1130,7 @@ pub(super) const NEGLIGIBLE_LOG: f64 = -40.0;
 
 /// One component's buffers for its M-step, kept across the iterations of
 /// a fit: its pair weights `v`, the samples it keeps (whose number
-/// estimates the cost of its next M-step), the gathered block `B`, the
+/// estimates the cost of its next M-step), a panel of the block `B`, the
 /// Gram kernel's tiles (then the covariance and its factor in their
 /// place), the factor's inverse, padded, and the component of its last
 /// M-step, whose buffers the next one reuses.
