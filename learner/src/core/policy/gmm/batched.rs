@@ -896,6 +896,27 @@ fn cholesky_in_place(l: &mut [f64], dim: usize, stride: usize) -> bool {
     true
 }
 
+/// `first −= f · v` lane by lane, and `second −= g · v` if `PAIR`: one term
+/// of two sums that run side by side.
+#[inline(always)]
+fn subtract_scaled<const W: usize, const PAIR: bool>(
+    first: &mut [f64; W],
+    second: &mut [f64; W],
+    f: f64,
+    g: f64,
+    v: &[f64],
+) {
+    let v = &v[..W];
+    for r in 0..W {
+        first[r] -= f * v[r];
+    }
+    if PAIR {
+        for r in 0..W {
+            second[r] -= g * v[r];
+        }
+    }
+}
+
 /// Rows `r0..r0 + W` of column `j` of `l` (columns `stride` long).
 #[inline(always)]
 fn rows_of<const W: usize>(l: &[f64], stride: usize, j: usize, r0: usize) -> [f64; W] {
@@ -929,17 +950,8 @@ fn cholesky_columns<const W: usize, const PAIR: bool>(
     let mut first = rows_of::<W>(l, stride, k, r0);
     let mut second = if PAIR { rows_of::<W>(l, stride, k + 1, r0) } else { [0.0; W] };
     for p in 0..k {
-        let col = &l[p * stride + r0..][..W];
-        let f = l[p * stride + k];
-        for r in 0..W {
-            first[r] -= f * col[r];
-        }
-        if PAIR {
-            let f = l[p * stride + k + 1];
-            for r in 0..W {
-                second[r] -= f * col[r];
-            }
-        }
+        let g = if PAIR { l[p * stride + k + 1] } else { 0.0 };
+        subtract_scaled::<W, PAIR>(&mut first, &mut second, l[p * stride + k], g, &l[p * stride + r0..][..W]);
     }
     if r0 <= k {
         let pivot = first[k - r0];
@@ -1045,16 +1057,14 @@ fn inverse_rows<const W: usize, const PAIR: bool>(
         second[i + 1 - c0] = 1.0;
     }
     for k in c0..i {
-        let (f, row) = (l[k * stride + i], &inv[k * stride + c0..][..W]);
-        for c in 0..W {
-            first[c] -= f * row[c];
-        }
-        if PAIR {
-            let f = l[k * stride + i + 1];
-            for c in 0..W {
-                second[c] -= f * row[c];
-            }
-        }
+        let g = if PAIR { l[k * stride + i + 1] } else { 0.0 };
+        subtract_scaled::<W, PAIR>(
+            &mut first,
+            &mut second,
+            l[k * stride + i],
+            g,
+            &inv[k * stride + c0..][..W],
+        );
     }
     let d = l[i * stride + i];
     for x in &mut first {
