@@ -655,7 +655,7 @@ impl Component {
         for j in 0..dim {
             chol[j * dim + j..(j + 1) * dim].copy_from_slice(&tiles[j * stride + j..j * stride + dim]);
         }
-        let log_det = 2.0 * (0..dim).map(|j| libm::log(tiles[j * stride + j])).sum::<f64>();
+        let log_det = crate::core::linalg::cholesky_log_det(MatRef::from_column_major_slice(&chol, dim, dim));
         let mut rows = spare.rows;
         inverse_rows_padded(tiles, dim, stride, inverse, &mut rows);
         let mut whitened_mean = spare.whitened_mean;
@@ -1317,7 +1317,7 @@ impl Workspace {
         if moved > n / RESORT || self.tiles.len() != chunks * CHUNK * self.dim {
             self.sort(xt, k);
         }
-        let key = |i: usize| self.dominant.get(i).map_or(k, |&d| (d as usize).min(k));
+        let key = |i: usize| sort_key(&self.dominant, i, k);
         let mut votes = vec![0usize; k + 1];
         self.leads.clear();
         for samples in self.order.chunks(CHUNK) {
@@ -1335,7 +1335,7 @@ impl Workspace {
     fn sort(&mut self, xt: &Mat<f64>, k: usize) {
         let n = self.n;
         self.arranged.clone_from(&self.dominant);
-        let key = |i: usize| self.dominant.get(i).map_or(k, |&d| (d as usize).min(k));
+        let key = |i: usize| sort_key(&self.dominant, i, k);
         let mut starts = vec![0usize; k + 2];
         for i in 0..n {
             starts[key(i) + 1] += 1;
@@ -1391,6 +1391,12 @@ impl Workspace {
             *d = new.get(*d as usize).copied().unwrap_or(UNKNOWN);
         }
     }
+}
+
+/// Sample `i`'s component in `dominant` among `k`, or `k` if it is not
+/// known: what the E-step's order sorts by.
+fn sort_key(dominant: &[u32], i: usize, k: usize) -> usize {
+    dominant.get(i).map_or(k, |&d| (d as usize).min(k))
 }
 
 /// The E-step of `components`: per block of samples (a task of `exec`
