@@ -23,7 +23,12 @@
 //! differently; the two mixture presets' at the same commit also for the
 //! mixture fit's own kernels (the triangle of the whitening, the Gram
 //! tiles, the vectorised exponential in the join), which round the EM in
-//! another order again. `policy_digest` is defined in
+//! another order again. All three were re-recorded again when the learner's
+//! last library kernels (faer's products, Cholesky factor and
+//! eigendecomposition, which choose their blocking and fused multiply-adds
+//! by the processor) gave way to the core's own: the mixture presets' old
+//! digests, recorded on an AVX-512 machine, did not hold on an AVX2 one.
+//! Since then the digests are the same on any processor. `policy_digest` is defined in
 //! `learner/src/run/output.rs` (the canonical encoding of
 //! `curio_proto::policy`).
 
@@ -66,8 +71,8 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-reps", &file),
         [
-            "55df5af11b3f5317ffd712e6d3a71f49589b2937fa12a502b75f1f314a77e3a3",
-            "ef681f03c70ed4acf8373a223624d1d19d302890e83a3375f4cf5633b653565d",
+            "5bb48aa89dbe82282566ffe6a99ee4b3287c7682aa82e7108018dcbf3bb56565",
+            "57f765d18ada6d5fe2c6193270fef4897e8287a5d43f62457920b0b078b609ca",
         ]
     );
 }
@@ -83,8 +88,8 @@ fn warm_started_local_reps_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-localreps-active", &file),
         [
-            "63d39573befb1a7d4e1a7d094d6d446f1d37c4b9bbb009dc9877484cb0dbb013",
-            "dae976f8d59e5843ef84daafbc17ae03d0e9ac6d38d82f26ab32f73aca4a08d6",
+            "d3620139bb71a1a7c1e61306a7c38e42d9f37d3316b48cf3d6898504ec4cce3b",
+            "910b623189a0f19a587c42c216a21d836b18c79d186a865de8c769accfc559a1",
         ]
     );
 }
@@ -100,8 +105,8 @@ fn active_reps_on_table_tennis_gives_the_recorded_digests() {
     assert_eq!(
         digests("table-tennis-active", &file),
         [
-            "facb4c0016bde0620712d264af4d6cb04c2178482f715bdee014560f04cf3799",
-            "1059d8cc88e292ea460213f19823b632cf29409094c1864b94cdb61a45232f30",
+            "618a518e4298b61799a526d3791930944e9d96101ed153766e8f9e21cedd2e7b",
+            "a68ee05f9321f2f21135ebd88c092a4640f1503a3547a136f3072dadcc3348e5",
         ]
     );
 }

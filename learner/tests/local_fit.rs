@@ -39,7 +39,9 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// `trials = 2`, `iterations = 4` and `local_fit = "independent"`; then
 /// re-recorded the same way when the REPS dual moved to sample blocks,
 /// which rounds every local dual differently, together with the mixture
-/// fit's own kernels (see `tests/golden.rs`). A changed
+/// fit's own kernels (see `tests/golden.rs`), and again when the last
+/// library kernels, whose bits follow the processor, gave way to the
+/// core's own (the same in-process runs' digests). A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
 #[test]
@@ -48,15 +50,15 @@ fn the_independent_fit_gives_the_recorded_digests() {
         (
             "reaching-localreps-active",
             [
-                "7d16ab531d5af1e3e16982468b803bce125693a72d4908c606e1cb77b6a00e53",
-                "333ce75262ed277d6efb9eceeb1dffe037f1e7e81a7a2dda18e0c023a0822397",
+                "fff75b061dd9fcfeb4e98379411058ab90e8eee00d56b8dac27225178e3ca8c0",
+                "a667f0441836f210b34ace7988e493a4348da0e53dd94818abb0a8785184247a",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "7e80be625a01ad9e6fa4f57b9f8fac5ee60c480227d84903f46e2ca0da7d5538",
-                "45121ff4adb757cd2e68e74b939f5e660cdda1a780229f6b4c08b5e27f0ce381",
+                "b5fd20b1628a52a68f66209cd0904c7b74b4c2e475fd22d304db33884faf169c",
+                "f664541ab1b2a6baad6f0f510b297608ef6c6e01eb41a49b83cface3c7c70ba6",
             ],
         ),
     ];

@@ -1,43 +1,82 @@
-//! Small dense linear algebra on faer shared by the estimators.
-//!
-//! Everything runs with [`Par::Seq`]: a fixed reduction order is part of the
-//! determinism contract (the same inputs give the same bits on any machine
-//! with the same build, whatever the number of cores).
+//! Small dense linear algebra shared by the estimators, on the kernels of
+//! [`kernels`](super::kernels): the Gram matrix and the Cholesky factor
+//! are the same bits on any processor (each entry's sum in a fixed order
+//! at any vector width), and the rest are plain loops in a fixed order.
+//! No result of a run goes through a library's products or factorisations,
+//! whose blocking and fused multiply-adds follow the processor, so a seeded
+//! run gives the same bits on every machine.
 
 use faer::prelude::*;
-use faer::{Accum, Par, Side};
 
-/// `BᵀB` for a tall `B` (`n × d`), as a new `d × d` matrix. Only the lower
-/// triangle is computed; the upper one is mirrored from it.
+use crate::core::kernels::{LANES, cholesky_in_place, gram_panel, vectorised};
+
+/// Rows of `B` per panel of [`gram`]: a panel of 64 padded rows stays in
+/// the first-level cache while every tile sums it.
+const PANEL: usize = 64;
+
+/// `BᵀB` for a tall `B` (`n × d`), as a new `d × d` matrix: entry `(a, b)`
+/// is `Σ_k B_ka B_kb` summed in order of `k` (the lower triangle is
+/// computed, the upper one mirrored from it).
 pub(crate) fn gram(b: MatRef<'_, f64>) -> Mat<f64> {
-    use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
-    let d = b.ncols();
-    let mut out = Mat::<f64>::zeros(d, d);
-    tri_matmul(
-        &mut out,
-        BlockStructure::TriangularLower,
-        Accum::Replace,
-        b.transpose(),
-        BlockStructure::Rectangular,
-        b,
-        BlockStructure::Rectangular,
-        1.0,
-        Par::Seq,
-    );
-    for j in 0..d {
-        for i in 0..j {
-            out[(i, j)] = out[(j, i)];
+    struct Kernel<'a> {
+        b: MatRef<'a, f64>,
+        stride: usize,
+        panel: &'a mut [f64],
+        tiles: &'a mut [f64],
+    }
+    impl pulp::WithSimd for Kernel<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let Self { b, stride, panel, tiles } = self;
+            let (n, d) = (b.nrows(), b.ncols());
+            for k0 in (0..n).step_by(PANEL) {
+                let rows = (n - k0).min(PANEL);
+                let panel = &mut panel[..rows * stride];
+                for j in 0..d {
+                    let col = b.col(j);
+                    for r in 0..rows {
+                        panel[r * stride + j] = col[k0 + r];
+                    }
+                }
+                gram_panel(panel, stride, d, tiles);
+            }
         }
     }
-    out
+    let d = b.ncols();
+    let stride = d.next_multiple_of(LANES);
+    let mut panel = vec![0.0; PANEL * stride];
+    let mut tiles = vec![0.0; stride * stride];
+    vectorised(pulp::Arch::new(), Kernel { b, stride, panel: &mut panel, tiles: &mut tiles });
+    Mat::from_fn(d, d, |i, j| if i >= j { tiles[j * stride + i] } else { tiles[i * stride + j] })
 }
 
-/// The lower Cholesky factor of a symmetric positive definite matrix, or
-/// `None` if the matrix is not (numerically) positive definite.
+/// The lower Cholesky factor of a symmetric positive definite matrix
+/// (its lower triangle is read), or `None` if the matrix is not
+/// (numerically) positive definite: a pivot that is not positive and
+/// finite, or an entry of the factor that is not finite. The bits are the
+/// textbook right-looking factorisation's (`cholesky_small` in the tests).
 pub(crate) fn cholesky(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
-    let llt = a.llt(Side::Lower).ok()?;
-    let l = llt.L();
-    let l = Mat::from_fn(a.nrows(), a.nrows(), |i, j| if j <= i { l[(i, j)] } else { 0.0 });
+    struct Kernel<'a>(&'a mut [f64], usize, usize);
+    impl pulp::WithSimd for Kernel<'_> {
+        type Output = bool;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> bool {
+            cholesky_in_place(self.0, self.1, self.2)
+        }
+    }
+    let n = a.nrows();
+    let stride = n.next_multiple_of(LANES);
+    let mut l = vec![0.0; stride * n];
+    for j in 0..n {
+        for i in j..n {
+            l[j * stride + i] = a[(i, j)];
+        }
+    }
+    if !vectorised(pulp::Arch::new(), Kernel(&mut l, n, stride)) {
+        return None;
+    }
+    let l = Mat::from_fn(n, n, |i, j| if j <= i { l[j * stride + i] } else { 0.0 });
     if l.col_iter().any(|c| c.iter().any(|x| !x.is_finite())) {
         return None;
     }
@@ -144,6 +183,72 @@ pub(crate) fn lower_inverse(l: MatRef<'_, f64>) -> Mat<f64> {
     inv
 }
 
+/// The eigenvalues of a symmetric matrix in ascending order and its
+/// eigenvectors (a column each, in the same order), by cyclic Jacobi
+/// rotations in a fixed order of the pairs, until the off-diagonal part
+/// is below `10⁻¹⁵` of the whole (at most 64 sweeps); `None` if an entry
+/// is not finite or the rotations do not converge.
+pub(crate) fn symmetric_eigen(a: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)> {
+    let n = a.nrows();
+    if a.col_iter().any(|c| c.iter().any(|x| !x.is_finite())) {
+        return None;
+    }
+    let mut m = Mat::from_fn(n, n, |i, j| if i >= j { a[(i, j)] } else { a[(j, i)] });
+    let mut v = Mat::<f64>::identity(n, n);
+    let norm =
+        (0..n).flat_map(|j| (0..n).map(move |i| (i, j))).map(|(i, j)| m[(i, j)] * m[(i, j)]).sum::<f64>();
+    let off = |m: &Mat<f64>| -> f64 {
+        (0..n)
+            .flat_map(|j| (0..n).filter(move |&i| i != j).map(move |i| (i, j)))
+            .map(|(i, j)| m[(i, j)] * m[(i, j)])
+            .sum()
+    };
+    let mut converged = false;
+    for _ in 0..64 {
+        if off(&m) <= 1e-30 * norm {
+            converged = true;
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = m[(p, q)];
+                if apq == 0.0 {
+                    continue;
+                }
+                // The rotation that zeroes (p, q) (Golub and Van Loan,
+                // Matrix Computations, sym.schur2).
+                let tau = (m[(q, q)] - m[(p, p)]) / (2.0 * apq);
+                let t = tau.signum() / (tau.abs() + (1.0 + tau * tau).sqrt());
+                let c = 1.0 / (1.0 + t * t).sqrt();
+                let s = t * c;
+                for k in 0..n {
+                    let (kp, kq) = (m[(k, p)], m[(k, q)]);
+                    m[(k, p)] = c * kp - s * kq;
+                    m[(k, q)] = s * kp + c * kq;
+                }
+                for k in 0..n {
+                    let (pk, qk) = (m[(p, k)], m[(q, k)]);
+                    m[(p, k)] = c * pk - s * qk;
+                    m[(q, k)] = s * pk + c * qk;
+                }
+                for k in 0..n {
+                    let (kp, kq) = (v[(k, p)], v[(k, q)]);
+                    v[(k, p)] = c * kp - s * kq;
+                    v[(k, q)] = s * kp + c * kq;
+                }
+            }
+        }
+    }
+    if !converged && off(&m) > 1e-30 * norm {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&i, &j| m[(i, i)].total_cmp(&m[(j, j)]).then(i.cmp(&j)));
+    let values = order.iter().map(|&k| m[(k, k)]).collect();
+    let vectors = Mat::from_fn(n, n, |i, j| v[(i, order[j])]);
+    Some((values, vectors))
+}
+
 /// A matrix as a row-major `Vec`.
 pub(crate) fn to_row_major(m: MatRef<'_, f64>) -> Vec<f64> {
     let mut out = Vec::with_capacity(m.nrows() * m.ncols());
@@ -168,21 +273,79 @@ pub(crate) fn log_sum_exp(a: &[f64]) -> f64 {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_small_cholesky_agrees_with_faer_and_refuses_what_it_refuses() {
-        let n = 27;
-        let b =
-            Mat::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 11) as f64 - 5.0 + if i == j { 3.0 } else { 0.0 });
-        let a = &b * b.transpose() + Mat::<f64>::identity(n, n);
-        let (l, reference) = (cholesky_small(&a).unwrap(), cholesky(a.as_ref()).unwrap());
-        let scale = (0..n).map(|i| a[(i, i)]).fold(0.0, f64::max).sqrt();
-        for i in 0..n {
-            for j in 0..n {
-                assert!((l[(i, j)] - reference[(i, j)]).abs() <= 1e-12 * scale, "({i}, {j})");
+    use proptest::prelude::*;
+
+    /// An `n × d` matrix of entries of mixed scales from `case`.
+    fn tall(n: usize, d: usize, case: u64) -> Mat<f64> {
+        let mut s = curio_proto::StreamKey::new(case, 0, 0, curio_proto::Purpose::TEST, 0).stream();
+        Mat::from_fn(n, d, |_, j| {
+            s.standard_normal() * (1.0 + j as f64 * 0.7) + if j % 3 == 0 { 2.0 } else { 0.0 }
+        })
+    }
+
+    /// `BᵀB` summed entry by entry in order of the rows, as [`gram`]
+    /// promises.
+    fn gram_in_order(b: &Mat<f64>) -> Mat<f64> {
+        Mat::from_fn(b.ncols(), b.ncols(), |i, j| {
+            let mut s = 0.0;
+            for k in 0..b.nrows() {
+                s += b[(k, i.max(j))] * b[(k, i.min(j))];
+            }
+            s
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        /// The Gram matrix and the Cholesky factor are the plain
+        /// algorithms' bits (a sum in order of the rows; the textbook
+        /// right-looking factorisation), at every size around the kernels'
+        /// blocks, and agree with faer's product and factorisation to
+        /// rounding.
+        #[test]
+        fn the_gram_and_the_factor_are_the_plain_algorithms_bits(
+            n in 1usize..150, d in 1usize..36, case in 0u64..1_000_000,
+        ) {
+            let b = tall(n.max(d + 1), d, case);
+            let g = gram(b.as_ref());
+            let plain = gram_in_order(&b);
+            let product = b.transpose() * &b;
+            let scale = (0..d).map(|i| product[(i, i)]).fold(0.0, f64::max);
+            for i in 0..d {
+                for j in 0..d {
+                    prop_assert_eq!(g[(i, j)].to_bits(), plain[(i, j)].to_bits(), "gram ({}, {})", i, j);
+                    prop_assert!((g[(i, j)] - product[(i, j)]).abs() <= 1e-12 * scale);
+                }
+            }
+            let a = &g + Mat::<f64>::identity(d, d);
+            let l = cholesky(a.as_ref()).unwrap();
+            let textbook = cholesky_small(&a).unwrap();
+            let reference = a.llt(faer::Side::Lower).unwrap();
+            let reference = reference.L();
+            let root = (0..d).map(|i| a[(i, i)]).fold(0.0, f64::max).sqrt();
+            for i in 0..d {
+                for j in 0..d {
+                    prop_assert_eq!(l[(i, j)].to_bits(), textbook[(i, j)].to_bits(), "factor ({}, {})", i, j);
+                    let r = if j <= i { reference[(i, j)] } else { 0.0 };
+                    prop_assert!((l[(i, j)] - r).abs() <= 1e-10 * root, "({}, {}): {} against {}", i, j, l[(i, j)], r);
+                }
             }
         }
-        assert!(cholesky_small(&faer::mat![[1.0, 2.0], [2.0, 1.0]]).is_none());
-        assert!(cholesky_small(&faer::mat![[f64::NAN, 0.0], [0.0, 1.0]]).is_none());
+    }
+
+    #[test]
+    fn the_factor_refuses_what_is_not_positive_definite() {
+        for a in [
+            faer::mat![[1.0, 2.0], [2.0, 1.0]],
+            faer::mat![[f64::NAN, 0.0], [0.0, 1.0]],
+            faer::mat![[1.0, 0.0], [f64::INFINITY, 1.0]],
+            faer::mat![[0.0, 0.0], [0.0, 1.0]],
+        ] {
+            assert!(cholesky(a.as_ref()).is_none(), "{a:?}");
+            assert!(cholesky_small(&a).is_none(), "{a:?}");
+        }
+        assert_eq!(cholesky(Mat::<f64>::zeros(0, 0).as_ref()).map(|l| l.nrows()), Some(0));
     }
 
     #[test]
@@ -208,6 +371,39 @@ mod tests {
         assert!(cholesky(faer::mat![[1.0, 2.0], [2.0, 1.0]].as_ref()).is_none());
         let (_, jitter) = cholesky_jittered(faer::mat![[1.0, 1.0], [1.0, 1.0]].as_ref(), 1e-12).unwrap();
         assert!(jitter > 0.0 && jitter < 1e-6);
+    }
+
+    #[test]
+    fn the_jacobi_eigendecomposition_agrees_with_faer_and_rebuilds_the_matrix() {
+        for (n, case) in [(1, 1u64), (2, 2), (5, 3), (13, 4), (27, 5)] {
+            let b = tall(n + 3, n, case);
+            // Collinear columns, as the degenerate features that need it.
+            let mut b = b;
+            if n > 2 {
+                for k in 0..b.nrows() {
+                    b[(k, n - 1)] = b[(k, 0)] - 2.0 * b[(k, 1)];
+                }
+            }
+            let a = gram(b.as_ref());
+            let (values, vectors) = symmetric_eigen(a.as_ref()).unwrap();
+            let reference = a.self_adjoint_eigen(faer::Side::Lower).unwrap();
+            let scale = values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for k in 0..n {
+                assert!((values[k] - reference.S()[k]).abs() <= 1e-12 * scale, "n = {n}, value {k}");
+                if k > 0 {
+                    assert!(values[k - 1] <= values[k]);
+                }
+            }
+            for i in 0..n {
+                for j in 0..n {
+                    let rebuilt: f64 = (0..n).map(|k| vectors[(i, k)] * values[k] * vectors[(j, k)]).sum();
+                    assert!((rebuilt - a[(i, j)]).abs() <= 1e-12 * scale, "n = {n}, ({i}, {j})");
+                    let dot: f64 = (0..n).map(|k| vectors[(k, i)] * vectors[(k, j)]).sum();
+                    assert!((dot - f64::from(u8::from(i == j))).abs() <= 1e-12, "n = {n}, ({i}, {j})");
+                }
+            }
+        }
+        assert!(symmetric_eigen(faer::mat![[f64::NAN, 0.0], [0.0, 1.0]].as_ref()).is_none());
     }
 
     #[test]

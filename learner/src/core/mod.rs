@@ -10,6 +10,7 @@ pub(crate) mod exp;
 pub mod features;
 pub mod gp;
 pub mod kde;
+pub(crate) mod kernels;
 pub(crate) mod linalg;
 pub mod local_reps;
 pub mod policy;

@@ -4,9 +4,6 @@ use std::cell::Cell;
 
 use faer::Mat;
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Par};
-
 use crate::core::exec::{Executor, Sequential, map, map_mut};
 use crate::core::linalg::gram;
 
@@ -26,8 +23,10 @@ use crate::core::linalg::gram;
 #[derive(Debug)]
 pub struct RepsDual {
     returns: Vec<f64>,
-    /// `N × d`, column-major.
+    /// `N × d`, column-major, and the same row-major (a sample's
+    /// features side by side, for `Φᵀp`).
     features: Mat<f64>,
+    rows: Vec<f64>,
     log_base: Vec<f64>,
     target: Vec<f64>,
     epsilon: f64,
@@ -61,7 +60,11 @@ impl RepsDual {
     pub fn new(returns: Vec<f64>, features: Mat<f64>, base: &[f64], target: Vec<f64>, epsilon: f64) -> Self {
         let log_base =
             base.iter().map(|q| if *q > 0.0 { libm::log(*q) } else { f64::NEG_INFINITY }).collect();
-        Self { returns, features, log_base, target, epsilon, counters: Default::default() }
+        let rows = (0..features.nrows())
+            .flat_map(|i| (0..features.ncols()).map(move |j| (i, j)))
+            .map(|(i, j)| features[(i, j)])
+            .collect();
+        Self { returns, features, rows, log_base, target, epsilon, counters: Default::default() }
     }
 
     /// Number of parameters, `1 + d`.
@@ -151,9 +154,10 @@ impl RepsDual {
         let mut delta = vec![0.0; n];
         let mut w = vec![0.0; n];
         let mut items = split_blocks(&bounds, &mut delta, &mut w);
-        let (returns, features, log_base) = (&self.returns[..], &self.features, &self.log_base[..]);
+        let (returns, features, rows, log_base) =
+            (&self.returns[..], &self.features, &self.rows[..], &self.log_base[..]);
         let partials = map_mut(exec, &mut items, &|item| item.delta.len(), &|_, item| {
-            block_partial(returns, features, log_base, item, theta, inv_eta, order >= 1)
+            block_partial(returns, (features, rows), log_base, item, theta, inv_eta, order >= 1)
         });
         drop(items);
         // Combine in block order.
@@ -312,7 +316,7 @@ pub fn sample_blocks(n: usize, d: usize) -> Vec<(usize, usize)> {
 /// `exp(a_i − m_b)` written in place, and its partial sums.
 fn block_partial(
     returns: &[f64],
-    features: &Mat<f64>,
+    (features, rows): (&Mat<f64>, &[f64]),
     log_base: &[f64],
     item: &mut Block<'_>,
     theta: &[f64],
@@ -356,12 +360,31 @@ fn block_partial(
     let sum_delta = sum4(w.iter().zip(delta.iter()).map(|(w, d)| w * d));
     let mut sum_phi = Vec::new();
     if with_phi {
-        // Φ_bᵀ w by faer (vectorised dot products).
+        // Φ_bᵀ w, each entry summed in order of the samples, the features
+        // side by side in the lanes (the same bits at any vector width).
+        struct Kernel<'a> {
+            rows: &'a [f64],
+            w: &'a [f64],
+            out: &'a mut [f64],
+        }
+        impl pulp::WithSimd for Kernel<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                let d = self.out.len();
+                for (row, &wi) in self.rows.chunks_exact(d).zip(self.w) {
+                    for (o, x) in self.out.iter_mut().zip(row) {
+                        *o += x * wi;
+                    }
+                }
+            }
+        }
         let d = theta.len();
-        let mut out = Mat::<f64>::zeros(d, 1);
-        let wcol = faer::MatRef::from_column_major_slice(w, len, 1);
-        matmul(&mut out, Accum::Replace, features.subrows(lo, len).transpose(), wcol, 1.0, Par::Seq);
-        sum_phi = out.col_as_slice(0).to_vec();
+        sum_phi = vec![0.0; d];
+        if d > 0 {
+            let rows = &rows[lo * d..(lo + len) * d];
+            crate::core::kernels::vectorised(pulp::Arch::new(), Kernel { rows, w, out: &mut sum_phi });
+        }
     }
     Partial { max, sum, sum_delta, sum_phi }
 }

@@ -469,14 +469,32 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
             *x -= mean[j];
         }
     }
-    let mut reduced = Mat::zeros(n, r);
-    faer::linalg::matmul::matmul(
-        &mut reduced,
-        faer::Accum::Replace,
-        &shifted,
-        &whitener,
-        1.0,
-        faer::Par::Seq,
+    // `(Φ − 1μᵀ) W`, each entry summed in order of the features, the
+    // samples in the lanes (the same bits at any vector width).
+    struct Product<'a> {
+        shifted: &'a Mat<f64>,
+        whitener: &'a Mat<f64>,
+        reduced: &'a mut Mat<f64>,
+    }
+    impl pulp::WithSimd for Product<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            for c in 0..self.whitener.ncols() {
+                let out = self.reduced.col_as_slice_mut(c);
+                for j in 0..self.whitener.nrows() {
+                    let w = self.whitener[(j, c)];
+                    for (o, x) in out.iter_mut().zip(self.shifted.col_as_slice(j)) {
+                        *o += x * w;
+                    }
+                }
+            }
+        }
+    }
+    let mut reduced = Mat::<f64>::zeros(n, r);
+    crate::core::kernels::vectorised(
+        pulp::Arch::new(),
+        Product { shifted: &shifted, whitener: &whitener, reduced: &mut reduced },
     );
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
@@ -518,9 +536,7 @@ fn whiten(cov: MatRef<'_, f64>, mean: &[f64], target: &[f64]) -> Result<(Mat<f64
             return Ok((whitener, reduced));
         }
     }
-    let evd = cov.self_adjoint_eigen(faer::Side::Lower).map_err(|_| RepsError::Eigendecomposition)?;
-    let values: Vec<f64> = (0..d).map(|k| evd.S()[k]).collect();
-    let basis = evd.U();
+    let (values, basis) = crate::core::linalg::symmetric_eigen(cov).ok_or(RepsError::Eigendecomposition)?;
     let lambda_max = values.iter().copied().fold(0.0f64, f64::max);
     let kept: Vec<usize> = (0..d).filter(|&k| values[k] > 1e-10 * lambda_max && values[k] > 0.0).collect();
     let coords: Vec<f64> =

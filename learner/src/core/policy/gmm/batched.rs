@@ -51,6 +51,7 @@ use faer::{Mat, MatRef};
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
 use crate::core::exec::{Executor, Sequential, map_mut};
+use crate::core::kernels::{LANES, cholesky_in_place, gram_panel, subtract_scaled, vectorised};
 use crate::core::linalg::lower_inverse;
 
 impl GmmParams {
@@ -256,7 +257,7 @@ impl GmmParams {
     /// The starting components of [`fit`](Self::fit): `k` centres by
     /// weighted k-means++ seeding drawn from `stream`, every covariance the
     /// weighted data covariance, equal mixing weights. `w` is normalised and
-    /// `xt` centred.
+    /// the samples centred.
     fn initial_components(
         &self,
         samples: &Samples,
@@ -264,8 +265,7 @@ impl GmmParams {
         stream: &mut Stream,
         ws: &mut Workspace,
     ) -> Result<Vec<Component>, PolicyError> {
-        let xt = &samples.xt;
-        let (dim, n) = (xt.nrows(), xt.ncols());
+        let (dim, n) = (samples.dim(), samples.len());
         let positive = w.iter().filter(|w| **w > 0.0).count();
         let k = self.n_components.min(positive);
         let mut centres: Vec<usize> = Vec::with_capacity(k);
@@ -273,7 +273,7 @@ impl GmmParams {
         let mut scores = vec![0.0; n];
         // The samples a dimension at a time, so that the distances to a
         // centre are summed across samples, a sample per lane.
-        let by_dim: Vec<f64> = (0..dim).flat_map(|j| (0..n).map(move |i| xt[(j, i)])).collect();
+        let by_dim: Vec<f64> = (0..dim).flat_map(|j| (0..n).map(move |i| samples.column(i)[j])).collect();
         let mut d = vec![0.0; n];
         for _ in 0..k {
             if centres.is_empty() {
@@ -284,7 +284,7 @@ impl GmmParams {
             let pick =
                 stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
             centres.push(pick);
-            vectorised(samples.arch, Distances { by_dim: &by_dim, centre: xt.col_as_slice(pick), d: &mut d });
+            vectorised(samples.arch, Distances { by_dim: &by_dim, centre: samples.column(pick), d: &mut d });
             for (m, d) in dist2.iter_mut().zip(&d) {
                 *m = m.min(*d);
             }
@@ -297,7 +297,7 @@ impl GmmParams {
         Ok(centres
             .iter()
             .map(|&c| {
-                let mean = xt.col_as_slice(c).to_vec();
+                let mean = samples.column(c).to_vec();
                 Component {
                     mass: 1.0 / k as f64,
                     whitened_mean: whitened_mean(&all.rows, &mean),
@@ -325,30 +325,28 @@ pub struct SharedFit {
     e_step: EStep,
 }
 
-/// The samples with a column per sample (`xt`, `D × N`), the same columns
-/// padded with zeros to a multiple of [`LANES`] (`padded`, for the M-step's
-/// gathers: its sums over a block of dimensions stay in registers), and
-/// the instructions the kernels on them run with. The E-step reads them
-/// in chunks, see [`Workspace`].
+/// The samples, a column of `D` values each padded with zeros to a
+/// multiple of [`LANES`] (so that the M-step's sums over a block of
+/// dimensions stay in registers), and the instructions the kernels on them
+/// run with. The E-step reads them in chunks, see [`Workspace`].
 #[derive(Clone, Debug)]
 pub(super) struct Samples {
-    pub(super) xt: Mat<f64>,
     padded: Vec<f64>,
+    n: usize,
+    dim: usize,
     arch: pulp::Arch,
 }
 
-/// The lanes of the M-step's blocks of dimensions: a vector of eight.
-const LANES: usize = 8;
-
 impl Samples {
-    /// The samples of `xt` (a column each), for kernels on `arch`.
-    pub(super) fn new(xt: Mat<f64>, arch: pulp::Arch) -> Self {
-        let stride = xt.nrows().next_multiple_of(LANES);
-        let mut padded = vec![0.0; stride * xt.ncols()];
+    /// `n` samples of `dim` values, value `j` of sample `i` `x(i, j)`, for
+    /// kernels on `arch`.
+    pub(super) fn from_fn(n: usize, dim: usize, arch: pulp::Arch, x: impl Fn(usize, usize) -> f64) -> Self {
+        let stride = dim.next_multiple_of(LANES);
+        let mut padded = vec![0.0; stride * n];
         for (i, col) in padded.chunks_exact_mut(stride).enumerate() {
-            col[..xt.nrows()].copy_from_slice(xt.col_as_slice(i));
+            col[..dim].iter_mut().enumerate().for_each(|(j, v)| *v = x(i, j));
         }
-        Self { xt, padded, arch }
+        Self { padded, n, dim, arch }
     }
 
     /// The length of a padded column.
@@ -363,23 +361,28 @@ impl Samples {
         &self.padded[i * stride..][..stride]
     }
 
+    /// Sample `i`'s values.
+    #[inline(always)]
+    pub(super) fn column(&self, i: usize) -> &[f64] {
+        &self.padded(i)[..self.dim]
+    }
+
     /// The number of samples.
     pub(super) fn len(&self) -> usize {
-        self.xt.ncols()
+        self.n
     }
 
     /// The number of dimensions.
     fn dim(&self) -> usize {
-        self.xt.nrows()
+        self.dim
     }
 
     /// The samples `rows`, in that order.
     fn rows(&self, rows: &[usize]) -> Self {
-        let mut xt = Mat::<f64>::zeros(self.xt.nrows(), rows.len());
-        for (col, &i) in rows.iter().enumerate() {
-            xt.col_as_slice_mut(col).copy_from_slice(self.xt.col_as_slice(i));
-        }
-        Self::new(xt, self.arch)
+        let stride = self.stride();
+        let mut padded = Vec::with_capacity(stride * rows.len());
+        rows.iter().for_each(|&i| padded.extend_from_slice(self.padded(i)));
+        Self { padded, n: rows.len(), dim: self.dim, arch: self.arch }
     }
 }
 
@@ -401,7 +404,7 @@ impl Centred {
                 (0..n).map(|i| w[i] * col[i]).sum()
             })
             .collect();
-        Self { samples: Samples::new(Mat::from_fn(dim, n, |j, i| data[(i, j)] - shift[j]), arch), shift }
+        Self { samples: Samples::from_fn(n, dim, arch, |i, j| data[(i, j)] - shift[j]), shift }
     }
 
     /// The mixture of `components` in the data's coordinates, its weights
@@ -778,226 +781,10 @@ fn exit_checked_after(rows: usize) -> bool {
 /// that two rows of the whitening keep six sums in flight.
 const CHUNK: usize = 16;
 
-/// Output rows and columns per tile of [`gram_panel`].
-const GRAM_ROWS: usize = 8;
-const GRAM_COLS: usize = 4;
-
 /// Columns of `B` per panel of [`gram_panel`]: a panel (16 KB at 27
 /// dimensions, padded to 32) is gathered and summed by every tile while it
 /// is in the first-level cache.
 const GRAM_PANEL: usize = 64;
-
-/// Adds the lower triangle (with the diagonal) of `B Bᵀ` to `tiles` (a
-/// `stride × stride` column-major buffer, the entry `(a, b)`, `a ≥ b`, at
-/// `b · stride + a`), `B` the `dim × m` matrix of the columns of `panel`
-/// (each `stride` long, a multiple of [`GRAM_ROWS`], the rows past `dim`
-/// zero). Tiles of [`GRAM_ROWS`] rows (of [`GRAM_COLS`] where eight would
-/// pass the last multiple of four from `dim`) by [`GRAM_COLS`] columns keep
-/// their sums in registers over the panel's columns (between panels a
-/// tile's sums wait in `tiles`); only the tiles that reach the lower
-/// triangle are computed. Every entry is its sum over the columns in
-/// order, so neither the tiling nor the panels change its bits.
-#[inline(always)]
-fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [f64]) {
-    let mut a0 = 0;
-    while a0 < dim {
-        let tall = a0 + GRAM_ROWS <= dim.next_multiple_of(GRAM_COLS);
-        let height = if tall { GRAM_ROWS } else { GRAM_COLS };
-        let mut b0 = 0;
-        while b0 < (a0 + height).min(dim) {
-            if tall {
-                gram_tile::<GRAM_ROWS>(panel, stride, a0, b0, tiles);
-            } else {
-                gram_tile::<GRAM_COLS>(panel, stride, a0, b0, tiles);
-            }
-            b0 += GRAM_COLS;
-        }
-        a0 += height;
-    }
-}
-
-/// Adds the sums `Σ_p B_ap B_bp` over the columns `p` of `panel` in order
-/// to the entries of rows `a0..a0 + R` and columns `b0..b0 + GRAM_COLS` of
-/// `tiles` (column-major, `stride` rows).
-#[inline(always)]
-fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize, tiles: &mut [f64]) {
-    let mut acc = [[0.0; R]; GRAM_COLS];
-    for (j, acc) in acc.iter_mut().enumerate() {
-        acc.copy_from_slice(&tiles[(b0 + j) * stride + a0..][..R]);
-    }
-    for col in panel.chunks_exact(stride) {
-        let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
-        let s: &[f64; GRAM_COLS] =
-            col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
-        for (acc, &s) in acc.iter_mut().zip(s) {
-            for l in 0..R {
-                acc[l] += x[l] * s;
-            }
-        }
-    }
-    for (j, acc) in acc.iter().enumerate() {
-        tiles[(b0 + j) * stride + a0..][..R].copy_from_slice(acc);
-    }
-}
-
-/// Runs `kernel` compiled for `arch`, the widest vector instructions the
-/// processor has (AVX-512, AVX2 or none, checked at run time by
-/// `pulp::Arch::new` when a fit starts; the kernel's body must be inlined
-/// into its `with_simd`). Every lane of the kernels' loops is one sample or
-/// one entry of a result, whose sums run in the same order at any width,
-/// and nothing fuses a multiply with an add, so the bits do not depend on
-/// the instructions chosen (pinned by
-/// `the_fit_gives_the_same_bits_with_any_vector_instructions`).
-#[inline(always)]
-fn vectorised<K: pulp::WithSimd>(arch: pulp::Arch, kernel: K) -> K::Output {
-    arch.dispatch(kernel)
-}
-
-/// The Cholesky factor `L` of the symmetric matrix whose lower triangle is
-/// in `l` (`dim × dim` column-major, columns `stride` long, a multiple of
-/// [`LANES`]), in place of it (what is above the diagonal is left as it
-/// was); `false` if a pivot is not positive and finite.
-///
-/// Column by column, left to right: column `k` is `a_{·k} − Σ_{p<k} l_kp
-/// l_{·p}`, the terms subtracted in order of `p`, its diagonal the square
-/// root of that pivot and the rest divided by it. Each entry sees the
-/// operations of the textbook right-looking factorisation (which subtracts
-/// every column's update from the columns to its right as it goes) in the
-/// same order, so the two give the same bits (pinned by
-/// `the_padded_cholesky_factor_is_the_right_looking_one_bit_for_bit`), but
-/// a column's sums stay in registers, blocks of up to four vectors of rows
-/// from the one that holds the diagonal. Columns are made two at a time:
-/// the second's sums run beside the first's, and take their last term, the
-/// first column's, once it is done.
-#[inline(always)]
-fn cholesky_in_place(l: &mut [f64], dim: usize, stride: usize) -> bool {
-    let mut k = 0;
-    while k < dim {
-        let pair = k + 1 < dim;
-        let mut pivots = Pivots::default();
-        let first = k - k % LANES;
-        for r0 in (first..dim).step_by(4 * LANES) {
-            let done = match ((stride - r0).min(4 * LANES) / LANES, pair) {
-                (4, true) => cholesky_columns::<{ 4 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
-                (3, true) => cholesky_columns::<{ 3 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
-                (2, true) => cholesky_columns::<{ 2 * LANES }, true>(l, stride, dim, k, r0, &mut pivots),
-                (_, true) => cholesky_columns::<LANES, true>(l, stride, dim, k, r0, &mut pivots),
-                (4, false) => cholesky_columns::<{ 4 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
-                (3, false) => cholesky_columns::<{ 3 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
-                (2, false) => cholesky_columns::<{ 2 * LANES }, false>(l, stride, dim, k, r0, &mut pivots),
-                (_, false) => cholesky_columns::<LANES, false>(l, stride, dim, k, r0, &mut pivots),
-            };
-            if !done {
-                return false;
-            }
-        }
-        k += 1 + usize::from(pair);
-    }
-    true
-}
-
-/// `first −= f · v` lane by lane, and `second −= g · v` if `PAIR`: one term
-/// of two sums that run side by side.
-#[inline(always)]
-fn subtract_scaled<const W: usize, const PAIR: bool>(
-    first: &mut [f64; W],
-    second: &mut [f64; W],
-    f: f64,
-    g: f64,
-    v: &[f64],
-) {
-    let v = &v[..W];
-    for r in 0..W {
-        first[r] -= f * v[r];
-    }
-    if PAIR {
-        for r in 0..W {
-            second[r] -= g * v[r];
-        }
-    }
-}
-
-/// Rows `r0..r0 + W` of column `j` of `l` (columns `stride` long).
-#[inline(always)]
-fn rows_of<const W: usize>(l: &[f64], stride: usize, j: usize, r0: usize) -> [f64; W] {
-    l[j * stride + r0..][..W].try_into().expect("a block of rows is in the column")
-}
-
-/// What the first block of rows of a pair of columns leaves for the
-/// others: both diagonals and the second column's last factor `l_{k+1,k}`.
-#[derive(Default)]
-struct Pivots {
-    first: f64,
-    second: f64,
-    across: f64,
-}
-
-/// Rows `r0..r0 + W` of column `k` of [`cholesky_in_place`], and of column
-/// `k + 1` if `PAIR` (the columns to their left are the factor's already,
-/// theirs still the matrix's; the rows above a column's diagonal are read
-/// but give only rows that are not written); the block with the diagonals
-/// (the first) checks the pivots and leaves their square roots, by which
-/// the rows below them are divided.
-#[inline(always)]
-fn cholesky_columns<const W: usize, const PAIR: bool>(
-    l: &mut [f64],
-    stride: usize,
-    dim: usize,
-    k: usize,
-    r0: usize,
-    pivots: &mut Pivots,
-) -> bool {
-    let mut first = rows_of::<W>(l, stride, k, r0);
-    let mut second = if PAIR { rows_of::<W>(l, stride, k + 1, r0) } else { [0.0; W] };
-    for p in 0..k {
-        let g = if PAIR { l[p * stride + k + 1] } else { 0.0 };
-        subtract_scaled::<W, PAIR>(&mut first, &mut second, l[p * stride + k], g, &l[p * stride + r0..][..W]);
-    }
-    if r0 <= k {
-        let pivot = first[k - r0];
-        if !(pivot > 0.0 && pivot.is_finite()) {
-            return false;
-        }
-        pivots.first = pivot.sqrt();
-        l[k * stride + k] = pivots.first;
-    }
-    // Divided as a whole block (elementwise: the same bits), the rows
-    // below the diagonal kept.
-    for x in &mut first {
-        *x /= pivots.first;
-    }
-    let to = dim.min(r0 + W);
-    let from = (k + 1).max(r0);
-    if from < to {
-        l[k * stride + from..k * stride + to].copy_from_slice(&first[from - r0..to - r0]);
-    }
-    if PAIR {
-        // The first block holds row `k + 1` (a block of one vector that
-        // starts at or before `k` ends before `k + 1` only at `dim`).
-        if r0 <= k + 1 {
-            pivots.across = first[k + 1 - r0];
-        }
-        for r in 0..W {
-            second[r] -= pivots.across * first[r];
-        }
-        if r0 <= k + 1 {
-            let pivot = second[k + 1 - r0];
-            if !(pivot > 0.0 && pivot.is_finite()) {
-                return false;
-            }
-            pivots.second = pivot.sqrt();
-            l[(k + 1) * stride + k + 1] = pivots.second;
-        }
-        for x in &mut second {
-            *x /= pivots.second;
-        }
-        let from = (k + 2).max(r0);
-        if from < to {
-            l[(k + 1) * stride + from..(k + 1) * stride + to].copy_from_slice(&second[from - r0..to - r0]);
-        }
-    }
-    true
-}
 
 /// The rows of `L⁻¹` for the factor `l` of [`cholesky_in_place`], each up to
 /// its diagonal, one after the other (see `Component::rows`), by way of
@@ -1299,7 +1086,7 @@ impl Workspace {
     /// sample in [`RESORT`] has changed its dominant component since it was
     /// last made: a stale order makes fewer early stops, and a new one
     /// costs a pass over every sample.
-    fn arrange(&mut self, xt: &Mat<f64>, k: usize) {
+    fn arrange(&mut self, samples: &Samples, k: usize) {
         let n = self.n;
         // The last E-step's dominant components, in the samples' order.
         if self.sorted_dominant.len() == n && self.order.len() == n {
@@ -1315,7 +1102,7 @@ impl Workspace {
             n + 1
         };
         if moved > n / RESORT || self.tiles.len() != chunks * CHUNK * self.dim {
-            self.sort(xt, k);
+            self.sort(samples, k);
         }
         let key = |i: usize| sort_key(&self.dominant, i, k);
         let mut votes = vec![0usize; k + 1];
@@ -1332,7 +1119,7 @@ impl Workspace {
 
     /// The order of [`arrange`](Self::arrange) made again, and the tiles
     /// if it changed.
-    fn sort(&mut self, xt: &Mat<f64>, k: usize) {
+    fn sort(&mut self, samples: &Samples, k: usize) {
         let n = self.n;
         self.arranged.clone_from(&self.dominant);
         let key = |i: usize| sort_key(&self.dominant, i, k);
@@ -1361,9 +1148,9 @@ impl Workspace {
             let dim = self.dim;
             self.tiles.clear();
             self.tiles.resize(chunks * CHUNK * dim, 0.0);
-            for (tile, samples) in self.tiles.chunks_exact_mut(CHUNK * dim).zip(self.order.chunks(CHUNK)) {
-                for (l, &i) in samples.iter().enumerate() {
-                    for (j, &x) in xt.col_as_slice(i).iter().enumerate() {
+            for (tile, chunk) in self.tiles.chunks_exact_mut(CHUNK * dim).zip(self.order.chunks(CHUNK)) {
+                for (l, &i) in chunk.iter().enumerate() {
+                    for (j, &x) in samples.column(i).iter().enumerate() {
                         tile[j * CHUNK + l] = x;
                     }
                 }
@@ -1420,7 +1207,7 @@ fn e_step_in(
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
     let bases: Vec<f64> = components.iter().map(|c| -0.5 * c.log_det - 0.5 * dim as f64 * LOG_TAU).collect();
-    ws.arrange(&samples.xt, k);
+    ws.arrange(samples, k);
     let Workspace { blocks, order, tiles, leads, sorted_log_density, sorted_dominant, .. } = ws;
     let EStep { mut resp, mut position, mut log_density, .. } = last;
     // Every entry is written by its block's join: the old values (of the
@@ -1778,7 +1565,7 @@ mod tests {
         let total: f64 = components.iter().map(|c| c.mass).sum();
         let (mut resp, mut log_density) = (vec![0.0; n * k], vec![0.0; n]);
         for i in 0..n {
-            let x = samples.xt.col_as_slice(i);
+            let x = samples.column(i);
             let terms: Vec<f64> = components
                 .iter()
                 .map(|c| {
