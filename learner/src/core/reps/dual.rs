@@ -5,6 +5,7 @@ use std::cell::Cell;
 use faer::Mat;
 
 use crate::core::exec::{Executor, Sequential, map, map_mut};
+use crate::core::kernels::{LANES, vectorised};
 use crate::core::linalg::gram;
 
 /// The REPS dual over `x = (η, θ_1, …, θ_d)`:
@@ -24,7 +25,8 @@ use crate::core::linalg::gram;
 pub struct RepsDual {
     returns: Vec<f64>,
     /// `N × d`, column-major, and the same row-major (a sample's
-    /// features side by side, for `Φᵀp`).
+    /// features side by side, padded with zeros to a multiple of
+    /// [`LANES`], for `Φᵀp`).
     features: Mat<f64>,
     rows: Vec<f64>,
     log_base: Vec<f64>,
@@ -60,10 +62,12 @@ impl RepsDual {
     pub fn new(returns: Vec<f64>, features: Mat<f64>, base: &[f64], target: Vec<f64>, epsilon: f64) -> Self {
         let log_base =
             base.iter().map(|q| if *q > 0.0 { libm::log(*q) } else { f64::NEG_INFINITY }).collect();
-        let rows = (0..features.nrows())
-            .flat_map(|i| (0..features.ncols()).map(move |j| (i, j)))
-            .map(|(i, j)| features[(i, j)])
-            .collect();
+        let stride = features.ncols().next_multiple_of(LANES);
+        let mut rows = vec![0.0; features.nrows() * stride];
+        // (No features, no rows.)
+        for (i, row) in rows.chunks_exact_mut(stride.max(1)).enumerate() {
+            row.iter_mut().zip(features.row(i).iter()).for_each(|(r, f)| *r = *f);
+        }
         Self { returns, features, rows, log_base, target, epsilon, counters: Default::default() }
     }
 
@@ -361,7 +365,8 @@ fn block_partial(
     let mut sum_phi = Vec::new();
     if with_phi {
         // Φ_bᵀ w, each entry summed in order of the samples, the features
-        // side by side in the lanes (the same bits at any vector width).
+        // side by side in the lanes (the same bits at any vector width),
+        // up to four vectors of them in registers at a time.
         struct Kernel<'a> {
             rows: &'a [f64],
             w: &'a [f64],
@@ -371,22 +376,42 @@ fn block_partial(
             type Output = ();
             #[inline(always)]
             fn with_simd<S: pulp::Simd>(self, _: S) {
-                let d = self.out.len();
-                for (row, &wi) in self.rows.chunks_exact(d).zip(self.w) {
-                    for (o, x) in self.out.iter_mut().zip(row) {
-                        *o += x * wi;
+                let stride = self.out.len();
+                for (d0, out) in (0..stride).step_by(4 * LANES).zip(self.out.chunks_mut(4 * LANES)) {
+                    match out.len() / LANES {
+                        4 => weighted_rows::<{ 4 * LANES }>(self.rows, stride, d0, self.w, out),
+                        3 => weighted_rows::<{ 3 * LANES }>(self.rows, stride, d0, self.w, out),
+                        2 => weighted_rows::<{ 2 * LANES }>(self.rows, stride, d0, self.w, out),
+                        _ => weighted_rows::<LANES>(self.rows, stride, d0, self.w, out),
                     }
                 }
             }
         }
         let d = theta.len();
-        sum_phi = vec![0.0; d];
+        let stride = d.next_multiple_of(LANES);
+        let mut out = vec![0.0; stride];
         if d > 0 {
-            let rows = &rows[lo * d..(lo + len) * d];
-            crate::core::kernels::vectorised(pulp::Arch::new(), Kernel { rows, w, out: &mut sum_phi });
+            let rows = &rows[lo * stride..(lo + len) * stride];
+            vectorised(pulp::Arch::new(), Kernel { rows, w, out: &mut out });
         }
+        out.truncate(d);
+        sum_phi = out;
     }
     Partial { max, sum, sum_delta, sum_phi }
+}
+
+/// `out_l = Σ_i w_i x_{i, d0 + l}` over the rows `x_i` of `rows` (each
+/// `stride` long) in order (`out` `W` long), the `W` sums in registers.
+#[inline(always)]
+fn weighted_rows<const W: usize>(rows: &[f64], stride: usize, d0: usize, w: &[f64], out: &mut [f64]) {
+    let mut acc = [0.0; W];
+    for (row, &wi) in rows.chunks_exact(stride).zip(w) {
+        let x = &row[d0..d0 + W];
+        for l in 0..W {
+            acc[l] += x[l] * wi;
+        }
+    }
+    out.copy_from_slice(&acc);
 }
 
 /// A block's slices of the per-sample outputs.
