@@ -18,36 +18,40 @@ const PANEL: usize = 64;
 /// is `Σ_k B_ka B_kb` summed in order of `k` (the lower triangle is
 /// computed, the upper one mirrored from it).
 pub(crate) fn gram(b: MatRef<'_, f64>) -> Mat<f64> {
+    let (n, d) = (b.nrows(), b.ncols());
+    let stride = d.next_multiple_of(LANES);
+    let mut rows = vec![0.0; n * stride];
+    for j in 0..d {
+        for (k, x) in b.col(j).iter().enumerate() {
+            rows[k * stride + j] = *x;
+        }
+    }
+    gram_of_rows(&rows, stride, d)
+}
+
+/// [`gram`] of the matrix whose rows are the chunks of `rows`, each
+/// `stride` long (a multiple of [`LANES`], zero past the first `d`).
+pub(crate) fn gram_of_rows(rows: &[f64], stride: usize, d: usize) -> Mat<f64> {
     struct Kernel<'a> {
-        b: MatRef<'a, f64>,
+        rows: &'a [f64],
         stride: usize,
-        panel: &'a mut [f64],
+        d: usize,
         tiles: &'a mut [f64],
     }
     impl pulp::WithSimd for Kernel<'_> {
         type Output = ();
         #[inline(always)]
         fn with_simd<S: pulp::Simd>(self, _: S) {
-            let Self { b, stride, panel, tiles } = self;
-            let (n, d) = (b.nrows(), b.ncols());
-            for k0 in (0..n).step_by(PANEL) {
-                let rows = (n - k0).min(PANEL);
-                let panel = &mut panel[..rows * stride];
-                for j in 0..d {
-                    let col = b.col(j);
-                    for r in 0..rows {
-                        panel[r * stride + j] = col[k0 + r];
-                    }
-                }
+            let Self { rows, stride, d, tiles } = self;
+            for panel in rows.chunks(PANEL * stride) {
                 gram_panel(panel, stride, d, tiles);
             }
         }
     }
-    let d = b.ncols();
-    let stride = d.next_multiple_of(LANES);
-    let mut panel = vec![0.0; PANEL * stride];
     let mut tiles = vec![0.0; stride * stride];
-    vectorised(pulp::Arch::new(), Kernel { b, stride, panel: &mut panel, tiles: &mut tiles });
+    if stride > 0 {
+        vectorised(pulp::Arch::new(), Kernel { rows, stride, d, tiles: &mut tiles });
+    }
     Mat::from_fn(d, d, |i, j| if i >= j { tiles[j * stride + i] } else { tiles[i * stride + j] })
 }
 

@@ -6,7 +6,7 @@ use faer::Mat;
 
 use crate::core::exec::{Executor, Sequential, map, map_mut};
 use crate::core::kernels::{LANES, vectorised};
-use crate::core::linalg::gram;
+use crate::core::linalg::gram_of_rows;
 
 /// The REPS dual over `x = (η, θ_1, …, θ_d)`:
 ///
@@ -258,24 +258,21 @@ impl RepsDual {
         let inv_eta = 1.0 / eval.eta;
         let bounds = sample_blocks(n, d);
         let ev = &*eval;
-        let features = &self.features;
+        let rows = &self.rows;
+        let (fstride, stride) = (d.next_multiple_of(LANES), (1 + d).next_multiple_of(LANES));
         let grams = map(exec, bounds.len(), &|b| {
             let (lo, hi) = bounds[b];
-            let len = hi - lo;
-            // Centred, √p-scaled columns [δ, φ_1..φ_d]; BᵀB = Cov_p.
-            let sqrt_p: Vec<f64> = ev.weights[lo..hi].iter().map(|p| p.sqrt()).collect();
-            let mut m = Mat::<f64>::zeros(len, 1 + d);
-            for ((o, sp), dl) in m.col_as_slice_mut(0).iter_mut().zip(&sqrt_p).zip(&ev.delta[lo..hi]) {
-                *o = sp * (dl - ev.mean_delta);
-            }
-            for j in 0..d {
-                let mj = ev.mean_phi[j];
-                let col = &features.col_as_slice(j)[lo..hi];
-                for ((o, sp), f) in m.col_as_slice_mut(1 + j).iter_mut().zip(&sqrt_p).zip(col) {
+            // Centred, √p-scaled rows [δ, φ_1..φ_d], padded; BᵀB = Cov_p.
+            let mut m = vec![0.0; (hi - lo) * stride];
+            for (i, out) in (lo..hi).zip(m.chunks_exact_mut(stride)) {
+                let sp = ev.weights[i].sqrt();
+                out[0] = sp * (ev.delta[i] - ev.mean_delta);
+                let phi = &rows[i * fstride..][..d];
+                for ((o, f), mj) in out[1..=d].iter_mut().zip(phi).zip(&ev.mean_phi) {
                     *o = sp * (f - mj);
                 }
             }
-            gram(m.as_ref())
+            gram_of_rows(&m, stride, 1 + d)
         });
         let mut c = Mat::<f64>::zeros(1 + d, 1 + d);
         for g in &grams {
