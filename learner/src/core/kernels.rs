@@ -68,6 +68,40 @@ fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize,
     }
 }
 
+/// `out_l = Σ_p w_p x_{p, l}` for every entry `l` of `out` (a multiple of
+/// [`LANES`] long) over the rows `x_p` that `rows` yields (each at least
+/// as long as `out`), each sum in order of `p`; a block of up to four
+/// vectors of `out` is summed in registers over all rows, then the next.
+#[inline(always)]
+pub(crate) fn weighted_rows<'a>(rows: impl Iterator<Item = &'a [f64]> + Clone, w: &[f64], out: &mut [f64]) {
+    for (d0, block) in (0..out.len()).step_by(4 * LANES).zip(out.chunks_mut(4 * LANES)) {
+        match block.len() / LANES {
+            4 => weighted_block::<{ 4 * LANES }>(rows.clone(), w, d0, block),
+            3 => weighted_block::<{ 3 * LANES }>(rows.clone(), w, d0, block),
+            2 => weighted_block::<{ 2 * LANES }>(rows.clone(), w, d0, block),
+            _ => weighted_block::<LANES>(rows.clone(), w, d0, block),
+        }
+    }
+}
+
+/// One block of [`weighted_rows`]: entries `d0..d0 + W`.
+#[inline(always)]
+fn weighted_block<'a, const W: usize>(
+    rows: impl Iterator<Item = &'a [f64]>,
+    w: &[f64],
+    d0: usize,
+    out: &mut [f64],
+) {
+    let mut acc = [0.0; W];
+    for (x, &wp) in rows.zip(w) {
+        let x = &x[d0..d0 + W];
+        for l in 0..W {
+            acc[l] += wp * x[l];
+        }
+    }
+    out.copy_from_slice(&acc);
+}
+
 /// Runs `kernel` compiled for `arch`, the widest vector instructions the
 /// processor has (AVX-512, AVX2 or none, checked at run time by
 /// `pulp::Arch::new`; the kernel's body must be inlined

@@ -207,10 +207,8 @@ pub(crate) fn symmetric_eigen(a: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)
             .map(|(i, j)| m[(i, j)] * m[(i, j)])
             .sum()
     };
-    let mut converged = false;
     for _ in 0..64 {
         if off(&m) <= 1e-30 * norm {
-            converged = true;
             break;
         }
         for p in 0..n {
@@ -243,7 +241,7 @@ pub(crate) fn symmetric_eigen(a: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)
             }
         }
     }
-    if !converged && off(&m) > 1e-30 * norm {
+    if off(&m) > 1e-30 * norm {
         return None;
     }
     let mut order: Vec<usize> = (0..n).collect();

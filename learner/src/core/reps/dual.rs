@@ -5,7 +5,7 @@ use std::cell::Cell;
 use faer::Mat;
 
 use crate::core::exec::{Executor, Sequential, map, map_mut};
-use crate::core::kernels::{LANES, vectorised};
+use crate::core::kernels::{LANES, vectorised, weighted_rows};
 use crate::core::linalg::gram_of_rows;
 
 /// The REPS dual over `x = (η, θ_1, …, θ_d)`:
@@ -374,14 +374,7 @@ fn block_partial(
             #[inline(always)]
             fn with_simd<S: pulp::Simd>(self, _: S) {
                 let stride = self.out.len();
-                for (d0, out) in (0..stride).step_by(4 * LANES).zip(self.out.chunks_mut(4 * LANES)) {
-                    match out.len() / LANES {
-                        4 => weighted_rows::<{ 4 * LANES }>(self.rows, stride, d0, self.w, out),
-                        3 => weighted_rows::<{ 3 * LANES }>(self.rows, stride, d0, self.w, out),
-                        2 => weighted_rows::<{ 2 * LANES }>(self.rows, stride, d0, self.w, out),
-                        _ => weighted_rows::<LANES>(self.rows, stride, d0, self.w, out),
-                    }
-                }
+                weighted_rows(self.rows.chunks_exact(stride), self.w, self.out);
             }
         }
         let d = theta.len();
@@ -395,20 +388,6 @@ fn block_partial(
         sum_phi = out;
     }
     Partial { max, sum, sum_delta, sum_phi }
-}
-
-/// `out_l = Σ_i w_i x_{i, d0 + l}` over the rows `x_i` of `rows` (each
-/// `stride` long) in order (`out` `W` long), the `W` sums in registers.
-#[inline(always)]
-fn weighted_rows<const W: usize>(rows: &[f64], stride: usize, d0: usize, w: &[f64], out: &mut [f64]) {
-    let mut acc = [0.0; W];
-    for (row, &wi) in rows.chunks_exact(stride).zip(w) {
-        let x = &row[d0..d0 + W];
-        for l in 0..W {
-            acc[l] += x[l] * wi;
-        }
-    }
-    out.copy_from_slice(&acc);
 }
 
 /// A block's slices of the per-sample outputs.

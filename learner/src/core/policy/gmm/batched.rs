@@ -51,7 +51,9 @@ use faer::{Mat, MatRef};
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
 use crate::core::exec::{Executor, Sequential, map_mut};
-use crate::core::kernels::{LANES, cholesky_in_place, gram_panel, subtract_scaled, vectorised};
+use crate::core::kernels::{
+    LANES, cholesky_in_place, gram_panel, subtract_scaled, vectorised, weighted_rows,
+};
 use crate::core::linalg::lower_inverse;
 
 impl GmmParams {
@@ -509,20 +511,6 @@ fn zeroed(mut v: Vec<f64>, len: usize) -> Vec<f64> {
     v
 }
 
-/// `out_l = Σ_p v_p x_{kept_p, d0 + l}` over the kept samples in order
-/// (`out` `W` long), the `W` sums in registers.
-#[inline(always)]
-fn weighted_sum<const W: usize>(samples: &Samples, kept: &[usize], v: &[f64], d0: usize, out: &mut [f64]) {
-    let mut acc = [0.0; W];
-    for (&i, &vp) in kept.iter().zip(v) {
-        let x = &samples.padded(i)[d0..d0 + W];
-        for l in 0..W {
-            acc[l] += vp * x[l];
-        }
-    }
-    out.copy_from_slice(&acc);
-}
-
 /// The squared distances `d_i = Σ_j (x_ij − c_j)²` of every sample to a
 /// centre `c`, each summed in order of `j` (the samples `by_dim`, a
 /// dimension's values side by side).
@@ -616,14 +604,7 @@ impl Component {
         }
         let v = &v[..m];
         let mut mean = zeroed(spare.mean, stride);
-        for (d0, block) in (0..stride).step_by(4 * LANES).zip(mean.chunks_mut(4 * LANES)) {
-            match block.len() / LANES {
-                4 => weighted_sum::<{ 4 * LANES }>(samples, kept, v, d0, block),
-                3 => weighted_sum::<{ 3 * LANES }>(samples, kept, v, d0, block),
-                2 => weighted_sum::<{ 2 * LANES }>(samples, kept, v, d0, block),
-                _ => weighted_sum::<LANES>(samples, kept, v, d0, block),
-            }
-        }
+        weighted_rows(kept.iter().map(|&i| samples.padded(i)), v, &mut mean);
         mean.iter_mut().for_each(|m| *m /= nk);
         tiles.clear();
         tiles.resize(stride * stride, 0.0);
