@@ -4,7 +4,8 @@
 //! at any vector width), and the rest are plain loops in a fixed order.
 //! No result of a run goes through a library's products or factorisations,
 //! whose blocking and fused multiply-adds follow the processor, so a seeded
-//! run gives the same bits on every machine.
+//! run gives the same bits on every x86-64 machine, whatever its vector
+//! instructions.
 
 use faer::prelude::*;
 
