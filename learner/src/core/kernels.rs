@@ -260,3 +260,66 @@ fn cholesky_columns<const W: usize, const PAIR: bool>(
     }
     true
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Gram tiles, the factor of `I + Gram` and a weighted sum of
+    /// `rows` (`n` rows of `d` values, `stride` long) run on `arch`.
+    fn all_three(arch: pulp::Arch, rows: &[f64], stride: usize, d: usize) -> Vec<u64> {
+        struct Kernel<'a>(&'a [f64], usize, usize, &'a mut Vec<f64>);
+        impl pulp::WithSimd for Kernel<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) {
+                let Self(rows, stride, d, out) = self;
+                let mut tiles = vec![0.0; stride * stride];
+                for panel in rows.chunks(64 * stride) {
+                    gram_panel(panel, stride, d, &mut tiles);
+                }
+                let mut l = tiles.clone();
+                (0..d).for_each(|j| l[j * stride + j] += 1.0);
+                assert!(cholesky_in_place(&mut l, d, stride));
+                let w: Vec<f64> = (0..rows.len() / stride).map(|p| 1.0 / (1.0 + p as f64)).collect();
+                let mut sums = vec![0.0; stride];
+                weighted_rows(rows.chunks_exact(stride), &w, &mut sums);
+                out.extend(tiles.iter().chain(&l).chain(&sums));
+            }
+        }
+        let mut out = Vec::new();
+        vectorised(arch, Kernel(rows, stride, d, &mut out));
+        out.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// The kernels that `linalg`, the dual and the fit share give the same
+    /// bits with AVX-512, AVX2 and no vector instructions, at sizes around
+    /// their blocks.
+    #[test]
+    fn the_kernels_give_the_same_bits_with_any_vector_instructions() {
+        let mut s = curio_proto::StreamKey::new(5, 0, 0, curio_proto::Purpose::TEST, 0).stream();
+        for (n, d) in [(1usize, 1usize), (7, 3), (65, 9), (130, 27), (200, 33)] {
+            let stride = d.next_multiple_of(LANES);
+            let mut rows = vec![0.0; n * stride];
+            for row in rows.chunks_exact_mut(stride) {
+                row[..d].iter_mut().for_each(|x| *x = s.standard_normal());
+            }
+            let scalar = all_three(pulp::Arch::Scalar, &rows, stride, d);
+            if let Some(v3) = pulp::x86::V3::try_new() {
+                assert_eq!(all_three(pulp::Arch::V3(v3), &rows, stride, d), scalar, "AVX2, n = {n}, d = {d}");
+            }
+            if let Some(v4) = pulp::x86::V4::try_new() {
+                assert_eq!(
+                    all_three(pulp::Arch::V4(v4), &rows, stride, d),
+                    scalar,
+                    "AVX-512, n = {n}, d = {d}"
+                );
+            }
+            assert_eq!(
+                all_three(pulp::Arch::new(), &rows, stride, d),
+                scalar,
+                "the widest, n = {n}, d = {d}"
+            );
+        }
+    }
+}
