@@ -180,20 +180,40 @@ struct ExecArgs {
     /// summary.json as `profile`.
     #[arg(long)]
     profile: bool,
+    /// Checkpoint at most this often, in seconds of wall time; the first
+    /// and last iteration, and the one a signal stops, are always
+    /// checkpointed, and every iteration's rows reach the tables as it
+    /// ends. After a crash `curio resume` computes the iterations since the
+    /// last checkpoint again, bit for bit. 0 checkpoints every iteration.
+    #[arg(long, value_name = "SECONDS", default_value_t = run::DEFAULT_CHECKPOINT_EVERY.as_secs_f64())]
+    checkpoint_every: f64,
 }
+
+/// A day: a longer --checkpoint-every is surely a typo.
+const MAX_CHECKPOINT_EVERY_S: f64 = 86_400.0;
 
 impl ExecArgs {
     fn options(self, dir: &Path, task_id: &str) -> Result<RunOptions> {
         check_threads(self.threads)?;
+        let checkpoint_every = checkpoint_interval(self.checkpoint_every)?;
         let transport = self.transport.resolve(dir, task_id, self.quiet)?;
         Ok(RunOptions {
             transport,
             threads: self.threads,
             progress: !self.quiet,
             profile: self.profile,
+            checkpoint_every,
             ..RunOptions::default()
         })
     }
+}
+
+/// `--checkpoint-every` as a duration: a number of seconds from 0 to a day.
+fn checkpoint_interval(seconds: f64) -> Result<std::time::Duration> {
+    if !(0.0..=MAX_CHECKPOINT_EVERY_S).contains(&seconds) {
+        bail!("--checkpoint-every must be between 0 and {MAX_CHECKPOINT_EVERY_S} seconds, got {seconds}");
+    }
+    Ok(std::time::Duration::from_secs_f64(seconds))
 }
 
 #[derive(Debug, Args)]

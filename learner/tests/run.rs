@@ -96,18 +96,21 @@ fn resume_continues_to_the_same_digest_and_repairs_rows_after_the_checkpoint() {
     );
 }
 
-#[test]
-fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
+/// Runs a 40-iteration toy with `args`, kills it with SIGKILL at its second
+/// progress line, checks that `check(dir)` holds of what it left, resumes
+/// it and compares with the uninterrupted run.
+fn kill_9_then_resume(name: &str, args: &[&str], check: impl Fn(&Path)) {
     let mut file = small_toy();
     file.iterations = 40;
-    let exp_path = scratch("kill-exp").with_extension("toml");
+    let exp_path = scratch(&format!("{name}-exp")).with_extension("toml");
     std::fs::write(&exp_path, file.to_toml()).unwrap();
-    let whole = scratch("kill-whole");
+    let whole = scratch(&format!("{name}-whole"));
     let reference = run::start(&file, &whole, RunOptions::default()).unwrap();
 
-    let dir = scratch("kill-run");
+    let dir = scratch(&format!("{name}-run"));
     let mut child = Command::new(env!("CARGO_BIN_EXE_curio"))
         .args(["run", exp_path.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--threads", "2"])
+        .args(args)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -128,6 +131,7 @@ fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
     let status = child.wait().unwrap();
     assert!(!status.success(), "the run finished before it could be killed");
     assert!(!dir.join("summary.json").exists());
+    check(&dir);
     let out = Command::new(env!("CARGO_BIN_EXE_curio"))
         .args(["resume", dir.to_str().unwrap(), "--quiet"])
         .output()
@@ -139,6 +143,30 @@ fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
         summary["policy_digest"].as_array().unwrap().iter().map(|d| d.as_str().unwrap().to_owned()).collect();
     assert_eq!(digests, reference.policy_digest);
     assert_eq!(metrics_without_time(&dir), metrics_without_time(&whole));
+    assert_eq!(
+        std::fs::read_to_string(dir.join("contexts.csv")).unwrap(),
+        std::fs::read_to_string(whole.join("contexts.csv")).unwrap()
+    );
+}
+
+#[test]
+fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
+    kill_9_then_resume("kill", &["--checkpoint-every", "0"], |_| {});
+}
+
+/// With checkpoints far apart, a kill leaves the first iteration's
+/// checkpoint and the rows of several iterations after it: resume drops
+/// those rows and computes them again, to the same bits.
+#[test]
+fn a_kill_9_long_after_the_last_checkpoint_recomputes_the_rest_to_the_same_digest() {
+    kill_9_then_resume("kill-sparse", &["--checkpoint-every", "3600"], |dir| {
+        let (_, trials) = run::checkpoint::latest(dir).unwrap();
+        assert!(trials.iter().all(|t| t.next_iteration == 1), "the checkpoint is the first iteration's");
+        // The kill came after the eighth iteration; the writer is at most
+        // two behind.
+        let rows = std::fs::read_to_string(dir.join("metrics.csv")).unwrap().lines().count() - 1;
+        assert!(rows >= 3 * 6, "the rows of the iterations before the kill are in the table: {rows}");
+    });
 }
 
 #[test]
@@ -262,6 +290,19 @@ fn bad_input_stops_before_any_work_with_a_message_naming_the_key() {
         .unwrap();
     assert!(!second.status.success());
     assert!(String::from_utf8_lossy(&second.stderr).contains("curio resume"));
+    // A checkpoint interval that is not a number of seconds from 0 to a day.
+    for bad in ["-1", "NaN", "inf", "86401"] {
+        let fresh = dir.join(format!("every{bad}"));
+        let out = Command::new(env!("CARGO_BIN_EXE_curio"))
+            .args(["run", good.to_str().unwrap(), "--out", fresh.to_str().unwrap(), "--quiet"])
+            .arg(format!("--checkpoint-every={bad}"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{bad}: {err}");
+        assert!(err.contains("--checkpoint-every must be between 0 and 86400 seconds"), "{bad}: {err}");
+        assert!(!fresh.exists(), "{bad}: nothing is written");
+    }
 }
 
 #[test]

@@ -9,9 +9,11 @@
 //! computes depends on how many threads there are.
 //!
 //! A run directory holds `config.toml` (the experiment with every default
-//! written out), `metrics.csv`, `contexts.csv`, `checkpoint.bin` (after every
-//! iteration, written atomically), `summary.json`, `plots/` and `lock`, which
-//! the learner holds locked for as long as it runs (see `rundir`).
+//! written out), `metrics.csv`, `contexts.csv`, `checkpoint.bin` (written
+//! atomically after a session's first and last iteration and otherwise at
+//! most every [`RunOptions::checkpoint_every`], see `persist`),
+//! `summary.json`, `plots/` and `lock`, which the learner holds locked for
+//! as long as it runs (see `rundir`).
 
 pub mod checkpoint;
 pub mod dispatch;
@@ -33,7 +35,7 @@ pub mod trial;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use curio_proto::{EpisodeBatch, EpisodeResult};
 
@@ -191,7 +193,22 @@ pub struct RunOptions {
     /// checkpointed, workers are told the learner is stopping); the run can
     /// be resumed. The command line sets it on SIGINT and SIGTERM.
     pub stop: Arc<AtomicBool>,
+    /// The least wall time between two checkpoints ([`DEFAULT_CHECKPOINT_EVERY`];
+    /// zero checkpoints every iteration). The first and the last iteration
+    /// of a `start` or `resume`, and the one a stop ends, are always
+    /// checkpointed; every iteration's rows reach the tables as it ends. A
+    /// crash loses the iterations after the last checkpoint, which `resume`
+    /// computes again bit for bit (a hardware worker's episodes come from
+    /// the journal, see [`journal`]): it changes nothing a run computes.
+    pub checkpoint_every: Duration,
 }
+
+/// How often a run checkpoints by default: a checkpoint writes every
+/// trial's state (its whole training set) and fsyncs three files, which
+/// for a fast simulated run cost a fifth of a core (BENCHMARKS.md); once a
+/// second, a crash loses at most a second of computing, and an iteration
+/// that takes longer (a robot's) is still checkpointed as it ends.
+pub const DEFAULT_CHECKPOINT_EVERY: Duration = Duration::from_secs(1);
 
 impl Default for RunOptions {
     fn default() -> Self {
@@ -203,6 +220,7 @@ impl Default for RunOptions {
             stop_after: None,
             overwrite: false,
             stop: Arc::new(AtomicBool::new(false)),
+            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
         }
     }
 }
@@ -590,6 +608,7 @@ impl Run<'_> {
         let exec = threads::Threads::new(learner_threads);
         let mut sums = profile::ProfileSums::default();
         let mut warned = false;
+        let mut checkpointed: Option<Instant> = None;
         for iteration in first..last {
             let exp = &self.exp;
             let seed = exp.file.seed;
@@ -672,18 +691,26 @@ impl Run<'_> {
                 }
             }
             progress.update(iteration, &reports, episodes, wall_s);
+            // Read once: the iteration a stop ends is the one checkpointed.
+            let stopping = self.options.stop.load(Ordering::SeqCst);
+            let due = iteration + 1 == last
+                || stopping
+                || checkpointed.is_none_or(|at| at.elapsed() >= self.options.checkpoint_every);
+            if due {
+                checkpointed = Some(Instant::now());
+            }
             // On disk while the next iteration runs (see `persist`).
             self.persister.submit(persist::Iteration {
                 rows: self.trials.iter().zip(reports).map(|(t, r)| (t.trial, t.episodes, r)).collect(),
                 wall_s,
-                trials: self.trials.clone(),
+                trials: due.then(|| self.trials.clone()),
             })?;
             sums.iterations += 1;
             stages.iter().for_each(|p| sums.stages.add(p));
             sums.learner += learner_s;
             sums.episodes += episodes_s;
             sums.outputs += clock.elapsed().as_secs_f64();
-            if self.options.stop.load(Ordering::SeqCst) {
+            if stopping {
                 break;
             }
         }

@@ -115,8 +115,12 @@ impl Table {
         self.file.write_all(text.as_bytes()).map_err(io_error(&self.path))
     }
 
+    fn flush(&mut self) -> Result<(), RunError> {
+        self.file.flush().map_err(io_error(&self.path))
+    }
+
     fn sync(&mut self) -> Result<TableMark, RunError> {
-        self.file.flush().map_err(io_error(&self.path))?;
+        self.flush()?;
         self.file.get_ref().sync_data().map_err(io_error(&self.path))?;
         let len = self.file.get_ref().metadata().map_err(io_error(&self.path))?.len();
         Ok(TableMark { len, sha256: self.hash.clone().finalize().into() })
@@ -174,6 +178,13 @@ impl Outputs {
             rows.push_str(&format!("{trial},{},{episode},{},{reward}\n", r.iteration, c.join(",")));
         }
         self.contexts.write(&rows)
+    }
+
+    /// Hands both tables' rows to the file system (readers see them; a
+    /// checkpoint's [`sync`](Self::sync) makes them durable).
+    pub(crate) fn flush(&mut self) -> Result<(), RunError> {
+        self.metrics.flush()?;
+        self.contexts.flush()
     }
 
     /// Flushes and fsyncs both tables; returns their marks.

@@ -1,14 +1,20 @@
 //! The run's writes off the iteration's critical path: each iteration's
-//! rows, the fsyncs of both tables and the checkpoint are written by a
-//! thread of their own while the next iteration runs.
+//! rows, and for the iterations the loop checkpoints the fsyncs of both
+//! tables and the checkpoint, are written by a thread of their own while
+//! the next iteration runs.
 //!
 //! Order is what makes a run safe to kill, and it is kept: the rows of
-//! iteration k are appended and both tables fsynced before the checkpoint
-//! that records their lengths and digests is written (atomically, see
-//! [`super::output::write_atomic`]); iteration k+1 is handed over only once
-//! iteration k is on disk (a rendezvous channel), so the durable state is
-//! at most the iteration in progress behind. A kill loses that iteration,
-//! which `curio resume` recomputes bit for bit, as before. The first failed
+//! iteration k are appended (and, if k is checkpointed, both tables
+//! fsynced) before the checkpoint that records their lengths and digests
+//! is written (atomically, see [`super::output::write_atomic`]); iteration
+//! k+1 is handed over only once iteration k is written (a rendezvous
+//! channel). The loop checkpoints a session's first and last iteration,
+//! the one a stop ends, and otherwise at most every
+//! `RunOptions::checkpoint_every` (a second by default): a checkpoint
+//! holds every trial's training set, and writing one after every
+//! iteration of a fast run took a fifth of a core. A kill loses the
+//! iterations after the last checkpoint; `curio resume` drops their rows
+//! from the tables and computes them again bit for bit. The first failed
 //! write ends the thread; the loop gets the error when it hands over the
 //! next iteration or finishes, and the run stops with it.
 
@@ -27,8 +33,8 @@ pub(crate) struct Iteration {
     pub rows: Vec<(u32, u64, IterationReport)>,
     /// The run's wall time at the end of the iteration.
     pub wall_s: f64,
-    /// Every trial's state after the iteration.
-    pub trials: Vec<TrialState>,
+    /// Every trial's state after the iteration, if it is checkpointed.
+    pub trials: Option<Vec<TrialState>>,
 }
 
 /// The writer thread and the channel to it.
@@ -55,12 +61,16 @@ impl Persister {
                     for (trial, episodes, report) in &it.rows {
                         outputs.record(*trial, *episodes, report, it.wall_s)?;
                     }
+                    let Some(trials) = it.trials else {
+                        outputs.flush()?;
+                        continue;
+                    };
                     let (metrics, contexts) = outputs.sync()?;
                     checkpoint::write(
                         &dir,
                         &Checkpoint {
                             config: config.clone(),
-                            trials: it.trials,
+                            trials,
                             metrics,
                             contexts,
                             elapsed_s: it.wall_s,
@@ -103,7 +113,7 @@ impl Persister {
 }
 
 impl Drop for Persister {
-    /// A run that ends with another error still leaves its last iteration
+    /// A run that ends with another error still leaves what it handed over
     /// on disk; a write error then is logged, the run's own error returned.
     fn drop(&mut self) {
         if self.thread.is_some()
@@ -160,7 +170,7 @@ mod tests {
             let it = Iteration {
                 rows: vec![(0, 20 * u64::from(i + 1), report(i))],
                 wall_s: f64::from(i),
-                trials: trials.clone(),
+                trials: Some(trials.clone()),
             };
             p.submit(it).unwrap();
         }
@@ -174,6 +184,41 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// Rows of iterations that are not checkpointed reach the tables; the
+    /// checkpoint covers the rows up to its own iteration only, and the next
+    /// one all of them.
+    #[test]
+    fn rows_between_checkpoints_reach_the_tables_and_the_next_checkpoint() {
+        let (exp, trials) = toy();
+        let dir = scratch("between");
+        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
+        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
+        let it = |i: u32, checkpoint: bool| Iteration {
+            rows: vec![(0, 20 * u64::from(i + 1), report(i))],
+            wall_s: f64::from(i),
+            trials: checkpoint.then(|| trials.clone()),
+        };
+        let rows =
+            |dir: &std::path::Path| std::fs::read_to_string(dir.join("metrics.csv")).unwrap().len() as u64;
+        p.submit(it(0, true)).unwrap();
+        p.submit(it(1, false)).unwrap();
+        // A hand-over waits until the one before it is written: iteration
+        // 1's rows are in the table, iteration 0's checkpoint the latest.
+        p.submit(it(2, false)).unwrap();
+        let first = checkpoint::read(&dir).unwrap();
+        assert_eq!(first.elapsed_s, 0.0, "only iteration 0 is checkpointed so far");
+        assert!(first.metrics.len < rows(&dir), "iteration 1's row is past the checkpoint");
+        p.submit(it(3, true)).unwrap();
+        p.finish().unwrap();
+        let last = checkpoint::read(&dir).unwrap();
+        assert_eq!(last.elapsed_s, 3.0);
+        assert_eq!(last.metrics.len, rows(&dir), "the last checkpoint covers every row");
+        let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        let iterations: Vec<&str> = metrics.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
+        assert_eq!(iterations, ["0", "1", "2", "3"]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn a_failed_write_is_returned_not_lost() {
         let (exp, trials) = toy();
@@ -182,7 +227,7 @@ mod tests {
         std::fs::create_dir_all(dir.join("checkpoint.tmp")).unwrap();
         let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
         let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
-        let it = |i| Iteration { rows: vec![(0, 20, report(i))], wall_s: 0.0, trials: trials.clone() };
+        let it = |i| Iteration { rows: vec![(0, 20, report(i))], wall_s: 0.0, trials: Some(trials.clone()) };
         p.submit(it(0)).unwrap();
         // The writer fails on the first checkpoint: the next hand-over, or
         // the finish, returns that error.
