@@ -160,19 +160,30 @@ mod tests {
         dir
     }
 
+    /// A writer of the toy's run in a fresh directory `name`: the trials'
+    /// states, the directory and the writer.
+    fn started(name: &str) -> (Vec<TrialState>, PathBuf, Persister) {
+        let (exp, trials) = toy();
+        let dir = scratch(name);
+        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
+        let p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
+        (trials, dir, p)
+    }
+
+    /// Iteration `i` of one trial, checkpointed with `trials` if given.
+    fn iteration(i: u32, trials: Option<&[TrialState]>) -> Iteration {
+        Iteration {
+            rows: vec![(0, 20 * u64::from(i + 1), report(i))],
+            wall_s: f64::from(i),
+            trials: trials.map(<[TrialState]>::to_vec),
+        }
+    }
+
     #[test]
     fn each_iteration_reaches_the_disk_in_order_with_its_checkpoint() {
-        let (exp, trials) = toy();
-        let dir = scratch("order");
-        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
-        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
+        let (trials, dir, mut p) = started("order");
         for i in 0..3 {
-            let it = Iteration {
-                rows: vec![(0, 20 * u64::from(i + 1), report(i))],
-                wall_s: f64::from(i),
-                trials: Some(trials.clone()),
-            };
-            p.submit(it).unwrap();
+            p.submit(iteration(i, Some(&trials))).unwrap();
         }
         p.finish().unwrap();
         let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -189,15 +200,8 @@ mod tests {
     /// one all of them.
     #[test]
     fn rows_between_checkpoints_reach_the_tables_and_the_next_checkpoint() {
-        let (exp, trials) = toy();
-        let dir = scratch("between");
-        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
-        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
-        let it = |i: u32, checkpoint: bool| Iteration {
-            rows: vec![(0, 20 * u64::from(i + 1), report(i))],
-            wall_s: f64::from(i),
-            trials: checkpoint.then(|| trials.clone()),
-        };
+        let (trials, dir, mut p) = started("between");
+        let it = |i: u32, checkpoint: bool| iteration(i, checkpoint.then_some(&trials[..]));
         let rows =
             |dir: &std::path::Path| std::fs::read_to_string(dir.join("metrics.csv")).unwrap().len() as u64;
         p.submit(it(0, true)).unwrap();
@@ -221,13 +225,10 @@ mod tests {
 
     #[test]
     fn a_failed_write_is_returned_not_lost() {
-        let (exp, trials) = toy();
-        let dir = scratch("fail");
+        let (trials, dir, mut p) = started("fail");
         // A directory where the checkpoint's temporary file must go.
         std::fs::create_dir_all(dir.join("checkpoint.tmp")).unwrap();
-        let outputs = Outputs::create(&dir, exp.context_dim()).unwrap();
-        let mut p = Persister::start(dir.clone(), exp.file.to_toml(), outputs).unwrap();
-        let it = |i| Iteration { rows: vec![(0, 20, report(i))], wall_s: 0.0, trials: Some(trials.clone()) };
+        let it = |i| iteration(i, Some(&trials));
         p.submit(it(0)).unwrap();
         // The writer fails on the first checkpoint: the next hand-over, or
         // the finish, returns that error.
