@@ -98,8 +98,8 @@ fn resume_continues_to_the_same_digest_and_repairs_rows_after_the_checkpoint() {
 
 /// Runs a 40-iteration toy with `args`, kills it with SIGKILL at its second
 /// progress line, checks that `check(dir)` holds of what it left, resumes
-/// it and compares with the uninterrupted run.
-fn kill_9_then_resume(name: &str, args: &[&str], check: impl Fn(&Path)) {
+/// it and compares with the uninterrupted run; what the resume printed.
+fn kill_9_then_resume(name: &str, args: &[&str], check: impl Fn(&Path)) -> String {
     let mut file = small_toy();
     file.iterations = 40;
     let exp_path = scratch(&format!("{name}-exp")).with_extension("toml");
@@ -147,6 +147,7 @@ fn kill_9_then_resume(name: &str, args: &[&str], check: impl Fn(&Path)) {
         std::fs::read_to_string(dir.join("contexts.csv")).unwrap(),
         std::fs::read_to_string(whole.join("contexts.csv")).unwrap()
     );
+    String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
 #[test]
@@ -159,7 +160,7 @@ fn a_kill_9_mid_run_then_resume_gives_the_uninterrupted_digest() {
 /// those rows and computes them again, to the same bits.
 #[test]
 fn a_kill_9_long_after_the_last_checkpoint_recomputes_the_rest_to_the_same_digest() {
-    kill_9_then_resume("kill-sparse", &["--checkpoint-every", "3600"], |dir| {
+    let said = kill_9_then_resume("kill-sparse", &["--checkpoint-every", "3600"], |dir| {
         let (_, trials) = run::checkpoint::latest(dir).unwrap();
         assert!(trials.iter().all(|t| t.next_iteration == 1), "the checkpoint is the first iteration's");
         // The kill came after the eighth iteration; the writer is at most
@@ -167,6 +168,15 @@ fn a_kill_9_long_after_the_last_checkpoint_recomputes_the_rest_to_the_same_diges
         let rows = std::fs::read_to_string(dir.join("metrics.csv")).unwrap().lines().count() - 1;
         assert!(rows >= 3 * 6, "the rows of the iterations before the kill are in the table: {rows}");
     });
+    // The resume says what it dropped: the rows after the first iteration's.
+    let dropped = said
+        .split("metrics.csv had ")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|n| n.parse::<usize>().ok())
+        .unwrap_or_else(|| panic!("no count of dropped rows in: {said}"));
+    assert!(dropped >= 3 * 5, "{said}");
+    assert!(said.contains("row(s) after the last checkpoint"), "{said}");
 }
 
 #[test]

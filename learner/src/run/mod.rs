@@ -526,7 +526,13 @@ pub fn resume_to(dir: &Path, iterations: Option<u32>, options: RunOptions) -> Re
     let exp = file.resolve()?;
     exp.check_resources(options.threads, &Machine::this())?;
     // The tables are checked before anything is written or started.
-    let outputs = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
+    let (outputs, dropped) = output::Outputs::reopen(dir, &ck.metrics, &ck.contexts)?;
+    if dropped > 0 {
+        tracing::warn!(
+            "metrics.csv had {dropped} row(s) after the last checkpoint (the run ended without one, by a crash or a \
+             kill): they were dropped, and their iterations run again to the same bits"
+        );
+    }
     if file.iterations > done {
         // The run is not finished (any more): a summary would be stale.
         let summary = dir.join("summary.json");

@@ -65,11 +65,11 @@ impl Table {
     }
 
     /// Reopens a table a checkpoint recorded as `mark`, dropping rows
-    /// written after it (a crash between the tables and the checkpoint:
-    /// they are recomputed bit for bit). A table that is missing, shorter
-    /// than `mark` or whose first `mark.len` bytes differ is refused: it is
-    /// never padded or repaired.
-    fn reopen(path: PathBuf, mark: &TableMark) -> Result<Self, RunError> {
+    /// written after it (a crash after the checkpoint: they are recomputed
+    /// bit for bit); with how many lines were dropped. A table that is
+    /// missing, shorter than `mark` or whose first `mark.len` bytes differ
+    /// is refused: it is never padded or repaired.
+    fn reopen(path: PathBuf, mark: &TableMark) -> Result<(Self, u64), RunError> {
         let mut f = OpenOptions::new().read(true).write(true).open(&path).map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound {
                 RunError::Table {
@@ -103,11 +103,22 @@ impl Table {
                 problem: format!("differs in its first {} bytes from what the run wrote", mark.len),
             });
         }
+        // What follows the mark: its lines (a torn last one counts too).
+        let mut dropped = 0;
+        let mut torn = false;
+        loop {
+            let n = f.read(&mut buf).map_err(io_error(&path))?;
+            if n == 0 {
+                break;
+            }
+            dropped += buf[..n].iter().filter(|&&b| b == b'\n').count() as u64;
+            torn = buf[n - 1] != b'\n';
+        }
         if len > mark.len {
             f.set_len(mark.len).map_err(io_error(&path))?;
         }
         f.seek(std::io::SeekFrom::Start(mark.len)).map_err(io_error(&path))?;
-        Ok(Self { file: BufWriter::new(f), path, hash })
+        Ok((Self { file: BufWriter::new(f), path, hash }, dropped + u64::from(torn)))
     }
 
     fn write(&mut self, text: &str) -> Result<(), RunError> {
@@ -146,11 +157,16 @@ impl Outputs {
         Ok(out)
     }
 
-    pub(crate) fn reopen(dir: &Path, metrics: &TableMark, contexts: &TableMark) -> Result<Self, RunError> {
-        Ok(Self {
-            metrics: Table::reopen(dir.join("metrics.csv"), metrics)?,
-            contexts: Table::reopen(dir.join("contexts.csv"), contexts)?,
-        })
+    /// Both tables as the checkpoint recorded them (see `Table::reopen`),
+    /// with the rows of `metrics.csv` dropped from after it.
+    pub(crate) fn reopen(
+        dir: &Path,
+        metrics: &TableMark,
+        contexts: &TableMark,
+    ) -> Result<(Self, u64), RunError> {
+        let (metrics, dropped) = Table::reopen(dir.join("metrics.csv"), metrics)?;
+        let (contexts, _) = Table::reopen(dir.join("contexts.csv"), contexts)?;
+        Ok((Self { metrics, contexts }, dropped))
     }
 
     pub(crate) fn record(
