@@ -205,9 +205,10 @@ pub struct RunOptions {
 
 /// How often a run checkpoints by default: a checkpoint writes every
 /// trial's state (its whole training set) and fsyncs three files, which
-/// for a fast simulated run cost a fifth of a core (BENCHMARKS.md); once a
-/// second, a crash loses at most a second of computing, and an iteration
-/// that takes longer (a robot's) is still checkpointed as it ends.
+/// after every iteration cost a fifth of a one-trial run's CPU and a tenth
+/// of the README preset's (BENCHMARKS.md); once a second, a crash loses at
+/// most a second of computing, and an iteration that takes longer (a
+/// robot's) is still checkpointed as it ends.
 pub const DEFAULT_CHECKPOINT_EVERY: Duration = Duration::from_secs(1);
 
 impl Default for RunOptions {

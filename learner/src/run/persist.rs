@@ -12,7 +12,7 @@
 //! the one a stop ends, and otherwise at most every
 //! `RunOptions::checkpoint_every` (a second by default): a checkpoint
 //! holds every trial's training set, and writing one after every
-//! iteration of a fast run took a fifth of a core. A kill loses the
+//! iteration took a fifth of a one-trial run's CPU. A kill loses the
 //! iterations after the last checkpoint; `curio resume` drops their rows
 //! from the tables and computes them again bit for bit. The first failed
 //! write ends the thread; the loop gets the error when it hands over the
