@@ -275,7 +275,12 @@ impl GmmParams {
         let mut scores = vec![0.0; n];
         // The samples a dimension at a time, so that the distances to a
         // centre are summed across samples, a sample per lane.
-        let by_dim: Vec<f64> = (0..dim).flat_map(|j| (0..n).map(move |i| samples.column(i)[j])).collect();
+        let mut by_dim = vec![0.0; dim * n];
+        for i in 0..n {
+            for (j, &x) in samples.column(i).iter().enumerate() {
+                by_dim[j * n + i] = x;
+            }
+        }
         let mut d = vec![0.0; n];
         for _ in 0..k {
             if centres.is_empty() {
@@ -434,6 +439,7 @@ impl Centred {
                 Component {
                     mass: model.weights[c],
                     whitened_mean: whitened_mean(&rows, &mean),
+                    trace_precision: trace_of_inverse(&rows, mean.len()),
                     rows,
                     mean,
                     cov: flat(&model.covs[c]),
@@ -474,6 +480,8 @@ pub(super) struct Component {
     whitened_mean: Vec<f64>,
     /// `log det Σ_k`.
     pub(super) log_det: f64,
+    /// `tr(Σ_k⁻¹)`, see [`trace_of_inverse`].
+    trace_precision: f64,
 }
 
 /// The rows of a lower-triangular matrix up to its diagonal, one after the
@@ -485,6 +493,21 @@ fn packed_rows(lower: &Mat<f64>) -> Vec<f64> {
         out.extend((0..=a).map(|b| lower[(a, b)]));
     }
     out
+}
+
+/// `tr(Σ⁻¹) = ‖L⁻¹‖²_F` from the rows of `L⁻¹` (see `Component::rows`):
+/// each column's squares summed in order of the rows, then the columns' sums
+/// in order. The sums run side by side, a row at a time, so that they
+/// vectorise.
+#[inline(always)]
+fn trace_of_inverse(rows: &[f64], dim: usize) -> f64 {
+    let mut columns = vec![0.0; dim];
+    for a in 0..dim {
+        for (s, v) in columns.iter_mut().zip(&rows[a * (a + 1) / 2..][..=a]) {
+            *s += v * v;
+        }
+    }
+    columns.iter().fold(0.0, |t, c| t + c)
 }
 
 /// `L⁻¹ μ` from the rows of `L⁻¹` (see `Component::rows`), each entry
@@ -644,13 +667,8 @@ impl Component {
         inverse_rows_padded(tiles, dim, stride, inverse, &mut rows);
         let mut whitened_mean = spare.whitened_mean;
         whitened_mean_into(&rows, &mean, &mut whitened_mean);
-        Ok(Some(Self { mass: nk, mean, cov, chol, rows, whitened_mean, log_det }))
-    }
-
-    /// `tr(Σ_k⁻¹) = ‖L_k⁻¹‖²_F`, summed column by column of `L_k⁻¹`.
-    fn trace_precision(&self) -> f64 {
-        let dim = self.mean.len();
-        (0..dim).map(|b| (b..dim).map(|a| self.rows[a * (a + 1) / 2 + b]).map(|v| v * v).sum::<f64>()).sum()
+        let trace_precision = trace_of_inverse(&rows, dim);
+        Ok(Some(Self { mass: nk, mean, cov, chol, rows, whitened_mean, log_det, trace_precision }))
     }
 
     /// `log N(x_i; μ_k, Σ_k) = base − ‖L_k⁻¹ x_i − L_k⁻¹ μ_k‖² / 2` for the
@@ -1241,7 +1259,7 @@ fn e_step_in(
         log_density[i] = sorted_log_density[p];
         position[i] = p as u32;
     }
-    let trace_precision = components.iter().map(Component::trace_precision).sum();
+    let trace_precision = components.iter().map(|c| c.trace_precision).sum();
     EStep {
         resp,
         position,
