@@ -130,6 +130,12 @@ impl TrainingSet {
         self.samples.is_empty()
     }
 
+    /// The context dimension.
+    #[must_use]
+    pub fn context_dim(&self) -> usize {
+        self.context_dim
+    }
+
     /// The bound `M`.
     #[must_use]
     pub fn capacity(&self) -> usize {

@@ -13,12 +13,11 @@ use serde::{Deserialize, Serialize};
 use crate::core::active_reps::{ActiveRepsError, ActiveRepsParams, ContextData, ContextDistribution};
 use crate::core::context_box::{ContextBox, ContextBoxError};
 use crate::core::exec::{Executor, Sequential};
-use crate::core::features::feature_matrix;
 use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{ConditionalGmm, Gmm, LinearGaussian, PolicyError};
-use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution, sample_blocks};
+use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution};
 use crate::core::retention::{LocalActivation, RetentionError};
 use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
@@ -221,32 +220,84 @@ pub enum PolicyState {
     },
 }
 
-/// [`feature_matrix`] with its rows in the blocks of the dual's samples
-/// ([`sample_blocks`], fixed by the size alone) run as tasks of `exec`.
-/// Each row is computed on its own, so the bits are those of
-/// [`feature_matrix`] whatever the executor.
-fn feature_matrix_with(
-    map: &FeatureMap,
-    contexts: faer::MatRef<'_, f64>,
-    exec: &dyn Executor,
-) -> Result<Mat<f64>, FeatureError> {
-    let n = contexts.nrows();
-    let blocks = sample_blocks(n, map.n_features(contexts.ncols()));
-    if blocks.len() < 2 {
-        return feature_matrix(map, contexts);
-    }
-    let parts = crate::core::exec::map(exec, blocks.len(), &|b| {
-        let (lo, hi) = blocks[b];
-        feature_matrix(map, contexts.subrows(lo, hi - lo))
-    });
-    let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
-    let mut phi = Mat::zeros(n, parts[0].ncols());
-    for (&(lo, hi), part) in blocks.iter().zip(&parts) {
-        for j in 0..part.ncols() {
-            phi.col_as_slice_mut(j)[lo..hi].copy_from_slice(part.col_as_slice(j));
+/// The feature rows `φ(s_i)` of the REPS dual for the training set's
+/// samples, kept from one iteration to the next: a sample's row depends
+/// only on its context and the experiment's feature map, so it is computed
+/// once, when its sample enters the set, by [`FeatureMap::eval_into`] as
+/// [`feature_matrix`](crate::core::features::feature_matrix) computes it
+/// (the same bits).
+///
+/// A cache and nothing more: it is not saved with a checkpoint (a resumed
+/// trial computes its rows again), a clone starts empty (a checkpoint's
+/// copy of a trial carries none), and two trials compare equal whatever
+/// their caches hold.
+#[derive(Default)]
+pub struct FeatureRows {
+    /// `(iteration, episode)` of a sample and its row, in the training
+    /// set's order (which is that of the keys).
+    rows: Vec<(SampleKey, Box<[f64]>)>,
+    /// Rows computed so far.
+    #[cfg(test)]
+    computed: usize,
+}
+
+/// A sample's `(iteration, episode)`.
+type SampleKey = (u32, u64);
+
+impl FeatureRows {
+    /// `Φ` (`N × d`) of the samples of `training`, oldest first, under
+    /// `map`; afterwards only their rows are kept. The set keeps its
+    /// samples in the order they came, so the kept rows and the samples
+    /// are walked side by side; a row not found (or of another length) is
+    /// computed.
+    fn matrix(&mut self, map: &FeatureMap, training: &TrainingSet) -> Result<Mat<f64>, FeatureError> {
+        let ds = training.context_dim();
+        map.validate(ds)?;
+        let d = map.n_features(ds);
+        let mut phi = Mat::zeros(training.len(), d);
+        let mut old = std::mem::take(&mut self.rows).into_iter().peekable();
+        let mut rows = Vec::with_capacity(training.len());
+        for (i, sample) in training.iter().enumerate() {
+            let key = (sample.iteration, sample.episode);
+            while old.next_if(|(k, _)| *k < key).is_some() {}
+            let row = match old.next_if(|(k, row)| *k == key && row.len() == d) {
+                Some((_, row)) => row,
+                None => {
+                    let mut row = vec![0.0; d].into_boxed_slice();
+                    map.eval_into(&sample.context, &mut row)?;
+                    #[cfg(test)]
+                    {
+                        self.computed += 1;
+                    }
+                    row
+                }
+            };
+            for (j, &v) in row.iter().enumerate() {
+                phi[(i, j)] = v;
+            }
+            rows.push((key, row));
         }
+        self.rows = rows;
+        Ok(phi)
     }
-    Ok(phi)
+}
+
+impl Clone for FeatureRows {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for FeatureRows {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for FeatureRows {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FeatureRows").field("rows", &self.rows.len()).finish()
+    }
 }
 
 fn from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64> {
@@ -326,6 +377,9 @@ pub struct TrialState {
     pub last_eval_reward: f64,
     /// What the context sampler carries between iterations.
     pub contexts: ContextState,
+    /// The REPS dual's feature rows of the training set (a cache).
+    #[serde(skip)]
+    pub feature_rows: FeatureRows,
 }
 
 /// The context sampler's state, in serialisable form.
@@ -468,6 +522,7 @@ impl TrialState {
                 },
                 ContextSampler::SaggRiac { .. } => ContextState::SaggRiac { history: Vec::new() },
             },
+            feature_rows: FeatureRows::default(),
         })
     }
 
@@ -809,8 +864,9 @@ impl TrialState {
             }
             PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
                 let started = Instant::now();
-                let s = self.training.contexts();
-                let phi = feature_matrix_with(features, s.as_ref(), step.exec)
+                let phi = self
+                    .feature_rows
+                    .matrix(features, &self.training)
                     .map_err(|e| self.policy_error(e.into()))?;
                 let rewards = self.training.rewards();
                 let reps_error = |cause| TrialError::Reps { trial: self.trial, iteration, cause };
@@ -943,6 +999,50 @@ mod tests {
         epsilon = 1.0
         features = { kind = "quadratic" }
     "#;
+
+    /// The kept feature rows give the bits of `feature_matrix` over the
+    /// set's contexts while samples enter, leave by the bound and are
+    /// removed from the middle; each row is computed once while its sample
+    /// stays; and a clone or another map starts again.
+    #[test]
+    fn the_kept_feature_rows_are_the_feature_matrix_bit_for_bit() {
+        use crate::core::features::feature_matrix;
+        let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 0.7).unwrap();
+        let mut training = TrainingSet::new(2, 1, 30).unwrap();
+        let mut rows = FeatureRows::default();
+        let mut s = StreamKey::new(5, 0, 0, Purpose::TEST, 0).stream();
+        let bits = |m: &Mat<f64>| {
+            m.col_iter().flat_map(|c| c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()).collect::<Vec<_>>()
+        };
+        for iteration in 0..6u32 {
+            let batch: Vec<Sample> = (0..12u64)
+                .map(|episode| Sample {
+                    context: vec![3.0 * s.uniform(), 6.0 * s.uniform() - 3.0],
+                    action: vec![0.0],
+                    reward: 0.0,
+                    iteration,
+                    episode,
+                })
+                .collect();
+            training.extend(batch).unwrap();
+            if iteration == 3 {
+                training.remove_positions(&[0, 7, 8, 20]);
+            }
+            let computed = rows.computed;
+            let phi = rows.matrix(&map, &training).unwrap();
+            assert_eq!(bits(&phi), bits(&feature_matrix(&map, training.contexts().as_ref()).unwrap()));
+            assert_eq!(rows.rows.len(), training.len());
+            // Only the rows of the samples that came are computed.
+            let fresh = training.iter().filter(|x| x.iteration == iteration).count();
+            assert_eq!(rows.computed - computed, fresh, "iteration {iteration}");
+        }
+        assert!(rows.clone().rows.is_empty());
+        let quadratic = rows.matrix(&FeatureMap::Quadratic, &training).unwrap();
+        assert_eq!(
+            bits(&quadratic),
+            bits(&feature_matrix(&FeatureMap::Quadratic, training.contexts().as_ref()).unwrap())
+        );
+    }
 
     /// A new trial of `exp` (a toy experiment), its first training episodes
     /// and their results.
