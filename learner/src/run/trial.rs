@@ -233,6 +233,8 @@ pub enum PolicyState {
 /// their caches hold.
 #[derive(Default)]
 pub struct FeatureRows {
+    /// The map the rows are of.
+    map: Option<FeatureMap>,
     /// `(iteration, episode)` of a sample and its row, in the training
     /// set's order (which is that of the keys).
     rows: Vec<(SampleKey, Box<[f64]>)>,
@@ -248,19 +250,23 @@ impl FeatureRows {
     /// `Φ` (`N × d`) of the samples of `training`, oldest first, under
     /// `map`; afterwards only their rows are kept. The set keeps its
     /// samples in the order they came, so the kept rows and the samples
-    /// are walked side by side; a row not found (or of another length) is
-    /// computed.
+    /// are walked side by side; a row not found is computed, and every
+    /// row when the map is not the one the kept rows are of.
     fn matrix(&mut self, map: &FeatureMap, training: &TrainingSet) -> Result<Mat<f64>, FeatureError> {
         let ds = training.context_dim();
         map.validate(ds)?;
         let d = map.n_features(ds);
+        if self.map.as_ref() != Some(map) {
+            self.rows.clear();
+            self.map = Some(map.clone());
+        }
         let mut phi = Mat::zeros(training.len(), d);
         let mut old = std::mem::take(&mut self.rows).into_iter().peekable();
         let mut rows = Vec::with_capacity(training.len());
         for (i, sample) in training.iter().enumerate() {
             let key = (sample.iteration, sample.episode);
             while old.next_if(|(k, _)| *k < key).is_some() {}
-            let row = match old.next_if(|(k, row)| *k == key && row.len() == d) {
+            let row = match old.next_if(|(k, _)| *k == key) {
                 Some((_, row)) => row,
                 None => {
                     let mut row = vec![0.0; d].into_boxed_slice();
@@ -1037,6 +1043,12 @@ mod tests {
             assert_eq!(rows.computed - computed, fresh, "iteration {iteration}");
         }
         assert!(rows.clone().rows.is_empty());
+        // Another grid of as many features: every row again.
+        let other = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 0.9).unwrap();
+        let computed = rows.computed;
+        let phi = rows.matrix(&other, &training).unwrap();
+        assert_eq!(rows.computed - computed, training.len());
+        assert_eq!(bits(&phi), bits(&feature_matrix(&other, training.contexts().as_ref()).unwrap()));
         let quadratic = rows.matrix(&FeatureMap::Quadratic, &training).unwrap();
         assert_eq!(
             bits(&quadratic),
