@@ -14,6 +14,7 @@
 //! `cargo run --release -p curio-learner --no-default-features --example fit_batches`
 
 use std::cell::Cell;
+use std::io::Write;
 use std::time::{Duration, Instant};
 
 use curio_learner::core::exec::{Executor, Sequential};
@@ -70,6 +71,7 @@ fn main() {
         return;
     }
     let two = Threads::new(2);
+    let mut out = std::io::stdout().lock();
     let reps = if n > 2000 { 10 } else { 200 };
     for round in 0..6 {
         for (threads, exec) in [(1, &Sequential as &dyn Executor), (2, &two)] {
@@ -88,7 +90,9 @@ fn main() {
             }
             let ms = |d: Duration| d.as_secs_f64() * 1e3 / reps as f64;
             let total = started.elapsed();
-            println!(
+            // A closed stdout (`| head`) ends the run.
+            let line = writeln!(
+                out,
                 "round {round}, {threads} thread(s): shortest {:.3} ms, mean {:.3} ms, in batches {:.3} ms, \
                  outside {:.3} ms, {} batches and {} tasks per fit",
                 best.as_secs_f64() * 1e3,
@@ -98,6 +102,9 @@ fn main() {
                 timed.batches.get() / reps,
                 timed.tasks.get() / reps,
             );
+            if line.is_err() {
+                return;
+            }
         }
     }
 }
