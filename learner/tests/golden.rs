@@ -28,7 +28,11 @@
 //! eigendecomposition, which choose their blocking and fused multiply-adds
 //! by the processor) gave way to the core's own: the mixture presets' old
 //! digests, recorded on an AVX-512 machine, did not hold on an AVX2 one.
-//! Since then the digests are the same on any processor. `policy_digest` is defined in
+//! Since then the digests are the same on any processor. All three were
+//! re-recorded once more when the kernels began to fuse their hot
+//! multiply-adds (`f64::mul_add`, rounded once on every processor), which
+//! rounds the Gram matrices, the factors and the fit differently, again
+//! each compared with `curio run FILE --out DIR`. `policy_digest` is defined in
 //! `learner/src/run/output.rs` (the canonical encoding of
 //! `curio_proto::policy`).
 
@@ -71,8 +75,8 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-reps", &file),
         [
-            "5bb48aa89dbe82282566ffe6a99ee4b3287c7682aa82e7108018dcbf3bb56565",
-            "57f765d18ada6d5fe2c6193270fef4897e8287a5d43f62457920b0b078b609ca",
+            "3af093e21c1f59682f87ef32e72056219dee458d5ea79dbb1c1722f4ed6be768",
+            "6a96a8860f01acfba04cb9753259193f77759d23088681c45819d121db42c054",
         ]
     );
 }
@@ -88,8 +92,8 @@ fn warm_started_local_reps_gives_the_recorded_digests() {
     assert_eq!(
         digests("reaching-localreps-active", &file),
         [
-            "d3620139bb71a1a7c1e61306a7c38e42d9f37d3316b48cf3d6898504ec4cce3b",
-            "910b623189a0f19a587c42c216a21d836b18c79d186a865de8c769accfc559a1",
+            "af9bf2232e35997ea58dd5c6c64aaf1abfe6263f73cb6f576b52dbac50d3cf9b",
+            "7af2164ab966f8a5914bdb1aa42470f76875b3e0113c38774f33f95a386759ac",
         ]
     );
 }
@@ -105,8 +109,8 @@ fn active_reps_on_table_tennis_gives_the_recorded_digests() {
     assert_eq!(
         digests("table-tennis-active", &file),
         [
-            "618a518e4298b61799a526d3791930944e9d96101ed153766e8f9e21cedd2e7b",
-            "a68ee05f9321f2f21135ebd88c092a4640f1503a3547a136f3072dadcc3348e5",
+            "583c4ad3715b0dd791d0ccd231ecba52b905fd9e966d9607e64635b3bf8f04ae",
+            "f4807b40a52553dc5dc0c12785edba4d75e0aa0320b50bd58c91876fe54598d9",
         ]
     );
 }

@@ -41,7 +41,9 @@ fn tiny(name: &str, fit: LocalFitKind) -> ExperimentFile {
 /// which rounds every local dual differently, together with the mixture
 /// fit's own kernels (see `tests/golden.rs`), and again when the last
 /// library kernels, whose bits follow the processor, gave way to the
-/// core's own (the same in-process runs' digests). A changed
+/// core's own (the same in-process runs' digests), and when the kernels
+/// began to fuse their hot multiply-adds (recorded with `curio run` as
+/// above). A changed
 /// bit anywhere in the independent fits, the duals or the episodes changes
 /// them.
 #[test]
@@ -50,15 +52,15 @@ fn the_independent_fit_gives_the_recorded_digests() {
         (
             "reaching-localreps-active",
             [
-                "fff75b061dd9fcfeb4e98379411058ab90e8eee00d56b8dac27225178e3ca8c0",
-                "a667f0441836f210b34ace7988e493a4348da0e53dd94818abb0a8785184247a",
+                "8803ea1211b3f737d8af538c2f33a24bd06628d4dbbeb738e6e403fb6fe24d4b",
+                "379a70540fcca4ac56beb596a55071decd640ff4fa53f4ecaf36ee34c9bd6818",
             ],
         ),
         (
             "reaching-localreps",
             [
-                "b5fd20b1628a52a68f66209cd0904c7b74b4c2e475fd22d304db33884faf169c",
-                "f664541ab1b2a6baad6f0f510b297608ef6c6e01eb41a49b83cface3c7c70ba6",
+                "10682ba3658e36e30578d2b8969129b69ec1d0b37a50379fa6deae04f96bee1e",
+                "d8b1bceef72e9d8e6da5c09b51fbe07b26b6e0ad845cef57e8d04f50aae75b6b",
             ],
         ),
     ];

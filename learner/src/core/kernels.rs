@@ -1,11 +1,15 @@
 //! Kernels whose bits do not depend on the processor: every lane of their
 //! loops is one entry of a result (or one sample), whose sums run in the
-//! same order at any vector width, and nothing fuses a multiply with an
-//! add. So AVX-512, AVX2 and plain x86-64 (or any other processor) give the
-//! same bits, which a library's products, whose blocking and fused
-//! multiply-adds follow the processor and its caches, do not promise. The
-//! mixture fit runs on them, and so do [`linalg`](super::linalg)'s Gram
-//! matrix and Cholesky factor.
+//! same order at any vector width, and a multiply is fused with an add
+//! only where the code says so, by `f64::mul_add`. That is `a·b + c`
+//! rounded once, the same value whether the processor's FMA instruction
+//! computes it (AVX2, AVX-512, any 64-bit Arm) or the C library's `fma`
+//! (a processor without one, or the kernels compiled for no vector
+//! instructions). So AVX-512, AVX2 and plain x86-64 (or any other
+//! processor) give the same bits, which a library's products, whose
+//! blocking and fusing follow the processor and its caches, do not
+//! promise. The mixture fit runs on them, and so do
+//! [`linalg`](super::linalg)'s Gram matrix and Cholesky factor.
 
 /// The lanes of the kernels' blocks of rows or dimensions: a vector of
 /// eight; padded columns are a multiple of it long.
@@ -59,7 +63,7 @@ fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize,
             col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
         for (acc, &s) in acc.iter_mut().zip(s) {
             for l in 0..R {
-                acc[l] += x[l] * s;
+                acc[l] = x[l].mul_add(s, acc[l]);
             }
         }
     }
@@ -96,10 +100,28 @@ fn weighted_block<'a, const W: usize>(
     for (x, &wp) in rows.zip(w) {
         let x = &x[d0..d0 + W];
         for l in 0..W {
-            acc[l] += wp * x[l];
+            acc[l] = wp.mul_add(x[l], acc[l]);
         }
     }
     out.copy_from_slice(&acc);
+}
+
+/// `Σ x_i` in [`LANES`] sums side by side (sum `l` over the entries
+/// `i ≡ l mod LANES` in order), added in a fixed tree: a sum that
+/// vectorises, with the same bits at any vector width.
+#[inline(always)]
+pub(crate) fn lane_sum(x: &[f64]) -> f64 {
+    let mut acc = [0.0; LANES];
+    let mut blocks = x.chunks_exact(LANES);
+    for block in &mut blocks {
+        for (a, v) in acc.iter_mut().zip(block) {
+            *a += v;
+        }
+    }
+    for (a, v) in acc.iter_mut().zip(blocks.remainder()) {
+        *a += v;
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))
 }
 
 /// Runs `kernel` compiled for `arch`, the widest vector instructions the
@@ -107,8 +129,9 @@ fn weighted_block<'a, const W: usize>(
 /// `pulp::Arch::new`; the kernel's body must be inlined
 /// into its `with_simd`). Every lane of the kernels' loops is one sample or
 /// one entry of a result, whose sums run in the same order at any width,
-/// and nothing fuses a multiply with an add, so the bits do not depend on
-/// the instructions chosen (pinned by
+/// and a multiply is fused with an add only by `f64::mul_add` (rounded
+/// once on every processor), so the bits do not depend on the
+/// instructions chosen (pinned by
 /// `the_fit_gives_the_same_bits_with_any_vector_instructions`).
 #[inline(always)]
 pub(crate) fn vectorised<K: pulp::WithSimd>(arch: pulp::Arch, kernel: K) -> K::Output {
@@ -170,11 +193,11 @@ pub(crate) fn subtract_scaled<const W: usize, const PAIR: bool>(
 ) {
     let v = &v[..W];
     for r in 0..W {
-        first[r] -= f * v[r];
+        first[r] = (-f).mul_add(v[r], first[r]);
     }
     if PAIR {
         for r in 0..W {
-            second[r] -= g * v[r];
+            second[r] = (-g).mul_add(v[r], second[r]);
         }
     }
 }
@@ -240,7 +263,7 @@ fn cholesky_columns<const W: usize, const PAIR: bool>(
             pivots.across = first[k + 1 - r0];
         }
         for r in 0..W {
-            second[r] -= pivots.across * first[r];
+            second[r] = (-pivots.across).mul_add(first[r], second[r]);
         }
         if r0 <= k + 1 {
             let pivot = second[k + 1 - r0];

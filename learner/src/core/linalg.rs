@@ -3,7 +3,8 @@
 //! are the same bits on any processor (each entry's sum in a fixed order
 //! at any vector width), and the rest are plain loops in a fixed order.
 //! No result of a run goes through a library's products or factorisations,
-//! whose blocking and fused multiply-adds follow the processor, so a seeded
+//! whose blocking and fused multiply-adds follow the processor (the
+//! kernels fuse only where they say so, the same on every processor), so a seeded
 //! run gives the same bits on every x86-64 machine, whatever its vector
 //! instructions.
 
@@ -120,7 +121,7 @@ pub(crate) fn cholesky_small(a: &Mat<f64>) -> Option<Mat<f64>> {
                 .as_slice_mut();
             let factor = src[k];
             for (x, y) in dst[k..].iter_mut().zip(&src[k..]) {
-                *x -= factor * y;
+                *x = (-factor).mul_add(*y, *x);
             }
         }
     }
@@ -292,7 +293,7 @@ mod tests {
         Mat::from_fn(b.ncols(), b.ncols(), |i, j| {
             let mut s = 0.0;
             for k in 0..b.nrows() {
-                s += b[(k, i.max(j))] * b[(k, i.min(j))];
+                s = b[(k, i.max(j))].mul_add(b[(k, i.min(j))], s);
             }
             s
         })

@@ -40,7 +40,8 @@
 //! loops run compiled for the processor's vector instructions (AVX-512 or
 //! AVX2 where it has them, chosen at run time). Each lane is one sample or
 //! one entry of a result and runs the scalar code's operations in its
-//! order, with no multiply fused into an add, so the bits do not depend on
+//! order, its multiply-adds fused by `f64::mul_add` (rounded once on every
+//! processor, see [`kernels`](crate::core::kernels)) and no others, so the bits do not depend on
 //! the instructions chosen or on the tiling (pinned by
 //! `the_fit_gives_the_same_bits_with_any_vector_instructions`). No product
 //! goes through a library whose blocking depends on the machine.
@@ -52,7 +53,7 @@ use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
 use crate::core::exec::{Executor, Sequential, map_mut};
 use crate::core::kernels::{
-    LANES, cholesky_in_place, gram_panel, subtract_scaled, vectorised, weighted_rows,
+    LANES, cholesky_in_place, gram_panel, lane_sum, subtract_scaled, vectorised, weighted_rows,
 };
 use crate::core::linalg::lower_inverse;
 
@@ -555,7 +556,7 @@ impl pulp::WithSimd for Distances<'_> {
         for (values, &c) in by_dim.chunks_exact(d.len()).zip(centre) {
             for (d, x) in d.iter_mut().zip(values) {
                 let e = x - c;
-                *d += e * e;
+                *d = e.mul_add(e, *d);
             }
         }
     }
@@ -598,7 +599,7 @@ impl Component {
         let Scratch { v, kept, b, tiles, inverse, spare } = scratch;
         // The buffers of this component's last M-step, if it had one.
         let spare = spare.take().unwrap_or_default();
-        let total: f64 = v.iter().sum();
+        let total = lane_sum(v);
         if !(total > 1e-12) {
             return Ok(None);
         }
@@ -612,7 +613,6 @@ impl Component {
             m += usize::from(vi > 0.0 && vi >= cutoff);
         }
         kept.truncate(m);
-        let nk: f64 = kept.iter().map(|&i| v[i]).sum();
         // The mean over the kept samples' padded columns (zero past `dim`),
         // a block of up to four vectors of dimensions at a time, each
         // block's sums in registers over the samples in order; then, a
@@ -626,6 +626,7 @@ impl Component {
             v[p] = v[i];
         }
         let v = &v[..m];
+        let nk = lane_sum(v);
         let mut mean = zeroed(spare.mean, stride);
         weighted_rows(kept.iter().map(|&i| samples.padded(i)), v, &mut mean);
         mean.iter_mut().for_each(|m| *m /= nk);
@@ -644,8 +645,9 @@ impl Component {
         }
         mean.truncate(dim);
         // The covariance's lower triangle in place of the Gram's, and
-        // in full; then its factor in place of it.
-        let mut cov = zeroed(spare.cov, dim * dim);
+        // in full (every entry written); then its factor in place of it.
+        let mut cov = spare.cov;
+        cov.resize(dim * dim, 0.0);
         for j in 0..dim {
             let col = &mut tiles[j * stride + j..j * stride + dim];
             col[0] += lambda;
@@ -658,8 +660,10 @@ impl Component {
         if !cholesky_in_place(tiles, dim, stride) {
             return Err(PolicyError::NotPositiveDefinite("mixture component"));
         }
-        let mut chol = zeroed(spare.chol, dim * dim);
+        let mut chol = spare.chol;
+        chol.resize(dim * dim, 0.0);
         for j in 0..dim {
+            chol[j * dim..j * dim + j].fill(0.0);
             chol[j * dim + j..(j + 1) * dim].copy_from_slice(&tiles[j * stride + j..j * stride + dim]);
         }
         let log_det = crate::core::linalg::cholesky_log_det(MatRef::from_column_major_slice(&chol, dim, dim));
@@ -697,22 +701,22 @@ impl Component {
             let (mut y0, mut y1) = ([0.0; CHUNK], [0.0; CHUNK]);
             for ((x, &w0), &w1) in tile.chunks_exact(CHUNK).zip(r0).zip(r1) {
                 for l in 0..CHUNK {
-                    y0[l] += w0 * x[l];
-                    y1[l] += w1 * x[l];
+                    y0[l] = w0.mul_add(x[l], y0[l]);
+                    y1[l] = w1.mul_add(x[l], y1[l]);
                 }
             }
             let (w1, x) = (r1[a + 1], &tile[(a + 1) * CHUNK..][..CHUNK]);
             for l in 0..CHUNK {
-                y1[l] += w1 * x[l];
+                y1[l] = w1.mul_add(x[l], y1[l]);
             }
             let (m0, m1) = (self.whitened_mean[a], self.whitened_mean[a + 1]);
             for l in 0..CHUNK {
                 let d = y0[l] - m0;
-                acc[l] += d * d;
+                acc[l] = d.mul_add(d, acc[l]);
             }
             for l in 0..CHUNK {
                 let d = y1[l] - m1;
-                acc[l] += d * d;
+                acc[l] = d.mul_add(d, acc[l]);
             }
             a += 2;
             if let Some(exit) = &exit
@@ -727,13 +731,13 @@ impl Component {
             let mut y0 = [0.0; CHUNK];
             for (x, &w0) in tile.chunks_exact(CHUNK).zip(r0) {
                 for l in 0..CHUNK {
-                    y0[l] += w0 * x[l];
+                    y0[l] = w0.mul_add(x[l], y0[l]);
                 }
             }
             let m0 = self.whitened_mean[a];
             for l in 0..CHUNK {
                 let d = y0[l] - m0;
-                acc[l] += d * d;
+                acc[l] = d.mul_add(d, acc[l]);
             }
         }
         let mut out = [0.0; CHUNK];
@@ -862,7 +866,7 @@ fn inverse_rows<const W: usize, const PAIR: bool>(
         if c0 <= i {
             let f = l[i * stride + i + 1];
             for c in 0..W {
-                second[c] -= f * first[c];
+                second[c] = (-f).mul_add(first[c], second[c]);
             }
         }
         let d = l[(i + 1) * stride + i + 1];
@@ -1572,10 +1576,10 @@ mod tests {
                     for a in 0..d {
                         let mut y = 0.0;
                         for b in 0..=a {
-                            y += c.rows[a * (a + 1) / 2 + b] * x[b];
+                            y = c.rows[a * (a + 1) / 2 + b].mul_add(x[b], y);
                         }
                         let diff = y - c.whitened_mean[a];
-                        q += diff * diff;
+                        q = diff.mul_add(diff, q);
                     }
                     let base = -0.5 * c.log_det - 0.5 * d as f64 * LOG_TAU;
                     (base - 0.5 * q) + libm::log(c.mass / total)
@@ -1696,7 +1700,7 @@ mod tests {
                 for k in 0..d {
                     t[k] /= reference[(k, k)];
                     for i in k + 1..d {
-                        t[i] -= reference[(i, k)] * t[k];
+                        t[i] = (-reference[(i, k)]).mul_add(t[k], t[i]);
                     }
                 }
                 for i in 0..d {
@@ -1781,7 +1785,7 @@ mod tests {
             h ^= first.unwrap();
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
-        assert_eq!(h, 0xcb22_e3cb_c217_fb68, "digest {h:#x}: the fit rounds differently");
+        assert_eq!(h, 0x982a_2680_eb68_339c, "digest {h:#x}: the fit rounds differently");
     }
 
     /// The fit, the shared fit and a refit on the caller's thread with
