@@ -49,6 +49,9 @@ struct Batch {
     tasks: Vec<Mutex<Option<Task<'static>>>>,
     next: AtomicUsize,
     unfinished: AtomicUsize,
+    /// Whether the caller sleeps on `finished` (or is about to): only then
+    /// does the last task wake it, a system call a batch saved.
+    sleeping: AtomicBool,
     lock: Mutex<()>,
     finished: Condvar,
     panic: Mutex<Option<Box<dyn Any + Send>>>,
@@ -65,9 +68,13 @@ impl Batch {
                 if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(task)) {
                     self.panic.lock().unwrap_or_else(PoisonError::into_inner).get_or_insert(payload);
                 }
-                if self.unfinished.fetch_sub(1, Ordering::AcqRel) == 1 {
-                    // Under the lock, so that a caller about to sleep sees
-                    // the count or gets the notification.
+                // The count and then the flag, the caller the flag and then
+                // the count (both sequentially consistent): one of the two
+                // sees the other's write, so either the caller finds the
+                // count at zero or this finds the caller asleep. Under the
+                // lock, which the caller holds until it waits, the
+                // notification cannot come before the wait.
+                if self.unfinished.fetch_sub(1, Ordering::SeqCst) == 1 && self.sleeping.load(Ordering::SeqCst) {
                     let _guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
                     self.finished.notify_all();
                 }
@@ -82,7 +89,8 @@ impl Batch {
             return;
         }
         let mut guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
-        while !done() {
+        self.sleeping.store(true, Ordering::SeqCst);
+        while self.unfinished.load(Ordering::SeqCst) != 0 {
             guard = self.finished.wait(guard).unwrap_or_else(PoisonError::into_inner);
         }
     }
@@ -100,6 +108,9 @@ struct Board {
     batch: Mutex<Option<Arc<Batch>>>,
     posted: AtomicU64,
     stop: AtomicBool,
+    /// Helpers asleep on `wake` (or about to be): a batch wakes them only
+    /// if there are any, saving a system call a batch while they spin.
+    sleepers: AtomicUsize,
     wake: Condvar,
 }
 
@@ -111,10 +122,15 @@ impl Board {
         loop {
             let fresh = || self.posted.load(Ordering::Acquire) != seen || self.stop.load(Ordering::Acquire);
             if !spin_until(fresh) {
+                // Counted under the lock, under which a batch is posted: a
+                // poster that takes the lock after this sees the count, one
+                // that took it before left a batch that `fresh` sees.
                 let mut guard = self.batch.lock().unwrap_or_else(PoisonError::into_inner);
+                self.sleepers.fetch_add(1, Ordering::SeqCst);
                 while !fresh() {
                     guard = self.wake.wait(guard).unwrap_or_else(PoisonError::into_inner);
                 }
+                self.sleepers.fetch_sub(1, Ordering::SeqCst);
             }
             if self.stop.load(Ordering::Acquire) {
                 return;
@@ -202,6 +218,7 @@ impl Executor for Threads {
             tasks: tasks.into_iter().map(|t| Mutex::new(Some(unsafe { erase(t) }))).collect(),
             next: AtomicUsize::new(0),
             unfinished: AtomicUsize::new(count),
+            sleeping: AtomicBool::new(false),
             lock: Mutex::new(()),
             finished: Condvar::new(),
             panic: Mutex::new(None),
@@ -211,7 +228,9 @@ impl Executor for Threads {
             *guard = Some(Arc::clone(&batch));
             self.board.posted.fetch_add(1, Ordering::Release);
         }
-        self.board.wake.notify_all();
+        if self.board.sleepers.load(Ordering::SeqCst) > 0 {
+            self.board.wake.notify_all();
+        }
         batch.work();
         batch.wait();
         // The board keeps no finished batch (its tasks are gone anyway).
@@ -290,6 +309,29 @@ mod tests {
                 started.load(Ordering::SeqCst) == 2
             });
             assert_eq!(met, [true, true], "round {round}: the tasks did not overlap");
+        }
+    }
+
+    /// A caller whose batch outlasts its spin sleeps until the last task
+    /// wakes it, and one whose helper finishes within the spin does not
+    /// need waking: both return with every task run, many times over, the
+    /// task that starts second (most often the helper's) the longer one.
+    #[test]
+    fn the_caller_returns_whether_it_sleeps_or_spins_until_the_last_task() {
+        let threads = Threads::new(2);
+        for round in 0..40 {
+            let long = if round % 2 == 0 { SPIN * 3 } else { Duration::from_micros(5) };
+            let started = Instant::now();
+            let order = AtomicUsize::new(0);
+            let out = map(&threads, 2, &|i| {
+                if order.fetch_add(1, Ordering::SeqCst) == 1 {
+                    std::thread::sleep(long);
+                }
+                i
+            });
+            assert_eq!(out, [0, 1], "round {round}");
+            assert!(started.elapsed() >= long, "round {round}: returned before its tasks ended");
+            assert!(started.elapsed() < Duration::from_secs(20), "round {round}: woken late");
         }
     }
 
