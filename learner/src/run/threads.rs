@@ -74,7 +74,8 @@ impl Batch {
                 // count at zero or this finds the caller asleep. Under the
                 // lock, which the caller holds until it waits, the
                 // notification cannot come before the wait.
-                if self.unfinished.fetch_sub(1, Ordering::SeqCst) == 1 && self.sleeping.load(Ordering::SeqCst) {
+                if self.unfinished.fetch_sub(1, Ordering::SeqCst) == 1 && self.sleeping.load(Ordering::SeqCst)
+                {
                     let _guard = self.lock.lock().unwrap_or_else(PoisonError::into_inner);
                     self.finished.notify_all();
                 }

@@ -748,6 +748,44 @@ impl Component {
     }
 }
 
+/// `y_a = Σ_{b ≤ a} (L⁻¹)_ab x_b` for the [`CHUNK`] samples of `tile`, each
+/// summed in order of `b` from zero with fused multiply-adds, as
+/// `Component::log_densities` sums it, into `out` (row `a` at `a · CHUNK`).
+#[inline(always)]
+fn whiten(tile: &[f64], rows: &[f64], dim: usize, out: &mut Vec<f64>) {
+    out.clear();
+    out.resize(dim * CHUNK, 0.0);
+    for (a, y) in out.chunks_exact_mut(CHUNK).enumerate() {
+        let mut acc = [0.0; CHUNK];
+        for (x, &w) in tile.chunks_exact(CHUNK).zip(&rows[a * (a + 1) / 2..][..=a]) {
+            for l in 0..CHUNK {
+                acc[l] = w.mul_add(x[l], acc[l]);
+            }
+        }
+        y.copy_from_slice(&acc);
+    }
+}
+
+impl Component {
+    /// [`log_densities`](Self::log_densities) from the chunk's `L⁻¹ x` of
+    /// [`whiten`] (this component's `L`): the same bits.
+    #[inline(always)]
+    fn log_densities_whitened(&self, whitened: &[f64], base: f64) -> [f64; CHUNK] {
+        let mut acc = [0.0; CHUNK];
+        for (y, &m) in whitened.chunks_exact(CHUNK).zip(&self.whitened_mean) {
+            for l in 0..CHUNK {
+                let d = y[l] - m;
+                acc[l] = d.mul_add(d, acc[l]);
+            }
+        }
+        let mut out = [0.0; CHUNK];
+        for (o, q) in out.iter_mut().zip(&acc) {
+            *o = base - 0.5 * q;
+        }
+        out
+    }
+}
+
 /// What lets a component's distances stop early: its `log π_k` and, per
 /// lane, the largest log term `log π_j + log N(x_i; μ_j, Σ_j)` of the
 /// components computed before it (`+∞` in the lanes past the last sample).
@@ -966,6 +1004,9 @@ struct Block {
     len: usize,
     rows: Vec<f64>,
     live: Vec<bool>,
+    /// A chunk's `L⁻¹ x` when every component has the same `L` (see
+    /// [`EBlock`]), a row of [`CHUNK`] per dimension.
+    whitened: Vec<f64>,
     /// The chunks' components whose distances stopped early, in the last
     /// E-step.
     skipped: usize,
@@ -1039,6 +1080,7 @@ impl Workspace {
                     len: (end * CHUNK).min(n) - first * CHUNK,
                     rows: Vec::new(),
                     live: Vec::new(),
+                    whitened: Vec::new(),
                     skipped: 0,
                 }
             })
@@ -1239,6 +1281,8 @@ fn e_step_in(
         }
     }
     let (log_weights, bases, tiles, leads) = (&log_weights, &bases, &tiles[..], &leads[..]);
+    // The k-means++ start gives every component the same covariance.
+    let shared = components.iter().all(|c| c.rows == components[0].rows);
     let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = blocks
         .iter_mut()
         .zip(pieces)
@@ -1249,7 +1293,7 @@ fn e_step_in(
             Box::new(move || {
                 vectorised(
                     samples.arch,
-                    EBlock { components, bases, log_weights, tiles, leads, block, piece: &mut piece },
+                    EBlock { components, shared, bases, log_weights, tiles, leads, block, piece: &mut piece },
                 );
             }) as Box<dyn FnOnce() + Send + '_>
         })
@@ -1279,8 +1323,17 @@ fn e_step_in(
 /// early), then per sample the largest log term, the sum of the terms'
 /// exponentials (in component order), and into `piece` the
 /// responsibilities, `log p(x_i)` and the dominant components.
+///
+/// When every component has the same `L⁻¹` (`shared`; the k-means++ start
+/// gives them the covariance of all samples), `L⁻¹ x` is computed once per
+/// chunk with the operations `Component::log_densities` would do, and
+/// each component only subtracts its `L⁻¹ μ_k` and sums the squares, in
+/// the same order: the same bits for a tenth of the work, without early
+/// stops (a component they would have stopped has every term negligible,
+/// and the join gives it the same zeros).
 struct EBlock<'a, 'b> {
     components: &'a [Component],
+    shared: bool,
     bases: &'a [f64],
     log_weights: &'a [f64],
     tiles: &'a [f64],
@@ -1302,8 +1355,8 @@ impl pulp::WithSimd for EBlock<'_, '_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
-        let Self { components, bases, log_weights, tiles, leads, block, piece } = self;
-        let Block { len: m, rows, live, skipped, .. } = block;
+        let Self { components, shared, bases, log_weights, tiles, leads, block, piece } = self;
+        let Block { len: m, rows, live, whitened, skipped, .. } = block;
         let (m, k) = (*m, components.len());
         *skipped = 0;
         if m == 0 || k == 0 {
@@ -1317,9 +1370,17 @@ impl pulp::WithSimd for EBlock<'_, '_> {
             let mut top = [f64::NEG_INFINITY; CHUNK];
             top[lanes..].iter_mut().for_each(|t| *t = f64::INFINITY);
             let lead = lead as usize;
+            if shared {
+                whiten(tile, &components[0].rows, components[0].mean.len(), whitened);
+            }
             for j in std::iter::once(lead).chain((0..k).filter(|&j| j != lead)) {
                 let exit = (j != lead).then_some(Exit { log_weight: log_weights[j], top: &top });
-                live[j] = match components[j].log_densities(tile, bases[j], exit) {
+                let densities = if shared {
+                    Some(components[j].log_densities_whitened(whitened, bases[j]))
+                } else {
+                    components[j].log_densities(tile, bases[j], exit)
+                };
+                live[j] = match densities {
                     Some(r) => {
                         for (t, r) in top.iter_mut().zip(&r) {
                             *t = t.max(r + log_weights[j]);
@@ -1639,6 +1700,34 @@ mod tests {
             second.skipped,
             first.skipped
         );
+    }
+
+    /// The E-step of the k-means++ start, whose components share one
+    /// covariance and so one `L⁻¹ x` per sample, gives the bits of the full
+    /// per-component E-step, on the benchmark's shape and a small one.
+    #[test]
+    fn a_shared_covariance_whitened_once_gives_the_full_e_steps_bits() {
+        for (case, (n, d, k)) in [(420usize, 27usize, 10usize), (37, 3, 4)].into_iter().enumerate() {
+            let mut s = stream(980 + case as u64);
+            let data =
+                Mat::from_fn(n, d, |i, j| (i % 7) as f64 * 0.3 * (j as f64).sin() + s.standard_normal());
+            let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+            let params = GmmParams::new(k).unwrap();
+            let (centred, _, mut ws, components) =
+                params.start(data.as_ref(), &weights, &mut stream(981), pulp::Arch::new()).unwrap();
+            assert!(
+                components.iter().all(|c| c.rows == components[0].rows),
+                "the start's covariances differ"
+            );
+            assert!(components.iter().any(|c| c.mean != components[0].mean), "the start's means are one");
+            let e = e_step_in(&components, &centred.samples, &Sequential, &mut ws, EStep::empty());
+            let (resp, log_density) = e_step_in_full(&components, &centred.samples);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let natural: Vec<f64> =
+                e.resp().col_iter().flat_map(|c| c.iter().copied().collect::<Vec<_>>()).collect();
+            assert_eq!(bits(&natural), bits(&resp), "case {case}");
+            assert_eq!(bits(&e.log_density), bits(&log_density), "case {case}");
+        }
     }
 
     /// A random symmetric positive definite `d × d` matrix, its
