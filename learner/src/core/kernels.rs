@@ -15,7 +15,9 @@
 /// eight; padded columns are a multiple of it long.
 pub(crate) const LANES: usize = 8;
 
-/// Output rows and columns per tile of [`gram_panel`].
+/// Output rows and columns per tile of [`gram_panel`]: 8 × 4, and 4 × 8 in
+/// the last block of rows where eight rows would pass `dim`; either way
+/// eight vectors of sums, as many as keep the fused multiply-adds busy.
 const GRAM_ROWS: usize = 8;
 const GRAM_COLS: usize = 4;
 
@@ -23,12 +25,13 @@ const GRAM_COLS: usize = 4;
 /// `stride × stride` column-major buffer, the entry `(a, b)`, `a ≥ b`, at
 /// `b · stride + a`), `B` the `dim × m` matrix of the columns of `panel`
 /// (each `stride` long, a multiple of [`GRAM_ROWS`], the rows past `dim`
-/// zero). Tiles of [`GRAM_ROWS`] rows (of [`GRAM_COLS`] where eight would
-/// pass the last multiple of four from `dim`) by [`GRAM_COLS`] columns keep
-/// their sums in registers over the panel's columns (between panels a
-/// tile's sums wait in `tiles`); only the tiles that reach the lower
-/// triangle are computed. Every entry is its sum over the columns in
-/// order, so neither the tiling nor the panels change its bits.
+/// zero). Tiles of [`GRAM_ROWS`] rows by [`GRAM_COLS`] columns (of
+/// [`GRAM_COLS`] rows by [`GRAM_ROWS`] columns where eight rows would pass
+/// the last multiple of four from `dim`) keep their sums in registers over
+/// the panel's columns (between panels a tile's sums wait in `tiles`);
+/// only the tiles that reach the lower triangle are computed, and what
+/// they compute above it is not read. Every entry is its sum over the
+/// columns in order, so neither the tiling nor the panels change its bits.
 #[inline(always)]
 pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [f64]) {
     let mut a0 = 0;
@@ -38,29 +41,36 @@ pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [
         let mut b0 = 0;
         while b0 < (a0 + height).min(dim) {
             if tall {
-                gram_tile::<GRAM_ROWS>(panel, stride, a0, b0, tiles);
+                gram_tile::<GRAM_ROWS, GRAM_COLS>(panel, stride, a0, b0, tiles);
+                b0 += GRAM_COLS;
             } else {
-                gram_tile::<GRAM_COLS>(panel, stride, a0, b0, tiles);
+                // `b0` is a multiple of eight, and so is `stride`.
+                gram_tile::<GRAM_COLS, GRAM_ROWS>(panel, stride, a0, b0, tiles);
+                b0 += GRAM_ROWS;
             }
-            b0 += GRAM_COLS;
         }
         a0 += height;
     }
 }
 
 /// Adds the sums `Σ_p B_ap B_bp` over the columns `p` of `panel` in order
-/// to the entries of rows `a0..a0 + R` and columns `b0..b0 + GRAM_COLS` of
+/// to the entries of rows `a0..a0 + R` and columns `b0..b0 + C` of
 /// `tiles` (column-major, `stride` rows).
 #[inline(always)]
-fn gram_tile<const R: usize>(panel: &[f64], stride: usize, a0: usize, b0: usize, tiles: &mut [f64]) {
-    let mut acc = [[0.0; R]; GRAM_COLS];
+fn gram_tile<const R: usize, const C: usize>(
+    panel: &[f64],
+    stride: usize,
+    a0: usize,
+    b0: usize,
+    tiles: &mut [f64],
+) {
+    let mut acc = [[0.0; R]; C];
     for (j, acc) in acc.iter_mut().enumerate() {
         acc.copy_from_slice(&tiles[(b0 + j) * stride + a0..][..R]);
     }
     for col in panel.chunks_exact(stride) {
         let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
-        let s: &[f64; GRAM_COLS] =
-            col[b0..b0 + GRAM_COLS].try_into().expect("a tile's columns are in the column");
+        let s: &[f64; C] = col[b0..b0 + C].try_into().expect("a tile's columns are in the column");
         for (acc, &s) in acc.iter_mut().zip(s) {
             for l in 0..R {
                 acc[l] = x[l].mul_add(s, acc[l]);
