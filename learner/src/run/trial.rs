@@ -881,8 +881,9 @@ impl TrialState {
                     .build()
                     .map_err(reps_error)?;
                 // On this machine a Newton solve's blocks (about 5 µs each,
-                // 40 rounds per solve) gained nothing on two threads
-                // against the rounds' hand-overs (BENCHMARKS.md), so the
+                // 40 rounds per solve) gained nothing on two threads, the
+                // hand-overs cheap but each round's weights crossing
+                // between the cores (BENCHMARKS.md), so the
                 // dual runs them on this thread; the blocks, and so the bits,
                 // are the same either way.
                 let sol = solver.solve(&problem).map_err(reps_error)?;
