@@ -353,9 +353,14 @@ fn newton_agrees_with_the_conic_reference_when_the_bound_is_inactive() {
         assert!(!a.kl_bound_active && !b.kl_bound_active, "problem {index}");
         assert!(a.kl < 3.5 && a.feature_error < 1e-8);
         let werr = a.weights.iter().zip(&b.weights).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
-        // At η = η_min = 1e-3 a θ error δ moves the weights by about δ/η, so
-        // the interior point's 1e-9 accuracy in θ allows about 1e-6.
-        assert!(werr < 1e-5, "problem {index}: weights differ by {werr}");
+        // At η = η_min = 1e-3 a θ error δ moves the weights by about δ/η:
+        // the interior point's θ, accurate to some 1e-8, leaves its weights'
+        // constraints off by up to 2e-5 (Newton's by 1e-12), and the last
+        // bits of its input (the whitened features) move its θ within that.
+        // The weights agree to within twice what the reference's own
+        // constraints miss by.
+        let tolerance = 1e-6 + 2.0 * b.feature_error;
+        assert!(werr < tolerance, "problem {index}: weights differ by {werr} (tolerance {tolerance})");
     }
 }
 
