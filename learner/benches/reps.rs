@@ -106,6 +106,20 @@ fn em(c: &mut Criterion) {
             params.fit_with(black_box(data.as_ref()), &weights, &mut stream, &two).unwrap()
         })
     });
+    // The model alone, as a learner step fits it (the same model, without
+    // the E-step of the last components that only the objective needs).
+    c.bench_function("gmm_em_k10_it10_n420_d27_model", |b| {
+        b.iter(|| {
+            let mut stream = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 0).stream();
+            params.fit_model(black_box(data.as_ref()), &weights, &mut stream).unwrap()
+        })
+    });
+    c.bench_function("gmm_em_k10_it10_n420_d27_model_2threads", |b| {
+        b.iter(|| {
+            let mut stream = StreamKey::new(3, 0, 0, Purpose::GMM_INIT, 0).stream();
+            params.fit_model_with(black_box(data.as_ref()), &weights, &mut stream, &two).unwrap()
+        })
+    });
 }
 
 /// The single-core f64 matmul rate of faer on the shapes of one EM

@@ -348,8 +348,8 @@ impl LocalReps {
             }
             LocalModel::Gmm { params, .. } => {
                 let joint = joint_rows(contexts, actions, support);
-                let fit = params.fit(joint.as_ref(), &reps.weights, stream)?;
-                LocalPolicy::Mixture(fit.model.conditional(ds)?)
+                let model = params.fit_model(joint.as_ref(), &reps.weights, stream)?;
+                LocalPolicy::Mixture(model.conditional(ds)?)
             }
         })
     }

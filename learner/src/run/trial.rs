@@ -938,10 +938,10 @@ impl TrialState {
                 let mut stream =
                     StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
                         .stream();
-                let fit = params
-                    .fit_with(joint.as_ref(), weights, &mut stream, step.exec)
+                let model = params
+                    .fit_model_with(joint.as_ref(), weights, &mut stream, step.exec)
                     .map_err(|e| self.policy_error(e))?;
-                PolicyState::from_gmm(&fit.model, s.ncols())
+                PolicyState::from_gmm(&model, s.ncols())
             }
         };
         step.profile.fit += started.elapsed().as_secs_f64();

@@ -82,15 +82,51 @@ impl GmmParams {
         exec: &dyn Executor,
         arch: pulp::Arch,
     ) -> Result<GmmFit, PolicyError> {
-        let (centred, components, _, objective) = self.em(data, weights, stream, exec, arch, None)?;
+        let (centred, components, _, objective) =
+            self.em(data, weights, stream, exec, arch, None, Last::EStep)?;
         Ok(GmmFit { model: centred.model(&components), objective })
+    }
+
+    /// The model of [`fit_with`](Self::fit_with), bit for bit, without its
+    /// objective: EM leaves out the E-step of its last components, which
+    /// only the objective's last entry needs (one of a fit's eleven
+    /// E-steps at ten iterations). A learner step uses the model alone.
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_model_with(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+    ) -> Result<Gmm, PolicyError> {
+        self.fit_model_on(data, weights, stream, exec, pulp::Arch::new())
+    }
+
+    /// [`fit_model_with`](Self::fit_model_with) with the kernels compiled
+    /// for `arch`.
+    fn fit_model_on(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+        exec: &dyn Executor,
+        arch: pulp::Arch,
+    ) -> Result<Gmm, PolicyError> {
+        let (centred, components, _, _) = self.em(data, weights, stream, exec, arch, None, Last::MStep)?;
+        Ok(centred.model(&components))
     }
 
     /// EM from the start of [`fit`](Self::fit) for at most `n_iterations`
     /// iterations, stopping early once an iteration gains less than
     /// `tolerance` of what EM has gained since the initialisation (never
     /// without one): the centred samples, the last components, their
-    /// E-step and the objective per iteration.
+    /// E-step and the objective per iteration. With [`Last::MStep`] the
+    /// last iteration is its M-step alone (no `tolerance` then): the
+    /// E-step returned is the one before it, and the objective has no
+    /// entry for the last components.
+    #[allow(clippy::too_many_arguments)]
     fn em(
         &self,
         data: MatRef<'_, f64>,
@@ -99,14 +135,21 @@ impl GmmParams {
         exec: &dyn Executor,
         arch: pulp::Arch,
         tolerance: Option<f64>,
+        last: Last,
     ) -> Result<(Centred, Vec<Component>, EStep, Vec<f64>), PolicyError> {
+        debug_assert!(last == Last::EStep || tolerance.is_none(), "a tolerance needs every E-step");
         let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
         let lambda = self.covariance_regulariser;
         let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, EStep::empty());
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
         objective.push(e.objective(&w, lambda));
-        for _ in 0..self.n_iterations {
+        for i in 0..self.n_iterations {
             let old = std::mem::take(&mut components);
+            if last == Last::MStep && i + 1 == self.n_iterations {
+                ws.recycle(old);
+                components = m_step_in(&centred.samples, &w, &e.resp, &e.position, lambda, exec, &mut ws)?;
+                break;
+            }
             (components, e) = em_iteration(&centred.samples, &w, e, old, lambda, exec, &mut ws)?;
             let (first, last) = (objective[0], objective[objective.len() - 1]);
             let value = e.objective(&w, lambda);
@@ -180,7 +223,7 @@ impl GmmParams {
         arch: pulp::Arch,
     ) -> Result<SharedFit, PolicyError> {
         let (centred, components, e_step, objective) =
-            self.em(data, weights, stream, exec, arch, Some(SHARED_FIT_TOLERANCE))?;
+            self.em(data, weights, stream, exec, arch, Some(SHARED_FIT_TOLERANCE), Last::EStep)?;
         Ok(SharedFit { fit: GmmFit { model: centred.model(&components), objective }, centred, e_step })
     }
 
@@ -220,18 +263,13 @@ impl GmmParams {
         let mut ws = Workspace::new(&samples);
         let mut components =
             m_step_in(&samples, &w, &resp, &in_order(rows.len()), lambda, &Sequential, &mut ws)?;
-        // The E-step of an iteration's components is the one its join
-        // made: the same operations on the same values.
-        let mut e = None;
+        // Each further iteration: the E-step of the last components, then
+        // the M-step; none after the last M-step, whose E-step nothing reads.
+        let mut e = EStep::empty();
         for _ in 1..iterations {
-            let current = match e.take() {
-                Some(e) => e,
-                None => e_step_in(&components, &samples, &Sequential, &mut ws, EStep::empty()),
-            };
-            let next;
-            let old = std::mem::take(&mut components);
-            (components, next) = em_iteration(&samples, &w, current, old, lambda, &Sequential, &mut ws)?;
-            e = Some(next);
+            e = e_step_in(&components, &samples, &Sequential, &mut ws, e);
+            ws.recycle(std::mem::take(&mut components));
+            components = m_step_in(&samples, &w, &e.resp, &e.position, lambda, &Sequential, &mut ws)?;
         }
         Ok(shared.centred.model(&components))
     }
@@ -315,6 +353,15 @@ impl GmmParams {
             })
             .collect())
     }
+}
+
+/// How EM ends: with the E-step of its last components (for the objective
+/// of each iteration, or the responsibilities of a shared fit), or after
+/// their M-step (for the model alone).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Last {
+    EStep,
+    MStep,
 }
 
 /// The shared fit stops once an iteration gains less than this fraction of
@@ -1675,7 +1722,7 @@ mod tests {
         let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
         let params = GmmParams::new(6).unwrap();
         let (centred, components, _, _) = params
-            .em(data.as_ref(), &weights, &mut stream(994), &Sequential, pulp::Arch::new(), None)
+            .em(data.as_ref(), &weights, &mut stream(994), &Sequential, pulp::Arch::new(), None, Last::EStep)
             .unwrap();
         let mut ws = Workspace::new(&centred.samples);
         let first = e_step_in(&components, &centred.samples, &Sequential, &mut ws, EStep::empty());
@@ -1875,6 +1922,31 @@ mod tests {
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
         assert_eq!(h, 0x982a_2680_eb68_339c, "digest {h:#x}: the fit rounds differently");
+    }
+
+    /// The model alone is the fit's model bit for bit, on one thread and
+    /// on two, and one iteration of a fit is its M-step alone.
+    #[test]
+    fn the_model_alone_is_the_fits_model_bit_for_bit() {
+        for (case, (n, d, k, iterations)) in
+            [(420usize, 27usize, 10usize, 10usize), (240, 9, 6, 3), (50, 3, 4, 1)].into_iter().enumerate()
+        {
+            let mut s = stream(970 + case as u64);
+            let data =
+                Mat::from_fn(n, d, |i, j| (i % 5) as f64 * 0.4 * (j as f64).cos() + s.standard_normal());
+            let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+            let params = GmmParams::new(k).unwrap().iterations(iterations).unwrap();
+            for threads in [1, 2] {
+                let exec = crate::run::threads::Threads::new(threads);
+                let fit = params.fit_with(data.as_ref(), &weights, &mut stream(971), &exec).unwrap();
+                let model = params.fit_model_with(data.as_ref(), &weights, &mut stream(971), &exec).unwrap();
+                let (mut a, mut b) = (0, 0);
+                digest(&fit.model, &[], &mut a);
+                digest(&model, &[], &mut b);
+                assert_eq!(a, b, "case {case}, {threads} threads");
+                assert_eq!(fit.objective.len(), iterations + 1, "case {case}");
+            }
+        }
     }
 
     /// The fit, the shared fit and a refit on the caller's thread with

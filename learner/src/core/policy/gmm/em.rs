@@ -104,6 +104,20 @@ impl GmmParams {
     ) -> Result<GmmFit, PolicyError> {
         self.fit_with(data, weights, stream, &Sequential)
     }
+
+    /// The model of [`fit`](Self::fit), bit for bit, without the objective:
+    /// what a learner step needs (see [`fit_model_with`](Self::fit_model_with)).
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_model(
+        &self,
+        data: MatRef<'_, f64>,
+        weights: &[f64],
+        stream: &mut Stream,
+    ) -> Result<Gmm, PolicyError> {
+        self.fit_model_with(data, weights, stream, &Sequential)
+    }
 }
 
 #[cfg(test)]
