@@ -101,20 +101,8 @@ impl GmmParams {
         stream: &mut Stream,
         exec: &dyn Executor,
     ) -> Result<Gmm, PolicyError> {
-        self.fit_model_on(data, weights, stream, exec, pulp::Arch::new())
-    }
-
-    /// [`fit_model_with`](Self::fit_model_with) with the kernels compiled
-    /// for `arch`.
-    fn fit_model_on(
-        &self,
-        data: MatRef<'_, f64>,
-        weights: &[f64],
-        stream: &mut Stream,
-        exec: &dyn Executor,
-        arch: pulp::Arch,
-    ) -> Result<Gmm, PolicyError> {
-        let (centred, components, _, _) = self.em(data, weights, stream, exec, arch, None, Last::MStep)?;
+        let (centred, components, _, _) =
+            self.em(data, weights, stream, exec, pulp::Arch::new(), None, Last::MStep)?;
         Ok(centred.model(&components))
     }
 
