@@ -306,6 +306,81 @@ impl std::fmt::Debug for FeatureRows {
     }
 }
 
+/// The last snapshot of a mixture policy and the policy it was made from.
+/// An iteration's evaluation and the next iteration's training sample the
+/// same policy, and a mixture's snapshot (its conditional, every
+/// component's blocks factored) costs a tenth of its fit: the second asks
+/// for the snapshot of a policy with the same bits as the first's and gets
+/// a copy. Keyed by every bit of the policy, not by when it changed, so a
+/// policy set in any way gets its own snapshot, and whether the cache
+/// holds one never changes a result (a `-0.0` is not a `0.0` here). A
+/// linear-Gaussian snapshot costs little and is made each time.
+///
+/// A cache as [`FeatureRows`] is: not saved with a checkpoint, empty in a
+/// clone, equal to any other.
+#[derive(Default)]
+pub struct SnapshotMemo(std::sync::Mutex<Option<(PolicyState, PolicySnapshot)>>);
+
+impl SnapshotMemo {
+    /// The snapshot of `policy`: the kept one if it was made from an equal
+    /// policy, else `make`'s, kept in its place.
+    fn get(
+        &self,
+        policy: &PolicyState,
+        make: impl FnOnce() -> Result<PolicySnapshot, PolicyError>,
+    ) -> Result<PolicySnapshot, PolicyError> {
+        if !matches!(policy, PolicyState::Gmm { .. }) {
+            return make();
+        }
+        let mut kept = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((from, snapshot)) = kept.as_ref()
+            && same_bits(from, policy)
+        {
+            return Ok(snapshot.clone());
+        }
+        let snapshot = make()?;
+        *kept = Some((policy.clone(), snapshot.clone()));
+        Ok(snapshot)
+    }
+}
+
+/// Whether two mixture policies have the same shape and every number the
+/// same bits.
+fn same_bits(a: &PolicyState, b: &PolicyState) -> bool {
+    fn bits(x: &[f64], y: &[f64]) -> bool {
+        x.len() == y.len() && x.iter().zip(y).all(|(u, v)| u.to_bits() == v.to_bits())
+    }
+    fn all(x: &[Vec<f64>], y: &[Vec<f64>]) -> bool {
+        x.len() == y.len() && x.iter().zip(y).all(|(u, v)| bits(u, v))
+    }
+    match (a, b) {
+        (
+            PolicyState::Gmm { context_dim: c, weights: w, means: m, covs: s },
+            PolicyState::Gmm { context_dim: d, weights: v, means: n, covs: t },
+        ) => c == d && bits(w, v) && all(m, n) && all(s, t),
+        _ => false,
+    }
+}
+
+impl Clone for SnapshotMemo {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for SnapshotMemo {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for SnapshotMemo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kept = self.0.lock().map(|k| k.is_some()).unwrap_or(false);
+        f.debug_struct("SnapshotMemo").field("kept", &kept).finish()
+    }
+}
+
 fn from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64> {
     Mat::from_fn(rows, cols, |i, j| v[i * cols + j])
 }
@@ -386,6 +461,9 @@ pub struct TrialState {
     /// The REPS dual's feature rows of the training set (a cache).
     #[serde(skip)]
     pub feature_rows: FeatureRows,
+    /// The global policy's last snapshot (a cache).
+    #[serde(skip)]
+    pub snapshots: SnapshotMemo,
 }
 
 /// The context sampler's state, in serialisable form.
@@ -529,6 +607,7 @@ impl TrialState {
                 ContextSampler::SaggRiac { .. } => ContextState::SaggRiac { history: Vec::new() },
             },
             feature_rows: FeatureRows::default(),
+            snapshots: SnapshotMemo::default(),
         })
     }
 
@@ -589,7 +668,10 @@ impl TrialState {
             }
             _ => {
                 let started = Instant::now();
-                let snapshot = self.policy.snapshot_with(step.exec).map_err(|e| self.policy_error(e))?;
+                let snapshot = self
+                    .snapshots
+                    .get(&self.policy, || self.policy.snapshot_with(step.exec))
+                    .map_err(|e| self.policy_error(e))?;
                 step.profile.snapshot += started.elapsed().as_secs_f64();
                 Ok(Prepared {
                     policies: vec![snapshot],
@@ -1006,6 +1088,49 @@ mod tests {
         epsilon = 1.0
         features = { kind = "quadratic" }
     "#;
+
+    /// A mixture's kept snapshot serves only a policy with its every bit
+    /// (a `-0.0` where it had `0.0` gets a snapshot of its own), is the
+    /// snapshot made afresh, and a clone keeps none.
+    #[test]
+    fn a_kept_snapshot_serves_only_a_policy_with_the_same_bits() {
+        let policy = PolicyState::Gmm {
+            context_dim: 1,
+            weights: vec![0.4, 0.6],
+            means: vec![vec![0.0, 1.0], vec![1.0, -1.0]],
+            covs: vec![vec![1.0, 0.3, 0.3, 2.0], vec![0.5, 0.0, 0.0, 0.5]],
+        };
+        let memo = SnapshotMemo::default();
+        let made = std::cell::Cell::new(0);
+        let make = |p: &PolicyState| {
+            made.set(made.get() + 1);
+            p.snapshot()
+        };
+        let first = memo.get(&policy, || make(&policy)).unwrap();
+        assert_eq!(first, policy.snapshot().unwrap());
+        assert_eq!(memo.get(&policy, || make(&policy)).unwrap(), first);
+        assert_eq!(made.get(), 1);
+        let mut signed = policy.clone();
+        if let PolicyState::Gmm { covs, .. } = &mut signed {
+            (covs[1][1], covs[1][2]) = (-0.0, -0.0);
+        }
+        assert_eq!(signed, policy, "equal as numbers");
+        let other = memo.get(&signed, || make(&signed)).unwrap();
+        assert_eq!(made.get(), 2);
+        assert_eq!(other, signed.snapshot().unwrap());
+        memo.get(&policy, || make(&policy)).unwrap();
+        assert_eq!(made.get(), 3);
+        memo.clone().get(&policy, || make(&policy)).unwrap();
+        assert_eq!(made.get(), 4, "a clone keeps none");
+        let linear = PolicyState::from_linear(
+            &LinearGaussian::isotropic(FeatureMap::Linear, 1, &[0.0], &[1.0]).unwrap(),
+            FeatureMap::Linear,
+        );
+        for _ in 0..2 {
+            memo.get(&linear, || make(&linear)).unwrap();
+        }
+        assert_eq!(made.get(), 6, "a linear-Gaussian snapshot is made each time");
+    }
 
     /// The kept feature rows give the bits of `feature_matrix` over the
     /// set's contexts while samples enter, leave by the bound and are
