@@ -74,19 +74,21 @@ pub(crate) fn cholesky(a: MatRef<'_, f64>) -> Option<Mat<f64>> {
     let n = a.nrows();
     let stride = n.next_multiple_of(LANES);
     let mut l = vec![0.0; stride * n];
-    for j in 0..n {
-        for i in j..n {
-            l[j * stride + i] = a[(i, j)];
-        }
+    for (j, col) in l.chunks_exact_mut(stride.max(1)).enumerate().take(n) {
+        col[j..n].iter_mut().zip(a.col(j).iter().skip(j)).for_each(|(o, x)| *o = *x);
     }
     if !vectorised(pulp::Arch::new(), Kernel(&mut l, n, stride)) {
         return None;
     }
-    let l = Mat::from_fn(n, n, |i, j| if j <= i { l[j * stride + i] } else { 0.0 });
-    if l.col_iter().any(|c| c.iter().any(|x| !x.is_finite())) {
-        return None;
+    let mut out = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        let col = &l[j * stride + j..j * stride + n];
+        if col.iter().any(|x| !x.is_finite()) {
+            return None;
+        }
+        out.col_as_slice_mut(j)[j..].copy_from_slice(col);
     }
-    Some(l)
+    Some(out)
 }
 
 /// The lower Cholesky factor of a small symmetric positive definite matrix
@@ -255,10 +257,11 @@ pub(crate) fn symmetric_eigen(a: MatRef<'_, f64>) -> Option<(Vec<f64>, Mat<f64>)
 
 /// A matrix as a row-major `Vec`.
 pub(crate) fn to_row_major(m: MatRef<'_, f64>) -> Vec<f64> {
-    let mut out = Vec::with_capacity(m.nrows() * m.ncols());
-    for i in 0..m.nrows() {
-        for j in 0..m.ncols() {
-            out.push(m[(i, j)]);
+    let cols = m.ncols();
+    let mut out = vec![0.0; m.nrows() * cols];
+    for (j, col) in m.col_iter().enumerate() {
+        for (o, x) in out.iter_mut().skip(j).step_by(cols.max(1)).zip(col.iter()) {
+            *o = *x;
         }
     }
     out

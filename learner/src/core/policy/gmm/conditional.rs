@@ -61,35 +61,49 @@ fn gmr_part(
     cov: MatRef<'_, f64>,
     ds: usize,
 ) -> Result<(GmrPart, f64), PolicyError> {
-    let da = mean.len() - ds;
-    let sss = Mat::from_fn(ds, ds, |i, j| cov[(i, j)]);
+    let dim = mean.len();
+    let da = dim - ds;
+    // The covariance's columns side by side (`column(j)[i] = Σ_ij`), read
+    // as slices below.
+    let mut columns = vec![0.0; dim * dim];
+    for (j, out) in columns.chunks_exact_mut(dim).enumerate() {
+        out.iter_mut().zip(cov.col(j).iter()).for_each(|(o, x)| *o = *x);
+    }
+    let column = |j: usize| &columns[j * dim..(j + 1) * dim];
+    let sss = Mat::from_fn(ds, ds, |i, j| column(j)[i]);
     let lss = cholesky(sss.as_ref()).ok_or(PolicyError::NotPositiveDefinite("context block"))?;
-    // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column.
-    let mut regression = Mat::zeros(da, ds);
-    let mut col = vec![0.0; ds];
-    for a in 0..da {
-        for (i, x) in col.iter_mut().enumerate() {
-            *x = cov[(i, ds + a)];
-        }
-        cholesky_solve(lss.as_ref(), &mut col);
-        for i in 0..ds {
-            regression[(a, i)] = col[i];
+    // Aᵀ = Σ_ss⁻¹ Σ_sa, column by column; `a`'s row of A at `a · ds`.
+    let mut by_rows = vec![0.0; da * ds];
+    for (a, row) in by_rows.chunks_exact_mut(ds).enumerate() {
+        row.copy_from_slice(&column(ds + a)[..ds]);
+        cholesky_solve(lss.as_ref(), row);
+    }
+    let regression = Mat::from_fn(da, ds, |a, i| by_rows[a * ds + i]);
+    // `Σ_aa − A Σ_sa`, each entry's sum in order of the context
+    // coordinates, then every pair `(a, b)` and `(b, a)` off the diagonal
+    // replaced by their mean, column `b` at `b · da`.
+    let mut schur = vec![0.0; da * da];
+    for (b, out) in schur.chunks_exact_mut(da).enumerate() {
+        let col = column(ds + b);
+        for (a, (o, row)) in out.iter_mut().zip(by_rows.chunks_exact(ds)).enumerate() {
+            *o = col[ds + a] - (0..ds).map(|i| row[i] * col[i]).sum::<f64>();
         }
     }
-    let mut cond = Mat::from_fn(da, da, |a, b| {
-        cov[(ds + a, ds + b)] - (0..ds).map(|i| regression[(a, i)] * cov[(i, ds + b)]).sum::<f64>()
-    });
     for a in 0..da {
         for b in 0..a {
-            let avg = 0.5 * (cond[(a, b)] + cond[(b, a)]);
-            cond[(a, b)] = avg;
-            cond[(b, a)] = avg;
+            let avg = 0.5 * (schur[b * da + a] + schur[a * da + b]);
+            schur[b * da + a] = avg;
+            schur[a * da + b] = avg;
         }
     }
+    let cond = MatRef::from_column_major_slice(&schur, da, da).to_owned();
     let (chol, jitter) =
         cholesky_jittered(cond.as_ref(), 1e-12).ok_or(PolicyError::NotPositiveDefinite("conditional"))?;
-    let offset: Vec<f64> =
-        (0..da).map(|a| mean[ds + a] - (0..ds).map(|i| regression[(a, i)] * mean[i]).sum::<f64>()).collect();
+    let offset: Vec<f64> = by_rows
+        .chunks_exact(ds)
+        .enumerate()
+        .map(|(a, row)| mean[ds + a] - (0..ds).map(|i| row[i] * mean[i]).sum::<f64>())
+        .collect();
     let part = GmrPart {
         log_norm: libm::log(weight) - 0.5 * cholesky_log_det(lss.as_ref()) - 0.5 * ds as f64 * LOG_TAU,
         context_mean: mean[..ds].to_vec(),
