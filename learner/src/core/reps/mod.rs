@@ -444,9 +444,17 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
 
     let mean: Vec<f64> =
         (0..d).map(|j| problem.features.col(j).iter().zip(q).map(|(f, q)| f * q).sum()).collect();
+    // The centred, √q-scaled features a sample per padded row, whose Gram
+    // matrix is `C`.
+    let stride = d.next_multiple_of(crate::core::kernels::LANES);
+    let mut centred = vec![0.0; n * stride];
     let sqrt_q: Vec<f64> = q.iter().map(|q| q.sqrt()).collect();
-    let centred = Mat::from_fn(n, d, |i, j| sqrt_q[i] * (problem.features[(i, j)] - mean[j]));
-    let cov = crate::core::linalg::gram(centred.as_ref());
+    for (j, (col, m)) in problem.features.col_iter().zip(&mean).enumerate() {
+        for ((row, f), sq) in centred.chunks_exact_mut(stride).zip(col.iter()).zip(&sqrt_q) {
+            row[j] = sq * (f - m);
+        }
+    }
+    let cov = crate::core::linalg::gram_of_rows(&centred, stride, d);
     let (whitener, target) = whiten(cov.as_ref(), &mean, &problem.target)?;
     let r = whitener.ncols();
     let target_is_mean = target.iter().all(|t| t.abs() <= 1e-12);
@@ -469,8 +477,10 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
             *x -= mean[j];
         }
     }
-    // `(Φ − 1μᵀ) W`, each entry summed in order of the features, the
-    // samples in the lanes (the same bits at any vector width).
+    // `(Φ − 1μᵀ) W`, each entry summed from zero in order of the features
+    // (a product, then a sum), the samples in the lanes (the same bits at
+    // any vector width): a block of [`PRODUCT_ROWS`] samples and
+    // [`PRODUCT_COLUMNS`] columns of `W` at a time, its sums in registers.
     struct Product<'a> {
         shifted: &'a Mat<f64>,
         whitener: &'a Mat<f64>,
@@ -480,12 +490,32 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
         type Output = ();
         #[inline(always)]
         fn with_simd<S: pulp::Simd>(self, _: S) {
-            for c in 0..self.whitener.ncols() {
-                let out = self.reduced.col_as_slice_mut(c);
-                for j in 0..self.whitener.nrows() {
-                    let w = self.whitener[(j, c)];
-                    for (o, x) in out.iter_mut().zip(self.shifted.col_as_slice(j)) {
-                        *o += x * w;
+            const R: usize = PRODUCT_ROWS;
+            const C: usize = PRODUCT_COLUMNS;
+            let Self { shifted, whitener, reduced } = self;
+            let (n, d, r) = (shifted.nrows(), whitener.nrows(), whitener.ncols());
+            for c0 in (0..r).step_by(C) {
+                let width = (r - c0).min(C);
+                let w: Vec<[f64; C]> = (0..d)
+                    .map(|j| std::array::from_fn(|c| if c < width { whitener[(j, c0 + c)] } else { 0.0 }))
+                    .collect();
+                for i0 in (0..n).step_by(R) {
+                    let rows = (n - i0).min(R);
+                    let mut acc = [[0.0; R]; C];
+                    for (j, w) in w.iter().enumerate() {
+                        let col = &shifted.col_as_slice(j)[i0..i0 + rows];
+                        let x: [f64; R] = match <&[f64; R]>::try_from(col) {
+                            Ok(x) => *x,
+                            Err(_) => std::array::from_fn(|l| col.get(l).copied().unwrap_or(0.0)),
+                        };
+                        for (a, &w) in acc.iter_mut().zip(w) {
+                            for (o, x) in a.iter_mut().zip(&x) {
+                                *o += x * w;
+                            }
+                        }
+                    }
+                    for (c, a) in acc.iter().enumerate().take(width) {
+                        reduced.col_as_slice_mut(c0 + c)[i0..i0 + rows].copy_from_slice(&a[..rows]);
                     }
                 }
             }
@@ -500,6 +530,13 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
     Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
 }
+
+/// Samples of a block of the reduced features' product (two vectors of
+/// four).
+const PRODUCT_ROWS: usize = 8;
+
+/// Columns of the whitener of a block of the reduced features' product.
+const PRODUCT_COLUMNS: usize = 4;
 
 /// The whitener `W` (`d × r`) of a feature covariance `C` and the reduced
 /// target `Wᵀ(φ̂ − μ)`; see [`normalise`].
