@@ -962,13 +962,11 @@ impl TrialState {
                     .epsilon(*epsilon)
                     .build()
                     .map_err(reps_error)?;
-                // On this machine a Newton solve's blocks (about 5 µs each,
-                // 40 rounds per solve) gained nothing on two threads, the
-                // hand-overs cheap but each round's weights crossing
-                // between the cores (BENCHMARKS.md), so the
-                // dual runs them on this thread; the blocks, and so the bits,
-                // are the same either way.
-                let sol = solver.solve(&problem).map_err(reps_error)?;
+                // Each evaluation's sample blocks are tasks of the step's
+                // executor (the same bits on any): about 4 µs each, but on
+                // two threads the Hessian's halve, and the helper thread
+                // stays awake for the fit's first batch.
+                let sol = solver.solve_with(&problem, step.exec).map_err(reps_error)?;
                 dual.add(&sol);
                 step.profile.dual += started.elapsed().as_secs_f64();
                 self.fit_policy(exp, &sol.weights, step)?;
