@@ -126,7 +126,7 @@ impl GmmParams {
         last: Last,
     ) -> Result<(Centred, Vec<Component>, EStep, Vec<f64>), PolicyError> {
         debug_assert!(last == Last::EStep || tolerance.is_none(), "a tolerance needs every E-step");
-        let (centred, w, mut ws, mut components) = self.start(data, weights, stream, arch)?;
+        let (centred, w, mut ws, mut components) = self.start(data, weights, stream, exec, arch)?;
         let lambda = self.covariance_regulariser;
         let mut e = e_step_in(&components, &centred.samples, exec, &mut ws, EStep::empty());
         let mut objective = Vec::with_capacity(self.n_iterations + 1);
@@ -156,13 +156,14 @@ impl GmmParams {
         data: MatRef<'_, f64>,
         weights: &[f64],
         stream: &mut Stream,
+        exec: &dyn Executor,
         arch: pulp::Arch,
     ) -> Result<(Centred, Vec<f64>, Workspace, Vec<Component>), PolicyError> {
         check_finite("data", data)?;
         let w = normalised_weights(weights, data.nrows())?;
         let centred = Centred::new(data, &w, arch);
         let mut ws = Workspace::new(&centred.samples);
-        let components = self.initial_components(&centred.samples, &w, stream, &mut ws)?;
+        let components = self.initial_components(&centred.samples, &w, stream, exec, &mut ws)?;
         Ok((centred, w, ws, components))
     }
 
@@ -286,48 +287,32 @@ impl GmmParams {
     /// The starting components of [`fit`](Self::fit): `k` centres by
     /// weighted k-means++ seeding drawn from `stream`, every covariance the
     /// weighted data covariance, equal mixing weights. `w` is normalised and
-    /// the samples centred.
+    /// the samples centred. The seeding and the data's moments, which do
+    /// not depend on each other, are two tasks of `exec`.
     fn initial_components(
         &self,
         samples: &Samples,
         w: &[f64],
         stream: &mut Stream,
+        exec: &dyn Executor,
         ws: &mut Workspace,
     ) -> Result<Vec<Component>, PolicyError> {
-        let (dim, n) = (samples.dim(), samples.len());
         let positive = w.iter().filter(|w| **w > 0.0).count();
         let k = self.n_components.min(positive);
-        let mut centres: Vec<usize> = Vec::with_capacity(k);
-        let mut dist2 = vec![f64::INFINITY; n];
-        let mut scores = vec![0.0; n];
-        // The samples a dimension at a time, so that the distances to a
-        // centre are summed across samples, a sample per lane.
-        let mut by_dim = vec![0.0; dim * n];
-        for i in 0..n {
-            for (j, &x) in samples.column(i).iter().enumerate() {
-                by_dim[j * n + i] = x;
-            }
-        }
-        let mut d = vec![0.0; n];
-        for _ in 0..k {
-            if centres.is_empty() {
-                scores.copy_from_slice(w);
-            } else {
-                scores.iter_mut().zip(w.iter().zip(&dist2)).for_each(|(s, (w, d))| *s = w * d);
-            }
-            let pick =
-                stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
-            centres.push(pick);
-            vectorised(samples.arch, Distances { by_dim: &by_dim, centre: samples.column(pick), d: &mut d });
-            for (m, d) in dist2.iter_mut().zip(&d) {
-                *m = m.min(*d);
-            }
-        }
+        let lambda = self.covariance_regulariser;
         let scratch = &mut ws.scratch(1)[0];
-        scratch.v.clear();
-        scratch.v.extend_from_slice(w);
-        let all = Component::moments(samples, scratch, self.covariance_regulariser)?
-            .ok_or(PolicyError::NoWeight)?;
+        let (mut centres, mut all) = (None, None);
+        let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = vec![
+            Box::new(|| centres = Some(seeds(samples, w, k, stream))),
+            Box::new(|| {
+                scratch.v.clear();
+                scratch.v.extend_from_slice(w);
+                all = Some(Component::moments(samples, scratch, lambda));
+            }),
+        ];
+        exec.run(tasks);
+        let centres = centres.expect("an executor runs every task")?;
+        let all = all.expect("an executor runs every task")?.ok_or(PolicyError::NoWeight)?;
         Ok(centres
             .iter()
             .map(|&c| {
@@ -341,6 +326,40 @@ impl GmmParams {
             })
             .collect())
     }
+}
+
+/// `k` centres by weighted k-means++ seeding drawn from `stream`: the
+/// first by the weights, each next by the weights times the squared
+/// distance to the nearest centre so far.
+fn seeds(samples: &Samples, w: &[f64], k: usize, stream: &mut Stream) -> Result<Vec<usize>, PolicyError> {
+    let (dim, n) = (samples.dim(), samples.len());
+    let mut centres: Vec<usize> = Vec::with_capacity(k);
+    let mut dist2 = vec![f64::INFINITY; n];
+    let mut scores = vec![0.0; n];
+    // The samples a dimension at a time, so that the distances to a
+    // centre are summed across samples, a sample per lane.
+    let mut by_dim = vec![0.0; dim * n];
+    for i in 0..n {
+        for (j, &x) in samples.column(i).iter().enumerate() {
+            by_dim[j * n + i] = x;
+        }
+    }
+    let mut d = vec![0.0; n];
+    for _ in 0..k {
+        if centres.is_empty() {
+            scores.copy_from_slice(w);
+        } else {
+            scores.iter_mut().zip(w.iter().zip(&dist2)).for_each(|(s, (w, d))| *s = w * d);
+        }
+        let pick =
+            stream.categorical(&scores).or_else(|| stream.categorical(w)).ok_or(PolicyError::NoWeight)?;
+        centres.push(pick);
+        vectorised(samples.arch, Distances { by_dim: &by_dim, centre: samples.column(pick), d: &mut d });
+        for (m, d) in dist2.iter_mut().zip(&d) {
+            *m = m.min(*d);
+        }
+    }
+    Ok(centres)
 }
 
 /// How EM ends: with the E-step of its last components (for the objective
@@ -1748,8 +1767,9 @@ mod tests {
                 Mat::from_fn(n, d, |i, j| (i % 7) as f64 * 0.3 * (j as f64).sin() + s.standard_normal());
             let weights: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
             let params = GmmParams::new(k).unwrap();
-            let (centred, _, mut ws, components) =
-                params.start(data.as_ref(), &weights, &mut stream(981), pulp::Arch::new()).unwrap();
+            let (centred, _, mut ws, components) = params
+                .start(data.as_ref(), &weights, &mut stream(981), &Sequential, pulp::Arch::new())
+                .unwrap();
             assert!(
                 components.iter().all(|c| c.rows == components[0].rows),
                 "the start's covariances differ"
