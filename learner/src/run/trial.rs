@@ -322,8 +322,8 @@ impl std::fmt::Debug for FeatureRows {
 pub struct SnapshotMemo(std::sync::Mutex<Option<(PolicyState, PolicySnapshot)>>);
 
 impl SnapshotMemo {
-    /// The snapshot of `policy`: the kept one if it was made from an equal
-    /// policy, else `make`'s, kept in its place.
+    /// The snapshot of `policy`: the kept one if it was made from a policy
+    /// with the same bits, else `make`'s, kept in its place.
     fn get(
         &self,
         policy: &PolicyState,
