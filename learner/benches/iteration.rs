@@ -73,5 +73,83 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+/// One trial's learner step on the README preset's own data (reaching
+/// REPS, its 400 kept samples, after 100 iterations): the dual, the
+/// mixture fit and the evaluation's snapshot, as `curio run --trials 1
+/// --threads T` runs them, on one and on two threads; and the fit alone,
+/// on the dual's weights, as a learner step calls it.
+fn one_trial(c: &mut Criterion) {
+    use curio_learner::core::exec::Executor;
+    use curio_learner::core::features::feature_matrix;
+    use curio_learner::core::reps::newton::NewtonSettings;
+    use curio_learner::core::reps::{DualSolver, RepsProblem};
+    use curio_learner::experiment::{PolicyLearner, PolicyModel};
+    use curio_learner::run::threads::Threads;
+    use curio_learner::run::trial::{Step, StepProfile};
+    use curio_proto::{Purpose, StreamKey};
+    use faer::Mat;
+
+    let exp = experiment("reaching-reps", 400);
+    let mut dispatch = InProcess::new(&exp.file.task.id, 1).unwrap();
+    let mut state = TrialState::new(&exp, 0).unwrap();
+    while state.next_iteration < 100 {
+        iterate(&exp, &mut state, &mut dispatch);
+    }
+    let prepared = state.prepare_training(&exp).unwrap();
+    let results = dispatch
+        .run(EpisodeBatch {
+            seed: exp.file.seed,
+            policies: prepared.policies.clone(),
+            episodes: prepared.episodes.clone(),
+        })
+        .unwrap();
+    let threads = [Threads::new(1), Threads::new(2)];
+    let mut group = c.benchmark_group("learner_step_reaching_reps");
+    for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
+        group.bench_function(name, |b| {
+            b.iter_batched(
+                || state.clone(),
+                |mut t| {
+                    let mut profile = StepProfile::default();
+                    let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
+                    let report = t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
+                    let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
+                    black_box((t, report, eval))
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    group.finish();
+
+    // The training set and the dual's weights of that step.
+    let mut t = state.clone();
+    t.absorb_training(&exp, &prepared, &results).unwrap();
+    let (PolicyLearner::Reps { epsilon, features, .. }, PolicyModel::Gmm(params)) =
+        (&exp.learner, &exp.model)
+    else {
+        panic!("reaching-reps is REPS with a mixture policy")
+    };
+    let (s, a) = (t.training.contexts(), t.training.actions());
+    let phi = feature_matrix(features, s.as_ref()).unwrap();
+    let rewards = t.training.rewards();
+    let problem = RepsProblem::builder(&rewards, phi.as_ref()).epsilon(*epsilon).build().unwrap();
+    let weights = NewtonSettings::default().solve(&problem).unwrap().weights;
+    let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
+        if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
+    });
+    println!("reaching-reps after 100 iterations: {} samples × {} dimensions", joint.nrows(), joint.ncols());
+    let mut group = c.benchmark_group("mixture_fit_reaching_reps_n400");
+    for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut stream = StreamKey::new(1, 0, 100, Purpose::GMM_INIT, u64::MAX).stream();
+                params.fit_model_with(black_box(joint.as_ref()), &weights, &mut stream, exec).unwrap()
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, one_trial);
 criterion_main!(benches);
