@@ -135,7 +135,16 @@ impl GmmParams {
             let old = std::mem::take(&mut components);
             if last == Last::MStep && i + 1 == self.n_iterations {
                 ws.recycle(old);
-                components = m_step_in(&centred.samples, &w, &e.resp, &e.position, lambda, exec, &mut ws)?;
+                components = m_step_in(
+                    &centred.samples,
+                    &w,
+                    &e.resp,
+                    &e.position,
+                    lambda,
+                    Needs::Model,
+                    exec,
+                    &mut ws,
+                )?;
                 break;
             }
             (components, e) = em_iteration(&centred.samples, &w, e, old, lambda, exec, &mut ws)?;
@@ -250,15 +259,18 @@ impl GmmParams {
         let resp: Vec<f64> =
             all.chunks(n_all).flat_map(|col| rows.iter().map(|&r| col[position[r] as usize])).collect();
         let mut ws = Workspace::new(&samples);
+        // The last M-step's components are the model's alone.
+        let needs = |i: usize| if i + 1 == iterations { Needs::Model } else { Needs::EStep };
         let mut components =
-            m_step_in(&samples, &w, &resp, &in_order(rows.len()), lambda, &Sequential, &mut ws)?;
+            m_step_in(&samples, &w, &resp, &in_order(rows.len()), lambda, needs(0), &Sequential, &mut ws)?;
         // Each further iteration: the E-step of the last components, then
         // the M-step; none after the last M-step, whose E-step nothing reads.
         let mut e = EStep::empty();
-        for _ in 1..iterations {
+        for i in 1..iterations {
             e = e_step_in(&components, &samples, &Sequential, &mut ws, e);
             ws.recycle(std::mem::take(&mut components));
-            components = m_step_in(&samples, &w, &e.resp, &e.position, lambda, &Sequential, &mut ws)?;
+            components =
+                m_step_in(&samples, &w, &e.resp, &e.position, lambda, needs(i), &Sequential, &mut ws)?;
         }
         Ok(shared.centred.model(&components))
     }
@@ -307,7 +319,7 @@ impl GmmParams {
             Box::new(|| {
                 scratch.v.clear();
                 scratch.v.extend_from_slice(w);
-                all = Some(Component::moments(samples, scratch, lambda));
+                all = Some(Component::moments(samples, scratch, lambda, Needs::EStep));
             }),
         ];
         exec.run(tasks);
@@ -360,6 +372,15 @@ fn seeds(samples: &Samples, w: &[f64], k: usize, stream: &mut Stream) -> Result<
         }
     }
     Ok(centres)
+}
+
+/// What an M-step's components serve: the next E-step (every part), or
+/// the model alone (its weight, mean, covariance and factor, not the rows
+/// of the factor's inverse, `L⁻¹μ`, `log det Σ` or `tr(Σ⁻¹)`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Needs {
+    EStep,
+    Model,
 }
 
 /// How EM ends: with the E-step of its last components (for the objective
@@ -631,16 +652,17 @@ impl Component {
         samples: &Samples,
         scratch: &mut Scratch,
         lambda: f64,
+        needs: Needs,
     ) -> Result<Option<Self>, PolicyError> {
-        struct Kernel<'a>(&'a Samples, &'a mut Scratch, f64);
+        struct Kernel<'a>(&'a Samples, &'a mut Scratch, f64, Needs);
         impl pulp::WithSimd for Kernel<'_> {
             type Output = Result<Option<Component>, PolicyError>;
             #[inline(always)]
             fn with_simd<S: pulp::Simd>(self, _: S) -> Self::Output {
-                Component::moments_kernel(self.0, self.1, self.2)
+                Component::moments_kernel(self.0, self.1, self.2, self.3)
             }
         }
-        vectorised(samples.arch, Kernel(samples, scratch, lambda))
+        vectorised(samples.arch, Kernel(samples, scratch, lambda, needs))
     }
 
     #[inline(always)]
@@ -648,6 +670,7 @@ impl Component {
         samples: &Samples,
         scratch: &mut Scratch,
         lambda: f64,
+        needs: Needs,
     ) -> Result<Option<Self>, PolicyError> {
         let dim = samples.dim();
         let Scratch { v, kept, b, tiles, inverse, spare } = scratch;
@@ -719,6 +742,21 @@ impl Component {
         for j in 0..dim {
             chol[j * dim..j * dim + j].fill(0.0);
             chol[j * dim + j..(j + 1) * dim].copy_from_slice(&tiles[j * stride + j..j * stride + dim]);
+        }
+        if needs == Needs::Model {
+            // Only the model is made from these components.
+            let (rows, whitened_mean) = (Vec::new(), Vec::new());
+            let (log_det, trace_precision) = (f64::NAN, f64::NAN);
+            return Ok(Some(Self {
+                mass: nk,
+                mean,
+                cov,
+                chol,
+                rows,
+                whitened_mean,
+                log_det,
+                trace_precision,
+            }));
         }
         let log_det = crate::core::linalg::cholesky_log_det(MatRef::from_column_major_slice(&chol, dim, dim));
         let mut rows = spare.rows;
@@ -1539,17 +1577,29 @@ pub(super) fn m_step(
     exec: &dyn Executor,
 ) -> Result<Vec<Component>, PolicyError> {
     let flat: Vec<f64> = resp.col_iter().flat_map(|c| c.iter().copied().collect::<Vec<_>>()).collect();
-    m_step_in(samples, w, &flat, &in_order(samples.len()), lambda, exec, &mut Workspace::new(samples))
+    m_step_in(
+        samples,
+        w,
+        &flat,
+        &in_order(samples.len()),
+        lambda,
+        Needs::EStep,
+        exec,
+        &mut Workspace::new(samples),
+    )
 }
 
 /// [`m_step`] in `ws`, from the responsibilities `resp` (`N × K`
-/// column-major, sample `i` in row `position[i]`).
+/// column-major, sample `i` in row `position[i]`), its components with
+/// what `needs` asks.
+#[allow(clippy::too_many_arguments)]
 fn m_step_in(
     samples: &Samples,
     w: &[f64],
     resp: &[f64],
     position: &[u32],
     lambda: f64,
+    needs: Needs,
     exec: &dyn Executor,
     ws: &mut Workspace,
 ) -> Result<Vec<Component>, PolicyError> {
@@ -1558,7 +1608,7 @@ fn m_step_in(
     // The kept samples of the last iteration estimate each task's cost.
     let parts = map_mut(exec, scratch, &|s| s.kept.len(), &|c, s| {
         pair_weights(w, resp, position, c, &mut s.v);
-        Component::moments(samples, s, lambda)
+        Component::moments(samples, s, lambda, needs)
     });
     // The surviving components' scratches move to the front, in order.
     let mut components = Vec::with_capacity(parts.len());
@@ -1593,7 +1643,7 @@ fn em_iteration(
     ws: &mut Workspace,
 ) -> Result<(Vec<Component>, EStep), PolicyError> {
     ws.recycle(old);
-    let components = m_step_in(samples, w, &e.resp, &e.position, lambda, exec, ws)?;
+    let components = m_step_in(samples, w, &e.resp, &e.position, lambda, Needs::EStep, exec, ws)?;
     let e = e_step_in(&components, samples, exec, ws, e);
     Ok((components, e))
 }
