@@ -1375,22 +1375,28 @@ fn e_step_in(
     let (log_weights, bases, tiles, leads) = (&log_weights, &bases, &tiles[..], &leads[..]);
     // The k-means++ start gives every component the same covariance.
     let shared = components.iter().all(|c| c.rows == components[0].rows);
-    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = blocks
+    // The blocks that cost most first (their chunks' distances less those
+    // the last E-step stopped early), so that the last ones to start are
+    // short: only which thread runs a block depends on it.
+    let mut tasks: Vec<(usize, Box<dyn FnOnce() + Send + '_>)> = blocks
         .iter_mut()
         .zip(pieces)
         .map(|(block, mut piece)| {
             let chunks = block.first..block.first + block.len.div_ceil(CHUNK);
+            let cost = (chunks.len() * k).saturating_sub(block.skipped);
             let tiles = &tiles[chunks.start * CHUNK * dim..chunks.end * CHUNK * dim];
             let leads = &leads[chunks];
-            Box::new(move || {
+            let task = Box::new(move || {
                 vectorised(
                     samples.arch,
                     EBlock { components, shared, bases, log_weights, tiles, leads, block, piece: &mut piece },
                 );
-            }) as Box<dyn FnOnce() + Send + '_>
+            }) as Box<dyn FnOnce() + Send + '_>;
+            (cost, task)
         })
         .collect();
-    exec.run(tasks);
+    tasks.sort_by_key(|(cost, _)| std::cmp::Reverse(*cost));
+    exec.run(tasks.into_iter().map(|(_, task)| task).collect());
     // The log densities back in the samples' order; the responsibilities
     // stay in the E-step's (the M-step reads them through `position`).
     log_density.resize(n, 0.0);
