@@ -32,8 +32,11 @@ const GRAM_COLS: usize = 4;
 /// only the tiles that reach the lower triangle are computed, and what
 /// they compute above it is not read. Every entry is its sum over the
 /// columns in order, so neither the tiling nor the panels change its bits.
+/// With `first` the sums start from zero, not from `tiles` (the first
+/// panel of a Gram matrix, over whatever the buffer held): the same bits
+/// as from zeroed tiles, without the zeroing.
 #[inline(always)]
-pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [f64]) {
+pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [f64], first: bool) {
     let mut a0 = 0;
     while a0 < dim {
         let tall = a0 + GRAM_ROWS <= dim.next_multiple_of(GRAM_COLS);
@@ -41,11 +44,11 @@ pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [
         let mut b0 = 0;
         while b0 < (a0 + height).min(dim) {
             if tall {
-                gram_tile::<GRAM_ROWS, GRAM_COLS>(panel, stride, a0, b0, tiles);
+                gram_tile::<GRAM_ROWS, GRAM_COLS>(panel, stride, a0, b0, tiles, first);
                 b0 += GRAM_COLS;
             } else {
                 // `b0` is a multiple of eight, and so is `stride`.
-                gram_tile::<GRAM_COLS, GRAM_ROWS>(panel, stride, a0, b0, tiles);
+                gram_tile::<GRAM_COLS, GRAM_ROWS>(panel, stride, a0, b0, tiles, first);
                 b0 += GRAM_ROWS;
             }
         }
@@ -55,7 +58,7 @@ pub(crate) fn gram_panel(panel: &[f64], stride: usize, dim: usize, tiles: &mut [
 
 /// Adds the sums `Σ_p B_ap B_bp` over the columns `p` of `panel` in order
 /// to the entries of rows `a0..a0 + R` and columns `b0..b0 + C` of
-/// `tiles` (column-major, `stride` rows).
+/// `tiles` (column-major, `stride` rows), or writes them there if `first`.
 #[inline(always)]
 fn gram_tile<const R: usize, const C: usize>(
     panel: &[f64],
@@ -63,10 +66,13 @@ fn gram_tile<const R: usize, const C: usize>(
     a0: usize,
     b0: usize,
     tiles: &mut [f64],
+    first: bool,
 ) {
     let mut acc = [[0.0; R]; C];
-    for (j, acc) in acc.iter_mut().enumerate() {
-        acc.copy_from_slice(&tiles[(b0 + j) * stride + a0..][..R]);
+    if !first {
+        for (j, acc) in acc.iter_mut().enumerate() {
+            acc.copy_from_slice(&tiles[(b0 + j) * stride + a0..][..R]);
+        }
     }
     for col in panel.chunks_exact(stride) {
         let x: &[f64; R] = col[a0..a0 + R].try_into().expect("a tile's rows are in the column");
@@ -309,7 +315,7 @@ mod tests {
                 let Self(rows, stride, d, out) = self;
                 let mut tiles = vec![0.0; stride * stride];
                 for panel in rows.chunks(64 * stride) {
-                    gram_panel(panel, stride, d, &mut tiles);
+                    gram_panel(panel, stride, d, &mut tiles, false);
                 }
                 let mut l = tiles.clone();
                 (0..d).for_each(|j| l[j * stride + j] += 1.0);

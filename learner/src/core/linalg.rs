@@ -46,7 +46,7 @@ pub(crate) fn gram_of_rows(rows: &[f64], stride: usize, d: usize) -> Mat<f64> {
         fn with_simd<S: pulp::Simd>(self, _: S) {
             let Self { rows, stride, d, tiles } = self;
             for panel in rows.chunks(PANEL * stride) {
-                gram_panel(panel, stride, d, tiles);
+                gram_panel(panel, stride, d, tiles, false);
             }
         }
     }

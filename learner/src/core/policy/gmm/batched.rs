@@ -707,10 +707,14 @@ impl Component {
         let mut mean = zeroed(spare.mean, stride);
         weighted_rows(kept.iter().map(|&i| samples.padded(i)), v, &mut mean);
         mean.iter_mut().for_each(|m| *m /= nk);
-        tiles.clear();
+        // Not zeroed again: the first panel writes every tile the factor,
+        // the inverse and the covariance read, and the rest of the buffer
+        // (rows past the last tile) is never written, zero since it was
+        // made. At least one pair is kept (the largest `v_i` is at least
+        // `total / N`).
         tiles.resize(stride * stride, 0.0);
         b.resize(GRAM_PANEL * stride, 0.0);
-        for (panel, weights) in kept.chunks(GRAM_PANEL).zip(v.chunks(GRAM_PANEL)) {
+        for (p, (panel, weights)) in kept.chunks(GRAM_PANEL).zip(v.chunks(GRAM_PANEL)).enumerate() {
             let b = &mut b[..panel.len() * stride];
             for ((col, &i), vi) in b.chunks_exact_mut(stride).zip(panel).zip(weights) {
                 let r = vi.sqrt();
@@ -718,7 +722,7 @@ impl Component {
                     *dst = r * (x - mj);
                 }
             }
-            gram_panel(b, stride, dim, tiles);
+            gram_panel(b, stride, dim, tiles, p == 0);
         }
         mean.truncate(dim);
         // The covariance's lower triangle in place of the Gram's, and
@@ -933,7 +937,10 @@ const GRAM_PANEL: usize = 64;
 /// only), and take their last term, the first row's, once it is done.
 #[inline(always)]
 fn inverse_rows_padded(l: &[f64], dim: usize, stride: usize, inv: &mut Vec<f64>, rows: &mut Vec<f64>) {
-    inv.clear();
+    // Not zeroed again: a row's blocks are written in full before a later
+    // row reads them, and what lies past them (the same columns at every
+    // call with this `dim`) is never written, zero since the buffer was
+    // made.
     inv.resize(stride * stride, 0.0);
     let mut i = 0;
     while i < dim {
