@@ -54,7 +54,17 @@ pub(crate) fn gram_of_rows(rows: &[f64], stride: usize, d: usize) -> Mat<f64> {
     if stride > 0 {
         vectorised(pulp::Arch::new(), Kernel { rows, stride, d, tiles: &mut tiles });
     }
-    Mat::from_fn(d, d, |i, j| if i >= j { tiles[j * stride + i] } else { tiles[i * stride + j] })
+    // The lower triangle's columns, then each mirrored into its row.
+    let mut out = Mat::<f64>::zeros(d, d);
+    for j in 0..d {
+        out.col_as_slice_mut(j)[j..].copy_from_slice(&tiles[j * stride + j..j * stride + d]);
+    }
+    for j in 0..d {
+        for i in 0..j {
+            out[(i, j)] = out[(j, i)];
+        }
+    }
+    out
 }
 
 /// The lower Cholesky factor of a symmetric positive definite matrix
