@@ -87,7 +87,6 @@ fn one_trial(c: &mut Criterion) {
     use curio_learner::run::threads::Threads;
     use curio_learner::run::trial::{Step, StepProfile};
     use curio_proto::{Purpose, StreamKey};
-    use faer::Mat;
 
     let exp = experiment("reaching-reps", 400);
     let mut dispatch = InProcess::new(&exp.file.task.id, 1).unwrap();
@@ -130,20 +129,17 @@ fn one_trial(c: &mut Criterion) {
     else {
         panic!("reaching-reps is REPS with a mixture policy")
     };
-    let (s, a) = (t.training.contexts(), t.training.actions());
-    let phi = feature_matrix(features, s.as_ref()).unwrap();
+    let phi = feature_matrix(features, t.training.contexts().as_ref()).unwrap();
     let rewards = t.training.rewards();
     let problem = RepsProblem::builder(&rewards, phi.as_ref()).epsilon(*epsilon).build().unwrap();
     let weights = NewtonSettings::default().solve(&problem).unwrap().weights;
-    let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
-        if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
-    });
+    let joint = t.training.joint();
     println!("reaching-reps after 100 iterations: {} samples × {} dimensions", joint.nrows(), joint.ncols());
     let mut group = c.benchmark_group("mixture_fit_reaching_reps_n400");
     for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
         group.bench_function(name, |b| {
             b.iter(|| {
-                let mut stream = StreamKey::new(1, 0, 100, Purpose::GMM_INIT, u64::MAX).stream();
+                let mut stream = StreamKey::new(exp.file.seed, 0, 100, Purpose::GMM_INIT, u64::MAX).stream();
                 params.fit_model_with(black_box(joint.as_ref()), &weights, &mut stream, exec).unwrap()
             })
         });

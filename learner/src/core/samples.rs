@@ -159,6 +159,17 @@ impl TrainingSet {
         Mat::from_fn(self.len(), self.action_dim, |i, j| self.samples[i].action[j])
     }
 
+    /// Each sample's context and action side by side, an `N × (d_s + d_a)`
+    /// matrix: the joint data of a mixture policy.
+    #[must_use]
+    pub fn joint(&self) -> Mat<f64> {
+        let ds = self.context_dim;
+        Mat::from_fn(self.len(), ds + self.action_dim, |i, j| {
+            let sample = &self.samples[i];
+            if j < ds { sample.context[j] } else { sample.action[j - ds] }
+        })
+    }
+
     /// Returns, oldest first.
     #[must_use]
     pub fn rewards(&self) -> Vec<f64> {
@@ -192,6 +203,19 @@ mod tests {
         set.remove_positions(&[0, 3]);
         let kept: Vec<(u32, u64)> = set.iter().map(|s| (s.iteration, s.episode)).collect();
         assert_eq!(kept, vec![(1, 0), (1, 1), (1, 3)]);
+    }
+
+    #[test]
+    fn the_joint_matrix_is_each_samples_context_then_its_action() {
+        let mut set = TrainingSet::new(1, 2, 5).unwrap();
+        set.extend((0..3).map(|e| sample(0, e))).unwrap();
+        let (joint, s, a) = (set.joint(), set.contexts(), set.actions());
+        assert_eq!((joint.nrows(), joint.ncols()), (3, 3));
+        for i in 0..3 {
+            assert_eq!(joint[(i, 0)], s[(i, 0)]);
+            assert_eq!((joint[(i, 1)], joint[(i, 2)]), (a[(i, 0)], a[(i, 1)]));
+        }
+        assert_eq!((joint[(2, 0)], joint[(2, 2)]), (2.0, 1.0));
     }
 
     #[test]

@@ -1004,24 +1004,21 @@ impl TrialState {
     ) -> Result<(), TrialError> {
         let started = Instant::now();
         let iteration = self.next_iteration;
-        let s = self.training.contexts();
-        let a = self.training.actions();
         self.policy = match &exp.model {
             PolicyModel::LinearGaussian(params) => {
+                let (s, a) = (self.training.contexts(), self.training.actions());
                 let p = params.fit(s.as_ref(), a.as_ref(), weights).map_err(|e| self.policy_error(e))?;
                 PolicyState::from_linear(&p, params.features().clone())
             }
             PolicyModel::Gmm(params) => {
-                let joint = Mat::from_fn(s.nrows(), s.ncols() + a.ncols(), |i, j| {
-                    if j < s.ncols() { s[(i, j)] } else { a[(i, j - s.ncols())] }
-                });
+                let joint = self.training.joint();
                 let mut stream =
                     StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
                         .stream();
                 let model = params
                     .fit_model_with(joint.as_ref(), weights, &mut stream, step.exec)
                     .map_err(|e| self.policy_error(e))?;
-                PolicyState::from_gmm(&model, s.ncols())
+                PolicyState::from_gmm(&model, self.training.context_dim())
             }
         };
         step.profile.fit += started.elapsed().as_secs_f64();
