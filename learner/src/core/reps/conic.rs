@@ -156,7 +156,7 @@ impl ConicSettings {
     /// [`RepsError::Conic`] when clarabel does not reach `Solved` or
     /// `AlmostSolved`, and the input errors of [`RepsProblem`].
     pub fn solve_with_primal(&self, problem: &RepsProblem) -> Result<ConicSolution, RepsError> {
-        let norm = match normalise(problem)? {
+        let norm = match normalise(problem, &crate::core::exec::Sequential)? {
             Prepared::Degenerate => {
                 let solution = degenerate_solution(problem);
                 return Ok(ConicSolution { primal_weights: solution.weights.clone(), solution });

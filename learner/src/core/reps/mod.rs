@@ -431,7 +431,7 @@ pub(crate) enum Prepared {
 /// `Cov_q(φ̃) = I`, which makes the Hessian well conditioned near `θ = 0`.
 /// Since the dual value does not change when a constant is added to `θᵀφ`,
 /// `θ = W θ̃` maps the solution back.
-pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
+pub(crate) fn normalise(problem: &RepsProblem, exec: &dyn Executor) -> Result<Prepared, RepsError> {
     let n = problem.n_samples();
     let d = problem.n_features();
     let q = &problem.base;
@@ -477,33 +477,80 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
             *x -= mean[j];
         }
     }
-    // `(Φ − 1μᵀ) W`, each entry summed from zero in order of the features
-    // (a product, then a sum), the samples in the lanes (the same bits at
-    // any vector width): a block of [`PRODUCT_ROWS`] samples and
-    // [`PRODUCT_COLUMNS`] columns of `W` at a time, its sums in registers.
-    struct Product<'a> {
-        shifted: &'a Mat<f64>,
-        whitener: &'a Mat<f64>,
-        reduced: &'a mut Mat<f64>,
+    let mut reduced = Mat::<f64>::zeros(n, r);
+    reduce(&shifted, &whitener, &mut reduced, exec);
+    let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
+    let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
+    Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
+}
+
+/// The reduced features `(Φ − 1μᵀ) W` into `reduced` (`N × r`), `shifted`
+/// the centred features `Φ − 1μᵀ` and `W` the whitener (`d × r`).
+///
+/// Each entry is summed from zero in order of the features, a product and
+/// then a sum per term, the samples in the lanes: the same bits at any
+/// vector width, for any blocks of samples or columns. A block of
+/// [`PRODUCT_ROWS`] samples and [`PRODUCT_COLUMNS`] columns of `W` keeps
+/// its sums in registers. Terms past a block's last nonzero row of `W` are
+/// left out: `W` from a Cholesky factor is triangular, and a zero term
+/// leaves a sum as it is (a sum that starts at `+0` is never `−0`, and the
+/// features are finite). The samples split into tasks of `exec` that each
+/// write their rows of `reduced`, which changes no bits either.
+fn reduce(shifted: &Mat<f64>, whitener: &Mat<f64>, reduced: &mut Mat<f64>, exec: &dyn Executor) {
+    const C: usize = PRODUCT_COLUMNS;
+    let (n, d, r) = (shifted.nrows(), whitener.nrows(), whitener.ncols());
+    if n == 0 || r == 0 {
+        return;
     }
-    impl pulp::WithSimd for Product<'_> {
+    // Per block of columns of `W`: its rows, zero past the block, and how
+    // many lead to its last nonzero one.
+    let blocks: Vec<(Vec<[f64; C]>, usize)> = (0..r)
+        .step_by(C)
+        .map(|c0| {
+            let width = (r - c0).min(C);
+            let w: Vec<[f64; C]> = (0..d)
+                .map(|j| std::array::from_fn(|c| if c < width { whitener[(j, c0 + c)] } else { 0.0 }))
+                .collect();
+            let used = w.iter().rposition(|row| row.iter().any(|x| *x != 0.0)).map_or(0, |j| j + 1);
+            (w, used)
+        })
+        .collect();
+    let columns: Vec<&[f64]> = (0..d).map(|j| shifted.col_as_slice(j)).collect();
+    // Rows per task: a multiple of the block, about `PRODUCT_WORK` terms each.
+    let tasks = (n * d * r).div_ceil(PRODUCT_WORK).clamp(1, n.div_ceil(PRODUCT_ROWS));
+    let per = n.div_ceil(tasks).next_multiple_of(PRODUCT_ROWS);
+    // Each task's rows of every column of `reduced`.
+    let mut parts: Vec<(usize, Vec<&mut [f64]>)> =
+        (0..n).step_by(per).map(|lo| (lo, Vec::with_capacity(r))).collect();
+    for col in reduced.col_iter_mut() {
+        let mut rest = col.try_as_col_major_mut().expect("an owned matrix is column-major").as_slice_mut();
+        for (lo, out) in &mut parts {
+            let (head, tail) = rest.split_at_mut(per.min(n - *lo));
+            out.push(head);
+            rest = tail;
+        }
+    }
+    struct Kernel<'a, 'b> {
+        blocks: &'a [(Vec<[f64; C]>, usize)],
+        columns: &'a [&'a [f64]],
+        lo: usize,
+        out: &'a mut [&'b mut [f64]],
+    }
+    impl pulp::WithSimd for Kernel<'_, '_> {
         type Output = ();
         #[inline(always)]
         fn with_simd<S: pulp::Simd>(self, _: S) {
             const R: usize = PRODUCT_ROWS;
-            const C: usize = PRODUCT_COLUMNS;
-            let Self { shifted, whitener, reduced } = self;
-            let (n, d, r) = (shifted.nrows(), whitener.nrows(), whitener.ncols());
-            for c0 in (0..r).step_by(C) {
-                let width = (r - c0).min(C);
-                let w: Vec<[f64; C]> = (0..d)
-                    .map(|j| std::array::from_fn(|c| if c < width { whitener[(j, c0 + c)] } else { 0.0 }))
-                    .collect();
-                for i0 in (0..n).step_by(R) {
-                    let rows = (n - i0).min(R);
+            let Self { blocks, columns, lo, out } = self;
+            let len = out.first().map_or(0, |c| c.len());
+            for (b, (w, used)) in blocks.iter().enumerate() {
+                let c0 = b * C;
+                let width = (out.len() - c0).min(C);
+                for i0 in (0..len).step_by(R) {
+                    let rows = (len - i0).min(R);
                     let mut acc = [[0.0; R]; C];
-                    for (j, w) in w.iter().enumerate() {
-                        let col = &shifted.col_as_slice(j)[i0..i0 + rows];
+                    for (col, w) in columns.iter().zip(&w[..*used]) {
+                        let col = &col[lo + i0..lo + i0 + rows];
                         let x: [f64; R] = match <&[f64; R]>::try_from(col) {
                             Ok(x) => *x,
                             Err(_) => std::array::from_fn(|l| col.get(l).copied().unwrap_or(0.0)),
@@ -514,29 +561,38 @@ pub(crate) fn normalise(problem: &RepsProblem) -> Result<Prepared, RepsError> {
                             }
                         }
                     }
-                    for (c, a) in acc.iter().enumerate().take(width) {
-                        reduced.col_as_slice_mut(c0 + c)[i0..i0 + rows].copy_from_slice(&a[..rows]);
+                    for (a, o) in acc.iter().zip(out[c0..c0 + width].iter_mut()) {
+                        o[i0..i0 + rows].copy_from_slice(&a[..rows]);
                     }
                 }
             }
         }
     }
-    let mut reduced = Mat::<f64>::zeros(n, r);
-    crate::core::kernels::vectorised(
-        pulp::Arch::new(),
-        Product { shifted: &shifted, whitener: &whitener, reduced: &mut reduced },
-    );
-    let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
-    let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
-    Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
+    let (blocks, columns) = (&blocks[..], &columns[..]);
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = parts
+        .into_iter()
+        .map(|(lo, mut out)| {
+            Box::new(move || {
+                crate::core::kernels::vectorised(
+                    pulp::Arch::new(),
+                    Kernel { blocks, columns, lo, out: &mut out },
+                )
+            }) as Box<dyn FnOnce() + Send + '_>
+        })
+        .collect();
+    exec.run(tasks);
 }
 
-/// Samples of a block of the reduced features' product (two vectors of
-/// four).
+/// Samples of a block of the reduced features' product (a vector of
+/// eight; wider blocks spill their sums out of the registers).
 const PRODUCT_ROWS: usize = 8;
 
 /// Columns of the whitener of a block of the reduced features' product.
 const PRODUCT_COLUMNS: usize = 4;
+
+/// Terms (samples × features × columns) per task of the reduced features'
+/// product, about 8 µs of work: the README preset's 400 samples make two.
+const PRODUCT_WORK: usize = 1 << 17;
 
 /// The whitener `W` (`d × r`) of a feature covariance `C` and the reduced
 /// target `Wᵀ(φ̂ − μ)`; see [`normalise`].

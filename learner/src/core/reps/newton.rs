@@ -68,7 +68,7 @@ impl DualSolver for NewtonSettings {
     /// Each evaluation's sample blocks run as tasks of `exec` (see
     /// [`RepsDual::evaluate_with`]): the same bits as [`solve`](Self::solve).
     fn solve_with(&self, problem: &RepsProblem, exec: &dyn Executor) -> Result<RepsSolution, RepsError> {
-        let norm = match normalise(problem)? {
+        let norm = match normalise(problem, exec)? {
             Prepared::Degenerate => return Ok(degenerate_solution(problem)),
             Prepared::Proper(n) => n,
         };
@@ -108,7 +108,7 @@ impl NewtonSettings {
     /// method had failed at once (for tests of that path).
     #[cfg(test)]
     pub(crate) fn solve_by_continuation(&self, problem: &RepsProblem) -> Result<RepsSolution, RepsError> {
-        let norm = match normalise(problem)? {
+        let norm = match normalise(problem, &Sequential)? {
             Prepared::Degenerate => return Ok(degenerate_solution(problem)),
             Prepared::Proper(n) => n,
         };

@@ -642,3 +642,48 @@ proptest! {
         derivatives_match_finite_differences(&dual, &x)?;
     }
 }
+
+/// The reduced features' product gives each entry the bits of the plain
+/// sum from zero over every feature in order (a product, then a sum), zero
+/// terms included: with a triangular whitener as the Cholesky path makes,
+/// a dense one as the eigendecomposition makes, sample counts that do not
+/// fill a block, and its tasks on one thread or two.
+#[test]
+fn the_reduced_features_are_the_plain_sums_bit_for_bit() {
+    use crate::core::exec::Sequential;
+    let two = crate::run::threads::Threads::new(2);
+    let mut s = stream(880);
+    for (n, d, r, triangular) in [
+        (1, 1, 1, true),
+        (7, 3, 2, true),
+        (400, 26, 25, true),
+        (400, 26, 25, false),
+        (333, 9, 6, false),
+        (2050, 12, 11, true),
+    ] {
+        // Entries of both signs and of very different sizes, and zeros.
+        let shifted = Mat::from_fn(n, d, |_, _| s.standard_normal() * libm::exp(4.0 * s.standard_normal()));
+        let whitener =
+            Mat::from_fn(d, r, |j, c| if triangular && j > c + d - r { 0.0 } else { s.standard_normal() });
+        let plain = Mat::from_fn(n, r, |i, c| {
+            let mut acc = 0.0;
+            for j in 0..d {
+                acc += shifted[(i, j)] * whitener[(j, c)];
+            }
+            acc
+        });
+        for exec in [&Sequential as &dyn Executor, &two] {
+            let mut reduced = Mat::zeros(n, r);
+            reduce(&shifted, &whitener, &mut reduced, exec);
+            for c in 0..r {
+                for i in 0..n {
+                    assert_eq!(
+                        reduced[(i, c)].to_bits(),
+                        plain[(i, c)].to_bits(),
+                        "{n}×{d}×{r} entry ({i}, {c})"
+                    );
+                }
+            }
+        }
+    }
+}
