@@ -54,13 +54,28 @@ pub fn map_mut<S: Send, T: Send>(
     cost: &dyn Fn(&S) -> usize,
     f: &(dyn Fn(usize, &mut S) -> T + Sync),
 ) -> Vec<T> {
+    map_mut_after(exec, None, items, cost, f)
+}
+
+/// [`map_mut`] with `first`, if any, handed out ahead of the items in the
+/// same batch: work that does not depend on them runs beside them instead
+/// of before or after.
+pub fn map_mut_after<'a, S: Send, T: Send>(
+    exec: &dyn Executor,
+    first: Option<Box<dyn FnOnce() + Send + 'a>>,
+    items: &'a mut [S],
+    cost: &dyn Fn(&S) -> usize,
+    f: &'a (dyn Fn(usize, &mut S) -> T + Sync),
+) -> Vec<T> {
     let mut slots: Vec<Option<T>> = (0..items.len()).map(|_| None).collect();
     let mut order: Vec<(usize, (&mut Option<T>, &mut S))> =
         slots.iter_mut().zip(items.iter_mut()).enumerate().collect();
     order.sort_by_key(|(i, (_, item))| (std::cmp::Reverse(cost(item)), *i));
-    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = order
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = first
         .into_iter()
-        .map(|(i, (slot, item))| Box::new(move || *slot = Some(f(i, item))) as Box<dyn FnOnce() + Send + '_>)
+        .chain(order.into_iter().map(|(i, (slot, item))| {
+            Box::new(move || *slot = Some(f(i, item))) as Box<dyn FnOnce() + Send + '_>
+        }))
         .collect();
     exec.run(tasks);
     slots.into_iter().map(|s| s.expect("an executor runs every task")).collect()

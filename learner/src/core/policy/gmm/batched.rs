@@ -51,7 +51,7 @@ use faer::{Mat, MatRef};
 
 use super::super::{LOG_TAU, PolicyError, check_finite, normalised_weights};
 use super::{Gmm, GmmFit, GmmParams};
-use crate::core::exec::{Executor, Sequential, map_mut};
+use crate::core::exec::{Executor, Sequential, map_mut_after};
 use crate::core::kernels::{
     LANES, cholesky_in_place, gram_panel, lane_sum, subtract_scaled, vectorised, weighted_rows,
 };
@@ -299,8 +299,9 @@ impl GmmParams {
     /// The starting components of [`fit`](Self::fit): `k` centres by
     /// weighted k-means++ seeding drawn from `stream`, every covariance the
     /// weighted data covariance, equal mixing weights. `w` is normalised and
-    /// the samples centred. The seeding and the data's moments, which do
-    /// not depend on each other, are two tasks of `exec`.
+    /// the samples centred. The seeding, the data's moments and the first
+    /// E-step's order, which do not depend on each other, are three tasks
+    /// of `exec`.
     fn initial_components(
         &self,
         samples: &Samples,
@@ -312,7 +313,9 @@ impl GmmParams {
         let positive = w.iter().filter(|w| **w > 0.0).count();
         let k = self.n_components.min(positive);
         let lambda = self.covariance_regulariser;
-        let scratch = &mut ws.scratch(1)[0];
+        ws.scratch(1);
+        let Workspace { scratch, layout } = ws;
+        let scratch = &mut scratch[0];
         let (mut centres, mut all) = (None, None);
         let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = vec![
             Box::new(|| centres = Some(seeds(samples, w, k, stream))),
@@ -320,6 +323,11 @@ impl GmmParams {
                 scratch.v.clear();
                 scratch.v.extend_from_slice(w);
                 all = Some(Component::moments(samples, scratch, lambda, Needs::EStep));
+            }),
+            // The first E-step's order (every dominant component unknown).
+            Box::new(|| {
+                layout.arrange(samples, k);
+                layout.ready = Some(k);
             }),
         ];
         exec.run(tasks);
@@ -1138,6 +1146,15 @@ const RESORT: usize = 16;
 #[derive(Debug)]
 pub(super) struct Workspace {
     scratch: Vec<Scratch>,
+    layout: Layout,
+}
+
+/// The E-step's part of a [`Workspace`]: its blocks, the order of the
+/// samples and what it keeps in that order. An M-step's batch can make the
+/// next E-step's order ([`Layout::arrange`]) beside the components' tasks,
+/// since it reads only the last E-step.
+#[derive(Debug)]
+struct Layout {
     blocks: Vec<Block>,
     n: usize,
     dim: usize,
@@ -1163,10 +1180,36 @@ pub(super) struct Workspace {
     /// The E-step's log densities and dominant components, in `order`.
     sorted_log_density: Vec<f64>,
     sorted_dominant: Vec<u32>,
+    /// The number of components `order` and `leads` were made for ahead
+    /// of the E-step, if they were.
+    ready: Option<usize>,
 }
 
 impl Workspace {
     pub(super) fn new(samples: &Samples) -> Self {
+        Self { scratch: Vec::new(), layout: Layout::new(samples) }
+    }
+
+    /// The first `k` scratches.
+    fn scratch(&mut self, k: usize) -> &mut [Scratch] {
+        while self.scratch.len() < k {
+            self.scratch.push(Scratch::new(self.layout.n));
+        }
+        &mut self.scratch[..k]
+    }
+
+    /// Hands `components` (those of the last M-step, in order) to their
+    /// scratches, whose next M-step reuses their buffers.
+    fn recycle(&mut self, components: Vec<Component>) {
+        let scratch = self.scratch(components.len());
+        for (s, c) in scratch.iter_mut().zip(components) {
+            s.spare = Some(c);
+        }
+    }
+}
+
+impl Layout {
+    fn new(samples: &Samples) -> Self {
         let (n, dim) = (samples.len(), samples.dim());
         // Fewer than 2 · BLOCK samples make one block.
         let (chunks, per_block) = (n.div_ceil(CHUNK), BLOCK.div_ceil(CHUNK));
@@ -1197,7 +1240,6 @@ impl Workspace {
             slots.push(chunks - 1);
         }
         Self {
-            scratch: Vec::new(),
             blocks,
             sorted: Vec::with_capacity(n),
             slots,
@@ -1211,15 +1253,8 @@ impl Workspace {
             arranged: Vec::new(),
             sorted_dominant: Vec::new(),
             sorted_log_density: Vec::new(),
+            ready: None,
         }
-    }
-
-    /// The first `k` scratches.
-    fn scratch(&mut self, k: usize) -> &mut [Scratch] {
-        while self.scratch.len() < k {
-            self.scratch.push(Scratch::new(self.n));
-        }
-        &mut self.scratch[..k]
     }
 
     /// The order and the leads of an E-step of `k` components: the samples
@@ -1248,6 +1283,11 @@ impl Workspace {
         if moved > n / RESORT || self.tiles.len() != chunks * CHUNK * self.dim {
             self.sort(samples, k);
         }
+        self.lead(k);
+    }
+
+    /// Each chunk's lead among `k` components (see [`arrange`](Self::arrange)).
+    fn lead(&mut self, k: usize) {
         let key = |i: usize| sort_key(&self.dominant, i, k);
         let mut votes = vec![0usize; k + 1];
         self.leads.clear();
@@ -1302,15 +1342,6 @@ impl Workspace {
         }
     }
 
-    /// Hands `components` (those of the last M-step, in order) to their
-    /// scratches, whose next M-step reuses their buffers.
-    fn recycle(&mut self, components: Vec<Component>) {
-        let scratch = self.scratch(components.len());
-        for (s, c) in scratch.iter_mut().zip(components) {
-            s.spare = Some(c);
-        }
-    }
-
     /// After an M-step kept the components `kept` (old indices, in order):
     /// the dominant components under the new indices.
     fn renumber(&mut self, kept: &[usize]) {
@@ -1318,8 +1349,14 @@ impl Workspace {
         for (to, &from) in kept.iter().enumerate() {
             new[from] = to as u32;
         }
-        for d in self.sorted_dominant.iter_mut().chain(&mut self.arranged) {
+        for d in self.sorted_dominant.iter_mut().chain(&mut self.arranged).chain(&mut self.dominant) {
             *d = new.get(*d as usize).copied().unwrap_or(UNKNOWN);
+        }
+        // An order made ahead for the old components keeps its samples (the
+        // order changes no value), its leads are made again.
+        if self.ready.is_some() {
+            self.lead(kept.len());
+            self.ready = Some(kept.len());
         }
     }
 }
@@ -1351,8 +1388,10 @@ fn e_step_in(
     let total: f64 = components.iter().map(|c| c.mass).sum();
     let log_weights: Vec<f64> = components.iter().map(|c| libm::log(c.mass / total)).collect();
     let bases: Vec<f64> = components.iter().map(|c| -0.5 * c.log_det - 0.5 * dim as f64 * LOG_TAU).collect();
-    ws.arrange(samples, k);
-    let Workspace { blocks, order, tiles, leads, sorted_log_density, sorted_dominant, .. } = ws;
+    if ws.layout.ready.take() != Some(k) {
+        ws.layout.arrange(samples, k);
+    }
+    let Layout { blocks, order, tiles, leads, sorted_log_density, sorted_dominant, .. } = &mut ws.layout;
     let EStep { mut resp, mut position, mut log_density, .. } = last;
     // Every entry is written by its block's join: the old values (of the
     // last E-step) need no clearing.
@@ -1617,9 +1656,19 @@ fn m_step_in(
     ws: &mut Workspace,
 ) -> Result<Vec<Component>, PolicyError> {
     let k = resp.len().checked_div(samples.len()).unwrap_or(0);
-    let scratch = ws.scratch(k);
+    ws.scratch(k);
+    let Workspace { scratch, layout } = ws;
+    // The next E-step's order, from the last E-step, beside the
+    // components' tasks and ahead of them (a new order costs about as much
+    // as the largest component).
+    let ahead = (needs == Needs::EStep).then(|| {
+        Box::new(move || {
+            layout.arrange(samples, k);
+            layout.ready = Some(k);
+        }) as Box<dyn FnOnce() + Send + '_>
+    });
     // The kept samples of the last iteration estimate each task's cost.
-    let parts = map_mut(exec, scratch, &|s| s.kept.len(), &|c, s| {
+    let parts = map_mut_after(exec, ahead, &mut scratch[..k], &|s| s.kept.len(), &|c, s| {
         pair_weights(w, resp, position, c, &mut s.v);
         Component::moments(samples, s, lambda, needs)
     });
@@ -1637,7 +1686,7 @@ fn m_step_in(
         return Err(PolicyError::NoWeight);
     }
     if kept.len() < k {
-        ws.renumber(&kept);
+        ws.layout.renumber(&kept);
     }
     Ok(components)
 }
@@ -1993,6 +2042,60 @@ mod tests {
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
         assert_eq!(h, 0x982a_2680_eb68_339c, "digest {h:#x}: the fit rounds differently");
+    }
+
+    /// A component that loses its weight in an M-step whose batch also
+    /// made the next E-step's order: the order's leads are made again for
+    /// the components left, the fit is the same bits on one thread and on
+    /// two, and its last E-step is the plain E-step's, bit for bit.
+    #[test]
+    fn a_component_removed_beside_the_next_orders_making_changes_no_bits() {
+        // Most samples near the origin with unit weights, a few far away
+        // with weights too small to keep a component: k-means++ seeds one
+        // there (weight times squared distance), and its first M-step
+        // removes it.
+        let (n, d, k) = (200, 3, 4);
+        let mut removed = 0;
+        for case in 0..12u64 {
+            let mut s = stream(990 + case);
+            let data = Mat::from_fn(n, d, |i, _| if i % 20 == 7 { 1e9 } else { 0.0 } + s.standard_normal());
+            let weights: Vec<f64> =
+                (0..n).map(|i| if i % 20 == 7 { 1e-16 } else { 0.5 + s.uniform() }).collect();
+            let params = GmmParams::new(k).unwrap().iterations(4).unwrap();
+            let mut digests = Vec::new();
+            for threads in [1, 2] {
+                let exec = crate::run::threads::Threads::new(threads);
+                let (centred, components, e, objective) = params
+                    .em(
+                        data.as_ref(),
+                        &weights,
+                        &mut stream(991 + case),
+                        &exec,
+                        pulp::Arch::new(),
+                        None,
+                        Last::EStep,
+                    )
+                    .unwrap();
+                let (resp, log_density) = e_step_in_full(&components, &centred.samples);
+                for i in 0..n {
+                    assert_eq!(
+                        e.log_density[i].to_bits(),
+                        log_density[i].to_bits(),
+                        "case {case}, sample {i}"
+                    );
+                    for c in 0..components.len() {
+                        let got = e.resp[c * n + e.position[i] as usize];
+                        assert_eq!(got.to_bits(), resp[c * n + i].to_bits(), "case {case}, sample {i}");
+                    }
+                }
+                let mut h = 0;
+                digest(&centred.model(&components), &objective, &mut h);
+                digests.push(h);
+                removed += usize::from(threads == 1 && components.len() < k);
+            }
+            assert_eq!(digests[0], digests[1], "case {case}");
+        }
+        assert!(removed >= 6, "only {removed} of 12 fits removed a component");
     }
 
     /// The model alone is the fit's model bit for bit, on one thread and
