@@ -74,11 +74,21 @@ fn bench(c: &mut Criterion) {
 }
 
 /// One trial's learner step on the README preset's own data (reaching
-/// REPS, its 400 kept samples, after 100 iterations): the dual, the
+/// REPS, its 400 kept samples, from iteration 100 on): the dual, the
 /// mixture fit and the evaluation's snapshot, as `curio run --trials 1
 /// --threads T` runs them, on one and on two threads; and the fit alone,
 /// on the dual's weights, as a learner step calls it.
+///
+/// The steps are those of consecutive iterations, the episodes between
+/// them run untimed, so that the trial's caches hold what they hold in a
+/// run (the feature rows of the samples kept from the last iteration, the
+/// last policy's snapshot); every 20 iterations the trial starts again
+/// from iteration 100, so that the policy stays the one of that stage of a
+/// run, and the first iteration after that, whose caches are empty, is not
+/// timed.
 fn one_trial(c: &mut Criterion) {
+    use std::time::{Duration, Instant};
+
     use curio_learner::core::exec::Executor;
     use curio_learner::core::features::feature_matrix;
     use curio_learner::core::reps::newton::NewtonSettings;
@@ -94,33 +104,44 @@ fn one_trial(c: &mut Criterion) {
     while state.next_iteration < 100 {
         iterate(&exp, &mut state, &mut dispatch);
     }
-    let prepared = state.prepare_training(&exp).unwrap();
-    let results = dispatch
-        .run(EpisodeBatch {
-            seed: exp.file.seed,
-            policies: prepared.policies.clone(),
-            episodes: prepared.episodes.clone(),
-        })
-        .unwrap();
+    let batch = |p: &curio_learner::run::trial::Prepared| EpisodeBatch {
+        seed: exp.file.seed,
+        policies: p.policies.clone(),
+        episodes: p.episodes.clone(),
+    };
     let threads = [Threads::new(1), Threads::new(2)];
     let mut group = c.benchmark_group("learner_step_reaching_reps");
     for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
+        let mut t = state.clone();
+        let mut steps = 0usize;
         group.bench_function(name, |b| {
-            b.iter_batched(
-                || state.clone(),
-                |mut t| {
+            b.iter_custom(|iters| {
+                let mut total = Duration::ZERO;
+                for _ in 0..iters {
+                    if steps.is_multiple_of(20) {
+                        t = state.clone();
+                        iterate(&exp, &mut t, &mut dispatch);
+                    }
+                    steps += 1;
+                    let prepared = t.prepare_training(&exp).unwrap();
+                    let results = dispatch.run(batch(&prepared)).unwrap();
+                    let started = Instant::now();
                     let mut profile = StepProfile::default();
                     let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
-                    let report = t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
+                    let mut report = t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
                     let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
-                    black_box((t, report, eval))
-                },
-                BatchSize::LargeInput,
-            )
+                    total += started.elapsed();
+                    let eval_results = dispatch.run(batch(&eval)).unwrap();
+                    t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
+                }
+                total
+            })
         });
     }
     group.finish();
 
+    let prepared = state.prepare_training(&exp).unwrap();
+    let results = dispatch.run(batch(&prepared)).unwrap();
     // The training set and the dual's weights of that step.
     let mut t = state.clone();
     t.absorb_training(&exp, &prepared, &results).unwrap();
