@@ -67,6 +67,28 @@ pub(crate) fn gram_of_rows(rows: &[f64], stride: usize, d: usize) -> Mat<f64> {
     out
 }
 
+/// An `n × d` matrix from its rows, each yielding its `d` values (a row
+/// with fewer leaves the rest zero), written column by column through
+/// slices rather than an index check per entry.
+pub(crate) fn from_rows<R: IntoIterator<Item = f64>>(
+    n: usize,
+    d: usize,
+    rows: impl IntoIterator<Item = R>,
+) -> Mat<f64> {
+    let mut m = Mat::<f64>::zeros(n, d);
+    let mut cols: Vec<&mut [f64]> = m
+        .col_iter_mut()
+        .map(|c| c.try_as_col_major_mut().expect("an owned matrix has contiguous columns").as_slice_mut())
+        .collect();
+    for (i, row) in rows.into_iter().take(n).enumerate() {
+        for (col, x) in cols.iter_mut().zip(row) {
+            col[i] = x;
+        }
+    }
+    drop(cols);
+    m
+}
+
 /// The lower Cholesky factor of a symmetric positive definite matrix
 /// (its lower triangle is read), or `None` if the matrix is not
 /// (numerically) positive definite: a pivot that is not positive and

@@ -7,6 +7,8 @@ use std::collections::VecDeque;
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
+use crate::core::linalg::from_rows;
+
 /// One episode as the learner sees it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Sample {
@@ -150,24 +152,24 @@ impl TrainingSet {
     /// Contexts as an `N × d_s` matrix.
     #[must_use]
     pub fn contexts(&self) -> Mat<f64> {
-        Mat::from_fn(self.len(), self.context_dim, |i, j| self.samples[i].context[j])
+        from_rows(self.len(), self.context_dim, self.samples.iter().map(|s| s.context.iter().copied()))
     }
 
     /// Actions as an `N × d_a` matrix.
     #[must_use]
     pub fn actions(&self) -> Mat<f64> {
-        Mat::from_fn(self.len(), self.action_dim, |i, j| self.samples[i].action[j])
+        from_rows(self.len(), self.action_dim, self.samples.iter().map(|s| s.action.iter().copied()))
     }
 
     /// Each sample's context and action side by side, an `N × (d_s + d_a)`
     /// matrix: the joint data of a mixture policy.
     #[must_use]
     pub fn joint(&self) -> Mat<f64> {
-        let ds = self.context_dim;
-        Mat::from_fn(self.len(), ds + self.action_dim, |i, j| {
-            let sample = &self.samples[i];
-            if j < ds { sample.context[j] } else { sample.action[j - ds] }
-        })
+        from_rows(
+            self.len(),
+            self.context_dim + self.action_dim,
+            self.samples.iter().map(|s| s.context.iter().chain(&s.action).copied()),
+        )
     }
 
     /// Returns, oldest first.

@@ -260,10 +260,9 @@ impl FeatureRows {
             self.rows.clear();
             self.map = Some(map.clone());
         }
-        let mut phi = Mat::zeros(training.len(), d);
         let mut old = std::mem::take(&mut self.rows).into_iter().peekable();
         let mut rows = Vec::with_capacity(training.len());
-        for (i, sample) in training.iter().enumerate() {
+        for sample in training.iter() {
             let key = (sample.iteration, sample.episode);
             while old.next_if(|(k, _)| *k < key).is_some() {}
             let row = match old.next_if(|(k, _)| *k == key) {
@@ -278,11 +277,10 @@ impl FeatureRows {
                     row
                 }
             };
-            for (j, &v) in row.iter().enumerate() {
-                phi[(i, j)] = v;
-            }
             rows.push((key, row));
         }
+        let phi =
+            crate::core::linalg::from_rows(rows.len(), d, rows.iter().map(|(_, row)| row.iter().copied()));
         self.rows = rows;
         Ok(phi)
     }

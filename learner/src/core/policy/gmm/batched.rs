@@ -489,13 +489,20 @@ impl Centred {
     /// normalised weights `w`, for kernels on `arch`.
     pub(super) fn new(data: MatRef<'_, f64>, w: &[f64], arch: pulp::Arch) -> Self {
         let (n, dim) = (data.nrows(), data.ncols());
-        let shift: Vec<f64> = (0..dim)
-            .map(|j| {
-                let col = data.col(j);
-                (0..n).map(|i| w[i] * col[i]).sum()
-            })
+        // The columns as slices (a view whose columns are strided is
+        // copied first).
+        let owned;
+        let data = if data.row_stride() == 1 {
+            data
+        } else {
+            owned = data.to_owned();
+            owned.as_ref()
+        };
+        let cols: Vec<&[f64]> = (0..dim)
+            .map(|j| data.col(j).try_as_col_major().expect("contiguous columns").as_slice())
             .collect();
-        Self { samples: Samples::from_fn(n, dim, arch, |i, j| data[(i, j)] - shift[j]), shift }
+        let shift: Vec<f64> = cols.iter().map(|col| w.iter().zip(*col).map(|(w, x)| w * x).sum()).collect();
+        Self { samples: Samples::from_fn(n, dim, arch, |i, j| cols[j][i] - shift[j]), shift }
     }
 
     /// The mixture of `components` in the data's coordinates, its weights
@@ -538,7 +545,7 @@ impl Centred {
 /// The `D × D` matrix of the column-major `values`.
 fn square(values: &[f64]) -> Mat<f64> {
     let d = values.len().isqrt();
-    Mat::from_fn(d, d, |i, j| values[j * d + i])
+    MatRef::from_column_major_slice(&values[..d * d], d, d).to_owned()
 }
 
 /// The entries of `m`, column-major.
@@ -2096,6 +2103,25 @@ mod tests {
             assert_eq!(digests[0], digests[1], "case {case}");
         }
         assert!(removed >= 6, "only {removed} of 12 fits removed a component");
+    }
+
+    /// A fit on a view whose columns are strided (a transposed matrix) is
+    /// the fit on the same data owned, bit for bit.
+    #[test]
+    fn a_strided_view_fits_as_the_owned_data() {
+        let mut s = stream(985);
+        let transposed = Mat::from_fn(5, 120, |_, _| s.standard_normal());
+        let weights: Vec<f64> = (0..120).map(|_| s.uniform()).collect();
+        let params = GmmParams::new(3).unwrap().iterations(3).unwrap();
+        let view = transposed.transpose();
+        assert_ne!(view.row_stride(), 1);
+        let owned = view.to_owned();
+        let (mut a, mut b) = (0, 0);
+        let fit = params.fit_with(view, &weights, &mut stream(986), &Sequential).unwrap();
+        digest(&fit.model, &fit.objective, &mut a);
+        let fit = params.fit_with(owned.as_ref(), &weights, &mut stream(986), &Sequential).unwrap();
+        digest(&fit.model, &fit.objective, &mut b);
+        assert_eq!(a, b);
     }
 
     /// The model alone is the fit's model bit for bit, on one thread and
