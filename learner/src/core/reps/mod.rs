@@ -517,8 +517,8 @@ fn reduce(shifted: &Mat<f64>, whitener: &Mat<f64>, reduced: &mut Mat<f64>, exec:
         .collect();
     let columns: Vec<&[f64]> = (0..d).map(|j| shifted.col_as_slice(j)).collect();
     // Rows per task: a multiple of the block, about `PRODUCT_WORK` terms each.
-    let tasks = (n * d * r).div_ceil(PRODUCT_WORK).clamp(1, n.div_ceil(PRODUCT_ROWS));
-    let per = n.div_ceil(tasks).next_multiple_of(PRODUCT_ROWS);
+    let count = (n * d * r).div_ceil(PRODUCT_WORK).clamp(1, n.div_ceil(PRODUCT_ROWS));
+    let per = n.div_ceil(count).next_multiple_of(PRODUCT_ROWS);
     // Each task's rows of every column of `reduced`.
     let mut parts: Vec<(usize, Vec<&mut [f64]>)> =
         (0..n).step_by(per).map(|lo| (lo, Vec::with_capacity(r))).collect();
