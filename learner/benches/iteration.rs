@@ -30,17 +30,17 @@ fn experiment(name: &str, max_samples: usize) -> Experiment {
     file.resolve().unwrap()
 }
 
+/// The episodes of `p` as a batch for the workers.
+fn episode_batch(exp: &Experiment, p: &curio_learner::run::trial::Prepared) -> EpisodeBatch {
+    EpisodeBatch { seed: exp.file.seed, policies: p.policies.clone(), episodes: p.episodes.clone() }
+}
+
 fn iterate(exp: &Experiment, t: &mut TrialState, dispatch: &mut InProcess) {
-    let batch = |p: &curio_learner::run::trial::Prepared| EpisodeBatch {
-        seed: exp.file.seed,
-        policies: p.policies.clone(),
-        episodes: p.episodes.clone(),
-    };
     let prepared = t.prepare_training(exp).unwrap();
-    let results = dispatch.run(batch(&prepared)).unwrap();
+    let results = dispatch.run(episode_batch(exp, &prepared)).unwrap();
     let mut report = t.absorb_training(exp, &prepared, &results).unwrap();
     let eval = t.prepare_evaluation(exp).unwrap();
-    let eval_results = dispatch.run(batch(&eval)).unwrap();
+    let eval_results = dispatch.run(episode_batch(exp, &eval)).unwrap();
     t.absorb_evaluation(eval, &eval_results, &mut report);
 }
 
@@ -104,11 +104,6 @@ fn one_trial(c: &mut Criterion) {
     while state.next_iteration < 100 {
         iterate(&exp, &mut state, &mut dispatch);
     }
-    let batch = |p: &curio_learner::run::trial::Prepared| EpisodeBatch {
-        seed: exp.file.seed,
-        policies: p.policies.clone(),
-        episodes: p.episodes.clone(),
-    };
     let threads = [Threads::new(1), Threads::new(2)];
     let mut group = c.benchmark_group("learner_step_reaching_reps");
     for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
@@ -124,14 +119,14 @@ fn one_trial(c: &mut Criterion) {
                     }
                     steps += 1;
                     let prepared = t.prepare_training(&exp).unwrap();
-                    let results = dispatch.run(batch(&prepared)).unwrap();
+                    let results = dispatch.run(episode_batch(&exp, &prepared)).unwrap();
                     let started = Instant::now();
                     let mut profile = StepProfile::default();
                     let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
                     let mut report = t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
                     let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
                     total += started.elapsed();
-                    let eval_results = dispatch.run(batch(&eval)).unwrap();
+                    let eval_results = dispatch.run(episode_batch(&exp, &eval)).unwrap();
                     t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
                 }
                 total
@@ -141,7 +136,7 @@ fn one_trial(c: &mut Criterion) {
     group.finish();
 
     let prepared = state.prepare_training(&exp).unwrap();
-    let results = dispatch.run(batch(&prepared)).unwrap();
+    let results = dispatch.run(episode_batch(&exp, &prepared)).unwrap();
     // The training set and the dual's weights of that step.
     let mut t = state.clone();
     t.absorb_training(&exp, &prepared, &results).unwrap();
