@@ -138,6 +138,12 @@ impl TrainingSet {
         self.context_dim
     }
 
+    /// The action dimension.
+    #[must_use]
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
     /// The bound `M`.
     #[must_use]
     pub fn capacity(&self) -> usize {

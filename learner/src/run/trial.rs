@@ -220,6 +220,125 @@ pub enum PolicyState {
     },
 }
 
+/// The rows of the training set's samples, kept from one iteration to
+/// the next in one column-major matrix: a sample's row is written once,
+/// when its sample enters the set, and copied after that, a run of kept
+/// samples a slice of each column at a time (the set keeps its samples in
+/// the order they came, so the kept rows and the samples are walked side
+/// by side). What the matrix holds is what writing every row again would
+/// give, bit for bit.
+#[derive(Debug)]
+struct KeptRows {
+    /// `(iteration, episode)` of each row's sample, in the set's order
+    /// (which is that of the keys).
+    keys: Vec<SampleKey>,
+    /// One row per key.
+    values: Mat<f64>,
+    /// Rows written so far.
+    #[cfg(test)]
+    written: usize,
+}
+
+impl Default for KeptRows {
+    fn default() -> Self {
+        Self {
+            keys: Vec::new(),
+            values: Mat::new(),
+            #[cfg(test)]
+            written: 0,
+        }
+    }
+}
+
+/// Where a run of a new matrix's rows comes from.
+#[derive(Clone, Copy)]
+enum RowsFrom {
+    /// The last matrix's, from this row on.
+    Kept(usize),
+    /// The rows written in this update, from this one on.
+    Written(usize),
+}
+
+impl KeptRows {
+    /// Forgets every row.
+    fn clear(&mut self) {
+        self.keys.clear();
+        self.values = Mat::new();
+    }
+
+    /// Makes the matrix that of `training`'s samples, `width` values a
+    /// sample, oldest first: a kept sample's row is copied, a new one is
+    /// what `write` puts in a row of zeros. Every row is written again when
+    /// `width` is not the last matrix's.
+    fn update<E>(
+        &mut self,
+        training: &TrainingSet,
+        width: usize,
+        mut write: impl FnMut(&Sample, &mut [f64]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        if self.values.ncols() != width {
+            self.clear();
+        }
+        let mut runs: Vec<(RowsFrom, usize)> = Vec::new();
+        let mut written = Vec::new();
+        let mut n_written = 0;
+        let mut keys = Vec::with_capacity(training.len());
+        let mut old = 0;
+        for sample in training.iter() {
+            let key = (sample.iteration, sample.episode);
+            while self.keys.get(old).is_some_and(|k| *k < key) {
+                old += 1;
+            }
+            let from = if self.keys.get(old) == Some(&key) {
+                old += 1;
+                RowsFrom::Kept(old - 1)
+            } else {
+                written.resize((n_written + 1) * width, 0.0);
+                write(sample, &mut written[n_written * width..])?;
+                n_written += 1;
+                #[cfg(test)]
+                {
+                    self.written += 1;
+                }
+                RowsFrom::Written(n_written - 1)
+            };
+            match (runs.last_mut(), from) {
+                (Some((RowsFrom::Kept(first), len)), RowsFrom::Kept(k)) if *first + *len == k => *len += 1,
+                (Some((RowsFrom::Written(first), len)), RowsFrom::Written(w)) if *first + *len == w => {
+                    *len += 1
+                }
+                _ => runs.push((from, 1)),
+            }
+            keys.push(key);
+        }
+        let mut values = Mat::<f64>::zeros(keys.len(), width);
+        for j in 0..width {
+            let col = values.col_as_slice_mut(j);
+            let mut row = 0;
+            for &(from, len) in &runs {
+                let out = &mut col[row..row + len];
+                match from {
+                    RowsFrom::Kept(k) => out.copy_from_slice(&self.values.col_as_slice(j)[k..k + len]),
+                    RowsFrom::Written(w) => {
+                        for (i, x) in out.iter_mut().enumerate() {
+                            *x = written[(w + i) * width + j];
+                        }
+                    }
+                }
+                row += len;
+            }
+        }
+        self.keys = keys;
+        self.values = values;
+        Ok(())
+    }
+
+    /// The matrix of the last update.
+    fn matrix(&self) -> &Mat<f64> {
+        &self.values
+    }
+}
+
 /// The feature rows `φ(s_i)` of the REPS dual for the training set's
 /// samples, kept from one iteration to the next: a sample's row depends
 /// only on its context and the experiment's feature map, so it is computed
@@ -235,12 +354,7 @@ pub enum PolicyState {
 pub struct FeatureRows {
     /// The map the rows are of.
     map: Option<FeatureMap>,
-    /// `(iteration, episode)` of a sample and its row, in the training
-    /// set's order (which is that of the keys).
-    rows: Vec<(SampleKey, Box<[f64]>)>,
-    /// Rows computed so far.
-    #[cfg(test)]
-    computed: usize,
+    rows: KeptRows,
 }
 
 /// A sample's `(iteration, episode)`.
@@ -248,41 +362,58 @@ type SampleKey = (u32, u64);
 
 impl FeatureRows {
     /// `Φ` (`N × d`) of the samples of `training`, oldest first, under
-    /// `map`; afterwards only their rows are kept. The set keeps its
-    /// samples in the order they came, so the kept rows and the samples
-    /// are walked side by side; a row not found is computed, and every
-    /// row when the map is not the one the kept rows are of.
-    fn matrix(&mut self, map: &FeatureMap, training: &TrainingSet) -> Result<Mat<f64>, FeatureError> {
+    /// `map`; a row not kept is computed, and every row when the map is
+    /// not the one the kept rows are of.
+    fn matrix(&mut self, map: &FeatureMap, training: &TrainingSet) -> Result<&Mat<f64>, FeatureError> {
         let ds = training.context_dim();
         map.validate(ds)?;
-        let d = map.n_features(ds);
         if self.map.as_ref() != Some(map) {
             self.rows.clear();
             self.map = Some(map.clone());
         }
-        let mut old = std::mem::take(&mut self.rows).into_iter().peekable();
-        let mut rows = Vec::with_capacity(training.len());
-        for sample in training.iter() {
-            let key = (sample.iteration, sample.episode);
-            while old.next_if(|(k, _)| *k < key).is_some() {}
-            let row = match old.next_if(|(k, _)| *k == key) {
-                Some((_, row)) => row,
-                None => {
-                    let mut row = vec![0.0; d].into_boxed_slice();
-                    map.eval_into(&sample.context, &mut row)?;
-                    #[cfg(test)]
-                    {
-                        self.computed += 1;
-                    }
-                    row
-                }
-            };
-            rows.push((key, row));
+        self.rows.update(training, map.n_features(ds), |sample, row| map.eval_into(&sample.context, row))?;
+        Ok(self.rows.matrix())
+    }
+}
+
+/// The joint data `[s, a]` of the training set's samples (what
+/// [`TrainingSet::joint`] gives), kept from one iteration to the next for
+/// a mixture policy's fit: a cache as [`FeatureRows`] is.
+#[derive(Default)]
+pub struct JointRows(KeptRows);
+
+impl JointRows {
+    /// The joint matrix of `training`, oldest first.
+    fn matrix(&mut self, training: &TrainingSet) -> &Mat<f64> {
+        let width = training.context_dim() + training.action_dim();
+        let copy = |sample: &Sample, row: &mut [f64]| {
+            for (x, v) in row.iter_mut().zip(sample.context.iter().chain(&sample.action)) {
+                *x = *v;
+            }
+            Ok::<(), std::convert::Infallible>(())
+        };
+        match self.0.update(training, width, copy) {
+            Ok(()) => self.0.matrix(),
+            Err(never) => match never {},
         }
-        let phi =
-            crate::core::linalg::from_rows(rows.len(), d, rows.iter().map(|(_, row)| row.iter().copied()));
-        self.rows = rows;
-        Ok(phi)
+    }
+}
+
+impl Clone for JointRows {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for JointRows {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for JointRows {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("JointRows").field("rows", &self.0.keys.len()).finish()
     }
 }
 
@@ -300,7 +431,7 @@ impl PartialEq for FeatureRows {
 
 impl std::fmt::Debug for FeatureRows {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FeatureRows").field("rows", &self.rows.len()).finish()
+        f.debug_struct("FeatureRows").field("rows", &self.rows.keys.len()).finish()
     }
 }
 
@@ -459,6 +590,9 @@ pub struct TrialState {
     /// The REPS dual's feature rows of the training set (a cache).
     #[serde(skip)]
     pub feature_rows: FeatureRows,
+    /// A mixture policy's joint data of the training set (a cache).
+    #[serde(skip)]
+    pub joint_rows: JointRows,
     /// The global policy's last snapshot (a cache).
     #[serde(skip)]
     pub snapshots: SnapshotMemo,
@@ -605,6 +739,7 @@ impl TrialState {
                 ContextSampler::SaggRiac { .. } => ContextState::SaggRiac { history: Vec::new() },
             },
             feature_rows: FeatureRows::default(),
+            joint_rows: JointRows::default(),
             snapshots: SnapshotMemo::default(),
         })
     }
@@ -950,10 +1085,10 @@ impl TrialState {
             }
             PolicyLearner::Reps { epsilon, features, solver } if !self.training.is_empty() => {
                 let started = Instant::now();
-                let phi = self
-                    .feature_rows
-                    .matrix(features, &self.training)
-                    .map_err(|e| self.policy_error(e.into()))?;
+                let phi = match self.feature_rows.matrix(features, &self.training) {
+                    Ok(phi) => phi,
+                    Err(e) => return Err(self.policy_error(e.into())),
+                };
                 let rewards = self.training.rewards();
                 let reps_error = |cause| TrialError::Reps { trial: self.trial, iteration, cause };
                 let problem = RepsProblem::builder(&rewards, phi.as_ref())
@@ -1009,7 +1144,7 @@ impl TrialState {
                 PolicyState::from_linear(&p, params.features().clone())
             }
             PolicyModel::Gmm(params) => {
-                let joint = self.training.joint();
+                let joint = self.joint_rows.matrix(&self.training);
                 let mut stream =
                     StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::GMM_INIT, u64::MAX)
                         .stream();
@@ -1126,15 +1261,17 @@ mod tests {
     }
 
     /// The kept feature rows give the bits of `feature_matrix` over the
-    /// set's contexts while samples enter, leave by the bound and are
-    /// removed from the middle; each row is computed once while its sample
-    /// stays; and a clone or another map starts again.
+    /// set's contexts, and the kept joint rows those of the set's joint
+    /// matrix, while samples enter, leave by the bound and are removed
+    /// from the middle; each row is computed once while its sample stays;
+    /// and a clone or another map starts again.
     #[test]
-    fn the_kept_feature_rows_are_the_feature_matrix_bit_for_bit() {
+    fn the_kept_rows_are_the_matrices_bit_for_bit() {
         use crate::core::features::feature_matrix;
         let map = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 0.7).unwrap();
-        let mut training = TrainingSet::new(2, 1, 30).unwrap();
+        let mut training = TrainingSet::new(2, 2, 30).unwrap();
         let mut rows = FeatureRows::default();
+        let mut joint = JointRows::default();
         let mut s = StreamKey::new(5, 0, 0, Purpose::TEST, 0).stream();
         let bits = |m: &Mat<f64>| {
             m.col_iter().flat_map(|c| c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()).collect::<Vec<_>>()
@@ -1143,7 +1280,7 @@ mod tests {
             let batch: Vec<Sample> = (0..12u64)
                 .map(|episode| Sample {
                     context: vec![3.0 * s.uniform(), 6.0 * s.uniform() - 3.0],
-                    action: vec![0.0],
+                    action: vec![s.standard_normal(), -0.0],
                     reward: 0.0,
                     iteration,
                     episode,
@@ -1153,24 +1290,32 @@ mod tests {
             if iteration == 3 {
                 training.remove_positions(&[0, 7, 8, 20]);
             }
-            let computed = rows.computed;
+            if iteration == 4 {
+                // Every sample but the newest: runs of kept rows that
+                // start mid-matrix.
+                training.remove_positions(&[1, 3, 4, 10, 17, 26]);
+            }
+            let (computed, copied) = (rows.rows.written, joint.0.written);
             let phi = rows.matrix(&map, &training).unwrap();
-            assert_eq!(bits(&phi), bits(&feature_matrix(&map, training.contexts().as_ref()).unwrap()));
-            assert_eq!(rows.rows.len(), training.len());
+            assert_eq!(bits(phi), bits(&feature_matrix(&map, training.contexts().as_ref()).unwrap()));
+            assert_eq!(bits(joint.matrix(&training)), bits(&training.joint()), "iteration {iteration}");
+            assert_eq!(rows.rows.keys.len(), training.len());
             // Only the rows of the samples that came are computed.
             let fresh = training.iter().filter(|x| x.iteration == iteration).count();
-            assert_eq!(rows.computed - computed, fresh, "iteration {iteration}");
+            assert_eq!(rows.rows.written - computed, fresh, "iteration {iteration}");
+            assert_eq!(joint.0.written - copied, fresh, "iteration {iteration}");
         }
-        assert!(rows.clone().rows.is_empty());
+        assert!(rows.clone().rows.keys.is_empty());
+        assert!(joint.clone().0.keys.is_empty());
         // Another grid of as many features: every row again.
         let other = FeatureMap::rbf_grid(&[0.0, -3.0], &[3.0, 3.0], &[5, 5], 0.9).unwrap();
-        let computed = rows.computed;
+        let computed = rows.rows.written;
         let phi = rows.matrix(&other, &training).unwrap();
-        assert_eq!(rows.computed - computed, training.len());
-        assert_eq!(bits(&phi), bits(&feature_matrix(&other, training.contexts().as_ref()).unwrap()));
+        assert_eq!(bits(phi), bits(&feature_matrix(&other, training.contexts().as_ref()).unwrap()));
+        assert_eq!(rows.rows.written - computed, training.len());
         let quadratic = rows.matrix(&FeatureMap::Quadratic, &training).unwrap();
         assert_eq!(
-            bits(&quadratic),
+            bits(quadratic),
             bits(&feature_matrix(&FeatureMap::Quadratic, training.contexts().as_ref()).unwrap())
         );
     }
