@@ -1,4 +1,5 @@
-//! Golden digests of the default paths: REPS with the mixture policy,
+//! Golden digests of the default paths: REPS with the mixture policy (and,
+//! over six iterations, with its dual started at the last solution),
 //! warm-started LocalREPS with ActiveREPS contexts, and ActiveREPS on table
 //! tennis, each a preset with a tiny budget run in-process.
 //!
@@ -32,7 +33,10 @@
 //! re-recorded once more when the kernels began to fuse their hot
 //! multiply-adds (`f64::mul_add`, rounded once on every processor), which
 //! rounds the Gram matrices, the factors and the fit differently, again
-//! each compared with `curio run FILE --out DIR`. `policy_digest` is defined in
+//! each compared with `curio run FILE --out DIR`. The six-iteration REPS
+//! digests were recorded when the policy dual began to start at the last
+//! iteration's solution (the three-iteration ones never do: the bound is
+//! first active in iteration 2, so kept their digests). `policy_digest` is defined in
 //! `learner/src/run/output.rs` (the canonical encoding of
 //! `curio_proto::policy`).
 
@@ -77,6 +81,22 @@ fn reps_with_the_mixture_policy_gives_the_recorded_digests() {
         [
             "3af093e21c1f59682f87ef32e72056219dee458d5ea79dbb1c1722f4ed6be768",
             "6a96a8860f01acfba04cb9753259193f77759d23088681c45819d121db42c054",
+        ]
+    );
+}
+
+/// Iterations 3 to 5 start their duals at the last one's solution: a
+/// start that changed, or was lost, changes these digests (from the cold
+/// start they are `10dee868…` and `947563ed…`).
+#[test]
+fn reps_with_the_dual_started_at_the_last_solution_gives_the_recorded_digests() {
+    let mut file = tiny("reaching-reps");
+    file.iterations = 6;
+    assert_eq!(
+        digests("reaching-reps-six", &file),
+        [
+            "0b8f31eb3402a2f251749999cf6fb9cf5b1a1d3343ba1bd5b9ef89f843cb52c7",
+            "1e839cec8a4f3f031f2333aff7a08214c7808e031921f330b32ff143d3f53afd",
         ]
     );
 }

@@ -7,6 +7,7 @@ use std::process::{Command, Stdio};
 
 use curio_learner::experiment::ExperimentFile;
 use curio_learner::run::{self, RunOptions};
+use sha2::Digest as _;
 
 fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_owned()
@@ -568,7 +569,16 @@ fn a_damaged_checkpoint_is_refused_naming_the_file() {
     // A checkpoint of the previous format is refused as such.
     std::fs::write(&path, [&[1u8][..], &good[12..]].concat()).unwrap();
     let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
-    assert!(msg.contains("checkpoint.bin has format 1, this curio reads format 3"), "{msg}");
+    assert!(msg.contains("checkpoint.bin has format 1, this curio reads format 4"), "{msg}");
+    // So is one of format 3 (its version in bytes 8..12, then a fresh
+    // digest): its duals started cold, so this curio cannot continue it.
+    let mut old = good[..good.len() - 32].to_vec();
+    old[8..12].copy_from_slice(&3u32.to_le_bytes());
+    let digest = sha2::Sha256::digest(&old);
+    old.extend_from_slice(&digest);
+    std::fs::write(&path, &old).unwrap();
+    let msg = run::resume(&dir, RunOptions::default()).unwrap_err().to_string();
+    assert!(msg.contains("checkpoint.bin has format 3, this curio reads format 4"), "{msg}");
     // The same through the command line: no exit 0.
     let mut bytes = good.clone();
     bytes[good.len() / 3] ^= 0x40;

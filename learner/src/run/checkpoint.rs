@@ -19,8 +19,10 @@ use super::{RunError, io_error, output::write_atomic};
 
 /// Format version of `checkpoint.bin`. Format 3: `metrics.csv` gained the
 /// dual columns, so a run of format 2 is finished by the curio that
-/// started it.
-pub(crate) const VERSION: u32 = 3;
+/// started it. Format 4: a trial carries its policy dual's last solution,
+/// where the next dual starts; a run of format 3 solved every dual from
+/// the cold start, so it too is finished by the curio that started it.
+pub(crate) const VERSION: u32 = 4;
 
 /// The first bytes of `checkpoint.bin` (format 2 on).
 const MAGIC: &[u8; 8] = b"CURIO-CK";

@@ -17,7 +17,7 @@ use crate::core::kde::{BandwidthRule, Kde, KdeError};
 use crate::core::linalg::to_row_major;
 use crate::core::local_reps::LocalRepsError;
 use crate::core::policy::{ConditionalGmm, Gmm, LinearGaussian, PolicyError};
-use crate::core::reps::{DualSolver, RepsError, RepsProblem, RepsSolution};
+use crate::core::reps::{DualSolver, DualStart, RepsError, RepsProblem, RepsSolution};
 use crate::core::retention::{LocalActivation, RetentionError};
 use crate::core::sagg_riac::{SaggRiac, SaggRiacError, SaggRiacParams};
 use crate::core::samples::{Sample, SampleError, TrainingSet};
@@ -587,6 +587,10 @@ pub struct TrialState {
     pub last_eval_reward: f64,
     /// What the context sampler carries between iterations.
     pub contexts: ContextState,
+    /// The policy dual's last solution, where the next one starts (REPS
+    /// with the global policy; `None` before the first, or after one whose
+    /// bound was inactive).
+    pub dual_start: Option<DualStart>,
     /// The REPS dual's feature rows of the training set (a cache).
     #[serde(skip)]
     pub feature_rows: FeatureRows,
@@ -738,6 +742,7 @@ impl TrialState {
                 },
                 ContextSampler::SaggRiac { .. } => ContextState::SaggRiac { history: Vec::new() },
             },
+            dual_start: None,
             feature_rows: FeatureRows::default(),
             joint_rows: JointRows::default(),
             snapshots: SnapshotMemo::default(),
@@ -1098,8 +1103,12 @@ impl TrialState {
                 // Each evaluation's sample blocks are tasks of the step's
                 // executor (the same bits on any): about 4 µs each, but on
                 // two threads the Hessian's halve, and the helper thread
-                // stays awake for the fit's first batch.
-                let sol = solver.solve_with(&problem, step.exec).map_err(reps_error)?;
+                // stays awake for the fit's first batch. The dual starts at
+                // the last one's solution, whose samples are mostly this
+                // one's.
+                let sol =
+                    solver.solve_from(&problem, self.dual_start.as_ref(), step.exec).map_err(reps_error)?;
+                self.dual_start = DualStart::of(&sol);
                 dual.add(&sol);
                 step.profile.dual += started.elapsed().as_secs_f64();
                 self.fit_policy(exp, &sol.weights, step)?;

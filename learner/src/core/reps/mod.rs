@@ -363,6 +363,46 @@ pub trait DualSolver {
         let _ = exec;
         self.solve(problem)
     }
+
+    /// [`solve_with`](Self::solve_with) from `start`, a guess of the
+    /// solution such as the last iteration's, if any: the solution meets
+    /// the same tolerances, but its last bits depend on where the solver
+    /// started. By default it ignores `start`.
+    ///
+    /// # Errors
+    /// As [`solve`](Self::solve).
+    fn solve_from(
+        &self,
+        problem: &RepsProblem,
+        start: Option<&DualStart>,
+        exec: &dyn Executor,
+    ) -> Result<RepsSolution, RepsError> {
+        let _ = start;
+        self.solve_with(problem, exec)
+    }
+}
+
+/// A guess of a dual's solution, in the units of the original returns, to
+/// start a solver at: the last iteration's solution, whose samples are
+/// mostly the next one's, is within a few Newton steps of the next.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DualStart {
+    /// Temperature η (> 0).
+    pub eta: f64,
+    /// Multipliers θ, one per feature.
+    pub theta: Vec<f64>,
+}
+
+impl DualStart {
+    /// The start a solution gives: `None` when its bound was inactive (η
+    /// is then 0, and the next solution's η is at its floor or far from
+    /// it) or a value is not finite.
+    #[must_use]
+    pub fn of(solution: &RepsSolution) -> Option<Self> {
+        let finite = solution.eta.is_finite() && solution.theta.iter().all(|t| t.is_finite());
+        (solution.kl_bound_active && solution.eta > 0.0 && finite)
+            .then(|| Self { eta: solution.eta, theta: solution.theta.clone() })
+    }
 }
 
 /// Which solver to use, selectable from configuration.
@@ -395,6 +435,19 @@ impl DualSolver for Solver {
             Self::Conic(s) => s.solve_with(problem, exec),
         }
     }
+
+    fn solve_from(
+        &self,
+        problem: &RepsProblem,
+        start: Option<&DualStart>,
+        exec: &dyn Executor,
+    ) -> Result<RepsSolution, RepsError> {
+        match self {
+            Self::Newton(s) => s.solve_from(problem, start, exec),
+            #[cfg(feature = "conic")]
+            Self::Conic(s) => s.solve_from(problem, start, exec),
+        }
+    }
 }
 
 /// The normalised, reduced problem both solvers work on (see module docs).
@@ -406,6 +459,8 @@ pub(crate) struct Normalised {
     pub scale: f64,
     /// Whitener `W` (`d × r`): reduced features are `Wᵀ(φ − μ)`.
     pub whitener: Mat<f64>,
+    /// `C = Cov_q(φ)` (`d × d`), which `W` whitens: `WᵀCW = I`.
+    pub cov: Mat<f64>,
     /// The dual on normalised returns and reduced features.
     pub dual: RepsDual,
 }
@@ -481,7 +536,7 @@ pub(crate) fn normalise(problem: &RepsProblem, exec: &dyn Executor) -> Result<Pr
     reduce(&shifted, &whitener, &mut reduced, exec);
     let returns: Vec<f64> = problem.returns.iter().map(|x| (x - offset) / scale).collect();
     let dual = RepsDual::new(returns, reduced, q, target, problem.epsilon);
-    Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, dual })))
+    Ok(Prepared::Proper(Box::new(Normalised { offset, scale, whitener, cov, dual })))
 }
 
 /// The reduced features `(Φ − 1μᵀ) W` into `reduced` (`N × r`), `shifted`
@@ -668,6 +723,26 @@ pub(crate) fn degenerate_solution(problem: &RepsProblem) -> RepsSolution {
 }
 
 impl Normalised {
+    /// `start` in these coordinates: `η/σ` (at least `eta_min`) and the
+    /// reduced `θ̃ = Wᵀ C θ / σ`, the one whose `σ W θ̃` is nearest θ in
+    /// the metric of `C` (exactly θ when θ is in the span `W` maps to, as
+    /// a solution's is); `None` when `start` has another number of
+    /// features or maps to a value that is not finite.
+    pub(crate) fn start(&self, start: &DualStart, eta_min: f64) -> Option<Vec<f64>> {
+        let (d, r) = (self.whitener.nrows(), self.whitener.ncols());
+        if start.theta.len() != d {
+            return None;
+        }
+        let c_theta: Vec<f64> =
+            (0..d).map(|i| (0..d).map(|j| self.cov[(i, j)] * start.theta[j]).sum::<f64>()).collect();
+        let mut x = Vec::with_capacity(1 + r);
+        x.push((start.eta / self.scale).max(eta_min));
+        x.extend(
+            (0..r).map(|c| (0..d).map(|j| self.whitener[(j, c)] * c_theta[j]).sum::<f64>() / self.scale),
+        );
+        x.iter().all(|v| v.is_finite()).then_some(x)
+    }
+
     /// Maps a normalised `(η', θ')` back and computes weights and diagnostics
     /// in the original problem.
     pub(crate) fn finish(

@@ -30,11 +30,22 @@
 //! derivative along the path is the Schur complement of the θ block of the
 //! Hessian. Problems the joint method solves never reach the continuation,
 //! so their results are unchanged bit for bit.
+//!
+//! **From a start.** A learner solves one dual per iteration, each on
+//! mostly the samples of the last, so [`DualSolver::solve_from`] starts the
+//! joint method at the last solution (mapped into this problem's
+//! normalised coordinates, see `Normalised::start`) instead of at θ = 0,
+//! and skips the steps on η: on the README preset a dual then takes about
+//! 4.5 Newton steps and 15 evaluations instead of 6.5 and 34. A start that
+//! has not converged after `WARM_ITERATIONS` (30) steps, or finds no descent
+//! step, gives way to the cold start, so a poor start costs time, never
+//! the solution. The solution meets the same tolerances from any start;
+//! only its last bits depend on it.
 
 use super::dual::DualEvaluation;
 use super::{
-    DualSolver, Normalised, Prepared, RepsDual, RepsError, RepsProblem, RepsSolution, degenerate_solution,
-    normalise,
+    DualSolver, DualStart, Normalised, Prepared, RepsDual, RepsError, RepsProblem, RepsSolution,
+    degenerate_solution, normalise,
 };
 use crate::core::exec::{Executor, Sequential};
 use crate::core::linalg::{cholesky_jittered, cholesky_solve};
@@ -68,14 +79,33 @@ impl DualSolver for NewtonSettings {
     /// Each evaluation's sample blocks run as tasks of `exec` (see
     /// [`RepsDual::evaluate_with`]): the same bits as [`solve`](Self::solve).
     fn solve_with(&self, problem: &RepsProblem, exec: &dyn Executor) -> Result<RepsSolution, RepsError> {
+        self.solve_from(problem, None, exec)
+    }
+
+    /// The joint method starts at `start` (see [`Normalised::start`]) when
+    /// there is one, without the one-dimensional steps on η; if it has not
+    /// converged after [`WARM_ITERATIONS`] steps, or finds no descent step,
+    /// everything starts again as without `start` (the steps taken count).
+    fn solve_from(
+        &self,
+        problem: &RepsProblem,
+        start: Option<&DualStart>,
+        exec: &dyn Executor,
+    ) -> Result<RepsSolution, RepsError> {
         let norm = match normalise(problem, exec)? {
             Prepared::Degenerate => return Ok(degenerate_solution(problem)),
             Prepared::Proper(n) => n,
         };
-        let (x, active, iterations) = self.minimise(&norm, exec)?;
+        let start = start.and_then(|s| norm.start(s, self.eta_min));
+        let (x, active, iterations) = self.minimise(&norm, start, exec)?;
         Ok(norm.finish(problem, x[0], &x[1..], active, iterations, norm.dual.evaluations()))
     }
 }
+
+/// Newton steps a warm start may take before the solver starts again
+/// cold: from the last iteration's solution the README preset's dual
+/// takes about five.
+const WARM_ITERATIONS: usize = 30;
 
 /// The factor by which the continuation lowers η per stage.
 const CONTINUATION_FACTOR: f64 = 4.0;
@@ -116,10 +146,26 @@ impl NewtonSettings {
         Ok(norm.finish(problem, x[0], &x[1..], active, iterations, norm.dual.evaluations()))
     }
 
-    /// Minimises the normalised dual; returns `(x, bound active, iterations)`.
-    fn minimise(&self, norm: &Normalised, exec: &dyn Executor) -> Result<(Vec<f64>, bool, usize), RepsError> {
+    /// Minimises the normalised dual, from `start` if there is one;
+    /// returns `(x, bound active, iterations)`.
+    fn minimise(
+        &self,
+        norm: &Normalised,
+        start: Option<Vec<f64>>,
+        exec: &dyn Executor,
+    ) -> Result<(Vec<f64>, bool, usize), RepsError> {
         let dual = &norm.dual;
-        self.joint(dual, exec).or_else(|Stall { iterations }| self.continuation(dual, iterations, exec))
+        let warm = match start {
+            Some(x) => match self.joint(dual, Some(x), exec) {
+                Ok(solved) => return Ok(solved),
+                Err(Stall { iterations }) => iterations,
+            },
+            None => 0,
+        };
+        match self.joint(dual, None, exec) {
+            Ok((x, active, iterations)) => Ok((x, active, warm + iterations)),
+            Err(Stall { iterations }) => self.continuation(dual, warm + iterations, exec),
+        }
     }
 
     /// `Some(bound active)` when `(x, eval)` meets the tolerances.
@@ -142,35 +188,22 @@ impl NewtonSettings {
         }
     }
 
-    /// Damped Newton on `(η, θ)` jointly.
-    fn joint(&self, dual: &RepsDual, exec: &dyn Executor) -> Result<(Vec<f64>, bool, usize), Stall> {
-        let n_params = dual.n_params();
-        // Start: θ = 0 and the η at which a Gaussian-return approximation
-        // reaches KL = ε (Var δ = 1 on normalised returns): η₀ = 1/√(2ε).
-        let mut x = vec![0.0; n_params];
-        x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
+    /// Damped Newton on `(η, θ)` jointly, from `start` (at most
+    /// [`WARM_ITERATIONS`] steps) or from the cold start below.
+    fn joint(
+        &self,
+        dual: &RepsDual,
+        start: Option<Vec<f64>>,
+        exec: &dyn Executor,
+    ) -> Result<(Vec<f64>, bool, usize), Stall> {
+        let cold = start.is_none();
+        let (mut x, limit) = match start {
+            Some(x) => (x, WARM_ITERATIONS.min(self.max_iterations)),
+            None => (self.cold_start(dual), self.max_iterations),
+        };
         let mut eval = dual.evaluate_with(&x, 1, exec);
-        // A few one-dimensional Newton steps on η at θ = 0 (O(N) each, no
-        // Hessian) bring the KL near ε before the full steps start; each
-        // step is kept within a factor of 10 of the current η.
-        for _ in 0..6 {
-            let gap = eval.gradient[0];
-            if gap.abs() <= 1e-2 * dual.epsilon() {
-                break;
-            }
-            let curvature = dual.eta_curvature(&eval);
-            if !(curvature > 0.0) {
-                break;
-            }
-            let eta = (x[0] - gap / curvature).clamp(0.1 * x[0], 10.0 * x[0]).max(self.eta_min);
-            let mut trial = x.clone();
-            trial[0] = eta;
-            let trial_eval = dual.evaluate_with(&trial, 1, exec);
-            if trial_eval.value > eval.value {
-                break;
-            }
-            x = trial;
-            eval = trial_eval;
+        if cold {
+            self.eta_steps(dual, &mut x, &mut eval, exec);
         }
         let mut iterations = 0;
         loop {
@@ -182,7 +215,7 @@ impl NewtonSettings {
             if kl_ok && feature_error <= self.feature_tolerance {
                 return Ok((x, !inactive, iterations));
             }
-            if iterations == self.max_iterations {
+            if iterations == limit {
                 return Err(Stall { iterations });
             }
             iterations += 1;
@@ -195,6 +228,42 @@ impl NewtonSettings {
                 Some(e) => e,
                 None => dual.evaluate_with(&x, 1, exec),
             };
+        }
+    }
+
+    /// The cold start: θ = 0 and the η at which a Gaussian-return
+    /// approximation reaches KL = ε (Var δ = 1 on normalised returns):
+    /// η₀ = 1/√(2ε).
+    fn cold_start(&self, dual: &RepsDual) -> Vec<f64> {
+        let mut x = vec![0.0; dual.n_params()];
+        x[0] = (1.0 / (2.0 * dual.epsilon()).sqrt()).max(self.eta_min);
+        x
+    }
+
+    /// From the cold start, a few one-dimensional Newton steps on η at
+    /// θ = 0 before the joint ones.
+    fn eta_steps(&self, dual: &RepsDual, x: &mut Vec<f64>, eval: &mut DualEvaluation, exec: &dyn Executor) {
+        // O(N) each, no Hessian: they bring the KL near ε before the full
+        // steps start; each step is kept within a factor of 10 of the
+        // current η.
+        for _ in 0..6 {
+            let gap = eval.gradient[0];
+            if gap.abs() <= 1e-2 * dual.epsilon() {
+                break;
+            }
+            let curvature = dual.eta_curvature(eval);
+            if !(curvature > 0.0) {
+                break;
+            }
+            let eta = (x[0] - gap / curvature).clamp(0.1 * x[0], 10.0 * x[0]).max(self.eta_min);
+            let mut trial = x.clone();
+            trial[0] = eta;
+            let trial_eval = dual.evaluate_with(&trial, 1, exec);
+            if trial_eval.value > eval.value {
+                break;
+            }
+            *x = trial;
+            *eval = trial_eval;
         }
     }
 

@@ -6,6 +6,7 @@ use proptest::prelude::*;
 use super::conic::{ConicFormulation, ConicSettings};
 use super::newton::NewtonSettings;
 use super::*;
+use crate::core::exec::Sequential;
 
 fn stream(index: u64) -> Stream {
     StreamKey::new(2014, 0, 0, Purpose::TEST, index).stream()
@@ -685,5 +686,94 @@ fn the_reduced_features_are_the_plain_sums_bit_for_bit() {
                 }
             }
         }
+    }
+}
+
+/// A start at a problem's own solution is the normalised solution: the
+/// solver takes at most one step from it and lands where the cold solve
+/// did, with full-rank features (the whitener of a Cholesky factor) and
+/// with collinear ones (of an eigendecomposition, fewer columns than
+/// features).
+#[test]
+fn a_start_at_the_solution_is_where_the_solver_ends() {
+    let (r, phi) = problem_data(31, 420, &rbf26(), 3.0);
+    // A copy of column 3 and a constant column: rank 25 of 27 columns.
+    let collinear = Mat::from_fn(420, 27, |i, j| match j {
+        25 => phi[(i, 3)],
+        26 => 0.5,
+        _ => phi[(i, j)],
+    });
+    for (what, features) in [("full rank", phi.as_ref()), ("collinear", collinear.as_ref())] {
+        let problem = RepsProblem::builder(&r, features).epsilon(0.8).build().unwrap();
+        let cold = newton().solve(&problem).unwrap();
+        let start = DualStart::of(&cold).expect("the bound is active");
+        let warm = newton().solve_from(&problem, Some(&start), &Sequential).unwrap();
+        assert!(warm.iterations <= 1, "{what}: {} steps from the solution", warm.iterations);
+        assert!(cold.iterations >= 4, "{what}: the cold solve took {} steps", cold.iterations);
+        let werr = max_difference(&warm.weights, &cold.weights);
+        assert!(werr <= 1e-9, "{what}: weights differ by {werr}");
+        assert!((warm.kl - 0.8).abs() <= 1e-9 && warm.feature_error <= 1e-8, "{what}");
+    }
+}
+
+/// The next iteration's dual (20 of 400 samples replaced) from the last
+/// one's solution needs fewer evaluations than from the cold start, and
+/// finds the same solution.
+#[test]
+fn the_last_solution_starts_the_next_dual_closer() {
+    let (r, phi) = problem_data(41, 420, &rbf26(), 1.0);
+    let last = RepsProblem::builder(&r[..400], phi.subrows(0, 400)).epsilon(0.8).build().unwrap();
+    let next = RepsProblem::builder(&r[20..], phi.subrows(20, 400)).epsilon(0.8).build().unwrap();
+    let start = DualStart::of(&newton().solve(&last).unwrap()).unwrap();
+    let cold = newton().solve(&next).unwrap();
+    let warm = newton().solve_from(&next, Some(&start), &Sequential).unwrap();
+    let count = |s: &RepsSolution| s.evaluations.cost + s.evaluations.hessian;
+    assert!(
+        count(&warm) < count(&cold),
+        "{:?} from the last solution, {:?} cold",
+        warm.evaluations,
+        cold.evaluations
+    );
+    let werr = max_difference(&warm.weights, &cold.weights);
+    assert!(werr <= 1e-9, "weights differ by {werr}");
+    // A start of another number of features is ignored.
+    let other = DualStart { eta: start.eta, theta: start.theta[1..].to_vec() };
+    let ignored = newton().solve_from(&next, Some(&other), &Sequential).unwrap();
+    assert_eq!(ignored, cold);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// From any start, however far off (η from 1e-4 to 1e4 times the
+    /// returns' scale, θ up to 1e4 times it), the solver meets the
+    /// tolerances and finds the cold solve's weights: a start that does
+    /// not converge within its steps gives way to the cold start.
+    #[test]
+    fn any_start_ends_at_the_cold_solution(
+        index in 0u64..10_000,
+        n in 5usize..120,
+        epsilon in 0.05f64..2.0,
+        log_eta in -4.0f64..4.0,
+        log_theta in -4.0f64..4.0,
+        quadratic in proptest::bool::ANY,
+    ) {
+        let features = if quadratic { FeatureMap::Quadratic } else { FeatureMap::Linear };
+        let (r, phi) = problem_data(index, n, &features, 2.0);
+        let problem = RepsProblem::builder(&r, phi.as_ref()).epsilon(epsilon).build().unwrap();
+        let Ok(cold) = newton().solve(&problem) else { return Ok(()) };
+        let mut s = stream(50_000 + index);
+        let start = DualStart {
+            eta: 2.0 * 10f64.powf(log_eta),
+            theta: (0..problem.n_features()).map(|_| 2.0 * 10f64.powf(log_theta) * s.standard_normal()).collect(),
+        };
+        let warm = newton()
+            .solve_from(&problem, Some(&start), &Sequential)
+            .map_err(|e| TestCaseError::fail(format!("{e}")))?;
+        prop_assert_eq!(warm.kl_bound_active, cold.kl_bound_active);
+        prop_assert!(warm.feature_error <= 1e-8 && warm.kl <= epsilon + 1e-8);
+        let wmax = cold.weights.iter().copied().fold(0.0, f64::max);
+        let werr = max_difference(&warm.weights, &cold.weights);
+        prop_assert!(werr <= 1e-6 * wmax, "weights differ by {werr} (max weight {wmax})");
     }
 }
