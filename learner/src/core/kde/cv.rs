@@ -18,11 +18,22 @@
 //! weights produce), and the best grid point is refined by 8 golden-section
 //! steps on `log c` between its neighbours (a final bracket of 2 % of a
 //! factor 4, 19 evaluations in all).
+//!
+//! Each evaluation takes an exponential per pair of points in different
+//! folds (about 2.4 million at ActiveREPS' 400 contexts, most of an
+//! ActiveREPS iteration), by the vectorised [`exp`](crate::core::exp)
+//! in loops compiled for the processor's vector instructions, the same
+//! bits on any: within 2 ulp of libm's per term, so a score differs from
+//! libm's in its last bits and the chosen `c`, which depends only on which
+//! of two scores is larger, changes only where two candidates tie to
+//! rounding.
 
 use curio_proto::Stream;
 use faer::MatRef;
 
 use super::{KdeError, ln};
+use crate::core::exp::{EXP_LOW, exp};
+use crate::core::kernels::{LANES, vectorised};
 use crate::core::linalg::log_sum_exp;
 use crate::core::policy::LOG_TAU;
 
@@ -86,16 +97,30 @@ impl CvProblem {
     /// `log Σ_{k ∉ f} w_k exp(−½ D_ik / c²)` for point `i` of fold `f`.
     ///
     /// One pass with the shift `max log w − ½ min_k D_ik / c²`, an upper
-    /// bound of every term; only if that sum underflows (the nearest points
-    /// have tiny weights) is the exact log-sum-exp taken.
+    /// bound of every term, the terms by the vectorised [`exp`] (a term
+    /// below `e^−708` counts as 0) and summed in [`LANES`] interleaved
+    /// sums, the same bits at any vector width; only if that sum
+    /// underflows (the nearest points have tiny weights) is the exact
+    /// log-sum-exp taken.
+    #[inline(always)]
     fn log_mixture(&self, i: usize, f: usize, inv_c2: f64, scratch: &mut Vec<f64>) -> f64 {
         let row = &self.dist[i * self.n..(i + 1) * self.n];
         let (lo, hi) = (self.fold_start[f], self.fold_start[f + 1]);
         let shift_d = self.nearest[i];
-        let mut sum = 0.0;
-        for k in (0..lo).chain(hi..self.n) {
-            sum += libm::exp(self.log_w[k] - self.max_log_w - 0.5 * (row[k] - shift_d) * inv_c2);
+        let mut lanes = [0.0; LANES];
+        for (dist, log_w) in [(&row[..lo], &self.log_w[..lo]), (&row[hi..], &self.log_w[hi..])] {
+            let (dist, log_w) = (dist.chunks_exact(LANES), log_w.chunks_exact(LANES));
+            let (dist_rest, log_w_rest) = (dist.remainder(), log_w.remainder());
+            for (d, l) in dist.zip(log_w) {
+                for ((acc, d), l) in lanes.iter_mut().zip(d).zip(l) {
+                    *acc += term(*l - self.max_log_w - 0.5 * (d - shift_d) * inv_c2);
+                }
+            }
+            for ((acc, d), l) in lanes.iter_mut().zip(dist_rest).zip(log_w_rest) {
+                *acc += term(*l - self.max_log_w - 0.5 * (d - shift_d) * inv_c2);
+            }
         }
+        let sum = lanes.iter().sum::<f64>();
         if sum > 1e-280 {
             return libm::log(sum) + self.max_log_w - 0.5 * shift_d * inv_c2;
         }
@@ -104,7 +129,27 @@ impl CvProblem {
         log_sum_exp(scratch)
     }
 
+    /// The score of `c = e^log_c`, its loops compiled for the processor's
+    /// vector instructions (the same bits on any).
     fn score(&self, log_c: f64) -> f64 {
+        self.score_on(log_c, pulp::Arch::new())
+    }
+
+    /// [`score`](Self::score) with the instructions of `arch`.
+    fn score_on(&self, log_c: f64, arch: pulp::Arch) -> f64 {
+        struct Score<'a>(&'a CvProblem, f64);
+        impl pulp::WithSimd for Score<'_> {
+            type Output = f64;
+            #[inline(always)]
+            fn with_simd<S: pulp::Simd>(self, _: S) -> f64 {
+                self.0.score_here(self.1)
+            }
+        }
+        vectorised(arch, Score(self, log_c))
+    }
+
+    #[inline(always)]
+    fn score_here(&self, log_c: f64) -> f64 {
         let inv_c2 = libm::exp(-2.0 * log_c);
         let mut scratch = Vec::new();
         let mut total = 0.0;
@@ -122,6 +167,15 @@ impl CvProblem {
     }
 }
 
+/// `e^x` by the vectorised [`exp`], 0 below its range (`x < −708`, where
+/// `e^x < 4·10⁻³⁰⁸`; the caller's sums are above `10⁻²⁸⁰` or taken again
+/// exactly). A select rather than a branch, so a loop over it vectorises.
+#[inline(always)]
+fn term(x: f64) -> f64 {
+    let e = exp(x.max(EXP_LOW));
+    if x < EXP_LOW { 0.0 } else { e }
+}
+
 /// The fold of every point: a Fisher–Yates permutation drawn from the
 /// stream deals position `p` to fold `p mod k`.
 fn fold_assignment(n: usize, folds: usize, stream: &mut Stream) -> Vec<usize> {
@@ -137,12 +191,14 @@ fn fold_assignment(n: usize, folds: usize, stream: &mut Stream) -> Vec<usize> {
     fold
 }
 
-pub(super) fn cross_validate(
+/// The cross-validation problem of `points` with weights `w` in `folds`
+/// folds dealt by `stream`, and the Silverman bandwidths it scales by.
+fn cv_problem(
     points: MatRef<'_, f64>,
     w: &[f64],
     folds: usize,
     stream: &mut Stream,
-) -> Result<KdeCv, KdeError> {
+) -> Result<(CvProblem, Vec<f64>), KdeError> {
     let (n, d) = (points.nrows(), points.ncols());
     if folds < 2 || n < folds {
         return Err(KdeError::TooFewForCv { points: n, folds });
@@ -193,6 +249,16 @@ pub(super) fn cross_validate(
         log_norm_silverman: silverman.iter().map(|h| libm::log(*h)).sum::<f64>() + 0.5 * d as f64 * LOG_TAU,
         dim: d as f64,
     };
+    Ok((problem, silverman))
+}
+
+pub(super) fn cross_validate(
+    points: MatRef<'_, f64>,
+    w: &[f64],
+    folds: usize,
+    stream: &mut Stream,
+) -> Result<KdeCv, KdeError> {
+    let (problem, silverman) = cv_problem(points, w, folds, stream)?;
     let ln2 = std::f64::consts::LN_2;
     let grid: Vec<f64> = (-6..=2).map(|k| f64::from(k) * ln2).collect();
     let scores: Vec<f64> = grid.iter().map(|&g| problem.score(g)).collect();
@@ -292,6 +358,73 @@ mod tests {
             }
         }
         assert!((naive - cv.score).abs() < 1e-10 * naive.abs(), "{naive} vs {}", cv.score);
+    }
+
+    /// The score is the same bits with any vector instructions, and
+    /// within rounding of the held-out log-likelihood summed by libm's
+    /// `exp` one term at a time: on clustered points, some of weight 0,
+    /// at multipliers from 1/256 (where most terms underflow, and for
+    /// points whose neighbours have tiny weights the whole sum does) to 8.
+    #[test]
+    fn the_score_is_the_same_bits_on_any_instructions_and_the_plain_sum_to_rounding() {
+        let mut s = stream(21);
+        let pts = Mat::from_fn(150, 2, |i, j| {
+            let centre = if i % 3 == 0 { 4.0 * j as f64 } else { 0.0 };
+            centre + 0.05 * s.standard_normal()
+        });
+        let w: Vec<f64> = (0..150)
+            .map(|i| {
+                if i % 11 == 0 {
+                    0.0
+                } else if i % 3 == 0 {
+                    1e-300
+                } else {
+                    s.uniform()
+                }
+            })
+            .collect();
+        let (problem, _) = cv_problem(pts.as_ref(), &w, 5, &mut stream(22)).unwrap();
+        let plain = |log_c: f64| {
+            let inv_c2 = libm::exp(-2.0 * log_c);
+            let (mut total, mut held) = (0.0, 0.0);
+            for f in 0..problem.fold_start.len() - 1 {
+                let Some(log_train) = problem.log_train[f] else { continue };
+                let (lo, hi) = (problem.fold_start[f], problem.fold_start[f + 1]);
+                for i in (lo..hi).filter(|&i| problem.w[i] > 0.0) {
+                    let row = &problem.dist[i * problem.n..(i + 1) * problem.n];
+                    let terms: Vec<f64> = (0..lo)
+                        .chain(hi..problem.n)
+                        .map(|k| problem.log_w[k] - 0.5 * row[k] * inv_c2)
+                        .collect();
+                    total += problem.w[i] * (log_sum_exp(&terms) - log_train);
+                    held += problem.w[i];
+                }
+            }
+            total - held * (problem.dim * log_c + problem.log_norm_silverman)
+        };
+        for k in -8..=3 {
+            let log_c = f64::from(k) * std::f64::consts::LN_2;
+            let scalar = problem.score_on(log_c, pulp::Arch::Scalar);
+            if let Some(v3) = pulp::x86::V3::try_new() {
+                assert_eq!(
+                    problem.score_on(log_c, pulp::Arch::V3(v3)).to_bits(),
+                    scalar.to_bits(),
+                    "AVX2, c = 2^{k}"
+                );
+            }
+            if let Some(v4) = pulp::x86::V4::try_new() {
+                assert_eq!(
+                    problem.score_on(log_c, pulp::Arch::V4(v4)).to_bits(),
+                    scalar.to_bits(),
+                    "AVX-512, c = 2^{k}"
+                );
+            }
+            let reference = plain(log_c);
+            assert!(
+                (scalar - reference).abs() <= 1e-12 * reference.abs(),
+                "c = 2^{k}: {scalar} against {reference}"
+            );
+        }
     }
 
     /// Two well-separated narrow clusters: Silverman's rule over-smooths
