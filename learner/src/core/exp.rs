@@ -55,6 +55,7 @@ pub(crate) fn exp(x: f64) -> f64 {
 /// `x ← exp(x)` elementwise: [`exp`] where every value is in its range (one
 /// vectorised pass), else `libm::exp` for the values outside it
 /// (underflow, `−∞`, overflow, NaN).
+#[inline(always)]
 pub(crate) fn exp_in_place(x: &mut [f64]) {
     let inside = |v: f64| (EXP_LOW..=EXP_HIGH).contains(&v);
     if x.iter().fold(true, |all, v| all & inside(*v)) {

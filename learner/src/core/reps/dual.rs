@@ -314,8 +314,49 @@ pub fn sample_blocks(n: usize, d: usize) -> Vec<(usize, usize)> {
 }
 
 /// One block's share of an evaluation: its `δ` and unnormalised weights
-/// `exp(a_i − m_b)` written in place, and its partial sums.
+/// `exp(a_i − m_b)` written in place, and its partial sums. Its loops are
+/// compiled for the processor's vector instructions: each is elementwise,
+/// a maximum, or sums whose lanes are fixed by the sample's index (the
+/// exponential gives the scalar code's bits in every lane), so the bits
+/// are the same on any.
 fn block_partial(
+    returns: &[f64],
+    features: (&Mat<f64>, &[f64]),
+    log_base: &[f64],
+    item: &mut Block<'_>,
+    theta: &[f64],
+    inv_eta: f64,
+    with_phi: bool,
+) -> Partial {
+    struct Kernel<'a, 'b, 'c> {
+        returns: &'a [f64],
+        features: (&'a Mat<f64>, &'a [f64]),
+        log_base: &'a [f64],
+        item: &'b mut Block<'c>,
+        theta: &'a [f64],
+        inv_eta: f64,
+        with_phi: bool,
+    }
+    impl pulp::WithSimd for Kernel<'_, '_, '_> {
+        type Output = Partial;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> Partial {
+            block_partial_here(
+                self.returns,
+                self.features,
+                self.log_base,
+                self.item,
+                self.theta,
+                self.inv_eta,
+                self.with_phi,
+            )
+        }
+    }
+    vectorised(pulp::Arch::new(), Kernel { returns, features, log_base, item, theta, inv_eta, with_phi })
+}
+
+#[inline(always)]
+fn block_partial_here(
     returns: &[f64],
     (features, rows): (&Mat<f64>, &[f64]),
     log_base: &[f64],
@@ -426,6 +467,7 @@ struct Partial {
 /// `Σ x_i` with four interleaved accumulators (lanes `i mod 4`), added
 /// `(s_0 + s_1) + (s_2 + s_3)` at the end: a fixed order that does not wait
 /// on one addition per term.
+#[inline(always)]
 fn sum4(x: impl Iterator<Item = f64>) -> f64 {
     let mut s = [0.0; 4];
     for (i, v) in x.enumerate() {
