@@ -26,6 +26,7 @@ use curio_proto::{FeatureMap, Stream};
 use faer::{Mat, MatRef};
 
 use crate::core::context_box::ContextBox;
+use crate::core::exec::{Executor, Sequential};
 use crate::core::features::{FeatureError, feature_matrix};
 use crate::core::gp::{Gp, GpError, GpParams};
 use crate::core::kde::{BandwidthRule, Kde, KdeCv, KdeError};
@@ -309,6 +310,23 @@ impl ActiveRepsParams {
         bounds: &ContextBox,
         stream: &mut Stream,
     ) -> Result<ActiveRepsStep, ActiveRepsError> {
+        self.context_step_with(previous, training, bounds, stream, &Sequential)
+    }
+
+    /// [`context_step`](Self::context_step) with the KDE
+    /// cross-validation's blocks of held-out points run as tasks of
+    /// `exec`: the same bits on any executor.
+    ///
+    /// # Errors
+    /// As [`context_step`](Self::context_step).
+    pub fn context_step_with(
+        &self,
+        previous: ContextData<'_>,
+        training: ContextData<'_>,
+        bounds: &ContextBox,
+        stream: &mut Stream,
+        exec: &dyn Executor,
+    ) -> Result<ActiveRepsStep, ActiveRepsError> {
         let ds = bounds.dim();
         if previous.contexts.ncols() != ds {
             return Err(ActiveRepsError::Shape {
@@ -320,7 +338,7 @@ impl ActiveRepsParams {
         let fit = self.gp.fit(previous.contexts, previous.returns)?;
         check_training(training, ds)?;
         let baseline = fit.gp.predict_means(training.contexts)?;
-        let mut step = self.context_step_with_baseline(&baseline, training, bounds, stream)?;
+        let mut step = self.step_on_baseline(&baseline, training, bounds, stream, exec)?;
         step.diagnostics.gp_loo_log_predictive = Some(fit.loo_log_predictive);
         step.diagnostics.value_model = Some(fit.gp);
         Ok(step)
@@ -337,6 +355,17 @@ impl ActiveRepsParams {
         training: ContextData<'_>,
         bounds: &ContextBox,
         stream: &mut Stream,
+    ) -> Result<ActiveRepsStep, ActiveRepsError> {
+        self.step_on_baseline(baseline, training, bounds, stream, &Sequential)
+    }
+
+    fn step_on_baseline(
+        &self,
+        baseline: &[f64],
+        training: ContextData<'_>,
+        bounds: &ContextBox,
+        stream: &mut Stream,
+        exec: &dyn Executor,
     ) -> Result<ActiveRepsStep, ActiveRepsError> {
         let ds = bounds.dim();
         check_training(training, ds)?;
@@ -355,7 +384,7 @@ impl ActiveRepsParams {
         };
         let problem = RepsProblem::builder(&modified_returns, phi.as_ref()).epsilon(self.epsilon).build()?;
         let reps = self.solver.solve(&problem)?;
-        let fit = Kde::fit(training.contexts, &reps.weights, &self.bandwidth, stream)?;
+        let fit = Kde::fit_with(training.contexts, &reps.weights, &self.bandwidth, stream, exec)?;
         let diagnostics = ActiveRepsDiagnostics {
             value_model: None,
             gp_loo_log_predictive: None,

@@ -939,6 +939,7 @@ impl TrialState {
         &mut self,
         exp: &Experiment,
         dual: &mut DualCount,
+        exec: &dyn Executor,
     ) -> Result<Option<(Vec<f64>, f64, f64)>, TrialError> {
         let ContextSampler::ActiveReps { epsilon, kde_bandwidth, fixed_dims, features, .. } = &exp.contexts
         else {
@@ -970,11 +971,12 @@ impl TrialState {
         let mut folds =
             StreamKey::new(exp.file.seed, self.trial, iteration, Purpose::CROSS_VALIDATION, 0).stream();
         let step = params
-            .context_step(
+            .context_step_with(
                 ContextData::new(prev_contexts.as_ref(), &prev_returns),
                 ContextData::new(contexts.as_ref(), &rewards),
                 &bounds,
                 &mut folds,
+                exec,
             )
             .map_err(|e: ActiveRepsError| {
                 let keys = match &e {
@@ -1079,7 +1081,7 @@ impl TrialState {
         }
         let started = Instant::now();
         let mut dual = prepared.local_dual;
-        let context_step = self.context_step(exp, &mut dual)?;
+        let context_step = self.context_step(exp, &mut dual, step.exec)?;
         step.profile.context_step += started.elapsed().as_secs_f64();
         let mode_b = matches!(exp.contexts, ContextSampler::ActiveReps { mode: ActiveMode::B, .. });
         let (eta, kl) = match &exp.learner {

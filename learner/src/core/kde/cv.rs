@@ -32,6 +32,7 @@ use curio_proto::Stream;
 use faer::MatRef;
 
 use super::{KdeError, ln};
+use crate::core::exec::{Executor, map};
 use crate::core::exp::{EXP_LOW, exp};
 use crate::core::kernels::{LANES, vectorised};
 use crate::core::linalg::log_sum_exp;
@@ -129,41 +130,67 @@ impl CvProblem {
         log_sum_exp(scratch)
     }
 
-    /// The score of `c = e^log_c`, its loops compiled for the processor's
-    /// vector instructions (the same bits on any).
-    fn score(&self, log_c: f64) -> f64 {
-        self.score_on(log_c, pulp::Arch::new())
-    }
-
-    /// [`score`](Self::score) with the instructions of `arch`.
-    fn score_on(&self, log_c: f64, arch: pulp::Arch) -> f64 {
-        struct Score<'a>(&'a CvProblem, f64);
-        impl pulp::WithSimd for Score<'_> {
-            type Output = f64;
+    /// The score of `c = e^log_c`: the held-out points' log-mixtures in
+    /// blocks of [`POINTS_PER_TASK`] as tasks of `exec`, each compiled for
+    /// the instructions of `arch` (the same bits on any), then summed in
+    /// order of the points, so the score is the same bits on any executor.
+    fn score(&self, log_c: f64, arch: pulp::Arch, exec: &dyn Executor) -> f64 {
+        struct Block<'a> {
+            problem: &'a CvProblem,
+            range: std::ops::Range<usize>,
+            inv_c2: f64,
+        }
+        impl pulp::WithSimd for Block<'_> {
+            type Output = Vec<f64>;
             #[inline(always)]
-            fn with_simd<S: pulp::Simd>(self, _: S) -> f64 {
-                self.0.score_here(self.1)
+            fn with_simd<S: pulp::Simd>(self, _: S) -> Vec<f64> {
+                self.problem.log_mixtures(self.range, self.inv_c2)
             }
         }
-        vectorised(arch, Score(self, log_c))
-    }
-
-    #[inline(always)]
-    fn score_here(&self, log_c: f64) -> f64 {
         let inv_c2 = libm::exp(-2.0 * log_c);
-        let mut scratch = Vec::new();
+        let blocks = self.n.div_ceil(POINTS_PER_TASK);
+        let parts = map(exec, blocks, &|b| {
+            let range = b * POINTS_PER_TASK..((b + 1) * POINTS_PER_TASK).min(self.n);
+            vectorised(arch, Block { problem: self, range, inv_c2 })
+        });
+        let log_mixture = parts.concat();
         let mut total = 0.0;
         let mut held = 0.0;
         for f in 0..self.fold_start.len() - 1 {
             let Some(log_train) = self.log_train[f] else { continue };
             for i in self.fold_start[f]..self.fold_start[f + 1] {
                 if self.w[i] > 0.0 {
-                    total += self.w[i] * (self.log_mixture(i, f, inv_c2, &mut scratch) - log_train);
+                    total += self.w[i] * (log_mixture[i] - log_train);
                     held += self.w[i];
                 }
             }
         }
         total - held * (self.dim * log_c + self.log_norm_silverman)
+    }
+
+    /// [`log_mixture`](Self::log_mixture) of each point of `range` that
+    /// enters the score (a positive weight, a fold whose complement has
+    /// some), 0 for the others.
+    #[inline(always)]
+    fn log_mixtures(&self, range: std::ops::Range<usize>, inv_c2: f64) -> Vec<f64> {
+        // A plain loop, not an iterator's closure: a closure is a function
+        // of its own that need not inherit the caller's vector
+        // instructions, and the kernel inlined into it would lose them.
+        let mut scratch = Vec::new();
+        let mut out = Vec::with_capacity(range.len());
+        let mut f = self.fold_start.partition_point(|&s| s <= range.start) - 1;
+        for i in range {
+            while i >= self.fold_start[f + 1] {
+                f += 1;
+            }
+            let value = if self.w[i] > 0.0 && self.log_train[f].is_some() {
+                self.log_mixture(i, f, inv_c2, &mut scratch)
+            } else {
+                0.0
+            };
+            out.push(value);
+        }
+        out
     }
 }
 
@@ -252,16 +279,22 @@ fn cv_problem(
     Ok((problem, silverman))
 }
 
+/// Held-out points per task of a score: about 20 000 exponentials each at
+/// 400 points in 5 folds.
+const POINTS_PER_TASK: usize = 64;
+
 pub(super) fn cross_validate(
     points: MatRef<'_, f64>,
     w: &[f64],
     folds: usize,
     stream: &mut Stream,
+    exec: &dyn Executor,
 ) -> Result<KdeCv, KdeError> {
+    let arch = pulp::Arch::new();
     let (problem, silverman) = cv_problem(points, w, folds, stream)?;
     let ln2 = std::f64::consts::LN_2;
     let grid: Vec<f64> = (-6..=2).map(|k| f64::from(k) * ln2).collect();
-    let scores: Vec<f64> = grid.iter().map(|&g| problem.score(g)).collect();
+    let scores: Vec<f64> = grid.iter().map(|&g| problem.score(g, arch, exec)).collect();
     let mut candidates = grid.len();
     let mut best = 0;
     for (k, s) in scores.iter().enumerate() {
@@ -275,7 +308,7 @@ pub(super) fn cross_validate(
     let ratio = 0.5 * (5f64.sqrt() - 1.0);
     let mut x1 = b - ratio * (b - a);
     let mut x2 = a + ratio * (b - a);
-    let (mut s1, mut s2) = (problem.score(x1), problem.score(x2));
+    let (mut s1, mut s2) = (problem.score(x1, arch, exec), problem.score(x2, arch, exec));
     candidates += 2;
     for _ in 0..GOLDEN_STEPS {
         if s1 >= s2 {
@@ -283,13 +316,13 @@ pub(super) fn cross_validate(
             x2 = x1;
             s2 = s1;
             x1 = b - ratio * (b - a);
-            s1 = problem.score(x1);
+            s1 = problem.score(x1, arch, exec);
         } else {
             a = x1;
             x1 = x2;
             s1 = s2;
             x2 = a + ratio * (b - a);
-            s2 = problem.score(x2);
+            s2 = problem.score(x2, arch, exec);
         }
         candidates += 1;
     }
@@ -312,6 +345,7 @@ mod tests {
     use super::super::tests::stream;
     use super::super::{BandwidthRule, Kde};
     use super::*;
+    use crate::core::exec::Sequential;
 
     /// For N(0, 1) samples Silverman's rule is close to optimal, so the
     /// cross-validated bandwidth lands within a factor of 2 of it.
@@ -404,20 +438,19 @@ mod tests {
         };
         for k in -8..=3 {
             let log_c = f64::from(k) * std::f64::consts::LN_2;
-            let scalar = problem.score_on(log_c, pulp::Arch::Scalar);
+            let scalar = problem.score(log_c, pulp::Arch::Scalar, &Sequential);
             if let Some(v3) = pulp::x86::V3::try_new() {
-                assert_eq!(
-                    problem.score_on(log_c, pulp::Arch::V3(v3)).to_bits(),
-                    scalar.to_bits(),
-                    "AVX2, c = 2^{k}"
-                );
+                let avx2 = problem.score(log_c, pulp::Arch::V3(v3), &Sequential);
+                assert_eq!(avx2.to_bits(), scalar.to_bits(), "AVX2, c = 2^{k}");
             }
             if let Some(v4) = pulp::x86::V4::try_new() {
-                assert_eq!(
-                    problem.score_on(log_c, pulp::Arch::V4(v4)).to_bits(),
-                    scalar.to_bits(),
-                    "AVX-512, c = 2^{k}"
-                );
+                let avx512 = problem.score(log_c, pulp::Arch::V4(v4), &Sequential);
+                assert_eq!(avx512.to_bits(), scalar.to_bits(), "AVX-512, c = 2^{k}");
+            }
+            for threads in [2, 3] {
+                let pool = crate::run::threads::Threads::new(threads);
+                let got = problem.score(log_c, pulp::Arch::new(), &pool);
+                assert_eq!(got.to_bits(), scalar.to_bits(), "{threads} threads, c = 2^{k}");
             }
             let reference = plain(log_c);
             assert!(

@@ -29,6 +29,7 @@ use curio_proto::Stream;
 use faer::{Mat, MatRef};
 
 use crate::core::context_box::ContextBox;
+use crate::core::exec::{Executor, Sequential};
 use crate::core::linalg::log_sum_exp;
 use crate::core::policy::LOG_TAU;
 
@@ -192,11 +193,26 @@ impl Kde {
         rule: &BandwidthRule,
         stream: &mut Stream,
     ) -> Result<KdeFit, KdeError> {
+        Self::fit_with(points, weights, rule, stream, &Sequential)
+    }
+
+    /// [`fit`](Self::fit) with the cross-validation's blocks of held-out
+    /// points run as tasks of `exec`: the same bits on any executor.
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_with(
+        points: MatRef<'_, f64>,
+        weights: &[f64],
+        rule: &BandwidthRule,
+        stream: &mut Stream,
+        exec: &dyn Executor,
+    ) -> Result<KdeFit, KdeError> {
         let w = check_points(points, weights)?;
         match rule {
             BandwidthRule::Fixed(h) => Ok(KdeFit { kde: Self::from_checked(points, w, h)?, cv: None }),
             BandwidthRule::CrossValidated { folds } => {
-                let cv = cross_validate(points, &w, *folds, stream)?;
+                let cv = cross_validate(points, &w, *folds, stream, exec)?;
                 let h: Vec<f64> = cv.silverman.iter().map(|h| h * cv.multiplier).collect();
                 Ok(KdeFit { kde: Self::from_checked(points, w, &h)?, cv: Some(cv) })
             }
