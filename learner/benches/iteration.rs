@@ -163,5 +163,64 @@ fn one_trial(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench, one_trial);
+/// One trial's whole learner step, as `curio run --trials 1 --threads T`
+/// runs it, on one and on two threads, for the presets whose step is not
+/// the README preset's: LocalREPS on reaching (the query batches' duals
+/// and fits, for the training and the evaluation contexts) and ActiveREPS
+/// on table tennis (the context step's GP, dual and KDE cross-validation).
+/// Consecutive iterations from iteration 100 on, the episodes untimed, the
+/// trial started again from iteration 100 every 20 steps (the first step
+/// after that untimed), as in [`one_trial`].
+fn one_trial_presets(c: &mut Criterion) {
+    use std::time::{Duration, Instant};
+
+    use curio_learner::core::exec::Executor;
+    use curio_learner::run::threads::Threads;
+    use curio_learner::run::trial::{Step, StepProfile};
+
+    let threads = [Threads::new(1), Threads::new(2)];
+    for preset in ["reaching-localreps", "table-tennis-active"] {
+        let exp = experiment(preset, 400);
+        let mut dispatch = InProcess::new(&exp.file.task.id, 1).unwrap();
+        let mut state = TrialState::new(&exp, 0).unwrap();
+        while state.next_iteration < 100 {
+            iterate(&exp, &mut state, &mut dispatch);
+        }
+        let mut group = c.benchmark_group(format!("learner_step_{}", preset.replace('-', "_")));
+        group.sample_size(20);
+        for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
+            let mut t = state.clone();
+            let mut steps = 0usize;
+            group.bench_function(name, |b| {
+                b.iter_custom(|iters| {
+                    let mut total = Duration::ZERO;
+                    for _ in 0..iters {
+                        if steps.is_multiple_of(20) {
+                            t = state.clone();
+                            iterate(&exp, &mut t, &mut dispatch);
+                        }
+                        steps += 1;
+                        let mut profile = StepProfile::default();
+                        let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
+                        let started = Instant::now();
+                        let prepared = t.prepare_training_with(&exp, &mut step).unwrap();
+                        total += started.elapsed();
+                        let results = dispatch.run(episode_batch(&exp, &prepared)).unwrap();
+                        let started = Instant::now();
+                        let mut report =
+                            t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
+                        let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
+                        total += started.elapsed();
+                        let eval_results = dispatch.run(episode_batch(&exp, &eval)).unwrap();
+                        t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
+                    }
+                    total
+                })
+            });
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench, one_trial, one_trial_presets);
 criterion_main!(benches);

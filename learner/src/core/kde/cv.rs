@@ -173,9 +173,11 @@ impl CvProblem {
     /// some), 0 for the others.
     #[inline(always)]
     fn log_mixtures(&self, range: std::ops::Range<usize>, inv_c2: f64) -> Vec<f64> {
-        // A plain loop, not an iterator's closure: a closure is a function
-        // of its own that need not inherit the caller's vector
-        // instructions, and the kernel inlined into it would lose them.
+        // A plain loop, not an iterator's closure: the closure is a function
+        // of its own, called from the iterator's, and where the compiler
+        // does not inline those into the caller it builds the closure, and
+        // the kernel inlined into it, without the caller's vector
+        // instructions (1.5× slower here).
         let mut scratch = Vec::new();
         let mut out = Vec::with_capacity(range.len());
         let mut f = self.fold_start.partition_point(|&s| s <= range.start) - 1;
