@@ -6,10 +6,12 @@
 
 use std::hint::black_box;
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use curio_learner::core::exec::Executor;
 use curio_learner::experiment::{Experiment, ExperimentFile, LocalFitKind};
-use curio_learner::run::trial::TrialState;
+use curio_learner::run::trial::{Step, StepProfile, TrialState};
 use curio_learner::run::{Dispatch, InProcess};
 use curio_proto::EpisodeBatch;
 
@@ -73,6 +75,64 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
+/// Consecutive learner steps of one trial from `start`, as `curio run
+/// --trials 1` runs them on an executor, the episodes between them untimed
+/// so that the trial's caches hold what they hold in a run; every 20 steps
+/// the trial starts again from `start`, its first step untimed (its caches
+/// are empty then).
+struct Steps<'a> {
+    exp: &'a Experiment,
+    start: &'a TrialState,
+    trial: TrialState,
+    count: usize,
+}
+
+impl<'a> Steps<'a> {
+    fn new(exp: &'a Experiment, start: &'a TrialState) -> Self {
+        Self { exp, start, trial: start.clone(), count: 0 }
+    }
+
+    /// The time of `iters` steps: absorbing the training episodes and
+    /// preparing the evaluation's policies, and with `preparation` also
+    /// preparing the training batch (where LocalREPS solves its queries).
+    fn time(
+        &mut self,
+        iters: u64,
+        dispatch: &mut InProcess,
+        exec: &dyn Executor,
+        preparation: bool,
+    ) -> Duration {
+        let exp = self.exp;
+        let mut total = Duration::ZERO;
+        for _ in 0..iters {
+            if self.count.is_multiple_of(20) {
+                self.trial = self.start.clone();
+                iterate(exp, &mut self.trial, dispatch);
+            }
+            self.count += 1;
+            let t = &mut self.trial;
+            let mut profile = StepProfile::default();
+            let mut step = Step { exec, profile: &mut profile };
+            let prepared = if preparation {
+                let started = Instant::now();
+                let prepared = t.prepare_training_with(exp, &mut step).unwrap();
+                total += started.elapsed();
+                prepared
+            } else {
+                t.prepare_training(exp).unwrap()
+            };
+            let results = dispatch.run(episode_batch(exp, &prepared)).unwrap();
+            let started = Instant::now();
+            let mut report = t.absorb_training_with(exp, &prepared, &results, &mut step).unwrap();
+            let eval = t.prepare_evaluation_with(exp, &mut step).unwrap();
+            total += started.elapsed();
+            let eval_results = dispatch.run(episode_batch(exp, &eval)).unwrap();
+            t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
+        }
+        total
+    }
+}
+
 /// One trial's learner step on the README preset's own data (reaching
 /// REPS, its 400 kept samples, from iteration 100 on): the dual, the
 /// mixture fit and the evaluation's snapshot, as `curio run --trials 1
@@ -87,15 +147,11 @@ fn bench(c: &mut Criterion) {
 /// run, and the first iteration after that, whose caches are empty, is not
 /// timed.
 fn one_trial(c: &mut Criterion) {
-    use std::time::{Duration, Instant};
-
-    use curio_learner::core::exec::Executor;
     use curio_learner::core::features::feature_matrix;
     use curio_learner::core::reps::newton::NewtonSettings;
     use curio_learner::core::reps::{DualSolver, RepsProblem};
     use curio_learner::experiment::{PolicyLearner, PolicyModel};
     use curio_learner::run::threads::Threads;
-    use curio_learner::run::trial::{Step, StepProfile};
     use curio_proto::{Purpose, StreamKey};
 
     let exp = experiment("reaching-reps", 400);
@@ -107,31 +163,8 @@ fn one_trial(c: &mut Criterion) {
     let threads = [Threads::new(1), Threads::new(2)];
     let mut group = c.benchmark_group("learner_step_reaching_reps");
     for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
-        let mut t = state.clone();
-        let mut steps = 0usize;
-        group.bench_function(name, |b| {
-            b.iter_custom(|iters| {
-                let mut total = Duration::ZERO;
-                for _ in 0..iters {
-                    if steps.is_multiple_of(20) {
-                        t = state.clone();
-                        iterate(&exp, &mut t, &mut dispatch);
-                    }
-                    steps += 1;
-                    let prepared = t.prepare_training(&exp).unwrap();
-                    let results = dispatch.run(episode_batch(&exp, &prepared)).unwrap();
-                    let started = Instant::now();
-                    let mut profile = StepProfile::default();
-                    let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
-                    let mut report = t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
-                    let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
-                    total += started.elapsed();
-                    let eval_results = dispatch.run(episode_batch(&exp, &eval)).unwrap();
-                    t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
-                }
-                total
-            })
-        });
+        let mut steps = Steps::new(&exp, &state);
+        group.bench_function(name, |b| b.iter_custom(|iters| steps.time(iters, &mut dispatch, exec, false)));
     }
     group.finish();
 
@@ -172,11 +205,7 @@ fn one_trial(c: &mut Criterion) {
 /// trial started again from iteration 100 every 20 steps (the first step
 /// after that untimed), as in [`one_trial`].
 fn one_trial_presets(c: &mut Criterion) {
-    use std::time::{Duration, Instant};
-
-    use curio_learner::core::exec::Executor;
     use curio_learner::run::threads::Threads;
-    use curio_learner::run::trial::{Step, StepProfile};
 
     let threads = [Threads::new(1), Threads::new(2)];
     for preset in ["reaching-localreps", "table-tennis-active"] {
@@ -189,33 +218,9 @@ fn one_trial_presets(c: &mut Criterion) {
         let mut group = c.benchmark_group(format!("learner_step_{}", preset.replace('-', "_")));
         group.sample_size(20);
         for (name, exec) in [("1thread", &threads[0]), ("2threads", &threads[1])] {
-            let mut t = state.clone();
-            let mut steps = 0usize;
+            let mut steps = Steps::new(&exp, &state);
             group.bench_function(name, |b| {
-                b.iter_custom(|iters| {
-                    let mut total = Duration::ZERO;
-                    for _ in 0..iters {
-                        if steps.is_multiple_of(20) {
-                            t = state.clone();
-                            iterate(&exp, &mut t, &mut dispatch);
-                        }
-                        steps += 1;
-                        let mut profile = StepProfile::default();
-                        let mut step = Step { exec: exec as &dyn Executor, profile: &mut profile };
-                        let started = Instant::now();
-                        let prepared = t.prepare_training_with(&exp, &mut step).unwrap();
-                        total += started.elapsed();
-                        let results = dispatch.run(episode_batch(&exp, &prepared)).unwrap();
-                        let started = Instant::now();
-                        let mut report =
-                            t.absorb_training_with(&exp, &prepared, &results, &mut step).unwrap();
-                        let eval = t.prepare_evaluation_with(&exp, &mut step).unwrap();
-                        total += started.elapsed();
-                        let eval_results = dispatch.run(episode_batch(&exp, &eval)).unwrap();
-                        t.absorb_evaluation(black_box(eval), &eval_results, &mut report);
-                    }
-                    total
-                })
+                b.iter_custom(|iters| steps.time(iters, &mut dispatch, exec, true))
             });
         }
         group.finish();
