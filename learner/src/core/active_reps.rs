@@ -313,9 +313,10 @@ impl ActiveRepsParams {
         self.context_step_with(previous, training, bounds, stream, &Sequential)
     }
 
-    /// [`context_step`](Self::context_step) with the KDE
-    /// cross-validation's blocks of held-out points run as tasks of
-    /// `exec`: the same bits on any executor.
+    /// [`context_step`](Self::context_step) with the GP's grid of
+    /// hyperparameters, the KDE cross-validation's rows of distances and
+    /// its blocks of held-out points run as tasks of `exec`: the same bits
+    /// on any executor.
     ///
     /// # Errors
     /// As [`context_step`](Self::context_step).
@@ -335,7 +336,7 @@ impl ActiveRepsParams {
                 got: previous.contexts.ncols(),
             });
         }
-        let fit = self.gp.fit(previous.contexts, previous.returns)?;
+        let fit = self.gp.fit_with(previous.contexts, previous.returns, exec)?;
         check_training(training, ds)?;
         let baseline = fit.gp.predict_means(training.contexts)?;
         let mut step = self.step_on_baseline(&baseline, training, bounds, stream, exec)?;

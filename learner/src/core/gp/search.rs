@@ -19,6 +19,9 @@
 //! refinement; without it they stay equal multiples of `sd_j`). `σ_f²` is floored at `1e-12` times
 //! the target variance (or `max(m², 1)` when the targets are constant), so
 //! that constant targets give a constant GP rather than a zero variance.
+//! The grid's candidates do not depend on each other: they are tasks of an
+//! [`Executor`] ([`GpParams::fit_with`]), the best picked in grid order
+//! afterwards, so the fit is the same bits on any.
 
 use faer::MatRef;
 
@@ -26,6 +29,7 @@ use super::{
     Gp, GpError, GpHyperparameters, check_data, factor_solve, inverse_diagonal, kernel_cholesky,
     pair_differences, sample_mean,
 };
+use crate::core::exec::{Executor, Sequential, map};
 use crate::core::policy::LOG_TAU;
 
 /// Whether the length scale is shared (as a multiple of each dimension's
@@ -102,6 +106,11 @@ impl Search {
     /// kernel matrix is not positive definite.
     fn score(&mut self, log_c: &[f64], log_r: f64) -> Candidate {
         self.evaluations += 1;
+        self.score_uncounted(log_c, log_r)
+    }
+
+    /// [`score`](Self::score) without counting the evaluation.
+    fn score_uncounted(&self, log_c: &[f64], log_r: f64) -> Candidate {
         let d = self.scale.len();
         let inv_l2: Vec<f64> = (0..d)
             .map(|j| {
@@ -160,6 +169,20 @@ impl GpParams {
     /// Empty, mismatched or non-finite data; [`GpError::NotPositiveDefinite`]
     /// if no candidate gives a positive definite kernel matrix.
     pub fn fit(&self, inputs: MatRef<'_, f64>, targets: &[f64]) -> Result<GpFit, GpError> {
+        self.fit_with(inputs, targets, &Sequential)
+    }
+
+    /// [`fit`](Self::fit) with the grid's candidates run as tasks of `exec`:
+    /// the same bits whatever `exec` is.
+    ///
+    /// # Errors
+    /// As [`fit`](Self::fit).
+    pub fn fit_with(
+        &self,
+        inputs: MatRef<'_, f64>,
+        targets: &[f64],
+        exec: &dyn Executor,
+    ) -> Result<GpFit, GpError> {
         check_data(inputs, targets)?;
         let (n, d) = (inputs.nrows(), inputs.ncols());
         let scale: Vec<f64> = (0..d)
@@ -183,14 +206,18 @@ impl GpParams {
             evaluations: 0,
         };
 
+        // The grid, `c` outer and `r` inner: the first of equal scores in
+        // that order wins.
+        let ratios = NOISE_RATIOS.len();
+        let grid = map(exec, 9 * ratios, &|at| {
+            let log_c = (-1.0 + (at / ratios) as f64 / 4.0) * LN_10;
+            search.score_uncounted(&[log_c], libm::log(NOISE_RATIOS[at % ratios]))
+        });
+        search.evaluations += grid.len();
         let mut best: Option<Candidate> = None;
-        for k in 0..=8 {
-            let log_c = (-1.0 + f64::from(k) / 4.0) * LN_10;
-            for r in NOISE_RATIOS {
-                let cand = search.score(&[log_c], libm::log(r));
-                if best.as_ref().is_none_or(|b| cand.score > b.score) {
-                    best = Some(cand);
-                }
+        for cand in grid {
+            if best.as_ref().is_none_or(|b| cand.score > b.score) {
+                best = Some(cand);
             }
         }
         let mut best = best.filter(|b| b.score.is_finite()).ok_or(GpError::NotPositiveDefinite)?;
@@ -316,5 +343,58 @@ mod tests {
         // One point works too.
         let one = GpParams::new().fit(faer::mat![[1.0, 2.0]].as_ref(), &[4.0]).unwrap();
         assert_eq!(one.gp.predict_mean(&[0.0, 0.0]).unwrap(), 4.0);
+    }
+
+    fn gp_digest(fit: &GpFit, h: &mut u64) {
+        let hyper = fit.gp.hyperparameters();
+        let values = hyper.length_scales.iter().chain([
+            &hyper.signal_variance,
+            &hyper.noise_variance,
+            &fit.loo_log_predictive,
+        ]);
+        for x in values.copied().chain([fit.candidates as f64]) {
+            for b in x.to_bits().to_le_bytes() {
+                *h = (*h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+    }
+
+    fn gp_cases() -> Vec<(Mat<f64>, Vec<f64>, GpParams)> {
+        let mut s = stream(31);
+        let a = Mat::from_fn(40, 2, |_, _| s.uniform_in(-1.0, 1.0));
+        let ya: Vec<f64> = (0..40).map(|i| libm::sin(3.0 * a[(i, 0)]) + 0.1 * s.standard_normal()).collect();
+        let b = Mat::from_fn(25, 1, |i, _| i as f64 * 0.1);
+        let yb = vec![2.5; 25];
+        let c = Mat::from_fn(60, 3, |_, _| s.standard_normal());
+        let yc: Vec<f64> = (0..60).map(|i| c[(i, 0)] * c[(i, 1)] - c[(i, 2)]).collect();
+        // Every input the same: the kernel does not depend on the length
+        // scale, and every `c` of the grid ties with the first.
+        let d = Mat::from_fn(20, 1, |_, _| 0.5);
+        let yd: Vec<f64> = (0..20).map(|_| s.standard_normal()).collect();
+        vec![
+            (d, yd, GpParams::new().refine(false)),
+            (a, ya, GpParams::new()),
+            (b, yb, GpParams::new().refine(false)),
+            (c, yc, GpParams::new().length_scales(LengthScales::PerDimension)),
+        ]
+    }
+
+    /// The grid's candidates as tasks change no bit: the fits are the ones
+    /// recorded before they were (the same digest), on any executor.
+    #[test]
+    fn the_gp_fits_bits_are_the_recorded_ones_on_any_executor() {
+        let threads = [crate::run::threads::Threads::new(2), crate::run::threads::Threads::new(3)];
+        let mut h = 0xcbf2_9ce4_8422_2325_u64;
+        for (case, (x, y, params)) in gp_cases().into_iter().enumerate() {
+            let mut first = 0xcbf2_9ce4_8422_2325_u64;
+            gp_digest(&params.fit(x.as_ref(), &y).unwrap(), &mut first);
+            for exec in &threads {
+                let mut other = 0xcbf2_9ce4_8422_2325_u64;
+                gp_digest(&params.fit_with(x.as_ref(), &y, exec).unwrap(), &mut other);
+                assert_eq!(other, first, "case {case} on {} threads", exec.width());
+            }
+            gp_digest(&params.fit(x.as_ref(), &y).unwrap(), &mut h);
+        }
+        assert_eq!(h, 0x0fbd_d26b_7852_5c18, "digest {h:#x}: the GP fit rounds or picks differently");
     }
 }

@@ -227,6 +227,8 @@ fn cv_problem(
     w: &[f64],
     folds: usize,
     stream: &mut Stream,
+    arch: pulp::Arch,
+    exec: &dyn Executor,
 ) -> Result<(CvProblem, Vec<f64>), KdeError> {
     let (n, d) = (points.nrows(), points.ncols());
     if folds < 2 || n < folds {
@@ -241,23 +243,37 @@ fn cv_problem(
         sorted.extend((0..n).filter(|&i| fold[i] == f));
         fold_start.push(sorted.len());
     }
-    let fold_of = |pos: usize| fold_start.partition_point(|&s| s <= pos) - 1;
+    // The points in the fold order, a dimension's values side by side.
+    let by_dim: Vec<f64> = (0..d).flat_map(|j| sorted.iter().map(move |&i| points[(i, j)])).collect();
     let mut dist = vec![0.0; n * n];
-    for a in 0..n {
-        for b in 0..a {
-            let (i, k) = (sorted[a], sorted[b]);
-            let q: f64 = (0..d).map(|j| ((points[(i, j)] - points[(k, j)]) / silverman[j]).powi(2)).sum();
-            dist[a * n + b] = q;
-            dist[b * n + a] = q;
-        }
-    }
-    let nearest = (0..n)
-        .map(|a| {
-            let f = fold_of(a);
-            let (lo, hi) = (fold_start[f], fold_start[f + 1]);
-            (0..lo).chain(hi..n).map(|b| dist[a * n + b]).fold(f64::INFINITY, f64::min)
+    let mut nearest = vec![0.0; n];
+    // Rows in blocks, a task of `exec` each: every row in full, so that a
+    // row's entries are written side by side (`((x_a − x_b)/h)²` is
+    // `((x_b − x_a)/h)²` to the bit, so the matrix is symmetric as before).
+    let fold_start_ref = &fold_start[..];
+    let (by_dim_ref, silverman_ref) = (&by_dim[..], &silverman[..]);
+    let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = dist
+        .chunks_mut(ROWS_PER_TASK * n.max(1))
+        .zip(nearest.chunks_mut(ROWS_PER_TASK))
+        .enumerate()
+        .map(|(t, (rows, nearest))| {
+            Box::new(move || {
+                let first = t * ROWS_PER_TASK;
+                vectorised(
+                    arch,
+                    DistanceRows {
+                        by_dim: by_dim_ref,
+                        h: silverman_ref,
+                        fold_start: fold_start_ref,
+                        first,
+                        rows,
+                        nearest,
+                    },
+                );
+            }) as Box<dyn FnOnce() + Send + '_>
         })
         .collect();
+    exec.run(tasks);
     let ws: Vec<f64> = sorted.iter().map(|&i| w[i]).collect();
     let log_train = (0..folds)
         .map(|f| {
@@ -285,6 +301,54 @@ fn cv_problem(
 /// 400 points in 5 folds.
 const POINTS_PER_TASK: usize = 64;
 
+/// Rows of the distances per task of [`cv_problem`].
+const ROWS_PER_TASK: usize = 64;
+
+/// Rows `first..` of the squared Silverman-scaled distances (`rows`, `n`
+/// entries each) and each row's smallest distance to a point outside its
+/// fold (`nearest`): `D_ab = Σ_j ((x_aj − x_bj) / h_j)²` summed in order of
+/// `j`, the points `by_dim` (a dimension's `n` values side by side).
+struct DistanceRows<'a> {
+    by_dim: &'a [f64],
+    h: &'a [f64],
+    fold_start: &'a [usize],
+    first: usize,
+    rows: &'a mut [f64],
+    nearest: &'a mut [f64],
+}
+
+impl pulp::WithSimd for DistanceRows<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { by_dim, h, fold_start, first, rows, nearest } = self;
+        let n = by_dim.len().checked_div(h.len()).unwrap_or(0);
+        if n == 0 {
+            return;
+        }
+        for (r, (row, near)) in rows.chunks_exact_mut(n).zip(nearest.iter_mut()).enumerate() {
+            let a = first + r;
+            for (j, (values, &h)) in by_dim.chunks_exact(n).zip(h).enumerate() {
+                let x = values[a];
+                if j == 0 {
+                    for (q, &y) in row.iter_mut().zip(values) {
+                        let t = (x - y) / h;
+                        *q = t * t;
+                    }
+                } else {
+                    for (q, &y) in row.iter_mut().zip(values) {
+                        let t = (x - y) / h;
+                        *q += t * t;
+                    }
+                }
+            }
+            let f = fold_start.partition_point(|&s| s <= a) - 1;
+            let (lo, hi) = (fold_start[f], fold_start[f + 1]);
+            *near = row[..lo].iter().chain(&row[hi..]).copied().fold(f64::INFINITY, f64::min);
+        }
+    }
+}
+
 pub(super) fn cross_validate(
     points: MatRef<'_, f64>,
     w: &[f64],
@@ -293,7 +357,7 @@ pub(super) fn cross_validate(
     exec: &dyn Executor,
 ) -> Result<KdeCv, KdeError> {
     let arch = pulp::Arch::new();
-    let (problem, silverman) = cv_problem(points, w, folds, stream)?;
+    let (problem, silverman) = cv_problem(points, w, folds, stream, arch, exec)?;
     let ln2 = std::f64::consts::LN_2;
     let grid: Vec<f64> = (-6..=2).map(|k| f64::from(k) * ln2).collect();
     let scores: Vec<f64> = grid.iter().map(|&g| problem.score(g, arch, exec)).collect();
@@ -419,7 +483,8 @@ mod tests {
                 }
             })
             .collect();
-        let (problem, _) = cv_problem(pts.as_ref(), &w, 5, &mut stream(22)).unwrap();
+        let (problem, _) =
+            cv_problem(pts.as_ref(), &w, 5, &mut stream(22), pulp::Arch::new(), &Sequential).unwrap();
         let plain = |log_c: f64| {
             let inv_c2 = libm::exp(-2.0 * log_c);
             let (mut total, mut held) = (0.0, 0.0);
@@ -478,5 +543,60 @@ mod tests {
         // one cluster of 100 points would give 0.042).
         let h = fit.kde.bandwidth()[0];
         assert!(h > 0.02 && h < 0.08, "h = {h}");
+    }
+
+    /// The distances' rows, in tasks and compiled for the processor's
+    /// vector instructions, are the bits of the plain pairwise loop (each
+    /// pair once, `Σ_j ((x_ij − x_kj)/h_j)²` in order of `j`), and so is
+    /// each row's nearest point outside its fold, on any executor.
+    #[test]
+    fn the_distance_rows_are_the_pairwise_loops_bits() {
+        for (case, &(n, d, folds)) in [(7usize, 1usize, 2usize), (130, 2, 5), (301, 3, 4)].iter().enumerate()
+        {
+            let mut s = stream(40 + case as u64);
+            let pts =
+                Mat::from_fn(
+                    n,
+                    d,
+                    |i, j| if i % 9 == 4 { 0.5 } else { s.standard_normal() * (1.0 + j as f64) },
+                );
+            let w: Vec<f64> = (0..n).map(|_| s.uniform()).collect();
+            let fold = fold_assignment(n, folds, &mut stream(50 + case as u64));
+            let h = silverman_bandwidth(pts.as_ref(), &w);
+            let mut sorted = Vec::new();
+            let mut fold_start = vec![0];
+            for f in 0..folds {
+                sorted.extend((0..n).filter(|&i| fold[i] == f));
+                fold_start.push(sorted.len());
+            }
+            let mut dist = vec![0.0; n * n];
+            for a in 0..n {
+                for b in 0..a {
+                    let (i, k) = (sorted[a], sorted[b]);
+                    let q: f64 = (0..d).map(|j| ((pts[(i, j)] - pts[(k, j)]) / h[j]).powi(2)).sum();
+                    dist[a * n + b] = q;
+                    dist[b * n + a] = q;
+                }
+            }
+            let nearest: Vec<f64> = (0..n)
+                .map(|a| {
+                    let f = fold_start.partition_point(|&s| s <= a) - 1;
+                    let (lo, hi) = (fold_start[f], fold_start[f + 1]);
+                    (0..lo).chain(hi..n).map(|b| dist[a * n + b]).fold(f64::INFINITY, f64::min)
+                })
+                .collect();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let threads = crate::run::threads::Threads::new(2);
+            let execs: [&dyn Executor; 2] = [&Sequential, &threads];
+            for arch in [pulp::Arch::Scalar, pulp::Arch::new()] {
+                for exec in execs {
+                    let (problem, _) =
+                        cv_problem(pts.as_ref(), &w, folds, &mut stream(50 + case as u64), arch, exec)
+                            .unwrap();
+                    assert_eq!(bits(&problem.dist), bits(&dist), "case {case}: distances");
+                    assert_eq!(bits(&problem.nearest), bits(&nearest), "case {case}: nearest");
+                }
+            }
+        }
     }
 }
