@@ -28,6 +28,7 @@ use curio_learner::experiment::{ContextSampler, PolicyLearner};
 use curio_learner::run::InProcess;
 use curio_learner::run::threads::Threads;
 use curio_learner::run::trial::TrialState;
+use curio_proto::{Purpose, StreamKey};
 use support::{Steps, experiment, iterate};
 
 /// The presets of `learner_step_*` in the `iteration` bench.
@@ -107,23 +108,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// The median of `x`, and the 2.5 and 97.5 percentiles of the medians of
-/// 2 000 resamplings of it with replacement (a fixed sequence of draws).
+/// 2 000 resamplings of it with replacement (a fixed stream of draws).
 fn resampled(x: &[f64]) -> (f64, f64, f64) {
-    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-    let mut next = move || {
-        // SplitMix64.
-        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    };
     let n = x.len();
     if n == 0 {
         return (f64::NAN, f64::NAN, f64::NAN);
     }
+    let mut draws = StreamKey::new(0, 0, 0, Purpose::TEST, 0).stream();
     let mut medians: Vec<f64> =
-        (0..2000).map(|_| median((0..n).map(|_| x[(next() % n as u64) as usize]).collect())).collect();
+        (0..2000).map(|_| median((0..n).map(|_| x[draws.below(n as u64) as usize]).collect())).collect();
     medians.sort_by(f64::total_cmp);
     (medians[50], median(x.to_vec()), medians[1949])
 }

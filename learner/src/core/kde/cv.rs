@@ -253,7 +253,7 @@ fn cv_problem(
     let fold_start_ref = &fold_start[..];
     let (by_dim_ref, silverman_ref) = (&by_dim[..], &silverman[..]);
     let tasks: Vec<Box<dyn FnOnce() + Send + '_>> = dist
-        .chunks_mut(ROWS_PER_TASK * n.max(1))
+        .chunks_mut(ROWS_PER_TASK * n)
         .zip(nearest.chunks_mut(ROWS_PER_TASK))
         .enumerate()
         .map(|(t, (rows, nearest))| {
@@ -322,24 +322,17 @@ impl pulp::WithSimd for DistanceRows<'_> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
         let Self { by_dim, h, fold_start, first, rows, nearest } = self;
-        let n = by_dim.len().checked_div(h.len()).unwrap_or(0);
-        if n == 0 {
-            return;
-        }
+        // At least one dimension and two points (`check_points`, the folds).
+        let n = by_dim.len() / h.len();
         for (r, (row, near)) in rows.chunks_exact_mut(n).zip(nearest.iter_mut()).enumerate() {
             let a = first + r;
-            for (j, (values, &h)) in by_dim.chunks_exact(n).zip(h).enumerate() {
+            // From zero: `0 + t²` is `t²` to the bit.
+            row.fill(0.0);
+            for (values, &h) in by_dim.chunks_exact(n).zip(h) {
                 let x = values[a];
-                if j == 0 {
-                    for (q, &y) in row.iter_mut().zip(values) {
-                        let t = (x - y) / h;
-                        *q = t * t;
-                    }
-                } else {
-                    for (q, &y) in row.iter_mut().zip(values) {
-                        let t = (x - y) / h;
-                        *q += t * t;
-                    }
+                for (q, &y) in row.iter_mut().zip(values) {
+                    let t = (x - y) / h;
+                    *q += t * t;
                 }
             }
             let f = fold_start.partition_point(|&s| s <= a) - 1;
